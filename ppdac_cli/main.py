@@ -1,0 +1,22 @@
+"""The `ppdac` command: a thin Typer front over ppdac_core."""
+
+from __future__ import annotations
+
+import typer
+
+from ppdac_cli import inspect, run
+
+app = typer.Typer(
+    help="Privacy-preserving decentralized actor-critic: train, sweep, plot and account for privacy.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+app.command("run")(run.run)
+app.command("runs")(inspect.runs)
+app.command("show")(inspect.show)
+app.command("envs")(inspect.envs)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,462 @@
+"""Typed, validated, frozen configuration loaded from experiments.toml.
+
+Every value a run uses is resolved here once, so a run's full configuration can
+be stored as JSON and re-created exactly. Validation happens at load time and
+raises `ConfigError` with one line naming the file, the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tomllib
+import types
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+ALGORITHMS = ("iac", "seac", "ppdac")
+EFFECTS = ("coin", "bomb", "star", "nothing")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; its message is one line meant for the user."""
+
+
+def check(predicate: Callable[[Any], bool], allowed: str) -> dict[str, Any]:
+    """Field metadata: `predicate` must hold for the value, `allowed` says what may be given."""
+    return {"check": predicate, "allowed": allowed}
+
+
+def positive(value: Any) -> bool:
+    return value > 0
+
+
+def non_negative(value: Any) -> bool:
+    return value >= 0
+
+
+def unit_interval(value: Any) -> bool:
+    return 0.0 <= value <= 1.0
+
+
+@dataclass(frozen=True)
+class Lever:
+    """One lever: effect distributions over (coin, bomb, star, nothing)."""
+
+    own: tuple[float, ...]
+    """Distribution of the effect on the puller's own room (`self` in TOML)."""
+    other: tuple[float, ...]
+    """Distribution of the single effect applied to every other room."""
+
+
+@dataclass(frozen=True)
+class CoinEnvConfig:
+    """The coin-gathering game of SPEC 1.1: one room per agent, shared levers."""
+
+    agents: int = field(metadata=check(positive, "an integer >= 1"))
+    """Number of agents, one room each."""
+    width: int = field(metadata=check(positive, "an integer >= 1"))
+    """Room width in cells."""
+    height: int = field(metadata=check(lambda h: h >= 3, "an integer >= 3"))
+    """Room height in cells; the middle row is height // 2."""
+    levers: tuple[Lever, ...] = ()
+    """The levers, each pulled by its own action 4 + k."""
+    episode_length: int = field(default=100, metadata=check(positive, "an integer >= 1"))
+    """Steps before the time limit truncates an episode."""
+
+    kind: typing.ClassVar[str] = "coin"
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.levers) <= self.height // 2:
+            raise ConfigError(
+                f"levers: {len(self.levers)} given; allowed: 1 to height // 2 = {self.height // 2}"
+            )
+
+    @property
+    def obs_dim(self) -> int:
+        return 8 + self.width
+
+    @property
+    def num_actions(self) -> int:
+        return 4 + len(self.levers)
+
+
+@dataclass(frozen=True)
+class LBFEnvConfig:
+    """Level-based foraging through the lbforaging package (SPEC 1.2)."""
+
+    size: int = field(metadata=check(lambda s: s >= 5, "an integer >= 5"))
+    """Side of the square grid."""
+    players: int = field(metadata=check(positive, "an integer >= 1"))
+    """Number of agents."""
+    foods: int = field(metadata=check(positive, "an integer >= 1"))
+    """Number of food items."""
+    coop: bool = False
+    """Whether every food needs all players to load it together."""
+    episode_length: int = field(default=25, metadata=check(positive, "an integer >= 1"))
+    """Steps before ppdac's time limit truncates an episode."""
+
+    kind: typing.ClassVar[str] = "lbf"
+
+    @property
+    def gym_id(self) -> str:
+        coop = "-coop" if self.coop else ""
+        return f"Foraging-{self.size}x{self.size}-{self.players}p-{self.foods}f{coop}-v3"
+
+    @property
+    def agents(self) -> int:
+        return self.players
+
+
+EnvConfig = Union[CoinEnvConfig, LBFEnvConfig]
+ENV_KINDS: dict[str, type] = {"coin": CoinEnvConfig, "lbf": LBFEnvConfig}
+
+
+@dataclass(frozen=True)
+class EnvPreset:
+    """A named environment with its paper budget, evaluation interval and tuned values."""
+
+    name: str
+    env: EnvConfig
+    budget: int
+    """Default training steps (the paper's budget)."""
+    eval_every: int
+    """Default steps between evaluations."""
+    train: Mapping[str, Any]
+    """Training values this preset changes (e.g. lr 1e-4 on coin2)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters shared by every algorithm (SPEC 2, Table 1)."""
+
+    num_envs: int = field(default=4, metadata=check(positive, "an integer >= 1"))
+    """Parallel environment copies collecting experience."""
+    n_steps: int = field(default=25, metadata=check(positive, "an integer >= 1"))
+    """Steps per copy per update; also the n of the n-step return."""
+    gamma: float = field(default=0.99, metadata=check(unit_interval, "a number in [0, 1]"))
+    """Discount factor."""
+    lr: float = field(default=3e-4, metadata=check(positive, "a number > 0"))
+    """Adam learning rate of every network."""
+    adam_eps: float = field(default=1e-4, metadata=check(positive, "a number > 0"))
+    """Adam epsilon."""
+    max_grad_norm: float = field(default=0.5, metadata=check(positive, "a number > 0"))
+    """Gradient-norm clip, applied per network and per agent."""
+    value_coef: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the critic loss."""
+    entropy_coef: float = field(default=0.01, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the entropy bonus."""
+    hidden: tuple[int, ...] = field(
+        default=(64, 64), metadata=check(lambda h: len(h) > 0 and min(h) > 0, "a list of sizes >= 1")
+    )
+    """Hidden layer sizes of every MLP."""
+    warmup_steps: int = field(default=1000, metadata=check(non_negative, "an integer >= 0"))
+    """Environment steps collected before the first update."""
+    steps: int = field(default=10_000_000, metadata=check(positive, "an integer >= 1"))
+    """Total environment steps (all copies together)."""
+    eval_every: int = field(default=10_000, metadata=check(positive, "an integer >= 1"))
+    """Environment steps between evaluations."""
+    eval_episodes: int = field(default=100, metadata=check(positive, "an integer >= 1"))
+    """Episodes per evaluation, run in parallel copies."""
+    seed: int = field(default=0, metadata=check(non_negative, "an integer >= 0"))
+    """Seed of every random number generator of the run."""
+
+    @property
+    def batch_steps(self) -> int:
+        """Environment steps per update."""
+        return self.num_envs * self.n_steps
+
+
+@dataclass(frozen=True)
+class IACConfig:
+    """IAC has nothing beyond the shared hyperparameters."""
+
+
+@dataclass(frozen=True)
+class SEACConfig:
+    """SEAC's shared-experience weight (SPEC 2.2)."""
+
+    shared_coef: float = field(default=1.0, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the losses on the other agents' experience."""
+
+
+@dataclass(frozen=True)
+class PPDACConfig:
+    """PPDAC's own hyperparameters (SPEC 2.3)."""
+
+    lam: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
+    """Cooperation factor λ weighting the cooperation advantage."""
+    zeta: float = field(default=0.0, metadata=check(unit_interval, "a number in [0, 1]"))
+    """Randomized-response probability ζ."""
+    rho: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
+    """Similarity threshold ρ below which two trajectories tie."""
+    trajectory_length: int = field(default=10, metadata=check(positive, "an integer >= 1"))
+    """Consecutive steps m of one env copy per trajectory."""
+    server_capacity: int = field(default=10_000, metadata=check(positive, "an integer >= 1"))
+    """Most recent environment steps whose ids the trajectory server keeps."""
+    pairs_per_update: int = field(default=32, metadata=check(positive, "an integer >= 1"))
+    """Disjoint trajectory pairs ranked per update."""
+    ensemble_size: int = field(default=3, metadata=check(positive, "an integer >= 1"))
+    """Reward estimators per agent."""
+    local_critic_coef: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the local critic loss."""
+    coop_critic_coef: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the cooperation critic loss."""
+
+
+AlgoConfig = Union[IACConfig, SEACConfig, PPDACConfig]
+ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one run needs, fully resolved."""
+
+    algo: str
+    env_name: str
+    env: EnvConfig
+    train: TrainConfig
+    params: AlgoConfig
+
+    def to_json(self) -> str:
+        """The whole configuration as JSON, as stored in the results database."""
+        return json.dumps(
+            {
+                "algo": self.algo,
+                "env_name": self.env_name,
+                "env_kind": self.env.kind,
+                "env": dataclasses.asdict(self.env),
+                "train": dataclasses.asdict(self.train),
+                "params": dataclasses.asdict(self.params),
+            },
+            sort_keys=True,
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> RunConfig:
+        """Re-create a stored configuration (the inverse of `to_json`)."""
+        data = json.loads(text)
+        where = "stored run config"
+        env_cls = ENV_KINDS[data["env_kind"]]
+        return cls(
+            algo=data["algo"],
+            env_name=data["env_name"],
+            env=build(env_cls, _env_table(data["env"]), where),
+            train=build(TrainConfig, data["train"], where),
+            params=build(ALGO_CONFIGS[data["algo"]], data["params"], where),
+        )
+
+
+def _env_table(table: Mapping[str, Any]) -> dict[str, Any]:
+    """Stored env dicts name lever distributions `own`; TOML names them `self`."""
+    out = dict(table)
+    if "levers" in out:
+        out["levers"] = [{"self": lv["own"], "other": lv["other"]} for lv in out["levers"]]
+    return out
+
+
+def _convert(value: Any, annotation: Any, key: str, where: str) -> Any:
+    """Coerce a TOML value to the field's type, or raise a one-line ConfigError."""
+    origin = typing.get_origin(annotation)
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: {key} = {value!r}; allowed: true or false")
+    if annotation is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise ConfigError(f"{where}: {key} = {value!r}; allowed: an integer")
+    if annotation is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+        raise ConfigError(f"{where}: {key} = {value!r}; allowed: a finite number")
+    if annotation is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"{where}: {key} = {value!r}; allowed: a string")
+    if origin is tuple:
+        (item_type, _ellipsis) = typing.get_args(annotation)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: {key} = {value!r}; allowed: a list")
+        if item_type is Lever:
+            return tuple(_lever(item, f"{key}[{i}]", where) for i, item in enumerate(value))
+        return tuple(_convert(item, item_type, key, where) for item in value)
+    raise TypeError(f"unsupported config annotation {annotation!r}")
+
+
+def _distribution(value: Any, key: str, where: str) -> tuple[float, ...]:
+    probs = _convert(value, tuple[float, ...], key, where)
+    if len(probs) != len(EFFECTS) or min(probs) < 0 or abs(sum(probs) - 1.0) > 1e-6:
+        raise ConfigError(
+            f"{where}: {key} = {list(value)!r}; allowed: 4 probabilities >= 0 of "
+            f"[{', '.join(EFFECTS)}] summing to 1"
+        )
+    return probs
+
+
+def _lever(value: Any, key: str, where: str) -> Lever:
+    if not isinstance(value, Mapping) or set(value) != {"self", "other"}:
+        raise ConfigError(f"{where}: {key} = {value!r}; allowed: a table with keys self and other")
+    return Lever(
+        own=_distribution(value["self"], f"{key}.self", where),
+        other=_distribution(value["other"], f"{key}.other", where),
+    )
+
+
+def build(cls: type, table: Mapping[str, Any], where: str, prefix: str = "") -> Any:
+    """Construct dataclass `cls` from a TOML table, checking keys, types and bounds."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key {prefix}{unknown[0]}; allowed: {', '.join(sorted(fields))}"
+        )
+    values: dict[str, Any] = {}
+    for name, spec in fields.items():
+        if name not in table:
+            if spec.default is dataclasses.MISSING and spec.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{where}: missing key {prefix}{name}")
+            continue
+        value = _convert(table[name], hints[name], prefix + name, where)
+        if "check" in spec.metadata and not spec.metadata["check"](value):
+            raise ConfigError(
+                f"{where}: {prefix}{name} = {table[name]!r}; allowed: {spec.metadata['allowed']}"
+            )
+        values[name] = value
+    try:
+        return cls(**values)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {prefix}{err}") from None
+
+
+@dataclass(frozen=True)
+class Experiments:
+    """The contents of experiments.toml: defaults, algorithms and environment presets."""
+
+    path: Path
+    train: TrainConfig
+    algos: Mapping[str, AlgoConfig]
+    envs: Mapping[str, EnvPreset]
+    sweeps: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def resolve(
+        self, algo: str, env: str, overrides: Mapping[str, Any] = types.MappingProxyType({})
+    ) -> RunConfig:
+        """Combine defaults, the preset's values and user overrides into one RunConfig.
+
+        Override keys are `name` (a training or algorithm value), `train.name`,
+        `algo.name` or `env.name`; values are TOML literals or already typed.
+        """
+        if algo not in self.algos:
+            raise ConfigError(f"unknown algorithm {algo!r}; allowed: {', '.join(self.algos)}")
+        if env not in self.envs:
+            raise ConfigError(f"unknown environment {env!r}; allowed: {', '.join(self.envs)}")
+        preset = self.envs[env]
+        train = dataclasses.asdict(self.train) | {"steps": preset.budget, "eval_every": preset.eval_every}
+        train |= dict(preset.train)
+        params = dataclasses.asdict(self.algos[algo])
+        env_table = _env_table(dataclasses.asdict(preset.env))
+        sections = {"train": train, "algo": params, "env": env_table}
+        for key, value in overrides.items():
+            section, name = _override_target(key, train, params, env_table, algo)
+            sections[section][name] = value
+        where = "command line" if overrides else str(self.path)
+        return RunConfig(
+            algo=algo,
+            env_name=env,
+            env=build(type(preset.env), env_table, where, "env."),
+            train=build(TrainConfig, train, where),
+            params=build(ALGO_CONFIGS[algo], params, where),
+        )
+
+
+def _override_target(
+    key: str, train: dict, params: dict, env_table: dict, algo: str
+) -> tuple[str, str]:
+    section, _, name = key.rpartition(".")
+    if section in ("train", "algo", "env"):
+        known = {"train": train, "algo": params, "env": env_table}[section]
+        if name in known:
+            return section, name
+        raise ConfigError(f"--set {key}: unknown key {name!r}; allowed: {', '.join(sorted(known))}")
+    if section == "" and key in train:
+        return "train", key
+    if section == "" and key in params:
+        return "algo", key
+    allowed = sorted(train) + sorted(params) + [f"env.{k}" for k in sorted(env_table)]
+    raise ConfigError(f"--set {key}: unknown key for {algo}; allowed: {', '.join(allowed)}")
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """Parse `key=value` from the command line; the value is read as a TOML literal."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set {text!r}: expected key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.strip(), value
+
+
+def default_experiments_path() -> Path:
+    """`$PPDAC_EXPERIMENTS`, else ./experiments.toml, else the one beside the package."""
+    if "PPDAC_EXPERIMENTS" in os.environ:
+        return Path(os.environ["PPDAC_EXPERIMENTS"])
+    local = Path("experiments.toml")
+    if local.exists():
+        return local
+    return Path(__file__).resolve().parents[1] / "experiments.toml"
+
+
+def load_experiments(path: Path | None = None) -> Experiments:
+    """Read and validate experiments.toml; every problem is a one-line ConfigError."""
+    path = path or default_experiments_path()
+    where = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as err:
+        raise ConfigError(f"{where}: cannot read ({err.strerror})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{where}: not valid TOML ({err})") from None
+    allowed_top = {"train", "algos", "envs", "sweeps"}
+    for key in data:
+        if key not in allowed_top:
+            raise ConfigError(f"{where}: unknown table [{key}]; allowed: {', '.join(sorted(allowed_top))}")
+    train = build(TrainConfig, data.get("train", {}), where, "train.")
+    algo_tables = data.get("algos", {})
+    for name in algo_tables:
+        if name not in ALGO_CONFIGS:
+            raise ConfigError(f"{where}: unknown algorithm [algos.{name}]; allowed: {', '.join(ALGORITHMS)}")
+    algos = {
+        name: build(cls, algo_tables.get(name, {}), where, f"algos.{name}.")
+        for name, cls in ALGO_CONFIGS.items()
+    }
+    envs = {name: _preset(name, table, train, where) for name, table in data.get("envs", {}).items()}
+    if not envs:
+        raise ConfigError(f"{where}: no [envs.*] presets; at least one is needed")
+    return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=data.get("sweeps", {}))
+
+
+def _preset(name: str, table: Mapping[str, Any], train: TrainConfig, where: str) -> EnvPreset:
+    prefix = f"envs.{name}."
+    table = dict(table)
+    kind = table.pop("kind", None)
+    if kind not in ENV_KINDS:
+        raise ConfigError(f"{where}: {prefix}kind = {kind!r}; allowed: {', '.join(ENV_KINDS)}")
+    budget = _convert(table.pop("budget", train.steps), int, prefix + "budget", where)
+    eval_every = _convert(table.pop("eval_every", train.eval_every), int, prefix + "eval_every", where)
+    if budget <= 0 or eval_every <= 0:
+        raise ConfigError(f"{where}: {prefix}budget and eval_every must be integers >= 1")
+    overrides = table.pop("train", {})
+    build(TrainConfig, dataclasses.asdict(train) | overrides, where, prefix + "train.")
+    env = build(ENV_KINDS[kind], table, where, prefix)
+    return EnvPreset(name=name, env=env, budget=budget, eval_every=eval_every, train=overrides)

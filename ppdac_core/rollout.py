@@ -1,0 +1,109 @@
+"""Rollout storage and n-step returns, shared by every algorithm.
+
+A rollout holds T steps of B environment copies for N agents, stored
+`(steps, envs, agents, ...)` as CleanRL does. Networks want member-major
+`(agents, samples, ...)`; `member_major` and `time_major` convert.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Rollout:
+    """One update's experience. Everything here is private to the agent of its column."""
+
+    obs: torch.Tensor
+    """(T, B, N, D) observation each action was taken from."""
+    actions: torch.Tensor
+    """(T, B, N) int64 actions."""
+    rewards: torch.Tensor
+    """(T, B, N) local rewards."""
+    next_obs: torch.Tensor
+    """(T, B, N, D) observation after the step: the episode's last one where it ended."""
+    terminated: torch.Tensor
+    """(T, B) bool, the episode truly ended (no bootstrap)."""
+    truncated: torch.Tensor
+    """(T, B) bool, the episode was cut by a time limit (bootstrap from next_obs)."""
+    ids: torch.Tensor
+    """(T, B) int64 unique timestep ids, the only thing about a step the trajectory server sees."""
+
+    @property
+    def steps(self) -> int:
+        return self.obs.shape[0]
+
+    @property
+    def envs(self) -> int:
+        return self.obs.shape[1]
+
+
+class RolloutBuffer:
+    """Preallocated numpy storage filled step by step; `rollout()` wraps it as tensors without copying."""
+
+    def __init__(self, steps: int, envs: int, agents: int, obs_dim: int) -> None:
+        self.obs = np.zeros((steps, envs, agents, obs_dim), np.float32)
+        self.next_obs = np.zeros_like(self.obs)
+        self.actions = np.zeros((steps, envs, agents), np.int64)
+        self.rewards = np.zeros((steps, envs, agents), np.float32)
+        self.terminated = np.zeros((steps, envs), bool)
+        self.truncated = np.zeros((steps, envs), bool)
+        self.ids = np.zeros((steps, envs), np.int64)
+
+    def rollout(self) -> Rollout:
+        return Rollout(
+            obs=torch.from_numpy(self.obs),
+            actions=torch.from_numpy(self.actions),
+            rewards=torch.from_numpy(self.rewards),
+            next_obs=torch.from_numpy(self.next_obs),
+            terminated=torch.from_numpy(self.terminated),
+            truncated=torch.from_numpy(self.truncated),
+            ids=torch.from_numpy(self.ids),
+        )
+
+
+def nstep_returns(
+    rewards: torch.Tensor,
+    next_values: torch.Tensor,
+    terminated: torch.Tensor,
+    truncated: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """n-step targets Y_t = r_t + γ Y_{t+1}, cut at episode ends and at the rollout's end.
+
+    rewards and next_values (value of next_obs) are (T, B, ...); terminated and
+    truncated are (T, B). At a truncation and at the last step the target
+    bootstraps from next_values; at a termination it does not bootstrap at all.
+    """
+    steps = rewards.shape[0]
+    extra = (1,) * (rewards.dim() - 2)
+    live = (~terminated).to(rewards.dtype).view(*terminated.shape, *extra)
+    cut = truncated.clone()
+    cut[-1] = True
+    cut = cut.view(*truncated.shape, *extra)
+    returns = torch.empty_like(rewards)
+    carry = next_values[-1]
+    for t in reversed(range(steps)):
+        carry = torch.where(cut[t], next_values[t], carry)
+        carry = rewards[t] + gamma * live[t] * carry
+        returns[t] = carry
+    return returns
+
+
+def normalise(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    """Zero mean, unit std over `dims` (each agent over its own batch)."""
+    return (x - x.mean(dims, keepdim=True)) / (x.std(dims, keepdim=True) + 1e-8)
+
+
+def member_major(x: torch.Tensor) -> torch.Tensor:
+    """(T, B, N, ...) -> (N, T*B, ...), the layout stacked networks take."""
+    t, b, n = x.shape[:3]
+    return x.reshape(t * b, n, *x.shape[3:]).transpose(0, 1)
+
+
+def time_major(x: torch.Tensor, steps: int, envs: int) -> torch.Tensor:
+    """(N, T*B, ...) -> (T, B, N, ...), the layout returns are computed in."""
+    return x.transpose(0, 1).reshape(steps, envs, x.shape[0], *x.shape[2:])

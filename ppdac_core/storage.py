@@ -1,0 +1,237 @@
+"""The results database: runs and their evaluations, through SQLAlchemy 2.0's typed ORM.
+
+Every evaluation is committed the moment it is measured, so a crash loses at
+most the work since the last one. The default is an SQLite file under results/;
+any SQLAlchemy URL works. SQLite connections get foreign keys, WAL and a busy
+timeout, so several processes can write one file at once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+    create_engine,
+    event,
+    select,
+)
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship, selectinload
+
+from ppdac_core import __version__
+
+DEFAULT_URL = "sqlite:///results/ppdac.db"
+SCHEMA_VERSION = 1
+RUN_STATUSES = ("running", "finished", "failed", "interrupted")
+
+
+class DatabaseError(RuntimeError):
+    """The database cannot be used; the message is one line for the user."""
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc).replace(tzinfo=None)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, list[float]: JSON}
+
+
+class Meta(Base):
+    """Key-value facts about the database itself (its schema version)."""
+
+    __tablename__ = "meta"
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(String(256))
+
+
+class Run(Base):
+    """One training run of one algorithm on one environment with one seed."""
+
+    __tablename__ = "runs"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    algo: Mapped[str] = mapped_column(String(32), index=True)
+    env: Mapped[str] = mapped_column(String(64), index=True)
+    seed: Mapped[int] = mapped_column(Integer)
+    config: Mapped[str] = mapped_column(Text)
+    """The fully resolved RunConfig as JSON."""
+    status: Mapped[str] = mapped_column(String(16), default="running")
+    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
+    total_steps: Mapped[int] = mapped_column(Integer)
+    """Steps the run was asked for."""
+    steps_done: Mapped[int] = mapped_column(Integer, default=0)
+    wall_time: Mapped[float | None] = mapped_column(Float)
+    steps_per_second: Mapped[float | None] = mapped_column(Float)
+    ppdac_version: Mapped[str] = mapped_column(String(32), default=__version__)
+    error: Mapped[str | None] = mapped_column(Text)
+    evaluations: Mapped[list[Evaluation]] = relationship(
+        back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
+    )
+
+
+class Evaluation(Base):
+    """The return of the current policies over many episodes at one point of training."""
+
+    __tablename__ = "evaluations"
+    __table_args__ = (UniqueConstraint("run_id", "step"),)
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    step: Mapped[int] = mapped_column(Integer)
+    episodes: Mapped[int] = mapped_column(Integer)
+    mean_return: Mapped[float] = mapped_column(Float)
+    """Total return (summed over agents), averaged over episodes."""
+    std_return: Mapped[float] = mapped_column(Float)
+    agent_returns: Mapped[list[float]] = mapped_column(JSON)
+    """Each agent's mean return."""
+    diagnostics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """Training diagnostics averaged since the previous evaluation."""
+    wall_time: Mapped[float] = mapped_column(Float)
+    run: Mapped[Run] = relationship(back_populates="evaluations")
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """What one evaluation measured."""
+
+    episodes: int
+    mean_return: float
+    std_return: float
+    agent_returns: list[float]
+
+
+def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA busy_timeout = 30000")
+    cursor.execute("PRAGMA foreign_keys = ON")
+    cursor.execute("PRAGMA journal_mode = WAL")
+    cursor.close()
+
+
+class Database:
+    """A connection to the results database; creates the schema on first use."""
+
+    def __init__(self, url: str = DEFAULT_URL) -> None:
+        self.url = url
+        self.engine = _engine(url)
+        try:
+            Base.metadata.create_all(self.engine)
+            self._check_version()
+        except SQLAlchemyError as err:
+            raise DatabaseError(f"database {url!r} cannot be used: {_first_line(err)}") from None
+
+    def _check_version(self) -> None:
+        with Session(self.engine) as session:
+            row = session.get(Meta, "schema_version")
+            if row is None:
+                session.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
+                session.commit()
+            elif int(row.value) > SCHEMA_VERSION:
+                raise DatabaseError(
+                    f"database {self.url!r} has schema version {row.value}, written by a newer ppdac; "
+                    f"this ppdac {__version__} reads versions up to {SCHEMA_VERSION}"
+                )
+
+    def session(self) -> Session:
+        return Session(self.engine, expire_on_commit=False)
+
+    def start_run(self, algo: str, env: str, seed: int, config_json: str, total_steps: int) -> int:
+        """Record a new run as running; returns its id."""
+        with self.session() as session:
+            run = Run(
+                algo=algo, env=env, seed=seed, config=config_json, total_steps=total_steps,
+                status="running", heartbeat_at=utcnow(),
+            )
+            session.add(run)
+            session.commit()
+            return run.id
+
+    def add_evaluation(
+        self, run_id: int, step: int, result: EvalResult, diagnostics: dict[str, Any], wall_time: float
+    ) -> None:
+        """Commit one evaluation and the run's progress together."""
+        with self.session() as session:
+            session.add(
+                Evaluation(
+                    run_id=run_id, step=step, episodes=result.episodes, mean_return=result.mean_return,
+                    std_return=result.std_return, agent_returns=result.agent_returns,
+                    diagnostics=diagnostics, wall_time=wall_time,
+                )
+            )
+            run = session.get_one(Run, run_id)
+            run.steps_done = step
+            run.heartbeat_at = utcnow()
+            session.commit()
+
+    def finish_run(
+        self, run_id: int, status: str, steps_done: int, wall_time: float, error: str | None = None
+    ) -> None:
+        """Close a run with its final status and speed."""
+        assert status in RUN_STATUSES, status
+        with self.session() as session:
+            run = session.get_one(Run, run_id)
+            run.status = status
+            run.steps_done = steps_done
+            run.finished_at = utcnow()
+            run.wall_time = wall_time
+            run.steps_per_second = steps_done / wall_time if wall_time > 0 else None
+            run.error = error
+            session.commit()
+
+    def runs(self, algo: str | None = None, env: str | None = None) -> Sequence[Run]:
+        with self.session() as session:
+            query = select(Run).options(selectinload(Run.evaluations)).order_by(Run.id)
+            if algo is not None:
+                query = query.where(Run.algo == algo)
+            if env is not None:
+                query = query.where(Run.env == env)
+            return session.scalars(query).all()
+
+    def run(self, run_id: int) -> Run:
+        """A run with its evaluations loaded; a one-line DatabaseError if there is none."""
+        with self.session() as session:
+            run = session.get(Run, run_id, options=[selectinload(Run.evaluations)])
+            if run is None:
+                last = session.scalars(select(Run.id).order_by(Run.id.desc()).limit(1)).first()
+                known = f"runs 1 to {last}" if last else "no runs yet"
+                raise DatabaseError(f"no run {run_id} in {self.url}; this database has {known}")
+            return run
+
+
+def _engine(url: str) -> Engine:
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise DatabaseError(f"--db {url!r} is not a database URL; e.g. sqlite:///results/ppdac.db") from None
+    try:
+        if parsed.get_backend_name() == "sqlite":
+            if parsed.database and parsed.database != ":memory:":
+                path = Path(parsed.database)
+                try:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                except OSError as err:
+                    raise DatabaseError(f"--db {url!r}: cannot create {path.parent} ({err.strerror})") from None
+            engine = create_engine(parsed, connect_args={"timeout": 30})
+            event.listen(engine, "connect", _sqlite_pragmas)
+            return engine
+        return create_engine(parsed, pool_pre_ping=True)
+    except (NoSuchModuleError, ImportError) as err:
+        raise DatabaseError(f"--db {url!r}: no driver for it ({_first_line(err)})") from None
+
+
+def _first_line(err: BaseException) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
