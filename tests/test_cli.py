@@ -1,0 +1,65 @@
+"""The CLI through Typer's runner: real runs into a real SQLite file, one-line errors."""
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ppdac_cli.main import app
+
+runner = CliRunner()
+
+
+def invoke(*args: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, list(args))
+
+
+def test_run_then_runs_and_show(db_url: str) -> None:
+    result = invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "2000", "--eval-every", "1000", "--seed", "1", "--db", db_url)
+    assert result.exit_code == 0, result.output
+    assert "run 1: finished" in result.output
+    listing = invoke("runs", "--db", db_url)
+    assert listing.exit_code == 0 and "coin2" in listing.output and "finished" in listing.output
+    shown = invoke("show", "1", "--db", db_url)
+    assert shown.exit_code == 0 and "2,000" in shown.output and '"seed": 1' in shown.output
+
+
+def test_set_overrides_are_recorded(db_url: str) -> None:
+    result = invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "500", "--set", "lr=0.002", "--set", "env.width=3", "--db", db_url)
+    assert result.exit_code == 0, result.output
+    path = db_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as raw:
+        (config,) = raw.execute("select config from runs").fetchone()
+    assert '"lr": 0.002' in config and '"width": 3' in config
+
+
+def test_envs_lists_presets() -> None:
+    result = invoke("envs")
+    assert result.exit_code == 0 and "coin2" in result.output and "coin3" in result.output
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["run", "--algo", "dqn", "--env", "coin2"], "unknown algorithm 'dqn'"),
+        (["run", "--algo", "iac", "--env", "maze"], "unknown environment 'maze'"),
+        (["run", "--algo", "iac", "--env", "coin2", "--steps", "-5"], "steps = -5"),
+        (["run", "--algo", "iac", "--env", "coin2", "--set", "bogus=1"], "--set bogus"),
+        (["run", "--algo", "iac", "--env", "coin2", "--db", "nonsense"], "not a database URL"),
+        (["run", "--algo", "iac", "--env", "coin2", "--db", "foo://x"], "no driver"),
+        (["show", "99"], "no run 99"),
+    ],
+)
+def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: str, db_url: str, tmp_path: Path) -> None:
+    if "--db" not in args:
+        args = [*args, "--db", db_url]
+    result = invoke(*args)
+    assert result.exit_code == 2
+    assert expected in result.output
+    assert "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    path = Path(db_url.removeprefix("sqlite:///"))
+    if path.exists():
+        with sqlite3.connect(path) as raw:
+            assert raw.execute("select count(*) from runs").fetchone() == (0,)

@@ -1,0 +1,56 @@
+"""Stacked networks behave exactly like independent ones."""
+
+import torch
+from torch import nn
+
+from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
+
+
+def test_stacked_mlp_matches_each_member_as_a_plain_mlp() -> None:
+    torch.manual_seed(0)
+    net = StackedMLP(3, 5, (8, 8), 2)
+    x = torch.randn(3, 7, 5)
+    out = net(x)
+    for g in range(3):
+        h = x[g]
+        layers = [m for m in net.net if hasattr(m, "weight")]
+        for i, layer in enumerate(layers):
+            h = h @ layer.weight[g] + layer.bias[g]
+            if i < len(layers) - 1:
+                h = torch.relu(h)
+        assert torch.allclose(out[g], h, atol=1e-6)
+
+
+def test_members_get_only_their_own_gradient() -> None:
+    torch.manual_seed(0)
+    net = StackedMLP(2, 4, (6,), 1)
+    x = torch.randn(2, 5, 4)
+    net(x)[1].sum().backward()
+    for p in net.parameters():
+        assert torch.count_nonzero(p.grad[0]) == 0
+        assert torch.count_nonzero(p.grad[1]) > 0
+
+
+def test_init_is_orthogonal_with_gain_sqrt2_and_zero_bias() -> None:
+    net = StackedMLP(2, 64, (64,), 64)
+    w = net.net[0].weight[1]
+    assert torch.allclose(w.T @ w, 2 * torch.eye(64), atol=1e-4)
+    assert torch.count_nonzero(net.net[0].bias) == 0
+
+
+def test_clip_per_member_matches_clip_grad_norm_per_network() -> None:
+    torch.manual_seed(0)
+    net = StackedMLP(2, 3, (4,), 2)
+    (net(torch.randn(2, 6, 3)) ** 2 * torch.tensor([1.0, 100.0]).view(2, 1, 1)).sum().backward()
+    expected = []
+    for g in range(2):
+        copies = [nn.Parameter(p.detach()[g].clone()) for p in net.parameters()]
+        for c, p in zip(copies, net.parameters()):
+            c.grad = p.grad[g].clone()
+        torch.nn.utils.clip_grad_norm_(copies, 0.5)
+        expected.append([c.grad for c in copies])
+    norms = clip_grad_norm_per_member(net.parameters(), 0.5)
+    assert norms.shape == (2,)
+    for g in range(2):
+        for p, e in zip(net.parameters(), expected[g]):
+            assert torch.allclose(p.grad[g], e, atol=1e-6)

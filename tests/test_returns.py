@@ -1,0 +1,67 @@
+"""n-step returns and advantage normalisation on tiny hand-computed rollouts."""
+
+import pytest
+import torch
+
+from ppdac_core.rollout import member_major, normalise, nstep_returns, time_major
+
+GAMMA = 0.5
+REWARDS = torch.tensor([1.0, 2.0, 3.0]).view(3, 1, 1)
+NEXT_VALUES = torch.tensor([10.0, 20.0, 30.0]).view(3, 1, 1)
+
+
+def flags(*steps: int) -> torch.Tensor:
+    out = torch.zeros(3, 1, dtype=torch.bool)
+    out[list(steps)] = True
+    return out
+
+
+def returns(terminated: torch.Tensor, truncated: torch.Tensor) -> list[float]:
+    return nstep_returns(REWARDS, NEXT_VALUES, terminated, truncated, GAMMA).flatten().tolist()
+
+
+def test_bootstraps_at_rollout_end_only_when_nothing_ends() -> None:
+    # Y2 = 3 + .5*30 = 18, Y1 = 2 + .5*18 = 11, Y0 = 1 + .5*11 = 6.5
+    assert returns(flags(), flags()) == [6.5, 11.0, 18.0]
+
+
+def test_truncation_bootstraps_from_the_final_observation() -> None:
+    # truncated at t=0: Y0 = 1 + .5 * V(final obs of step 0) = 1 + 5
+    assert returns(flags(), flags(0)) == [6.0, 11.0, 18.0]
+
+
+def test_termination_does_not_bootstrap() -> None:
+    # terminated at t=1: Y1 = 2, Y0 = 1 + .5*2 = 2
+    assert returns(flags(1), flags()) == [2.0, 2.0, 18.0]
+
+
+def test_termination_at_the_last_step_ignores_the_rollout_end_bootstrap() -> None:
+    # Y2 = 3, Y1 = 2 + 1.5, Y0 = 1 + .5*3.5
+    assert returns(flags(2), flags()) == [2.75, 3.5, 3.0]
+
+
+def test_envs_and_agents_are_independent() -> None:
+    rewards = torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[1.0, 1.0], [0.0, 0.0]]])  # (T=2, B=2, N=2)
+    next_values = torch.full((2, 2, 2), 4.0)
+    terminated = torch.tensor([[False, True], [False, False]])
+    truncated = torch.zeros(2, 2, dtype=torch.bool)
+    out = nstep_returns(rewards, next_values, terminated, truncated, GAMMA)
+    # env 0: Y1 = r1 + .5*4, Y0 = r0 + .5*Y1; env 1 terminated at t=0: Y0 = r0
+    assert out[:, 0].tolist() == [[1 + 0.5 * 3, 0 + 0.5 * 3], [3.0, 3.0]]
+    assert out[0, 1].tolist() == [0.0, 1.0]
+    assert out[1, 1].tolist() == [2.0, 2.0]
+
+
+def test_normalise_gives_zero_mean_unit_std_per_agent() -> None:
+    x = torch.tensor([[[1.0, 10.0]], [[3.0, 30.0]]])  # (T=2, B=1, N=2)
+    out = normalise(x, (0, 1))
+    assert out[:, 0, 0].tolist() == pytest.approx([-0.70710678, 0.70710678], abs=1e-6)
+    assert out[:, 0, 1].tolist() == pytest.approx([-0.70710678, 0.70710678], abs=1e-6)
+
+
+def test_member_major_round_trip() -> None:
+    x = torch.arange(2 * 3 * 4 * 5).view(2, 3, 4, 5)
+    members = member_major(x)
+    assert members.shape == (4, 6, 5)
+    assert torch.equal(members[2, 3 * 1 + 1], x[1, 1, 2])
+    assert torch.equal(time_major(members, 2, 3), x)

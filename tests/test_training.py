@@ -1,0 +1,66 @@
+"""Real training on small budgets: recording, determinism, learning, failure handling."""
+
+import sqlite3
+
+import pytest
+
+from ppdac_core.config import Experiments
+from ppdac_core.storage import Database
+from ppdac_core.trainer import train
+
+
+def test_run_records_every_evaluation(experiments: Experiments, db_url: str) -> None:
+    config = experiments.resolve("iac", "coin2", {"steps": 2500, "eval_every": 1000, "eval_episodes": 10})
+    db = Database(db_url)
+    result = train(config, db)
+    assert result.status == "finished"
+    assert [step for step, _ in result.evaluations] == [1000, 2000, 2500]
+    run = db.run(result.run_id)
+    assert run.status == "finished" and run.steps_done == 2500 and run.steps_per_second > 0
+    assert [(e.step, e.episodes) for e in run.evaluations] == [(1000, 10), (2000, 10), (2500, 10)]
+    assert len(run.evaluations[0].agent_returns) == 2
+    assert sum(run.evaluations[-1].agent_returns) == pytest.approx(run.evaluations[-1].mean_return)
+    assert run.evaluations[-1].diagnostics["value_loss"] >= 0
+
+
+def test_same_seed_gives_identical_evaluations(experiments: Experiments, db_url: str) -> None:
+    config = experiments.resolve("iac", "coin2", {"steps": 3000, "eval_every": 1500, "seed": 3})
+    db = Database(db_url)
+    first = [e.mean_return for _, e in train(config, db).evaluations]
+    second = [e.mean_return for _, e in train(config, db).evaluations]
+    other = [e.mean_return for _, e in train(experiments.resolve("iac", "coin2", {"steps": 3000, "eval_every": 1500, "seed": 4}), db).evaluations]
+    assert first == second
+    assert first != other
+
+
+def test_iac_learns_to_pull_its_own_coin_lever(experiments: Experiments, db_url: str) -> None:
+    config = experiments.resolve("iac", "coin1_selfish", {"steps": 30_000, "seed": 0})
+    returns = [e.mean_return for _, e in train(config, Database(db_url)).evaluations]
+    assert len(returns) == 3
+    assert returns[-1] > returns[0] + 1.5, returns
+
+
+def test_a_crash_marks_the_run_failed_and_keeps_earlier_evaluations(
+    experiments: Experiments, db_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ppdac_core.algos.iac import IAC
+
+    config = experiments.resolve("iac", "coin2", {"steps": 3000, "eval_every": 1000, "warmup_steps": 0})
+    calls = {"n": 0}
+    original = IAC.update
+
+    def failing_update(self, rollout):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 15:
+            raise RuntimeError("disk on fire")
+        return original(self, rollout)
+
+    monkeypatch.setattr(IAC, "update", failing_update)
+    with pytest.raises(RuntimeError):
+        train(config, Database(db_url))
+    path = db_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as raw:
+        status, error, steps = raw.execute("select status, error, steps_done from runs").fetchone()
+        evals = raw.execute("select step from evaluations order by step").fetchall()
+    assert status == "failed" and "disk on fire" in error and steps == 1400
+    assert evals == [(1000,)]
