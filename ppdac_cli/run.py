@@ -9,7 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
-from ppdac_core.config import load_experiments, parse_assignment
+from ppdac_core.config import ConfigError, load_experiments, parse_assignment
 from ppdac_core.storage import Database
 from ppdac_core.trainer import Progress as TrainProgress
 from ppdac_core.trainer import train
@@ -21,6 +21,10 @@ def run(
     seed: Annotated[Optional[int], typer.Option(help="Seed of the run (default 0).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Environment steps (default: the preset's paper budget).")] = None,
     eval_every: Annotated[Optional[int], typer.Option(help="Steps between evaluations.")] = None,
+    zeta: Annotated[Optional[float], typer.Option(help="PPDAC: randomized-response probability ζ in [0, 1].")] = None,
+    lam: Annotated[Optional[float], typer.Option(help="PPDAC: cooperation factor λ.")] = None,
+    rho: Annotated[Optional[float], typer.Option(help="PPDAC: similarity threshold ρ.")] = None,
+    trajectory_length: Annotated[Optional[int], typer.Option(help="PPDAC: trajectory length m.")] = None,
     set_: Annotated[
         Optional[list[str]], typer.Option("--set", help="Override any value: key=value (e.g. lr=3e-4, env.width=3).")
     ] = None,
@@ -30,9 +34,12 @@ def run(
     """Train one run and record it, with every evaluation, in the results database."""
     with user_errors():
         overrides = dict(parse_assignment(item) for item in set_ or [])
-        for key, value in (("seed", seed), ("steps", steps), ("eval_every", eval_every)):
-            if value is not None:
-                overrides[key] = value
+        flags = {"seed": seed, "steps": steps, "eval_every": eval_every}
+        ppdac_flags = {"zeta": zeta, "lam": lam, "rho": rho, "trajectory_length": trajectory_length}
+        for key, value in ppdac_flags.items():
+            if value is not None and algo != "ppdac":
+                raise ConfigError(f"--{key.replace('_', '-')} applies to --algo ppdac only, not {algo!r}")
+        overrides |= {key: value for key, value in (flags | ppdac_flags).items() if value is not None}
         run_config = load_experiments(config).resolve(algo, env, overrides)
         database = Database(db)
     console.print(

@@ -82,6 +82,9 @@ class Run(Base):
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )
+    privacy: Mapped[list[PrivacyAccount]] = relationship(
+        back_populates="run", cascade="all, delete-orphan", order_by="PrivacyAccount.agent"
+    )
 
 
 class Evaluation(Base):
@@ -102,6 +105,24 @@ class Evaluation(Base):
     """Training diagnostics averaged since the previous evaluation."""
     wall_time: Mapped[float] = mapped_column(Float)
     run: Mapped[Run] = relationship(back_populates="evaluations")
+
+
+class PrivacyAccount(Base):
+    """What one agent of a PPDAC run has revealed: its answers' ε and how often data was ranked."""
+
+    __tablename__ = "privacy_accounts"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    agent: Mapped[int] = mapped_column(Integer, primary_key=True)
+    zeta: Mapped[float] = mapped_column(Float)
+    epsilon: Mapped[float | None] = mapped_column(Float)
+    """Per-ranking ε; NULL means ∞ (ζ = 0, no privacy)."""
+    rankings: Mapped[int] = mapped_column(Integer)
+    """Ranking queries this agent answered."""
+    most_ranked: Mapped[int] = mapped_column(Integer)
+    """Times the most-ranked trajectory was ranked."""
+    composed_epsilon: Mapped[float | None] = mapped_column(Float)
+    """ε of the most-ranked trajectory by basic composition; NULL means ∞."""
+    run: Mapped[Run] = relationship(back_populates="privacy")
 
 
 @dataclass(frozen=True)
@@ -161,10 +182,18 @@ class Database:
             return run.id
 
     def add_evaluation(
-        self, run_id: int, step: int, result: EvalResult, diagnostics: dict[str, Any], wall_time: float
+        self,
+        run_id: int,
+        step: int,
+        result: EvalResult,
+        diagnostics: dict[str, Any],
+        wall_time: float,
+        accounts: Sequence[dict[str, float]] = (),
     ) -> None:
-        """Commit one evaluation and the run's progress together."""
+        """Commit one evaluation, the run's progress and its privacy account together."""
         with self.session() as session:
+            for row in accounts:
+                session.merge(PrivacyAccount(run_id=run_id, **{k: _finite(v) for k, v in row.items()}))
             session.add(
                 Evaluation(
                     run_id=run_id, step=step, episodes=result.episodes, mean_return=result.mean_return,
@@ -204,12 +233,17 @@ class Database:
     def run(self, run_id: int) -> Run:
         """A run with its evaluations loaded; a one-line DatabaseError if there is none."""
         with self.session() as session:
-            run = session.get(Run, run_id, options=[selectinload(Run.evaluations)])
+            run = session.get(Run, run_id, options=[selectinload(Run.evaluations), selectinload(Run.privacy)])
             if run is None:
                 last = session.scalars(select(Run.id).order_by(Run.id.desc()).limit(1)).first()
                 known = f"runs 1 to {last}" if last else "no runs yet"
                 raise DatabaseError(f"no run {run_id} in {self.url}; this database has {known}")
             return run
+
+
+def _finite(value: float) -> float | None:
+    """SQL has no ∞: store it as NULL."""
+    return None if value == float("inf") else value
 
 
 def _engine(url: str) -> Engine:

@@ -60,7 +60,11 @@ def eval_seed(seed: int, index: int) -> int:
 
 
 def build_algorithm(config: RunConfig, env: VecEnv) -> ActorCritic:
-    """Seed torch and build the run's algorithm, so its initial networks depend only on the seed."""
+    """Seed torch and build the run's algorithm, so its initial networks depend only on the seed.
+
+    One intra-op thread: the matrices are tiny, and more threads only add overhead.
+    """
+    torch.set_num_threads(1)
     torch.manual_seed(config.train.seed)
     return ALGORITHMS[config.algo](config, env.obs_dim, env.num_actions, env.num_agents)
 
@@ -117,7 +121,6 @@ def train(
     """
     train_cfg = config.train
     run_id = db.start_run(config.algo, config.env_name, train_cfg.seed, config.to_json(), train_cfg.steps)
-    torch.set_num_threads(1)
     start = time.perf_counter()
     result = TrainResult(run_id=run_id, status="running", steps=0, wall_time=0.0)
     try:
@@ -143,7 +146,10 @@ def train(
                 diagnostics = {key: value / count for key, value in sums.items()} if count else {}
                 sums.clear()
                 count = 0
-                db.add_evaluation(run_id, trainer.steps, evaluation, diagnostics, time.perf_counter() - start)
+                db.add_evaluation(
+                    run_id, trainer.steps, evaluation, diagnostics, time.perf_counter() - start,
+                    trainer.algo.accounting(),
+                )
                 result.evaluations.append((trainer.steps, evaluation))
             result.steps = trainer.steps
             if progress is not None:

@@ -4,5 +4,7 @@ from __future__ import annotations
 
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.iac import IAC
+from ppdac_core.algos.ppdac import PPDAC
+from ppdac_core.algos.seac import SEAC
 
-ALGORITHMS: dict[str, type[ActorCritic]] = {cls.name: cls for cls in (IAC,)}
+ALGORITHMS: dict[str, type[ActorCritic]] = {cls.name: cls for cls in (IAC, SEAC, PPDAC)}

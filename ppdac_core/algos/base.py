@@ -15,7 +15,7 @@ from torch import nn
 
 from ppdac_core.config import RunConfig
 from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
-from ppdac_core.rollout import Rollout, member_major, nstep_returns, time_major
+from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, time_major
 
 
 def sample_actions(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -76,6 +76,18 @@ class ActorCritic:
         with torch.no_grad():
             next_values = self.values(critic, rollout.next_obs)
         return nstep_returns(rewards, next_values, rollout.terminated, rollout.truncated, self.config.train.gamma)
+
+    def critic_terms(self, critic: nn.Module, rollout: Rollout, rewards: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critic's loss (per-agent mean squared error, summed over agents) and the
+        normalised advantages (T, B, N) of `rewards` under it."""
+        values = self.values(critic, rollout.obs)
+        returns = self.targets(critic, rollout, rewards)
+        value_loss = (returns - values).pow(2).mean((0, 1)).sum()
+        return value_loss, normalise(returns - values.detach(), (0, 1))
+
+    def accounting(self) -> list[dict[str, float]]:
+        """Per-agent privacy figures to record; empty for algorithms that share no private data."""
+        return []
 
     def log_probs(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """log π(a|o) and the policy entropy for (T, B, N, D) observations: both (T, B, N)."""

@@ -5,17 +5,14 @@ from __future__ import annotations
 import torch
 
 from ppdac_core.algos.base import ActorCritic
-from ppdac_core.rollout import Rollout, normalise
+from ppdac_core.rollout import Rollout
 
 
 class IAC(ActorCritic):
     name = "iac"
 
     def loss(self, rollout: Rollout) -> tuple[torch.Tensor, dict[str, float]]:
-        values = self.values(self.critic, rollout.obs)
-        returns = self.targets(self.critic, rollout, rollout.rewards)
-        value_loss = (returns - values).pow(2).mean((0, 1)).sum()
-        advantages = normalise(returns - values.detach(), (0, 1))
+        value_loss, advantages = self.critic_terms(self.critic, rollout, rollout.rewards)
         logp, entropy = self.log_probs(rollout.obs, rollout.actions)
         loss = self.policy_loss(logp, advantages, entropy) + self.config.train.value_coef * value_loss
         return loss, {"value_loss": value_loss.item() / self.num_agents, "entropy": entropy.mean().item()}

@@ -1,0 +1,70 @@
+"""The trajectory server of PPDAC (SPEC 2.3): it sees timestep ids and rankings, nothing else.
+
+The server never receives an observation, action or reward. It is told the ids
+of each collected step, laid out (steps, envs) so that a column is one env copy's
+consecutive steps; it cuts the recent window into trajectories of m consecutive
+steps of one copy, draws disjoint pairs of them, and collects every agent's
+(perturbed) answer. It also counts how often each trajectory was ranked, for the
+privacy account.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class TrajectoryServer:
+    """Holds the ids of the last `capacity` steps and the rankings collected for them."""
+
+    def __init__(self, num_envs: int, capacity: int, trajectory_length: int, pairs: int, seed: int) -> None:
+        self.num_envs = num_envs
+        self.length = trajectory_length
+        self.pairs = pairs
+        self.window = max(capacity // num_envs, trajectory_length)
+        self.ids = np.zeros((num_envs, self.window), np.int64)
+        self.steps = 0
+        """Steps registered per env copy."""
+        self.slots = self.window // trajectory_length + 2
+        self.times_ranked = np.zeros((num_envs, self.slots), np.int64)
+        self.max_times_ranked = 0
+        """Most rankings any one trajectory received (including those that left the window)."""
+        self.rankings = 0
+        """Queries each agent has answered."""
+        self.rng = np.random.default_rng(seed)
+
+    def register(self, ids: np.ndarray) -> None:
+        """Record the ids (T, B) of a new rollout; column b continues env copy b."""
+        for t in range(ids.shape[0]):
+            self.ids[:, self.steps % self.window] = ids[t]
+            self.steps += 1
+            if self.steps % self.length == 0:
+                slot = (self.steps // self.length - 1) % self.slots
+                self.max_times_ranked = max(self.max_times_ranked, int(self.times_ranked[:, slot].max()))
+                self.times_ranked[:, slot] = 0
+
+    def _available(self) -> np.ndarray:
+        """Chunk indices k of complete trajectories fully inside the window."""
+        first = -(-max(self.steps - self.window, 0) // self.length)
+        return np.arange(first, self.steps // self.length)
+
+    def draw_pairs(self) -> np.ndarray | None:
+        """Disjoint random pairs of trajectories as ids, shape (pairs, 2, m); None until enough exist."""
+        chunks = self._available()
+        total = len(chunks) * self.num_envs
+        if total < 2 * self.pairs:
+            return None
+        picks = self.rng.choice(total, size=2 * self.pairs, replace=False)
+        env, chunk = picks % self.num_envs, chunks[picks // self.num_envs]
+        np.add.at(self.times_ranked, (env, chunk % self.slots), 1)
+        positions = (chunk[:, None] * self.length + np.arange(self.length)) % self.window
+        return self.ids[env[:, None], positions].reshape(self.pairs, 2, self.length)
+
+    def collect(self, answers: np.ndarray) -> np.ndarray:
+        """Take every agent's answers (N, pairs); return each agent's target: the others' mean (N, pairs)."""
+        self.rankings += answers.shape[1]
+        return (answers.sum(0, keepdims=True) - answers) / (answers.shape[0] - 1)
+
+    @property
+    def most_ranked(self) -> int:
+        """How many times the most-ranked trajectory so far was ranked."""
+        return max(self.max_times_ranked, int(self.times_ranked.max()))
