@@ -58,6 +58,24 @@ class Meta(Base):
     value: Mapped[str] = mapped_column(String(256))
 
 
+class Sweep(Base):
+    """An ablation: one hyperparameter over several values, each with several seeds."""
+
+    __tablename__ = "sweeps"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    param: Mapped[str] = mapped_column(String(32))
+    """The swept parameter as the user names it: lambda, trajectory-length, rho or zeta."""
+    key: Mapped[str] = mapped_column(String(32))
+    """The configuration key it sets (lam, trajectory_length, rho, zeta)."""
+    algo: Mapped[str] = mapped_column(String(32))
+    env: Mapped[str] = mapped_column(String(64))
+    values: Mapped[list[float]] = mapped_column(JSON)
+    seeds: Mapped[list[float]] = mapped_column(JSON)
+    steps: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id")
+
+
 class Run(Base):
     """One training run of one algorithm on one environment with one seed."""
 
@@ -79,6 +97,10 @@ class Run(Base):
     steps_per_second: Mapped[float | None] = mapped_column(Float)
     ppdac_version: Mapped[str] = mapped_column(String(32), default=__version__)
     error: Mapped[str | None] = mapped_column(Text)
+    sweep_id: Mapped[int | None] = mapped_column(ForeignKey("sweeps.id", ondelete="SET NULL"), index=True)
+    sweep_value: Mapped[float | None] = mapped_column(Float)
+    """The swept parameter's value, for runs that belong to a sweep."""
+    sweep: Mapped[Sweep | None] = relationship(back_populates="runs")
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )
@@ -170,12 +192,21 @@ class Database:
     def session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
 
-    def start_run(self, algo: str, env: str, seed: int, config_json: str, total_steps: int) -> int:
+    def start_run(
+        self,
+        algo: str,
+        env: str,
+        seed: int,
+        config_json: str,
+        total_steps: int,
+        sweep_id: int | None = None,
+        sweep_value: float | None = None,
+    ) -> int:
         """Record a new run as running; returns its id."""
         with self.session() as session:
             run = Run(
                 algo=algo, env=env, seed=seed, config=config_json, total_steps=total_steps,
-                status="running", heartbeat_at=utcnow(),
+                status="running", heartbeat_at=utcnow(), sweep_id=sweep_id, sweep_value=sweep_value,
             )
             session.add(run)
             session.commit()
