@@ -12,11 +12,13 @@ observation of the ended one is in `infos["final_obs"]`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
 from gymnasium import spaces
 
+from ppdac_core import rng
 from ppdac_core.config import CoinEnvConfig
 
 COIN, BOMB, STAR, NOTHING = range(4)
@@ -64,7 +66,12 @@ class CoinState:
 
 
 class CoinGatheringVecEnv:
-    """B synchronous copies of a coin-gathering setting."""
+    """B synchronous copies of a coin-gathering setting.
+
+    Randomness is counter-based (ppdac_core.rng): copy b's draws depend only on
+    its key, its own step count and the draw site, so a batch of several runs'
+    copies (seeded with one seed per run) behaves exactly like the runs alone.
+    """
 
     def __init__(self, config: CoinEnvConfig, num_envs: int) -> None:
         self.config = config
@@ -83,18 +90,30 @@ class CoinGatheringVecEnv:
         self.single_action_space = spaces.MultiDiscrete([self.num_actions] * self.num_agents)
         self._own_cdf = np.cumsum([lv.own for lv in config.levers], axis=1)
         self._other_cdf = np.cumsum([lv.other for lv in config.levers], axis=1)
+        moves = np.zeros((self.num_actions, 2), np.int64)
+        moves[:4] = MOVES
+        self._moves = moves
+        self._upper = np.array([self.width - 1, self.height - 1])
         rows = np.arange(self.height)
         self._rows_below = rows > self.middle
         self._rows_above = rows < self.middle
         self._rows_middle = rows == self.middle
         self._agent_ids = np.arange(self.num_agents)
-        self.rng = np.random.default_rng()
+        self._b, self._a = np.indices((num_envs, self.num_agents))
+        self.keys = rng.stream_keys(np.random.SeedSequence().generate_state(1), num_envs, purpose=0)
+        self.counters = np.zeros(num_envs, np.uint64)
+        """Steps each copy has taken since it was seeded: the position of its random stream."""
         self.state = CoinState.empty(num_envs, self.num_agents, self.width)
 
-    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
-        """Start every copy afresh; `seed` fixes all the randomness that follows."""
+    def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
+        """Start every copy afresh. `seed` fixes all randomness that follows: one int for all
+        copies, or one seed per run for copies laid out run by run (num_envs / len(seed) each)."""
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            seeds = np.atleast_1d(np.asarray(seed, dtype=np.uint64))
+            if self.num_envs % len(seeds):
+                raise ValueError(f"{len(seeds)} seeds do not divide {self.num_envs} copies")
+            self.keys = rng.stream_keys(seeds, self.num_envs // len(seeds), purpose=0)
+            self.counters = np.zeros(self.num_envs, np.uint64)
         self.state = CoinState.empty(self.num_envs, self.num_agents, self.width)
         return self.observe(), {}
 
@@ -107,8 +126,10 @@ class CoinGatheringVecEnv:
         actions = np.asarray(actions, dtype=np.int64)
         s = self.state
         rewards = self._move_and_collect(actions)
-        self._pull_levers(actions)
+        if (actions >= 4).any():
+            self._pull_levers(actions)
         s.t += 1
+        self.counters += np.uint64(1)
         truncated = s.t >= self.config.episode_length
         terminated = np.zeros(self.num_envs, bool)
         infos: dict = {}
@@ -133,42 +154,36 @@ class CoinGatheringVecEnv:
         return obs
 
     def _move_and_collect(self, actions: np.ndarray) -> np.ndarray:
+        """Moves (a move off the grid is a no-op, i.e. a clip), then pick-ups; returns rewards (B, N)."""
         s = self.state
-        moving = actions < 4
-        step = MOVES[np.where(moving, actions, 0)] * moving[..., None]
-        new = s.pos + step
-        inside = (new[..., 0] >= 0) & (new[..., 0] < self.width) & (new[..., 1] >= 0) & (new[..., 1] < self.height)
-        s.pos = np.where(inside[..., None], new, s.pos)
-        x, y = s.pos[..., 0], s.pos[..., 1]
-
+        s.pos = np.clip(s.pos + self._moves[actions], 0, self._upper)
         got_coin = s.coin & (s.coin_pos == s.pos).all(-1)
         s.coin &= ~got_coin
-        on_middle = y == self.middle
-        bomb_here = on_middle & np.take_along_axis(s.bombs, x[..., None], axis=2)[..., 0]
-        b_idx, a_idx = np.nonzero(bomb_here)
-        s.bombs[b_idx, a_idx, x[b_idx, a_idx]] = False
+        x = s.pos[..., 0]
+        bomb_here = (s.pos[..., 1] == self.middle) & s.bombs[self._b, self._a, x]
+        s.bombs[self._b, self._a, x] &= ~bomb_here
         got_star = s.star & (s.star_pos == s.pos).all(-1)
-        s.star &= ~got_star
-        s.bombs &= ~got_star[..., None]
-        return (got_coin * COIN_REWARD + bomb_here * BOMB_REWARD).astype(np.float32)
+        if got_star.any():
+            s.star &= ~got_star
+            s.bombs &= ~got_star[..., None]
+        return got_coin * np.float32(COIN_REWARD) + bomb_here * np.float32(BOMB_REWARD)
 
     def _pull_levers(self, actions: np.ndarray) -> None:
         """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest."""
         lever = actions - 4
         pulled = lever >= 0
-        if not pulled.any():
-            return
         for i in range(self.num_agents):
             if not pulled[:, i].any():
                 continue
             k = np.where(pulled[:, i], lever[:, i], 0)
-            own = (self.rng.random(self.num_envs)[:, None] >= self._own_cdf[k]).sum(1)
-            other = (self.rng.random(self.num_envs)[:, None] >= self._other_cdf[k]).sum(1)
+            draws = rng.uniform(self.keys, self.counters, site=3 * i, shape=(2,))
+            own = (draws[:, :1] >= self._own_cdf[k]).sum(1)
+            other = (draws[:, 1:] >= self._other_cdf[k]).sum(1)
             effect = np.where(self._agent_ids == i, own[:, None], other[:, None])
             effect[~pulled[:, i]] = NOTHING
-            self._spawn(effect)
+            self._spawn(effect, site=3 * i + 1)
 
-    def _spawn(self, effect: np.ndarray) -> None:
+    def _spawn(self, effect: np.ndarray, site: int) -> None:
         """Apply one effect (B, N) of COIN/BOMB/STAR/NOTHING to every room at once."""
         s = self.state
         coin = (effect == COIN) & ~s.coin
@@ -177,31 +192,31 @@ class CoinGatheringVecEnv:
         if not (coin.any() or bomb.any() or star.any()):
             return
         upper_half = (s.pos[..., 1] <= self.middle)[..., None]
-        rows = np.zeros((self.num_envs, self.num_agents, self.height), bool)
-        rows |= coin[..., None] & np.where(upper_half, self._rows_below, self._rows_above)
+        rows = coin[..., None] & np.where(upper_half, self._rows_below, self._rows_above)
         rows |= star[..., None] & np.where(upper_half, self._rows_above, self._rows_below)
         rows |= bomb[..., None] & self._rows_middle
-        found, cell = self._random_free_cell(rows)
-        placed_x, placed_y = cell % self.width, cell // self.width
+        found, cell = self._random_free_cell(rows, site)
+        placed = np.stack([cell % self.width, cell // self.width], -1)
         b_idx, a_idx = np.nonzero(found & bomb)
-        s.bombs[b_idx, a_idx, placed_x[b_idx, a_idx]] = True
+        s.bombs[b_idx, a_idx, placed[b_idx, a_idx, 0]] = True
         for present, where, mask in ((s.coin, s.coin_pos, coin), (s.star, s.star_pos, star)):
             new = found & mask
             present |= new
-            where[new] = np.stack([placed_x, placed_y], -1)[new]
+            where[new] = placed[new]
 
-    def _random_free_cell(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _random_free_cell(self, rows: np.ndarray, site: int) -> tuple[np.ndarray, np.ndarray]:
         """A uniform random empty cell among the allowed `rows` (B, N, H) of each room.
 
         Returns whether one exists (B, N) and its flat index y * width + x.
         """
         s = self.state
+        b, a = self._b, self._a
         free = np.repeat(rows[..., None], self.width, axis=-1)
-        b, a = np.indices((self.num_envs, self.num_agents))
         free[b, a, s.pos[..., 1], s.pos[..., 0]] = False
         free[b, a, s.coin_pos[..., 1], s.coin_pos[..., 0]] &= ~s.coin
         free[b, a, s.star_pos[..., 1], s.star_pos[..., 0]] &= ~s.star
         free[:, :, self.middle, :] &= ~s.bombs
         free = free.reshape(self.num_envs, self.num_agents, -1)
-        scores = np.where(free, self.rng.random(free.shape), -1.0)
+        draws = rng.uniform(self.keys, self.counters, site=site, shape=free.shape[1:])
+        scores = np.where(free, draws, -1.0)
         return free.any(-1), scores.argmax(-1)

@@ -1,8 +1,9 @@
 """Rollout storage and n-step returns, shared by every algorithm.
 
-A rollout holds T steps of B environment copies for N agents, stored
-`(steps, envs, agents, ...)` as CleanRL does. Networks want member-major
-`(agents, samples, ...)`; `member_major` and `time_major` convert.
+A rollout holds T steps of B environment copies for G members (agents, or
+runs x agents when several runs are stacked), stored `(steps, envs, members, ...)`
+as CleanRL does. Networks want member-major `(members, samples, ...)`;
+`member_major` and `time_major` convert.
 """
 
 from __future__ import annotations
@@ -18,17 +19,17 @@ class Rollout:
     """One update's experience. Everything here is private to the agent of its column."""
 
     obs: torch.Tensor
-    """(T, B, N, D) observation each action was taken from."""
+    """(T, B, G, D) observation each action was taken from."""
     actions: torch.Tensor
-    """(T, B, N) int64 actions."""
+    """(T, B, G) int64 actions."""
     rewards: torch.Tensor
-    """(T, B, N) local rewards."""
+    """(T, B, G) local rewards."""
     next_obs: torch.Tensor
-    """(T, B, N, D) observation after the step: the episode's last one where it ended."""
+    """(T, B, G, D) observation after the step: the episode's last one where it ended."""
     terminated: torch.Tensor
-    """(T, B) bool, the episode truly ended (no bootstrap)."""
+    """(T, B, G) bool, the member's episode truly ended (no bootstrap)."""
     truncated: torch.Tensor
-    """(T, B) bool, the episode was cut by a time limit (bootstrap from next_obs)."""
+    """(T, B, G) bool, the episode was cut by a time limit (bootstrap from next_obs)."""
     ids: torch.Tensor
     """(T, B) int64 unique timestep ids, the only thing about a step the trajectory server sees."""
 
@@ -44,13 +45,13 @@ class Rollout:
 class RolloutBuffer:
     """Preallocated numpy storage filled step by step; `rollout()` wraps it as tensors without copying."""
 
-    def __init__(self, steps: int, envs: int, agents: int, obs_dim: int) -> None:
-        self.obs = np.zeros((steps, envs, agents, obs_dim), np.float32)
+    def __init__(self, steps: int, envs: int, members: int, obs_dim: int) -> None:
+        self.obs = np.zeros((steps, envs, members, obs_dim), np.float32)
         self.next_obs = np.zeros_like(self.obs)
-        self.actions = np.zeros((steps, envs, agents), np.int64)
-        self.rewards = np.zeros((steps, envs, agents), np.float32)
-        self.terminated = np.zeros((steps, envs), bool)
-        self.truncated = np.zeros((steps, envs), bool)
+        self.actions = np.zeros((steps, envs, members), np.int64)
+        self.rewards = np.zeros((steps, envs, members), np.float32)
+        self.terminated = np.zeros((steps, envs, members), bool)
+        self.truncated = np.zeros((steps, envs, members), bool)
         self.ids = np.zeros((steps, envs), np.int64)
 
     def rollout(self) -> Rollout:
@@ -75,11 +76,11 @@ def nstep_returns(
     """n-step targets Y_t = r_t + γ Y_{t+1}, cut at episode ends and at the rollout's end.
 
     rewards and next_values (value of next_obs) are (T, B, ...); terminated and
-    truncated are (T, B). At a truncation and at the last step the target
+    truncated are (T, B, ...) with as many or fewer trailing dims. At a truncation and at the last step the target
     bootstraps from next_values; at a termination it does not bootstrap at all.
     """
     steps = rewards.shape[0]
-    extra = (1,) * (rewards.dim() - 2)
+    extra = (1,) * (rewards.dim() - terminated.dim())
     live = (~terminated).to(rewards.dtype).view(*terminated.shape, *extra)
     cut = truncated.clone()
     cut[-1] = True

@@ -1,33 +1,41 @@
 """The one training loop every algorithm runs: collect, update, evaluate, record.
 
-Steps count environment transitions over all parallel copies (4 copies x 25
-steps = 100 per update). Evaluations happen at every multiple of `eval_every`
-and once more at the end if the budget is not a multiple; each is committed to
-the database at once.
+A `Trainer` trains a group of R runs that differ only in their seeds (and, for
+PPDAC, in λ, ρ or ζ) as one batched computation: their networks are stacked
+along the member dimension and their environment copies step together. A
+single run is a group of one. Every random number a run sees (initial weights,
+environment, action noise, server draws, answer noise) comes from its own
+seed, so a run gives the same evaluations stacked or alone.
+
+Steps count environment transitions of one run over its parallel copies (4
+copies x 25 steps = 100 per update). Evaluations happen at every multiple of
+`eval_every` and once more at the end if the budget is not a multiple; each is
+committed to the database at once.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
-from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from envs import VecEnv, make_vec_env
+from ppdac_core import rng
 from ppdac_core.algos import ALGORITHMS
-from ppdac_core.algos.base import ActorCritic
-from ppdac_core.config import RunConfig
-from ppdac_core.evaluate import evaluate
+from ppdac_core.algos.base import ActorCritic, Metrics
+from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.rollout import RolloutBuffer
 from ppdac_core.storage import Database, EvalResult
 
-
-class NumericalError(RuntimeError):
-    """A loss became NaN or infinite; the run cannot continue."""
+PER_RUN_PARAMS = ("lam", "rho", "zeta")
+"""Algorithm values that may differ between the runs of one stacked group."""
+ACTION_NOISE = 1
+"""Purpose id of the action-noise streams (the environment's own are purpose 0)."""
 
 
 @dataclass
@@ -37,7 +45,9 @@ class Progress:
     steps: int
     total_steps: int
     steps_per_second: float
+    """Environment steps per second of all runs of the group together."""
     last_eval: tuple[int, EvalResult] | None
+    """The first run's latest evaluation."""
 
 
 @dataclass
@@ -59,74 +69,170 @@ def eval_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
-def build_algorithm(config: RunConfig, env: VecEnv) -> ActorCritic:
-    """Seed torch and build the run's algorithm, so its initial networks depend only on the seed.
+def group_key(config: RunConfig) -> str:
+    """Runs with equal keys can be stacked: everything but the seed and PER_RUN_PARAMS agrees."""
+    params = {k: v for k, v in dataclasses.asdict(config.params).items() if k not in PER_RUN_PARAMS}
+    train = dataclasses.replace(config.train, seed=0)
+    return repr((config.algo, config.env_name, config.env, train, params))
+
+
+class RunLayout:
+    """Maps environment arrays (R*B, N, ...) to member-major arrays (B, R*N, ...) and back."""
+
+    def __init__(self, runs: int, copies: int, agents: int) -> None:
+        self.runs, self.copies, self.agents = runs, copies, agents
+
+    def to_members(self, x: np.ndarray) -> np.ndarray:
+        rest = x.shape[2:]
+        grouped = x.reshape(self.runs, self.copies, self.agents, *rest).swapaxes(0, 1)
+        return grouped.reshape(self.copies, self.runs * self.agents, *rest)
+
+    def to_env(self, x: np.ndarray) -> np.ndarray:
+        rest = x.shape[2:]
+        grouped = x.reshape(self.copies, self.runs, self.agents, *rest).swapaxes(0, 1)
+        return grouped.reshape(self.runs * self.copies, self.agents, *rest)
+
+    def flags(self, x: np.ndarray) -> np.ndarray:
+        """Per-copy flags (R*B,) as per-member flags (B, R*N)."""
+        return np.repeat(x.reshape(self.runs, self.copies).T, self.agents, axis=1)
+
+
+def build_algorithm(configs: Sequence[RunConfig], obs_dim: int, num_actions: int, num_agents: int) -> ActorCritic:
+    """Build the group's algorithm with each run's networks initialised from its own seed.
 
     One intra-op thread: the matrices are tiny, and more threads only add overhead.
     """
     torch.set_num_threads(1)
-    torch.manual_seed(config.train.seed)
-    return ALGORITHMS[config.algo](config, env.obs_dim, env.num_actions, env.num_agents)
+    cls = ALGORITHMS[configs[0].algo]
+    singles = []
+    for config in configs:
+        torch.manual_seed(config.train.seed)
+        singles.append(cls([config], obs_dim, num_actions, num_agents))
+    if len(singles) == 1:
+        return singles[0]
+    group = cls(configs, obs_dim, num_actions, num_agents)
+    with torch.no_grad():
+        modules = zip(group.stacked_modules(), *(s.stacked_modules() for s in singles))
+        for stacked, *parts in modules:
+            for target, *sources in zip(stacked.parameters(), *(p.parameters() for p in parts)):
+                target.copy_(torch.cat(sources))
+    return group
 
 
 class Trainer:
-    """Owns the environments, the algorithm and the RNGs of one run."""
+    """Owns the environments, the algorithm and the random streams of a group of runs."""
 
-    def __init__(self, config: RunConfig) -> None:
-        train = config.train
-        self.config = config
-        self.env = make_vec_env(config.env, train.num_envs)
-        self.eval_env = make_vec_env(config.env, train.eval_episodes)
-        self.algo = build_algorithm(config, self.env)
-        self.generator = torch.Generator().manual_seed(train.seed)
-        self.buffer = RolloutBuffer(train.n_steps, train.num_envs, self.env.num_agents, self.env.obs_dim)
-        self.obs, _ = self.env.reset(seed=train.seed)
+    def __init__(self, configs: Sequence[RunConfig]) -> None:
+        if len({group_key(c) for c in configs}) != 1:
+            raise ConfigError("runs trained together must differ only in seed, lam, rho or zeta")
+        first = configs[0]
+        train = first.train
+        self.configs = list(configs)
+        self.seeds = [c.train.seed for c in configs]
+        runs = len(configs)
+        self.env: VecEnv = make_vec_env(first.env, runs * train.num_envs)
+        self.eval_env: VecEnv = make_vec_env(first.env, runs * train.eval_episodes)
+        n = self.env.num_agents
+        self.layout = RunLayout(runs, train.num_envs, n)
+        self.eval_layout = RunLayout(runs, train.eval_episodes, n)
+        self.algo = build_algorithm(configs, self.env.obs_dim, self.env.num_actions, n)
+        self.noise_keys = rng.stream_keys(self.seeds, train.num_envs, ACTION_NOISE)
+        self.buffer = RolloutBuffer(train.n_steps, train.num_envs, runs * n, self.env.obs_dim)
+        self.obs, _ = self.env.reset(seed=self.seeds)
         self.steps = 0
+        """Environment steps of each run so far."""
         self.evals_done = 0
 
+    def act(self, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int) -> np.ndarray:
+        """Every run's actions (R*B, N) for observations (R*B, N, D), with counter-based noise."""
+        counters = np.full(len(keys), counter, np.uint64)
+        noise = rng.uniform(keys, counters, site=0, shape=(layout.agents, self.env.num_actions))
+        actions = self.algo.act(
+            torch.from_numpy(layout.to_members(obs)), torch.from_numpy(layout.to_members(noise).astype(np.float32))
+        )
+        return layout.to_env(actions.numpy())
+
     def collect(self) -> None:
-        """Fill the rollout buffer with n_steps steps of every copy."""
-        buf, envs = self.buffer, self.config.train.num_envs
-        for t in range(self.config.train.n_steps):
-            buf.obs[t] = self.obs
-            actions = self.algo.act(torch.from_numpy(self.obs), self.generator).numpy()
+        """Fill the rollout buffer with n_steps steps of every copy of every run."""
+        buf, layout, copies = self.buffer, self.layout, self.layout.copies
+        for t in range(self.configs[0].train.n_steps):
+            step_index = self.steps // copies + t
+            actions = self.act(layout, self.obs, self.noise_keys, step_index)
+            buf.obs[t] = layout.to_members(self.obs)
             obs, rewards, terminated, truncated, infos = self.env.step(actions)
-            buf.actions[t] = actions
-            buf.rewards[t] = rewards
-            buf.terminated[t] = terminated
-            buf.truncated[t] = truncated
-            buf.next_obs[t] = obs
+            buf.actions[t] = layout.to_members(actions)
+            buf.rewards[t] = layout.to_members(rewards)
+            buf.terminated[t] = layout.flags(terminated)
+            buf.truncated[t] = layout.flags(truncated)
+            final = obs
             if "final_obs" in infos:
-                ended = infos["_final_obs"]
-                buf.next_obs[t][ended] = infos["final_obs"][ended]
-            buf.ids[t] = np.arange(envs) + (self.steps + t * envs)
+                final = np.where(infos["_final_obs"][:, None, None], infos["final_obs"], obs)
+            buf.next_obs[t] = layout.to_members(final)
+            buf.ids[t] = np.arange(copies) + step_index * copies
             self.obs = obs
-        self.steps += self.config.train.batch_steps
+        self.steps += self.configs[0].train.batch_steps
 
-    def evaluate(self) -> EvalResult:
-        result = evaluate(self.eval_env, self.algo.act, eval_seed(self.config.train.seed, self.evals_done))
+    def evaluate(self) -> list[EvalResult]:
+        """One episode in each evaluation copy; every run's result depends only on its seed and policy."""
+        seeds = [eval_seed(seed, self.evals_done) for seed in self.seeds]
         self.evals_done += 1
-        return result
+        layout, env = self.eval_layout, self.eval_env
+        keys = rng.stream_keys(seeds, layout.copies, ACTION_NOISE)
+        obs, _ = env.reset(seed=seeds)
+        totals = np.zeros((env.num_envs, env.num_agents))
+        running = np.ones(env.num_envs, bool)
+        t = 0
+        while running.any():
+            obs, rewards, terminated, truncated, _ = env.step(self.act(layout, obs, keys, t))
+            totals += rewards * running[:, None]
+            running &= ~(terminated | truncated)
+            t += 1
+        per_run = totals.reshape(layout.runs, layout.copies, env.num_agents)
+        return [
+            EvalResult(
+                episodes=layout.copies,
+                mean_return=float(run.sum(1).mean()),
+                std_return=float(run.sum(1).std()),
+                agent_returns=[float(x) for x in run.mean(0)],
+            )
+            for run in per_run
+        ]
 
 
-def train(
-    config: RunConfig,
+def _per_run(metrics: dict[str, torch.Tensor], runs: int) -> list[dict[str, float]]:
+    means = {key: value.view(runs, -1).mean(1).tolist() for key, value in metrics.items()}
+    return [{key: values[r] for key, values in means.items()} for r in range(runs)]
+
+
+def train_group(
+    configs: Sequence[RunConfig],
     db: Database,
     progress: Callable[[Progress], None] | None = None,
-) -> TrainResult:
-    """Train one run to its step budget, recording it in `db`; returns how it ended.
+    sweep: tuple[int, Sequence[float]] | None = None,
+) -> list[TrainResult]:
+    """Train a group of runs to their step budget, recording each in `db`.
 
-    Ctrl-C marks the run interrupted and re-raises; any other failure marks it
-    failed (with the reason) and re-raises.
+    `sweep` is (sweep id, each run's swept value) for runs that belong to a
+    sweep. A run whose loss turns NaN or infinite is marked failed at that step
+    and recorded no further; the others go on (their members never mix). Ctrl-C
+    marks every unfinished run interrupted and re-raises; any other error marks
+    them failed with the reason and re-raises.
     """
-    train_cfg = config.train
-    run_id = db.start_run(config.algo, config.env_name, train_cfg.seed, config.to_json(), train_cfg.steps)
+    train_cfg = configs[0].train
+    run_ids = [
+        db.start_run(
+            c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
+            sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None,
+        )
+        for r, c in enumerate(configs)
+    ]
+    results = [TrainResult(run_id=i, status="running", steps=0, wall_time=0.0) for i in run_ids]
     start = time.perf_counter()
-    result = TrainResult(run_id=run_id, status="running", steps=0, wall_time=0.0)
     try:
-        trainer = Trainer(config)
+        trainer = Trainer(configs)
+        runs = len(configs)
         updates = math.ceil(train_cfg.steps / train_cfg.batch_steps)
-        sums: dict[str, float] = defaultdict(float)
+        sums: dict[str, torch.Tensor] = {}
         count = 0
         for update in range(updates):
             trainer.collect()
@@ -134,44 +240,75 @@ def train(
             trainer.algo.observe(rollout)
             if trainer.steps >= train_cfg.warmup_steps:
                 metrics = trainer.algo.update(rollout)
+                _fail_non_finite(metrics, results, trainer.steps, runs, db, start)
                 for key, value in metrics.items():
-                    if not math.isfinite(value):
-                        raise NumericalError(f"{key} became {value} at step {trainer.steps}")
-                    sums[key] += value
+                    sums[key] = sums.get(key, 0) + value
                 count += 1
             every = train_cfg.eval_every
             crossed = trainer.steps // every > (trainer.steps - train_cfg.batch_steps) // every
             if crossed or update == updates - 1:
-                evaluation = trainer.evaluate()
-                diagnostics = {key: value / count for key, value in sums.items()} if count else {}
-                sums.clear()
-                count = 0
-                db.add_evaluation(
-                    run_id, trainer.steps, evaluation, diagnostics, time.perf_counter() - start,
-                    trainer.algo.accounting(),
-                )
-                result.evaluations.append((trainer.steps, evaluation))
-            result.steps = trainer.steps
+                evaluations = trainer.evaluate()
+                diagnostics = _per_run({k: v / count for k, v in sums.items()}, runs) if count else [{}] * runs
+                accounts = trainer.algo.accounting()
+                sums, count = {}, 0
+                for r, result in enumerate(results):
+                    if result.status != "running":
+                        continue
+                    db.add_evaluation(
+                        result.run_id, trainer.steps, evaluations[r], diagnostics[r],
+                        time.perf_counter() - start, accounts[r],
+                    )
+                    result.evaluations.append((trainer.steps, evaluations[r]))
+            for result in results:
+                if result.status == "running":
+                    result.steps = trainer.steps
+            if all(r.status != "running" for r in results):
+                break
             if progress is not None:
                 elapsed = time.perf_counter() - start
                 progress(
                     Progress(
                         steps=trainer.steps,
                         total_steps=updates * train_cfg.batch_steps,
-                        steps_per_second=trainer.steps / elapsed if elapsed > 0 else 0.0,
-                        last_eval=result.evaluations[-1] if result.evaluations else None,
+                        steps_per_second=runs * trainer.steps / elapsed if elapsed > 0 else 0.0,
+                        last_eval=results[0].evaluations[-1] if results[0].evaluations else None,
                     )
                 )
     except KeyboardInterrupt:
-        result.status = "interrupted"
+        _close(results, "interrupted", None, db, start)
         raise
     except Exception as err:
-        result.status = "failed"
-        result.error = f"{type(err).__name__}: {err}"
+        _close(results, "failed", f"{type(err).__name__}: {err}", db, start)
         raise
-    else:
-        result.status = "finished"
-    finally:
-        result.wall_time = time.perf_counter() - start
-        db.finish_run(run_id, result.status, result.steps, result.wall_time, result.error)
-    return result
+    _close(results, "finished", None, db, start)
+    return results
+
+
+def _fail_non_finite(
+    metrics: Metrics, results: list[TrainResult], steps: int, runs: int, db: Database, start: float
+) -> None:
+    """Mark failed every still-running run whose diagnostics are no longer finite."""
+    for key, value in metrics.items():
+        bad = ~torch.isfinite(value.view(runs, -1)).all(1)
+        for r in torch.nonzero(bad).flatten().tolist():
+            result = results[r]
+            if result.status == "running":
+                result.status = "failed"
+                result.error = f"NumericalError: {key} became non-finite at step {steps}"
+                result.wall_time = time.perf_counter() - start
+                db.finish_run(result.run_id, "failed", result.steps, result.wall_time, result.error)
+
+
+def _close(results: list[TrainResult], status: str, error: str | None, db: Database, start: float) -> None:
+    for result in results:
+        if result.status == "running":
+            result.status, result.error = status, error
+            result.wall_time = time.perf_counter() - start
+            db.finish_run(result.run_id, status, result.steps, result.wall_time, error)
+
+
+def train(
+    config: RunConfig, db: Database, progress: Callable[[Progress], None] | None = None
+) -> TrainResult:
+    """Train one run (a group of one) and record it in `db`."""
+    return train_group([config], db, progress)[0]

@@ -559,20 +559,21 @@ def test_item_spawned_next_to_agent_is_not_collected_in_the_same_step() -> None:
 
 
 def test_levers_pulled_together_act_in_agent_order() -> None:
-    # Pulling together must equal agent 0's pull followed by agent 1's pull.
-    levers = ((P_COIN, (0.3, 0.3, 0.3, 0.1)), ((0.25, 0.25, 0.25, 0.25), P_COIN))
-    together = make_env(agents=3, width=3, height=7, levers=levers, num_envs=64, seed=11)
-    one_by_one = make_env(agents=3, width=3, height=7, levers=levers, num_envs=64, seed=11)
-    reversed_ = make_env(agents=3, width=3, height=7, levers=levers, num_envs=64, seed=11)
-    act(together, LEVER0, LEVER1, UP)
-    act(one_by_one, LEVER0, UP, UP)
-    act(one_by_one, UP, LEVER1, UP)
-    act(reversed_, UP, LEVER1, UP)
-    act(reversed_, LEVER0, UP, UP)
-    a, b, c = state_copy(together), state_copy(one_by_one), state_copy(reversed_)
-    b["t"] -= 1
-    assert_same_state(a, b)
-    assert any(not np.array_equal(a[k], c[k]) for k in ("coin_pos", "star_pos", "bombs", "coin", "star"))
+    # Agents 0 and 1 both spawn a coin into room 2, which can hold only one: the
+    # coin agent 0's pull places (first in agent order) must be the one that stays.
+    levers = ((P_NONE, P_COIN),)
+
+    def coin_of_room_2(*actions: int) -> np.ndarray:
+        env = make_env(agents=3, width=3, height=7, levers=levers, num_envs=64, seed=11)
+        act(env, *actions)
+        assert env.state.coin[:, 2].all()
+        return env.state.coin_pos[:, 2].copy()
+
+    first_only = coin_of_room_2(LEVER0, UP, UP)
+    second_only = coin_of_room_2(UP, LEVER0, UP)
+    together = coin_of_room_2(LEVER0, LEVER0, UP)
+    assert (first_only != second_only).any(), "the two pulls must draw different cells somewhere"
+    np.testing.assert_array_equal(together, first_only)
 
 
 # --------------------------------------------------------------------------- levers: frequencies and uniformity

@@ -59,11 +59,11 @@ def test_server_collect_gives_each_agent_the_mean_of_the_others() -> None:
 
 def test_ppdac_refuses_a_single_agent(experiments: Experiments) -> None:
     with pytest.raises(ConfigError, match="at least 2 agents"):
-        Trainer(experiments.resolve("ppdac", "coin1_selfish"))
+        Trainer([experiments.resolve("ppdac", "coin1_selfish")])
 
 
 def run_updates(config: RunConfig, updates: int) -> Trainer:
-    trainer = Trainer(config)
+    trainer = Trainer([config])
     for _ in range(updates):
         trainer.collect()
         rollout = trainer.buffer.rollout()
@@ -89,8 +89,8 @@ def random_rollout(seed: int, steps: int, envs: int, agents: int, obs_dim: int, 
         actions=torch.randint(0, actions, (steps, envs, agents), generator=g),
         rewards=torch.randn(steps, envs, agents, generator=g),
         next_obs=torch.randn(steps, envs, agents, obs_dim, generator=g),
-        terminated=torch.zeros(steps, envs, dtype=torch.bool),
-        truncated=torch.zeros(steps, envs, dtype=torch.bool),
+        terminated=torch.zeros(steps, envs, agents, dtype=torch.bool),
+        truncated=torch.zeros(steps, envs, agents, dtype=torch.bool),
         ids=(torch.arange(steps)[:, None] * envs + torch.arange(envs)) + first_id,
     )
 
@@ -119,10 +119,7 @@ def after_updates(
     overrides = {"seed": 1} | ({"pairs_per_update": 4} if algo_name == "ppdac" else {})
     config = experiments.resolve(algo_name, "coin3", overrides)
 
-    class Env:
-        obs_dim, num_actions, num_agents = 13, 8, 3
-
-    algo = build_algorithm(config, Env)
+    algo = build_algorithm([config], 13, 8, 3)
     if isinstance(algo, PPDAC) and held_answers is not None:
         real_rank = algo.rank
         calls = iter(range(1000))
@@ -183,8 +180,8 @@ def test_seac_fails_the_same_information_flow_test(experiments: Experiments) -> 
 
 def test_server_sees_only_integer_ids_and_answers(experiments: Experiments) -> None:
     seen: list[np.ndarray] = []
-    trainer = Trainer(experiments.resolve("ppdac", "coin2", {"seed": 0}))
-    server = trainer.algo.server
+    trainer = Trainer([experiments.resolve("ppdac", "coin2", {"seed": 0})])
+    (server,) = trainer.algo.servers
     for method in ("register", "collect"):
         real = getattr(server, method)
 

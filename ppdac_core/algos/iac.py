@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import torch
 
-from ppdac_core.algos.base import ActorCritic
+from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.rollout import Rollout
 
 
 class IAC(ActorCritic):
     name = "iac"
 
-    def loss(self, rollout: Rollout) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, rollout: Rollout) -> tuple[torch.Tensor, Metrics]:
         value_loss, advantages = self.critic_terms(self.critic, rollout, rollout.rewards)
         logp, entropy = self.log_probs(rollout.obs, rollout.actions)
-        loss = self.policy_loss(logp, advantages, entropy) + self.config.train.value_coef * value_loss
-        return loss, {"value_loss": value_loss.item() / self.num_agents, "entropy": entropy.mean().item()}
+        loss = self.policy_loss(logp, advantages, entropy) + self.train.value_coef * value_loss
+        return loss.sum(), {"value_loss": value_loss.detach(), "entropy": entropy.detach().mean((0, 1))}

@@ -5,24 +5,27 @@ an ensemble of reward estimators trained from the others' rankings of
 trajectory pairs, and a cooperation critic on the estimated rewards. The privacy
 boundary runs through `update`:
 
-    server.draw_pairs()        ids only                      (server side)
-    self.rank(pairs)           own private data -> answers   (agent side, perturbed)
-    server.collect(answers)    answers -> others' mean       (server side)
+    server.draw_pairs()        ids only                      (server side)   } self.query()
+    self.rank(pairs)           own private data -> answers   (agent side)    }
+    server.collect(answers)    answers -> others' mean       (server side)   }
     self.train_estimators(...) own private data + that mean  (agent side)
 
-Agent i's private data (row i of `PrivateHistory` and of each rollout) enters
-agent i's computations only; what reaches anyone else is agent i's perturbed
-answers. r̂ and the critics' values are computed for a whole rollout in one
+Agent i's private data (its row of `PrivateHistory` and of each rollout)
+enters agent i's computations only; what reaches anyone else is agent i's
+perturbed answers. Several runs may be stacked (G = R x N members); each run
+has its own server, which sees only its own run's ids and answers. r̂ and the critics' values are computed for a whole rollout in one
 batch at update time (after the estimators' step), not when a step is stored.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch import nn
 
-from ppdac_core.algos.base import ActorCritic
+from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
 from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
 from ppdac_core.privacy import composed_epsilon, epsilon, randomized_response
@@ -41,13 +44,13 @@ def preference_loss(sums: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
 
 
 class PrivateHistory:
-    """Every agent's own record of its recent steps, row i for agent i, found by timestep id."""
+    """Every member's own record of its recent steps, row g for member g, found by timestep id."""
 
-    def __init__(self, agents: int, capacity: int, obs_dim: int) -> None:
+    def __init__(self, members: int, capacity: int, obs_dim: int) -> None:
         self.capacity = capacity
-        self.obs = torch.zeros(agents, capacity, obs_dim)
-        self.actions = torch.zeros(agents, capacity, dtype=torch.int64)
-        self.rewards = torch.zeros(agents, capacity)
+        self.obs = torch.zeros(members, capacity, obs_dim)
+        self.actions = torch.zeros(members, capacity, dtype=torch.int64)
+        self.rewards = torch.zeros(members, capacity)
 
     def store(self, rollout: Rollout) -> None:
         slots = rollout.ids.flatten() % self.capacity
@@ -56,120 +59,157 @@ class PrivateHistory:
         self.rewards[:, slots] = member_major(rollout.rewards)
 
     def lookup(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Each agent's own obs (N, *ids.shape, D), actions and rewards (N, *ids.shape) at `ids`."""
+        """Member g's own obs (G, ..., D), actions and rewards (G, ...) at ids[g] (G, ...)."""
+        rows = torch.arange(ids.shape[0]).view(-1, *([1] * (ids.dim() - 1)))
         slots = ids % self.capacity
-        return self.obs[:, slots], self.actions[:, slots], self.rewards[:, slots]
+        return self.obs[rows, slots], self.actions[rows, slots], self.rewards[rows, slots]
 
 
 class PPDAC(ActorCritic):
     name = "ppdac"
 
-    def __init__(self, config: RunConfig, obs_dim: int, num_actions: int, num_agents: int) -> None:
+    def __init__(self, configs: Sequence[RunConfig], obs_dim: int, num_actions: int, num_agents: int) -> None:
         if num_agents < 2:
-            raise ConfigError(f"ppdac needs at least 2 agents to rank for each other; {config.env_name} has {num_agents}")
-        super().__init__(config, obs_dim, num_actions, num_agents)
-        params: PPDACConfig = config.params  # type: ignore[assignment]
-        train = config.train
+            raise ConfigError(
+                f"ppdac needs at least 2 agents to rank for each other; {configs[0].env_name} has {num_agents}"
+            )
+        super().__init__(configs, obs_dim, num_actions, num_agents)
+        params: list[PPDACConfig] = [c.params for c in configs]  # type: ignore[misc]
+        first = params[0]
         self.params = params
-        self.num_actions = num_actions
+        self.ensemble = first.ensemble_size
+        self.lam = self.per_member([p.lam for p in params]).view(1, 1, -1)
+        self.rho = self.per_member([p.rho for p in params]).view(-1, 1)
         self.estimators = StackedMLP(
-            num_agents * params.ensemble_size, obs_dim + num_actions, train.hidden, 1, out_activation=nn.Tanh()
+            self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh()
         )
-        self.estimator_optimizer = torch.optim.Adam(self.estimators.parameters(), lr=train.lr, eps=train.adam_eps)
-        server_seed, answer_seed = np.random.SeedSequence([train.seed, 1]).generate_state(2)
-        self.server = TrajectoryServer(
-            train.num_envs, params.server_capacity, params.trajectory_length, params.pairs_per_update, int(server_seed)
+        self.estimator_optimizer = torch.optim.Adam(
+            self.estimators.parameters(), lr=self.train.lr, eps=self.train.adam_eps
         )
-        self.history = PrivateHistory(num_agents, self.server.window * train.num_envs, obs_dim)
-        self.answer_generator = torch.Generator().manual_seed(int(answer_seed))
+        self.servers: list[TrajectoryServer] = []
+        self.answer_generators: list[torch.Generator] = []
+        for config, p in zip(configs, params):
+            server_seed, answer_seed = np.random.SeedSequence([config.train.seed, 1]).generate_state(2)
+            self.servers.append(
+                TrajectoryServer(
+                    self.train.num_envs, p.server_capacity, p.trajectory_length, p.pairs_per_update, int(server_seed)
+                )
+            )
+            self.answer_generators.append(torch.Generator().manual_seed(int(answer_seed)))
+        self.history = PrivateHistory(self.members, self.servers[0].window * self.train.num_envs, obs_dim)
 
-    def extra_networks(self, obs_dim: int, num_agents: int) -> list[nn.Module]:
-        self.coop_critic = StackedMLP(num_agents, obs_dim, self.config.train.hidden, 1)
+    def extra_networks(self, obs_dim: int) -> list[nn.Module]:
+        self.coop_critic = StackedMLP(self.members, obs_dim, self.train.hidden, 1)
         return [self.coop_critic]
+
+    def stacked_modules(self) -> list[nn.Module]:
+        return [*self.networks, self.estimators]
 
     def observe(self, rollout: Rollout) -> None:
         self.history.store(rollout)
-        self.server.register(rollout.ids.numpy())
+        ids = rollout.ids.numpy()
+        for server in self.servers:
+            server.register(ids)
 
     @torch.no_grad()
     def rank(self, pairs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Every agent answers the queries (P, 2, m) from its own data: (perturbed, truthful), both (N, P).
+        """Every member answers its run's queries (G, P, 2, m) from its own data: (perturbed, truthful), (G, P).
 
-        score_i(σ) = Σ_{t∈σ} r_t^i + V_i(o^i at σ's last step) (Eq. 9); a gap of at
+        score_g(σ) = Σ_{t∈σ} r_t^g + V_g(o^g at σ's last step) (Eq. 9); a gap of at
         most ρ is a tie (0.5), else 0 if σ1 scores higher and 1 if σ2 does.
         """
         obs, _, rewards = self.history.lookup(pairs)
-        n, p = obs.shape[:2]
-        last_values = self.critic(obs[:, :, :, -1].reshape(n, p * 2, -1)).view(n, p, 2)
+        g, p = obs.shape[:2]
+        last_values = self.critic(obs[:, :, :, -1].reshape(g, p * 2, -1)).view(g, p, 2)
         score = rewards.sum(-1) + last_values
         gap = score[..., 0] - score[..., 1]
-        truthful = torch.where(gap.abs() <= self.params.rho, 0.5, torch.where(gap > 0, 0.0, 1.0))
-        return randomized_response(truthful, self.params.zeta, self.answer_generator), truthful
+        truthful = torch.where(gap.abs() <= self.rho, 0.5, torch.where(gap > 0, 0.0, 1.0))
+        n = self.num_agents
+        answers = torch.cat([
+            randomized_response(truthful[r * n:(r + 1) * n], params.zeta, generator)
+            for r, (params, generator) in enumerate(zip(self.params, self.answer_generators))
+        ])
+        return answers, truthful
 
     def estimator_input(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Own observation and one-hot own action, repeated for each ensemble member: (N*E, S, D + A)."""
+        """Own observation and one-hot own action, repeated for each ensemble member: (G*E, S, D + A)."""
         onehot = nn.functional.one_hot(actions, self.num_actions).to(obs.dtype)
         x = torch.cat([obs, onehot], -1)
-        return x.reshape(self.num_agents, -1, x.shape[-1]).repeat_interleave(self.params.ensemble_size, 0)
+        return x.reshape(self.members, -1, x.shape[-1]).repeat_interleave(self.ensemble, 0)
 
-    def train_estimators(self, pairs: torch.Tensor, targets: torch.Tensor) -> float:
-        """One Adam step of every agent's estimators on its own data of `pairs` against `targets` (N, P)."""
+    def train_estimators(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """One Adam step of every member's estimators on its own data of `pairs` against `targets` (G, P).
+
+        Returns the per-member loss (G,), averaged over its ensemble.
+        """
         obs, actions, _ = self.history.lookup(pairs)
-        p, m = pairs.shape[0], pairs.shape[2]
+        p, m = pairs.shape[1], pairs.shape[3]
         sums = self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m).sum(-1)
-        loss = preference_loss(sums, targets.repeat_interleave(self.params.ensemble_size, 0)).sum()
+        losses = preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
         self.estimator_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        clip_grad_norm_per_member(self.estimators.parameters(), self.config.train.max_grad_norm)
+        losses.sum().backward()
+        clip_grad_norm_per_member(self.estimators.parameters(), self.train.max_grad_norm)
         self.estimator_optimizer.step()
-        return loss.item() / sums.shape[0]
+        return losses.detach().view(self.members, self.ensemble).mean(1)
 
     @torch.no_grad()
     def cooperation_rewards(self, rollout: Rollout) -> torch.Tensor:
-        """r̂ for every step of the rollout, the ensemble mean of each agent's own estimators: (T, B, N)."""
+        """r̂ for every step of the rollout, the ensemble mean of each member's own estimators: (T, B, G)."""
         out = self.estimators(self.estimator_input(member_major(rollout.obs), member_major(rollout.actions)))
-        mean = out.view(self.num_agents, self.params.ensemble_size, -1).mean(1)
+        mean = out.view(self.members, self.ensemble, -1).mean(1)
         return time_major(mean, rollout.steps, rollout.envs)
 
-    def update(self, rollout: Rollout) -> dict[str, float]:
-        metrics: dict[str, float] = {}
-        pairs = self.server.draw_pairs()
-        if pairs is not None:
-            pairs_t = torch.from_numpy(pairs)
-            answers, truthful = self.rank(pairs_t)
-            targets = torch.from_numpy(self.server.collect(answers.numpy()))
-            metrics["estimator_loss"] = self.train_estimators(pairs_t, targets)
-            metrics["agreement"] = ((truthful - targets).abs() < 0.25).float().mean().item()
+    def query(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """One round of the protocol: the servers draw pairs, the agents answer, the servers
+        return each agent the mean of the others' answers. Returns (pairs, truthful, targets)."""
+        drawn = [server.draw_pairs() for server in self.servers]
+        if any(d is None for d in drawn):
+            return None
+        pairs = torch.from_numpy(np.stack(drawn)).repeat_interleave(self.num_agents, 0)
+        answers, truthful = self.rank(pairs)
+        n = self.num_agents
+        targets = np.concatenate([
+            server.collect(answers[r * n:(r + 1) * n].numpy()) for r, server in enumerate(self.servers)
+        ])
+        return pairs, truthful, torch.from_numpy(targets)
+
+    def update(self, rollout: Rollout) -> Metrics:
+        metrics: Metrics = {}
+        round_ = self.query()
+        if round_ is not None:
+            pairs, truthful, targets = round_
+            metrics["estimator_loss"] = self.train_estimators(pairs, targets)
+            metrics["agreement"] = ((truthful - targets).abs() < 0.25).float().mean(1)
         return metrics | super().update(rollout)
 
-    def loss(self, rollout: Rollout) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, rollout: Rollout) -> tuple[torch.Tensor, Metrics]:
+        first = self.params[0]
         local_loss, local_adv = self.critic_terms(self.critic, rollout, rollout.rewards)
         coop_rewards = self.cooperation_rewards(rollout)
         coop_loss, coop_adv = self.critic_terms(self.coop_critic, rollout, coop_rewards)
         logp, entropy = self.log_probs(rollout.obs, rollout.actions)
-        advantages = local_adv + self.params.lam * coop_adv
         loss = (
-            self.policy_loss(logp, advantages, entropy)
-            + self.params.local_critic_coef * local_loss
-            + self.params.coop_critic_coef * coop_loss
+            self.policy_loss(logp, local_adv + self.lam * coop_adv, entropy)
+            + first.local_critic_coef * local_loss
+            + first.coop_critic_coef * coop_loss
         )
-        return loss, {
-            "value_loss": local_loss.item() / self.num_agents,
-            "coop_value_loss": coop_loss.item() / self.num_agents,
-            "coop_reward": coop_rewards.mean().item(),
-            "entropy": entropy.mean().item(),
+        return loss.sum(), {
+            "value_loss": local_loss.detach(),
+            "coop_value_loss": coop_loss.detach(),
+            "coop_reward": coop_rewards.mean((0, 1)),
+            "entropy": entropy.detach().mean((0, 1)),
         }
 
-    def accounting(self) -> list[dict[str, float]]:
-        zeta, most = self.params.zeta, self.server.most_ranked
-        return [
-            {
-                "agent": i,
-                "zeta": zeta,
-                "epsilon": epsilon(zeta),
-                "rankings": self.server.rankings,
+    def accounting(self) -> list[list[dict[str, float]]]:
+        accounts = []
+        for params, server in zip(self.params, self.servers):
+            most = server.most_ranked
+            row = {
+                "zeta": params.zeta,
+                "epsilon": epsilon(params.zeta),
+                "rankings": server.rankings,
                 "most_ranked": most,
-                "composed_epsilon": composed_epsilon(zeta, most),
+                "composed_epsilon": composed_epsilon(params.zeta, most),
             }
-            for i in range(self.num_agents)
-        ]
+            accounts.append([{"agent": i, **row} for i in range(self.num_agents)])
+        return accounts

@@ -1,0 +1,265 @@
+"""Learning curves and sweep summaries from recorded runs, as figures and CSV (SPEC 4).
+
+Settings have few seeds (three), so every interval is Student-t with the sample
+standard deviation: 1.96·σ/√n would be about 2.7 times too narrow at n = 3.
+All but the `render_*` functions are pure; they read Run objects as
+`Database.runs()` loads them (with their evaluations).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ppdac_core.storage import Run
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+T_975 = (
+    12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
+    2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
+    2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423,
+)
+"""0.975 quantiles of Student's t for 1 to 30 degrees of freedom."""
+Z_975 = 1.959963984540054
+LAST_EVALUATIONS = 20
+"""Appendix B scores a setting by the mean of each seed's last 20 evaluations."""
+
+ALGO_NAMES = {"ppdac": "PPDAC", "iac": "IAC", "seac": "SEAC"}
+SYMBOLS = {"zeta": "ζ", "lambda": "λ", "lam": "λ", "rho": "ρ", "trajectory-length": "m", "trajectory_length": "m"}
+OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#000000", "#F0E442")
+"""Colour-blind-safe palette (Okabe & Ito), yellow last: it is faint on white."""
+CURVE_COLUMNS = ("group", "algo", "env", "step", "n_seeds", "mean", "ci_low", "ci_high")
+SUMMARY_COLUMNS = ("group", "algo", "env", "param", "value", "n_seeds", "last_evaluations", "mean", "ci_low", "ci_high")
+
+
+def t_quantile(df: int) -> float:
+    """Two-sided 95% quantile of Student's t; beyond the table a Cornish-Fisher expansion (error < 1e-5)."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom = {df}; allowed: an integer >= 1")
+    if df <= len(T_975):
+        return T_975[df - 1]
+    z = Z_975
+    return (
+        z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
+    )
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and half-width of the 95% Student-t interval.
+
+    One value gives a nan half-width: a single seed says nothing about the
+    spread, and a zero-width band would claim certainty.
+    """
+    if len(values) == 0:
+        raise ValueError("t_interval needs at least one value")
+    mean = float(np.mean(values))
+    if len(values) == 1:
+        return mean, math.nan
+    return mean, t_quantile(len(values) - 1) * float(np.std(values, ddof=1)) / math.sqrt(len(values))
+
+
+@dataclass(frozen=True)
+class Group:
+    """Runs that differ only by seed: they make one curve."""
+
+    algo: str
+    env: str
+    param: str | None
+    """The parameter that tells this group apart (zeta for PPDAC, or the swept one); None for IAC and SEAC."""
+    value: float | None
+    runs: tuple[Run, ...]
+
+    @property
+    def label(self) -> str:
+        name = ALGO_NAMES.get(self.algo, self.algo.upper())
+        if self.param is None:
+            return name
+        return f"{name} ({symbol(self.param)}={self.value:g})"
+
+
+def symbol(param: str) -> str:
+    """The paper's symbol for a parameter name (zeta → ζ); unknown names stay as they are."""
+    return SYMBOLS.get(param, param)
+
+
+def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = None) -> list[Group]:
+    """Group runs into curves: by algorithm and environment, then by swept value or PPDAC's ζ.
+
+    `sweep_params` maps sweep ids to their parameter; runs of those sweeps are
+    told apart by their swept value, other PPDAC runs by ζ.
+    """
+    sweep_params = sweep_params or {}
+    members: dict[tuple[str, str, str | None, float | None], list[Run]] = {}
+    for run in runs:
+        members.setdefault(_group_key(run, sweep_params), []).append(run)
+    order = list(ALGO_NAMES)
+
+    def sort_key(key: tuple[str, str, str | None, float | None]) -> tuple[str, int, str, str, float]:
+        algo, env, param, value = key
+        rank = order.index(algo) if algo in order else len(order)
+        return env, rank, algo, param or "", value if value is not None else 0.0
+
+    return [Group(*key, runs=tuple(members[key])) for key in sorted(members, key=sort_key)]
+
+
+def _group_key(run: Run, sweep_params: Mapping[int, str]) -> tuple[str, str, str | None, float | None]:
+    if run.sweep_id in sweep_params and run.sweep_value is not None:
+        return run.algo, run.env, sweep_params[run.sweep_id], float(run.sweep_value)
+    if run.algo == "ppdac":
+        return run.algo, run.env, "zeta", float(json.loads(run.config)["params"]["zeta"])
+    return run.algo, run.env, None, None
+
+
+@dataclass(frozen=True)
+class Curve:
+    """A group's mean return over seeds at every step all its seeds evaluated, with 95% t half-widths."""
+
+    group: Group
+    steps: list[int]
+    mean: list[float]
+    half: list[float]
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.group.runs)
+
+
+def curve(group: Group) -> Curve:
+    """Average a group's runs at the evaluation steps they all share (a running run shortens the curve)."""
+    returns = [{ev.step: ev.mean_return for ev in run.evaluations} for run in group.runs]
+    steps = sorted(set.intersection(*(set(r) for r in returns)))
+    stats = [t_interval([r[step] for r in returns]) for step in steps]
+    return Curve(group, steps, [m for m, _ in stats], [h for _, h in stats])
+
+
+@dataclass(frozen=True)
+class Summary:
+    """A group's final performance: over seeds, the mean of each seed's last evaluations."""
+
+    group: Group
+    mean: float
+    half: float
+    last: int
+    """Most evaluations averaged per seed (fewer when a run has fewer)."""
+
+
+def summarize(group: Group, last: int = LAST_EVALUATIONS) -> Summary:
+    """Appendix B's score: each seed's mean of its last `last` evaluations, then a t interval over seeds."""
+    per_seed = []
+    for run in group.runs:
+        tail = sorted(run.evaluations, key=lambda ev: ev.step)[-last:]
+        per_seed.append(float(np.mean([ev.mean_return for ev in tail])))
+    mean, half = t_interval(per_seed)
+    return Summary(group, mean, half, min(last, max(len(run.evaluations) for run in group.runs)))
+
+
+def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
+    """One row per curve and step: the mean over seeds and its 95% interval."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(CURVE_COLUMNS)
+        for c in curves:
+            for step, mean, half in zip(c.steps, c.mean, c.half):
+                writer.writerow([c.group.label, c.group.algo, c.group.env, step, c.n_seeds, mean, mean - half, mean + half])
+    return path
+
+
+def write_summary_csv(summaries: Sequence[Summary], path: Path) -> Path:
+    """One row per swept value: the last-evaluations score over seeds and its 95% interval."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(SUMMARY_COLUMNS)
+        for s in summaries:
+            g = s.group
+            writer.writerow(
+                [g.label, g.algo, g.env, g.param or "", "" if g.value is None else g.value, len(g.runs), s.last,
+                 s.mean, s.mean - s.half, s.mean + s.half]
+            )
+    return path
+
+
+def render_curves(curves: Sequence[Curve], env: str, stem: Path, formats: Iterable[str] = ("png", "svg")) -> list[Path]:
+    """Draw one environment's learning curves with shaded 95% bands; returns the files written."""
+    fig = _figure((8.0, 4.5))
+    ax = fig.add_subplot()
+    _draw_curves(ax, curves)
+    ax.set_title(f"{env}: mean over seeds, shaded 95% t-interval")
+    fig.legend(loc="outside right upper", frameon=False)
+    return _save(fig, stem, formats)
+
+
+def render_sweep(
+    curves: Sequence[Curve], summaries: Sequence[Summary], param: str, title: str, stem: Path,
+    formats: Iterable[str] = ("png", "svg"),
+) -> list[Path]:
+    """Draw a sweep over `param`: each value's final score with its 95% interval, next to each value's curves."""
+    fig = _figure((12.0, 4.5))
+    score, curves_ax = fig.subplots(1, 2, width_ratios=[1, 1.7])
+    colours = _colours(len(summaries))
+    for x, (s, colour) in enumerate(zip(summaries, colours)):
+        yerr = None if math.isnan(s.half) else s.half
+        score.errorbar([x], [s.mean], yerr=yerr, fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
+    score.set_xticks(range(len(summaries)), [f"{s.group.value:g}" for s in summaries])
+    score.set_xlim(-0.5, len(summaries) - 0.5)
+    score.set_xlabel(param if symbol(param) == param else f"{symbol(param)} ({param})")
+    last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
+    score.set_ylabel(f"mean of last {last} evaluations")
+    score.set_title("final return, 95% t-interval")
+    score.grid(alpha=0.3)
+    _draw_curves(curves_ax, curves)
+    curves_ax.set_title("learning curves, shaded 95% t-interval")
+    fig.suptitle(title)
+    fig.legend(loc="outside right upper", frameon=False)
+    return _save(fig, stem, formats)
+
+
+def _figure(size: tuple[float, float]) -> Figure:
+    """A figure on the Agg canvas, without pyplot's global state (imported here: the CLI starts faster)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _colours(n: int) -> list[str]:
+    return [OKABE_ITO[i % len(OKABE_ITO)] for i in range(n)]
+
+
+def _draw_curves(ax: Axes, curves: Sequence[Curve]) -> None:
+    from matplotlib.ticker import EngFormatter
+
+    for c, colour in zip(curves, _colours(len(curves))):
+        steps, mean, half = np.asarray(c.steps), np.asarray(c.mean), np.asarray(c.half)
+        seeds = "1 seed, no band" if c.n_seeds == 1 else f"{c.n_seeds} seeds"
+        ax.plot(steps, mean, color=colour, linewidth=1.8, marker="o" if len(steps) == 1 else None,
+                label=f"{c.group.label}, {seeds}")
+        ax.fill_between(steps, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
+    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("average total return")
+    ax.grid(alpha=0.3)
+
+
+def _save(fig: Figure, stem: Path, formats: Iterable[str]) -> list[Path]:
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fmt in formats:
+        path = stem.parent / f"{stem.name}.{fmt}"
+        fig.savefig(path, format=fmt, dpi=150)
+        paths.append(path)
+    return paths

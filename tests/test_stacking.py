@@ -1,0 +1,51 @@
+"""Runs stacked into one batched computation give the same results as the same runs alone."""
+
+import numpy as np
+import pytest
+
+from ppdac_core.config import ConfigError, Experiments
+from ppdac_core.storage import Database
+from ppdac_core.trainer import RunLayout, Trainer, train, train_group
+
+VARIANTS = {
+    "iac": [{}, {}, {}],
+    "seac": [{}, {}, {}],
+    "ppdac": [{"zeta": 0.0}, {"zeta": 0.4}, {"lam": 1.0, "rho": 0.5}],
+}
+
+
+@pytest.mark.parametrize("algo", sorted(VARIANTS))
+def test_stacked_runs_match_runs_alone(algo: str, experiments: Experiments, db_url: str) -> None:
+    configs = [
+        experiments.resolve(algo, "coin2", {"seed": seed, "steps": 2500, "eval_every": 1250, "eval_episodes": 20} | extra)
+        for seed, extra in zip((1, 2, 3), VARIANTS[algo])
+    ]
+    db = Database(db_url)
+    stacked = train_group(configs, db)
+    alone = [train(config, db) for config in configs]
+    for s, a in zip(stacked, alone):
+        assert [(step, e.mean_return, e.agent_returns) for step, e in s.evaluations] == [
+            (step, e.mean_return, e.agent_returns) for step, e in a.evaluations
+        ]
+    assert len({tuple(e.mean_return for _, e in r.evaluations) for r in stacked}) == 3  # the runs do differ
+    if algo == "ppdac":
+        for s, a in zip(stacked, alone):
+            assert [p.most_ranked for p in db.run(s.run_id).privacy] == [p.most_ranked for p in db.run(a.run_id).privacy]
+
+
+def test_runs_that_differ_in_more_than_seed_and_per_run_values_cannot_stack(experiments: Experiments) -> None:
+    configs = [experiments.resolve("ppdac", "coin2", {"seed": 1}), experiments.resolve("ppdac", "coin2", {"trajectory_length": 5})]
+    with pytest.raises(ConfigError, match="differ only in seed"):
+        Trainer(configs)
+
+
+def test_layout_round_trip() -> None:
+    layout = RunLayout(runs=3, copies=4, agents=2)
+    x = np.arange(3 * 4 * 2 * 5).reshape(12, 2, 5)
+    members = layout.to_members(x)
+    assert members.shape == (4, 6, 5)
+    np.testing.assert_array_equal(members[1, 2 * 2 + 1], x[2 * 4 + 1, 1])  # copy 1, run 2, agent 1
+    np.testing.assert_array_equal(layout.to_env(members), x)
+    flags = np.zeros(12, bool)
+    flags[4 + 3] = True  # run 1, copy 3
+    assert np.argwhere(layout.flags(flags)).tolist() == [[3, 2], [3, 3]]
