@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from ppdac_cli import inspect, run
+from ppdac_cli import inspect, plot, privacy, run, sweep
 
 app = typer.Typer(
     help="Privacy-preserving decentralized actor-critic: train, sweep, plot and account for privacy.",
@@ -16,6 +16,11 @@ app.command("run")(run.run)
 app.command("runs")(inspect.runs)
 app.command("show")(inspect.show)
 app.command("envs")(inspect.envs)
+app.command("sweep")(sweep.sweep)
+app.command("sweeps")(sweep.sweeps)
+app.command("plot")(plot.plot)
+app.command("export")(plot.export)
+app.command("privacy-eps")(privacy.privacy_eps)
 
 
 def main() -> None:

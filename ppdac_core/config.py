@@ -103,6 +103,11 @@ class LBFEnvConfig:
 
     kind: typing.ClassVar[str] = "lbf"
 
+    def __post_init__(self) -> None:
+        from envs.lbf import validate_lbf  # envs builds on this module: import at use
+
+        validate_lbf(self)
+
     @property
     def gym_id(self) -> str:
         coop = "-coop" if self.coop else ""
@@ -337,6 +342,32 @@ def build(cls: type, table: Mapping[str, Any], where: str, prefix: str = "") -> 
         raise ConfigError(f"{where}: {prefix}{err}") from None
 
 
+SWEEP_PARAMS = {"lambda": "lam", "trajectory-length": "trajectory_length", "rho": "rho", "zeta": "zeta"}
+"""Sweepable parameters as the user names them, and the PPDAC config key each sets."""
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """One ablation of Appendix B: a PPDAC value varied on one environment, the rest fixed."""
+
+    param: str
+    """The name the user gives (lambda, trajectory-length, rho, zeta)."""
+    values: tuple[float, ...] = field(metadata=check(lambda v: len(v) > 0, "a non-empty list of numbers"))
+    """The values to try."""
+    env: str = "coin2"
+    """Environment preset."""
+    seeds: int = field(default=3, metadata=check(positive, "an integer >= 1"))
+    """Seeds per value (1, 2, ... seeds)."""
+    eval_every: int = field(default=1000, metadata=check(positive, "an integer >= 1"))
+    """Steps between evaluations."""
+    steps: int = field(default=10_000_000, metadata=check(positive, "an integer >= 1"))
+    """Steps per run."""
+
+    @property
+    def key(self) -> str:
+        return SWEEP_PARAMS[self.param]
+
+
 @dataclass(frozen=True)
 class Experiments:
     """The contents of experiments.toml: defaults, algorithms and environment presets."""
@@ -345,7 +376,7 @@ class Experiments:
     train: TrainConfig
     algos: Mapping[str, AlgoConfig]
     envs: Mapping[str, EnvPreset]
-    sweeps: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    sweeps: Mapping[str, SweepConfig] = field(default_factory=dict)
 
     def resolve(
         self, algo: str, env: str, overrides: Mapping[str, Any] = types.MappingProxyType({})
@@ -443,7 +474,17 @@ def load_experiments(path: Path | None = None) -> Experiments:
     envs = {name: _preset(name, table, train, where) for name, table in data.get("envs", {}).items()}
     if not envs:
         raise ConfigError(f"{where}: no [envs.*] presets; at least one is needed")
-    return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=data.get("sweeps", {}))
+    sweeps = {name: _sweep(name, table, envs, where) for name, table in data.get("sweeps", {}).items()}
+    return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=sweeps)
+
+
+def _sweep(name: str, table: Mapping[str, Any], envs: Mapping[str, EnvPreset], where: str) -> SweepConfig:
+    if name not in SWEEP_PARAMS:
+        raise ConfigError(f"{where}: unknown sweep [sweeps.{name}]; allowed: {', '.join(SWEEP_PARAMS)}")
+    sweep = build(SweepConfig, dict(table) | {"param": name}, where, f"sweeps.{name}.")
+    if sweep.env not in envs:
+        raise ConfigError(f"{where}: sweeps.{name}.env = {sweep.env!r}; allowed: {', '.join(envs)}")
+    return sweep
 
 
 def _preset(name: str, table: Mapping[str, Any], train: TrainConfig, where: str) -> EnvPreset:

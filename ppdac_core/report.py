@@ -212,7 +212,7 @@ def render_sweep(
     for x, (s, colour) in enumerate(zip(summaries, colours)):
         yerr = None if math.isnan(s.half) else s.half
         score.errorbar([x], [s.mean], yerr=yerr, fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
-    score.set_xticks(range(len(summaries)), [f"{s.group.value:g}" for s in summaries])
+    score.set_xticks(range(len(summaries)), ["" if s.group.value is None else f"{s.group.value:g}" for s in summaries])
     score.set_xlim(-0.5, len(summaries) - 0.5)
     score.set_xlabel(param if symbol(param) == param else f"{symbol(param)} ({param})")
     last = max((s.last for s in summaries), default=LAST_EVALUATIONS)

@@ -1,0 +1,165 @@
+"""`ppdac plot` and `ppdac export`: learning curves and sweep summaries from the results database.
+
+By default every run outside a sweep is drawn, one figure per environment;
+a sweep's runs are drawn only with `--sweep ID`, in their own figure.
+Failed, interrupted and not-yet-evaluated runs are left out with a note.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from sqlalchemy import select
+
+from ppdac_cli.common import DEFAULT_DB, DbOption, console, err_console, fail, user_errors
+from ppdac_core.config import ALGO_CONFIGS
+from ppdac_core.report import (
+    Group,
+    curve,
+    group_runs,
+    render_curves,
+    render_sweep,
+    summarize,
+    symbol,
+    write_curves_csv,
+    write_summary_csv,
+)
+from ppdac_core.storage import Database, Sweep
+
+FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
+DEFAULT_FORMATS = ("png", "svg")
+USABLE = ("finished", "running")
+
+EnvOption = Annotated[Optional[str], typer.Option("--env", help="Only this environment.")]
+AlgoOption = Annotated[Optional[list[str]], typer.Option("--algo", help="Only this algorithm (repeatable).")]
+RunOption = Annotated[Optional[list[int]], typer.Option("--run", help="Only these run ids (repeatable).")]
+SweepOption = Annotated[Optional[int], typer.Option("--sweep", help="A sweep's curves and its summary (see `ppdac sweep`).")]
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The groups to draw and, for `--sweep`, the sweep they belong to."""
+
+    groups: list[Group]
+    sweep: Sweep | None
+
+
+def plot(
+    env: EnvOption = None,
+    algo: AlgoOption = None,
+    run: RunOption = None,
+    sweep: SweepOption = None,
+    out: Annotated[Path, typer.Option("--out", help="Folder for the figures.")] = Path("results/plots"),
+    format_: Annotated[
+        Optional[str], typer.Option("--format", help="png, svg, csv or all (default: png and svg).")
+    ] = None,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Draw learning curves (mean over seeds, 95% t-interval): one figure per environment, or a sweep's figure."""
+    if format_ is not None and format_ not in FORMATS:
+        raise fail(f"--format {format_!r}; allowed: {', '.join(FORMATS)}")
+    formats = FORMATS[format_] if format_ else DEFAULT_FORMATS
+    images = [f for f in formats if f != "csv"]
+    selection = _select(db, env, algo, run, sweep)
+    written: list[tuple[Path, str]] = []
+    if selection.sweep is not None:
+        s = selection.sweep
+        stem = out / f"sweep-{s.id}-{s.param}"
+        curves = [curve(g) for g in selection.groups]
+        summaries = [summarize(g) for g in selection.groups]
+        what = f"sweep {s.id}: {s.algo} on {s.env}, {len(curves)} values of {symbol(s.param)}"
+        if images:
+            title = f"{s.env}: {s.algo.upper()} sweep over {symbol(s.param)} ({s.param})"
+            written += [(p, what) for p in render_sweep(curves, summaries, s.param, title, stem, images)]
+        if "csv" in formats:
+            written.append((write_curves_csv(curves, stem.with_name(f"{stem.name}.csv")), what))
+            written.append((write_summary_csv(summaries, stem.with_name(f"{stem.name}-summary.csv")), what))
+    else:
+        for env_name in dict.fromkeys(g.env for g in selection.groups):
+            curves = [curve(g) for g in selection.groups if g.env == env_name]
+            what = f"{env_name}: {len(curves)} curves, {sum(c.n_seeds for c in curves)} runs"
+            if images:
+                written += [(p, what) for p in render_curves(curves, env_name, out / env_name, images)]
+            if "csv" in formats:
+                written.append((write_curves_csv(curves, out / f"{env_name}.csv"), what))
+    _print_written(written)
+
+
+def export(
+    env: EnvOption = None,
+    algo: AlgoOption = None,
+    run: RunOption = None,
+    sweep: SweepOption = None,
+    out: Annotated[Path, typer.Option("--out", help="CSV file to write.")] = Path("results/plots/curves.csv"),
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Write the curves' numbers as CSV; with --sweep also its summary, to <out>-summary.csv."""
+    selection = _select(db, env, algo, run, sweep)
+    curves = [curve(g) for g in selection.groups]
+    written = [(write_curves_csv(curves, out), f"{len(curves)} curves")]
+    if selection.sweep is not None:
+        summary = out.with_name(f"{out.stem}-summary.csv")
+        written.append((write_summary_csv([summarize(g) for g in selection.groups], summary), "sweep summary"))
+    _print_written(written)
+
+
+def _select(
+    db: str, env: str | None, algos: Sequence[str] | None, run_ids: Sequence[int] | None, sweep_id: int | None
+) -> Selection:
+    """The runs the options name, grouped into curves.
+
+    Notes on the runs left out are printed only on success, so an error stays one line.
+    """
+    notes: list[str] = []
+    if sweep_id is not None and run_ids:
+        raise fail("--sweep and --run both select runs; give one of them")
+    for name in algos or []:
+        if name not in ALGO_CONFIGS:
+            raise fail(f"unknown algorithm {name!r}; allowed: {', '.join(ALGO_CONFIGS)}")
+    with user_errors():
+        database = Database(db)
+        every = database.runs()
+        runs = [database.run(i) for i in dict.fromkeys(run_ids)] if run_ids else every
+    with database.session() as session:
+        sweeps = {s.id: s for s in session.scalars(select(Sweep).order_by(Sweep.id))}
+    sweep = None
+    if sweep_id is not None:
+        if sweep_id not in sweeps:
+            known = f"sweeps {', '.join(map(str, sweeps))}" if sweeps else "no sweeps yet"
+            raise fail(f"no sweep {sweep_id} in {db}; this database has {known}")
+        sweep = sweeps[sweep_id]
+        runs = [r for r in runs if r.sweep_id == sweep_id]
+    elif not run_ids:
+        in_sweeps = [r for r in runs if r.sweep_id is not None]
+        if in_sweeps:
+            ids = ", ".join(str(i) for i in dict.fromkeys(r.sweep_id for r in in_sweeps))
+            notes.append(f"{len(in_sweeps)} runs of sweeps {ids} left out; draw them with --sweep ID")
+        runs = [r for r in runs if r.sweep_id is None]
+    if env is not None:
+        known_envs = sorted({r.env for r in every})
+        if env not in known_envs:
+            raise fail(f"no runs on environment {env!r} in {db}; environments with runs: {', '.join(known_envs) or 'none'}")
+        runs = [r for r in runs if r.env == env]
+    if algos:
+        runs = [r for r in runs if r.algo in algos]
+    usable = [r for r in runs if r.status in USABLE and r.evaluations]
+    if not usable:
+        hint = "".join(f"; {note}" for note in notes)
+        raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}{hint}")
+    left_out = [r for r in runs if not (r.status in USABLE and r.evaluations)]
+    if left_out:
+        why = ", ".join(f"{r.id} ({r.status if r.status not in USABLE else 'no evaluations'})" for r in left_out)
+        notes.append(f"left out runs {why}")
+    for note in notes:
+        err_console.print(f"[dim]note:[/] {note}", soft_wrap=True, highlight=False)
+    return Selection(group_runs(usable, {i: s.param for i, s in sweeps.items()}), sweep)
+
+
+def _print_written(written: Sequence[tuple[Path, str]]) -> None:
+    """One line per file, so paths stay whole and easy to copy."""
+    for path, what in written:
+        console.print(f"wrote {path}  ({path.stat().st_size / 1024:,.1f} KiB; {what})", soft_wrap=True, highlight=False)

@@ -1,0 +1,97 @@
+"""`ppdac privacy-eps`: the ε of randomized response for given ζ, or what a recorded run has spent (SPEC 3).
+
+A run of IAC or SEAC has no privacy account; that is an answer, not an error:
+it prints what the algorithm shares (nothing, or raw experience) and exits 0.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail, user_errors
+from ppdac_core.privacy import epsilon, truthful_probability
+from ppdac_core.storage import Database, Run
+
+NO_ACCOUNT = {
+    "iac": "shares nothing between agents: no privacy cost",
+    "seac": "shares raw experience between agents: no privacy guarantee",
+}
+ASSUMPTION = (
+    "The guarantee assumes each trajectory's data is disjoint from every other's "
+    "(an agent's observations in different trajectories are distinct steps), "
+    "so ε composes only over the rankings of the same trajectory: k rankings cost k·ε."
+)
+
+
+def privacy_eps(
+    zeta: Annotated[
+        Optional[list[float]], typer.Option("--zeta", help="Randomized-response probability ζ in [0, 1] (repeatable).")
+    ] = None,
+    run_id: Annotated[Optional[int], typer.Option("--run", help="A recorded run whose privacy account to print.")] = None,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Print the ε-local differential privacy of one ranking answer for ζ, or a run's per-agent account."""
+    if not zeta and run_id is None:
+        raise fail("give --zeta Z (repeatable) or --run RUN")
+    for z in zeta or []:
+        if not 0.0 <= z <= 1.0:
+            raise fail(f"--zeta {z:g}; allowed: a number in [0, 1]")
+    if zeta:
+        _print_zetas(zeta)
+    if run_id is not None:
+        with user_errors():
+            run = Database(db).run(run_id)
+        _print_run(run)
+
+
+def eps_text(value: float | None) -> str:
+    """ε for people: ∞ for no privacy (stored as None), four significant digits otherwise."""
+    return "∞" if value is None or math.isinf(value) else f"{value:.4g}"
+
+
+def _print_zetas(zetas: list[float]) -> None:
+    if len(zetas) == 1:
+        z = zetas[0]
+        eps = epsilon(z)
+        meaning = " (no privacy: every answer is truthful)" if z == 0 else " (answers are uniform: they reveal nothing)" if z == 1 else ""
+        console.print(f"ζ = {z:g}: ε = ln((3 − 2ζ)/ζ) = {eps_text(eps)}{meaning}", highlight=False, soft_wrap=True)
+        console.print(
+            f"truthful answer with probability 1 − 2ζ/3 = {truthful_probability(z):.4g}, "
+            f"each other answer with ζ/3 = {z / 3:.4g}",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return
+    table = Table(title="randomized response: ε = ln((3 − 2ζ)/ζ) per ranking")
+    for column in ("ζ", "ε", "P(truthful) = 1 − 2ζ/3", "P(each other) = ζ/3"):
+        table.add_column(column, justify="right")
+    for z in zetas:
+        table.add_row(f"{z:g}", eps_text(epsilon(z)), f"{truthful_probability(z):.4g}", f"{z / 3:.4g}")
+    console.print(table)
+
+
+def _print_run(run: Run) -> None:
+    name = f"run {run.id} ({run.algo.upper()} on {run.env})"
+    if run.algo in NO_ACCOUNT:
+        console.print(f"{name} {NO_ACCOUNT[run.algo]}", highlight=False, soft_wrap=True)
+        return
+    if not run.privacy:
+        zeta = json.loads(run.config)["params"].get("zeta")
+        configured = f", ζ = {zeta:g}, ε = {eps_text(epsilon(zeta))} per ranking" if zeta is not None else ""
+        console.print(f"{name}{configured}: no privacy account recorded yet (it has no evaluation)", highlight=False, soft_wrap=True)
+        return
+    table = Table(title=f"{name}: privacy per agent")
+    for column in ("agent", "ζ", "ε per ranking", "rankings answered", "most rankings of one trajectory", "its composed ε (k·ε)"):
+        table.add_column(column, justify="right")
+    for account in run.privacy:
+        table.add_row(
+            str(account.agent), f"{account.zeta:g}", eps_text(account.epsilon), f"{account.rankings:,}",
+            f"{account.most_ranked:,}", eps_text(account.composed_epsilon),
+        )
+    console.print(table)
+    console.print(ASSUMPTION, highlight=False, soft_wrap=True)

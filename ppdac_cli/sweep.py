@@ -1,0 +1,138 @@
+"""`ppdac sweep PARAM` runs an ablation (resumable, parallel, stacked); `ppdac sweeps` lists them."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+from enum import Enum
+from typing import Annotated, Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+from sqlalchemy import select
+
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
+from ppdac_core.config import SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
+from ppdac_core.storage import Database, Sweep
+from ppdac_core.sweep import Job, plan_sweep, run_local, run_ray, sweep_progress
+
+
+class Backend(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+def parse_values(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"--values {text!r}: expected numbers separated by commas, e.g. 0,0.5,1") from None
+
+
+def sweep(
+    param: Annotated[str, typer.Argument(help=f"The value to sweep: {', '.join(SWEEP_PARAMS)}.")],
+    values: Annotated[Optional[str], typer.Option(help="Comma-separated values (default: experiments.toml).")] = None,
+    seeds: Annotated[Optional[int], typer.Option(help="Seeds per value.")] = None,
+    env: Annotated[Optional[str], typer.Option(help="Environment preset.")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Steps per run.")] = None,
+    eval_every: Annotated[Optional[int], typer.Option(help="Steps between evaluations.")] = None,
+    workers: Annotated[int, typer.Option(help="Parallel worker processes (default: the number of cores).")] = os.cpu_count() or 1,
+    stack: Annotated[bool, typer.Option("--stack/--no-stack", help="Train runs that can share an env as one batched computation.")] = True,
+    backend: Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")] = Backend.local,
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster address (with --backend ray; default: a local Ray).")] = None,
+    db: DbOption = DEFAULT_DB,
+    config: ConfigOption = None,
+) -> None:
+    """Run (or resume) a hyperparameter sweep of PPDAC: every value x seed, recorded in the database."""
+    with user_errors():
+        experiments = load_experiments(config)
+        if param not in SWEEP_PARAMS:
+            raise ConfigError(f"unknown sweep {param!r}; allowed: {', '.join(SWEEP_PARAMS)}")
+        base = experiments.sweeps.get(param) or SweepConfig(param=param, values=(1.0,))
+        changes = {"values": parse_values(values) if values else None, "seeds": seeds, "env": env,
+                   "steps": steps, "eval_every": eval_every}
+        spec = dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
+        for name in ("seeds", "steps", "eval_every"):
+            if getattr(spec, name) <= 0:
+                raise ConfigError(f"--{name.replace('_', '-')} {getattr(spec, name)}; allowed: an integer >= 1")
+        if workers <= 0:
+            raise ConfigError(f"--workers {workers}; allowed: an integer >= 1")
+        if spec.env not in experiments.envs:
+            raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
+        database = Database(db)
+        plan = plan_sweep(experiments, database, spec, workers, stack)
+    console.print(
+        f"sweep {plan.sweep_id}: {param} = {list(spec.values)} on {spec.env}, {spec.seeds} seeds, "
+        f"{spec.steps:,} steps each; {plan.done}/{plan.total} runs already finished, "
+        f"{plan.total - plan.done} to run in {len(plan.jobs)} job(s) on {backend.value}"
+    )
+    if not plan.jobs:
+        return
+    failures: list[str] = []
+    errors: list[BaseException] = []
+
+    def on_done(job: Job, statuses: list[str]) -> None:
+        failures.extend(f"{spec.key}={v}" for v, s in zip(job.values, statuses) if s != "finished")
+
+    def execute() -> None:
+        try:
+            if backend is Backend.ray:
+                run_ray(plan, db, address, on_done)
+            else:
+                run_local(plan, db, workers, on_done)
+        except BaseException as err:  # reported by the main thread below
+            errors.append(err)
+
+    worker = threading.Thread(target=execute, daemon=True)
+    bars = Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn("{task.fields[status]}"), console=console,
+    )
+    tasks: dict[tuple[float, int], int] = {}
+    try:
+        with bars:
+            worker.start()
+            while worker.is_alive():
+                _refresh(bars, tasks, database, plan.sweep_id, spec)
+                worker.join(timeout=1.0)
+            _refresh(bars, tasks, database, plan.sweep_id, spec)
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted[/]: run the same command again to resume")
+        raise typer.Exit(130) from None
+    if errors:
+        raise fail(f"sweep {plan.sweep_id} stopped: {type(errors[0]).__name__}: {errors[0]}")
+    if failures:
+        raise fail(f"sweep {plan.sweep_id}: runs did not finish ({', '.join(failures)}); run again to retry them")
+    console.print(f"sweep {plan.sweep_id} complete: `ppdac plot --sweep {plan.sweep_id}` draws it")
+
+
+def _refresh(bars: Progress, tasks: dict, db: Database, sweep_id: int, spec: SweepConfig) -> None:
+    for run in sweep_progress(db, sweep_id):
+        key = (run.sweep_value, run.seed)
+        if key not in tasks:
+            tasks[key] = bars.add_task(f"{spec.key}={run.sweep_value:g} seed {run.seed}", total=run.total_steps, status="")
+        bars.update(tasks[key], completed=run.steps_done, status=run.status)
+
+
+def sweeps(db: DbOption = DEFAULT_DB) -> None:
+    """List the recorded sweeps with their progress."""
+    with user_errors():
+        database = Database(db)
+        with database.session() as session:
+            rows = session.scalars(select(Sweep).order_by(Sweep.id)).all()
+            progress = {row.id: sweep_progress(database, row.id) for row in rows}
+    table = Table(title=f"sweeps in {db}")
+    for column in ("id", "param", "env", "values", "seeds", "steps", "finished", "failed/interrupted", "created"):
+        table.add_column(column)
+    for row in rows:
+        runs = progress[row.id]
+        finished = {(r.sweep_value, r.seed) for r in runs if r.status == "finished"}
+        stopped = sum(1 for r in runs if r.status in ("failed", "interrupted") and (r.sweep_value, r.seed) not in finished)
+        total = len(row.values) * len(row.seeds)
+        table.add_row(
+            str(row.id), row.param, row.env, ", ".join(f"{v:g}" for v in row.values), str(len(row.seeds)),
+            f"{row.steps:,}", f"{len(finished)}/{total}", str(stopped), row.created_at.strftime("%Y-%m-%d %H:%M"),
+        )
+    console.print(table)

@@ -1,0 +1,139 @@
+"""Sweeps: one PPDAC value over several values and seeds, resumable, run in parallel.
+
+A sweep is a row in the database and each (value, seed) run belongs to it.
+Planning the same sweep again finds that row and leaves out the runs already
+finished, so an interrupted sweep resumes where it stopped. Pending runs are
+packed into stacked groups (runs that differ only in seed, λ, ρ or ζ train as
+one batched computation) and the groups are spread over workers: local
+processes, or Ray tasks on a cluster.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+
+from sqlalchemy import select
+
+from ppdac_core.config import Experiments, RunConfig, SweepConfig
+from ppdac_core.storage import Database, Run, Sweep
+from ppdac_core.trainer import group_key, train_group
+
+
+@dataclass(frozen=True)
+class Job:
+    """One stacked group of a sweep's runs, ready to send to a worker."""
+
+    configs: tuple[str, ...]
+    """Each run's RunConfig as JSON (plain strings travel to any worker)."""
+    values: tuple[float, ...]
+    """Each run's swept value."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    sweep_id: int
+    total: int
+    """Runs the sweep has in all."""
+    done: int
+    """Runs already finished, skipped now."""
+    jobs: tuple[Job, ...]
+
+
+def find_or_create_sweep(db: Database, sweep: SweepConfig, algo: str = "ppdac") -> int:
+    """The id of the sweep with exactly these settings, created if there is none yet."""
+    with db.session() as session:
+        query = select(Sweep).where(
+            Sweep.param == sweep.param, Sweep.algo == algo, Sweep.env == sweep.env, Sweep.steps == sweep.steps
+        )
+        for row in session.scalars(query):
+            if list(row.values) == list(sweep.values) and list(row.seeds) == list(range(1, sweep.seeds + 1)):
+                return row.id
+        row = Sweep(
+            param=sweep.param, key=sweep.key, algo=algo, env=sweep.env, values=list(sweep.values),
+            seeds=list(range(1, sweep.seeds + 1)), steps=sweep.steps,
+        )
+        session.add(row)
+        session.commit()
+        return row.id
+
+
+def finished_runs(db: Database, sweep_id: int) -> set[tuple[float, int]]:
+    """(value, seed) of the sweep's runs that finished."""
+    with db.session() as session:
+        rows = session.execute(
+            select(Run.sweep_value, Run.seed).where(Run.sweep_id == sweep_id, Run.status == "finished")
+        )
+        return {(float(value), int(seed)) for value, seed in rows}
+
+
+def plan_sweep(
+    experiments: Experiments, db: Database, sweep: SweepConfig, workers: int, stack: bool = True
+) -> Plan:
+    """Find or create the sweep and pack its unfinished runs into jobs for `workers` workers."""
+    sweep_id = find_or_create_sweep(db, sweep)
+    done = finished_runs(db, sweep_id)
+    pending: list[tuple[float, RunConfig]] = []
+    for value in sweep.values:
+        for seed in range(1, sweep.seeds + 1):
+            if (float(value), seed) in done:
+                continue
+            overrides = {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value}
+            pending.append((float(value), experiments.resolve("ppdac", sweep.env, overrides)))
+    groups: dict[str, list[tuple[float, RunConfig]]] = {}
+    for index, (value, config) in enumerate(pending):
+        groups.setdefault(group_key(config) if stack else str(index), []).append((value, config))
+    jobs = [
+        Job(configs=tuple(c.to_json() for _, c in chunk), values=tuple(v for v, _ in chunk))
+        for members in groups.values()
+        for chunk in _split(members, max(1, workers // len(groups)) if stack else 1)
+    ]
+    total = len(sweep.values) * sweep.seeds
+    return Plan(sweep_id=sweep_id, total=total, done=total - len(pending), jobs=tuple(jobs))
+
+
+def _split(items: list, parts: int) -> list[list]:
+    """`items` in `parts` contiguous chunks of near-equal size (none empty)."""
+    parts = min(parts, len(items))
+    size, extra = divmod(len(items), parts)
+    out, start = [], 0
+    for p in range(parts):
+        end = start + size + (p < extra)
+        out.append(items[start:end])
+        start = end
+    return out
+
+
+def run_job(job: Job, db_url: str, sweep_id: int) -> list[str]:
+    """Train one job's stacked group into the database at `db_url`; returns the runs' statuses."""
+    configs = [RunConfig.from_json(text) for text in job.configs]
+    results = train_group(configs, Database(db_url), sweep=(sweep_id, job.values))
+    return [r.status for r in results]
+
+
+def run_local(plan: Plan, db_url: str, workers: int, on_done: Callable[[Job, list[str]], None]) -> None:
+    """Run the plan's jobs in a process pool of `workers` processes."""
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(run_job, job, db_url, plan.sweep_id): job for job in plan.jobs}
+        for future in as_completed(futures):
+            on_done(futures[future], future.result())
+
+
+def run_ray(plan: Plan, db_url: str, address: str | None, on_done: Callable[[Job, list[str]], None]) -> None:
+    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance)."""
+    import ray
+
+    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(run_job)
+    pending = {remote.remote(job, db_url, plan.sweep_id): job for job in plan.jobs}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            on_done(pending.pop(ref), ray.get(ref))
+
+
+def sweep_progress(db: Database, sweep_id: int) -> Sequence[Run]:
+    """The sweep's runs, newest attempt last, for progress displays."""
+    with db.session() as session:
+        return session.scalars(select(Run).where(Run.sweep_id == sweep_id).order_by(Run.id)).all()

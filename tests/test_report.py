@@ -1,0 +1,129 @@
+"""Curves and sweep summaries on hand-made runs: t intervals, group labels, last-20 scores and CSV."""
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from ppdac_core.report import (
+    Group,
+    curve,
+    group_runs,
+    summarize,
+    t_interval,
+    t_quantile,
+    write_curves_csv,
+    write_summary_csv,
+)
+from ppdac_core.storage import Evaluation, Run
+
+
+def make_run(
+    algo: str, returns: dict[int, float], env: str = "coin2", zeta: float = 0.0,
+    sweep_id: int | None = None, sweep_value: float | None = None,
+) -> Run:
+    params = {"zeta": zeta} if algo == "ppdac" else {}
+    return Run(
+        algo=algo, env=env, seed=0, config=json.dumps({"params": params}), status="finished",
+        sweep_id=sweep_id, sweep_value=sweep_value,
+        evaluations=[Evaluation(step=step, mean_return=value) for step, value in returns.items()],
+    )
+
+
+def test_n3_interval_uses_t_4303_and_the_sample_std() -> None:
+    # mean 3; sample variance ((1-3)² + (2-3)² + (6-3)²) / 2 = 7; half = 4.303 · √7 / √3 = 6.573.
+    mean, half = t_interval([1, 2, 6])
+    assert mean == 3
+    assert half == pytest.approx(4.303 * math.sqrt(7) / math.sqrt(3), rel=1e-4)
+    assert half == pytest.approx(6.573, abs=1e-3)
+
+
+def test_one_value_has_no_interval_and_none_is_an_error() -> None:
+    mean, half = t_interval([2.5])
+    assert mean == 2.5 and math.isnan(half)
+    with pytest.raises(ValueError):
+        t_interval([])
+
+
+def test_t_quantiles_table_and_beyond() -> None:
+    assert t_quantile(1) == pytest.approx(12.706, abs=1e-3)
+    assert t_quantile(2) == pytest.approx(4.303, abs=1e-3)
+    assert t_quantile(30) == pytest.approx(2.042, abs=1e-3)
+    # Past the table: the expansion continues it smoothly toward 1.96.
+    assert t_quantile(31) == pytest.approx(2.0395, abs=1e-4)
+    assert t_quantile(120) == pytest.approx(1.9799, abs=1e-4)
+    quantiles = [t_quantile(df) for df in range(1, 200)]
+    assert all(a > b for a, b in zip(quantiles, quantiles[1:])) and quantiles[-1] > 1.96
+
+
+def test_groups_by_algorithm_zeta_and_swept_value() -> None:
+    runs = [
+        make_run("iac", {1: 0.0}), make_run("iac", {1: 1.0}), make_run("seac", {1: 0.0}),
+        make_run("ppdac", {1: 0.0}, zeta=0.4), make_run("ppdac", {1: 0.0}, zeta=0.2),
+        make_run("ppdac", {1: 0.0}, zeta=0.2), make_run("ppdac", {1: 0.0}, sweep_id=7, sweep_value=0.7),
+        make_run("iac", {1: 0.0}, env="coin3"),
+    ]
+    groups = group_runs(runs, {7: "lambda"})
+    labels = [(g.env, g.label, len(g.runs)) for g in groups]
+    assert labels == [
+        ("coin2", "PPDAC (λ=0.7)", 1), ("coin2", "PPDAC (ζ=0.2)", 2), ("coin2", "PPDAC (ζ=0.4)", 1),
+        ("coin2", "IAC", 2), ("coin2", "SEAC", 1), ("coin3", "IAC", 1),
+    ]
+    # Without its sweep's parameter a sweep run is an ordinary PPDAC run, told apart by ζ.
+    assert [g.label for g in group_runs(runs[6:7])] == ["PPDAC (ζ=0)"]
+
+
+def test_curve_keeps_the_steps_every_seed_evaluated() -> None:
+    group = Group("iac", "coin2", None, None, (
+        make_run("iac", {100: 1.0, 200: 2.0, 300: 3.0}),
+        make_run("iac", {100: 2.0, 200: 4.0, 300: 5.0}),
+        make_run("iac", {100: 6.0, 200: 6.0}),
+    ))
+    c = curve(group)
+    assert c.steps == [100, 200] and c.n_seeds == 3
+    assert c.mean == [3.0, 4.0]
+    assert c.half[0] == pytest.approx(4.3027 * math.sqrt(7) / math.sqrt(3))
+    assert c.half[1] == pytest.approx(4.3027 * 2 / math.sqrt(3))  # values 2, 4, 6: sample std 2
+
+
+def test_summary_is_mean_of_each_seeds_last_20_evaluations() -> None:
+    rising = make_run("ppdac", {step: float(step) for step in range(25)})  # last 20: 5..24, mean 14.5
+    flat = make_run("ppdac", {step: 10.0 for step in range(25)})  # mean 10
+    short = make_run("ppdac", {step: 3.0 for step in range(8)})  # fewer than 20: all of them, mean 3
+    summary = summarize(Group("ppdac", "coin2", "lambda", 0.7, (rising, flat, short)))
+    per_seed = [14.5, 10.0, 3.0]
+    mean = sum(per_seed) / 3
+    std = math.sqrt(sum((v - mean) ** 2 for v in per_seed) / 2)
+    assert summary.mean == pytest.approx(mean)
+    assert summary.half == pytest.approx(4.3027 * std / math.sqrt(3))
+    assert summary.last == 20
+
+
+def test_summary_uses_the_last_evaluations_by_step_not_by_insertion_order() -> None:
+    run = make_run("iac", {step: 0.0 if step < 5 else 1.0 for step in reversed(range(25))})
+    assert summarize(Group("iac", "coin2", None, None, (run,)), last=20).mean == 1.0
+
+
+def test_csv_rows_hold_label_step_seeds_and_interval(tmp_path: Path) -> None:
+    group = Group("ppdac", "coin2", "zeta", 0.2, (make_run("ppdac", {10: 1.0, 20: 2.0}), make_run("ppdac", {10: 3.0, 20: 2.0})))
+    path = write_curves_csv([curve(group)], tmp_path / "out" / "curves.csv")
+    with path.open(encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["group", "algo", "env", "step", "n_seeds", "mean", "ci_low", "ci_high"]
+    assert [(r["group"], r["algo"], r["env"], r["step"], r["n_seeds"]) for r in rows] == [
+        ("PPDAC (ζ=0.2)", "ppdac", "coin2", "10", "2"), ("PPDAC (ζ=0.2)", "ppdac", "coin2", "20", "2"),
+    ]
+    # Step 10: values 1 and 3, sample std √2, t(1) = 12.706: half = 12.706 · √2 / √2.
+    assert float(rows[0]["mean"]) == 2.0
+    assert float(rows[0]["ci_low"]) == pytest.approx(2.0 - 12.7062) and float(rows[0]["ci_high"]) == pytest.approx(2.0 + 12.7062)
+    assert float(rows[1]["ci_low"]) == float(rows[1]["ci_high"]) == 2.0
+
+    summary_path = write_summary_csv([summarize(group)], tmp_path / "summary.csv")
+    with summary_path.open(encoding="utf-8") as f:
+        (row,) = list(csv.DictReader(f))
+    assert (row["group"], row["param"], float(row["value"]), row["n_seeds"], row["last_evaluations"]) == (
+        "PPDAC (ζ=0.2)", "zeta", 0.2, "2", "2"
+    )
+    assert float(row["mean"]) == pytest.approx(2.0)  # seed means 1.5 and 2.5

@@ -1,0 +1,90 @@
+"""Sweeps: planning and stacking, resuming, parallel writers into one SQLite file."""
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ppdac_cli.main import app
+from ppdac_core.config import Experiments, SweepConfig
+from ppdac_core.storage import Database
+from ppdac_core.sweep import plan_sweep, run_local
+
+runner = CliRunner()
+TINY = {"steps": 600, "eval_every": 200}
+
+
+def tiny_sweep(param: str = "lambda", values: tuple[float, ...] = (0.0, 1.0), seeds: int = 2) -> SweepConfig:
+    return SweepConfig(param=param, values=values, seeds=seeds, **TINY)
+
+
+def evaluations(db_url: str) -> list[tuple]:
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        return raw.execute(
+            "select r.sweep_value, r.seed, e.step from evaluations e join runs r on r.id = e.run_id order by 1, 2, 3"
+        ).fetchall()
+
+
+def test_plan_stacks_runs_that_share_an_env_and_splits_them_over_workers(experiments: Experiments, db_url: str) -> None:
+    db = Database(db_url)
+    plan = plan_sweep(experiments, db, tiny_sweep(values=(0.0, 0.5, 1.0), seeds=3), workers=2)
+    assert plan.total == 9 and plan.done == 0
+    assert sorted(len(job.configs) for job in plan.jobs) == [4, 5]
+    unstacked = plan_sweep(experiments, db, tiny_sweep(values=(0.0, 0.5, 1.0), seeds=3), workers=2, stack=False)
+    assert unstacked.sweep_id == plan.sweep_id and len(unstacked.jobs) == 9
+    by_length = plan_sweep(experiments, db, tiny_sweep("trajectory-length", (5.0, 10.0)), workers=2)
+    assert sorted(len(job.configs) for job in by_length.jobs) == [2, 2]  # m changes shapes: one group per value
+
+
+def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiments: Experiments, db_url: str) -> None:
+    db = Database(db_url)
+    plan = plan_sweep(experiments, db, tiny_sweep(values=(0.0, 0.5, 1.0), seeds=2), workers=2, stack=False)
+    statuses: list[str] = []
+    run_local(plan, db_url, workers=2, on_done=lambda job, s: statuses.extend(s))
+    assert statuses == ["finished"] * 6
+    rows = evaluations(db_url)
+    assert len(rows) == 6 * 3
+    assert {(v, s) for v, s, _ in rows} == {(v, s) for v in (0.0, 0.5, 1.0) for s in (1, 2)}
+
+
+def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: str) -> None:
+    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "600", "--eval-every", "200", "--workers", "1", "--db", db_url]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    assert "0/4 runs already finished" in " ".join(first.output.split())
+    path = db_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as raw:
+        raw.execute("update runs set status = 'failed' where sweep_value = 1.0 and seed = 2")
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert "3/4 runs already finished, 1 to run" in " ".join(again.output.split())
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select count(*) from runs where status = 'finished'").fetchone() == (4,)
+        assert raw.execute("select count(*) from runs").fetchone() == (5,)
+    listing = runner.invoke(app, ["sweeps", "--db", db_url])
+    assert listing.exit_code == 0 and "4/4" in listing.output
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["sweep", "gamma"], "unknown sweep 'gamma'"),
+        (["sweep", "lambda", "--values", "a,b"], "--values 'a,b'"),
+        (["sweep", "lambda", "--seeds", "0"], "--seeds 0"),
+        (["sweep", "lambda", "--env", "maze"], "unknown environment 'maze'"),
+        (["sweep", "trajectory-length", "--values", "2.5", "--steps", "100"], "trajectory_length = 2.5"),
+    ],
+)
+def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: str) -> None:
+    result = runner.invoke(app, [*args, "--db", db_url])
+    assert result.exit_code == 2, result.output
+    assert expected in result.output and "Traceback" not in result.output
+
+
+def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "400", "--eval-every", "200", "--backend", "ray", "--db", db_url]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert len(evaluations(db_url)) == 4
