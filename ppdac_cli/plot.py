@@ -1,8 +1,9 @@
 """`ppdac plot` and `ppdac export`: learning curves and sweep summaries from the results database.
 
-By default every run outside a sweep is drawn, one figure per environment;
-a sweep's runs are drawn only with `--sweep ID`, in their own figure.
-Failed, interrupted and not-yet-evaluated runs are left out with a note.
+By default every run outside a sweep is drawn, one figure per environment, and
+every sweep gets its own figure (curves per value and the last-20 aggregate);
+`--sweep ID` draws one sweep only, `--run` just the runs named. Failed,
+interrupted and not-yet-evaluated runs are left out with a note.
 """
 
 from __future__ import annotations
@@ -63,9 +64,25 @@ def plot(
     if format_ is not None and format_ not in FORMATS:
         raise fail(f"--format {format_!r}; allowed: {', '.join(FORMATS)}")
     formats = FORMATS[format_] if format_ else DEFAULT_FORMATS
-    images = [f for f in formats if f != "csv"]
-    selection = _select(db, env, algo, run, sweep)
+    if sweep is not None or run:
+        selections = [_select(db, env, algo, run, sweep)]
+    else:
+        selections = [_select(db, env, algo, None, None, required=False)]
+        selections += [_select(db, env, algo, None, i, required=False) for i in _sweep_ids(db)]
+        if not any(s.groups for s in selections):
+            raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}")
     written: list[tuple[Path, str]] = []
+    for selection in selections:
+        written += _draw(selection, out, formats)
+    _print_written(written)
+
+
+def _draw(selection: Selection, out: Path, formats: Sequence[str]) -> list[tuple[Path, str]]:
+    """Write one selection's figures (and CSV); returns (path, description) per file."""
+    images = [f for f in formats if f != "csv"]
+    written: list[tuple[Path, str]] = []
+    if not selection.groups:
+        return written
     if selection.sweep is not None:
         s = selection.sweep
         stem = out / f"sweep-{s.id}-{s.param}"
@@ -78,15 +95,22 @@ def plot(
         if "csv" in formats:
             written.append((write_curves_csv(curves, stem.with_name(f"{stem.name}.csv")), what))
             written.append((write_summary_csv(summaries, stem.with_name(f"{stem.name}-summary.csv")), what))
-    else:
-        for env_name in dict.fromkeys(g.env for g in selection.groups):
-            curves = [curve(g) for g in selection.groups if g.env == env_name]
-            what = f"{env_name}: {len(curves)} curves, {sum(c.n_seeds for c in curves)} runs"
-            if images:
-                written += [(p, what) for p in render_curves(curves, env_name, out / env_name, images)]
-            if "csv" in formats:
-                written.append((write_curves_csv(curves, out / f"{env_name}.csv"), what))
-    _print_written(written)
+        return written
+    for env_name in dict.fromkeys(g.env for g in selection.groups):
+        curves = [curve(g) for g in selection.groups if g.env == env_name]
+        what = f"{env_name}: {len(curves)} curves, {sum(c.n_seeds for c in curves)} runs"
+        if images:
+            written += [(p, what) for p in render_curves(curves, env_name, out / env_name, images)]
+        if "csv" in formats:
+            written.append((write_curves_csv(curves, out / f"{env_name}.csv"), what))
+    return written
+
+
+def _sweep_ids(db: str) -> list[int]:
+    with user_errors():
+        database = Database(db)
+    with database.session() as session:
+        return list(session.scalars(select(Sweep.id).order_by(Sweep.id)))
 
 
 def export(
@@ -108,9 +132,14 @@ def export(
 
 
 def _select(
-    db: str, env: str | None, algos: Sequence[str] | None, run_ids: Sequence[int] | None, sweep_id: int | None
+    db: str,
+    env: str | None,
+    algos: Sequence[str] | None,
+    run_ids: Sequence[int] | None,
+    sweep_id: int | None,
+    required: bool = True,
 ) -> Selection:
-    """The runs the options name, grouped into curves.
+    """The runs the options name, grouped into curves; with `required`, none is an error.
 
     Notes on the runs left out are printed only on success, so an error stays one line.
     """
@@ -134,10 +163,6 @@ def _select(
         sweep = sweeps[sweep_id]
         runs = [r for r in runs if r.sweep_id == sweep_id]
     elif not run_ids:
-        in_sweeps = [r for r in runs if r.sweep_id is not None]
-        if in_sweeps:
-            ids = ", ".join(str(i) for i in dict.fromkeys(r.sweep_id for r in in_sweeps))
-            notes.append(f"{len(in_sweeps)} runs of sweeps {ids} left out; draw them with --sweep ID")
         runs = [r for r in runs if r.sweep_id is None]
     if env is not None:
         known_envs = sorted({r.env for r in every})
@@ -147,6 +172,8 @@ def _select(
     if algos:
         runs = [r for r in runs if r.algo in algos]
     usable = [r for r in runs if r.status in USABLE and r.evaluations]
+    if not usable and not required:
+        return Selection([], sweep)
     if not usable:
         hint = "".join(f"; {note}" for note in notes)
         raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}{hint}")

@@ -57,21 +57,24 @@ def assert_figures(stem: Path) -> None:
     assert "<svg" in svg.read_text(encoding="utf-8")[:2000] and svg.stat().st_size > 20_000
 
 
-def test_plot_draws_one_figure_per_environment(recorded: tuple[str, int], tmp_path: Path) -> None:
-    url, _ = recorded
+def test_plot_draws_one_figure_per_environment_and_per_sweep(recorded: tuple[str, int], tmp_path: Path) -> None:
+    url, sweep_id = recorded
     result = invoke("plot", "--db", url, "--out", str(tmp_path))
     assert result.exit_code == 0, result.output
     assert_figures(tmp_path / "coin2")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["coin2.png", "coin2.svg"]
+    assert_figures(tmp_path / f"sweep-{sweep_id}-zeta")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "coin2.png", "coin2.svg", f"sweep-{sweep_id}-zeta.png", f"sweep-{sweep_id}-zeta.svg",
+    ]
     assert "coin2.png" in result.output and "coin2.svg" in result.output
-    assert "(failed)" in result.output and "runs of sweeps" in result.output
+    assert "(failed)" in result.output
 
 
 def test_csv_format_and_export_write_the_curves(recorded: tuple[str, int], tmp_path: Path) -> None:
     url, _ = recorded
     result = invoke("plot", "--db", url, "--out", str(tmp_path), "--format", "csv")
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["coin2.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["coin2.csv", "sweep-1-zeta-summary.csv", "sweep-1-zeta.csv"]
     rows = read_csv(tmp_path / "coin2.csv")
     assert [(r["group"], r["step"], r["n_seeds"]) for r in rows] == [
         ("PPDAC (ζ=0.4)", "500", "2"), ("PPDAC (ζ=0.4)", "1000", "2"), ("PPDAC (ζ=0.4)", "1500", "2"),
