@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from ppdac_cli import inspect, plot, privacy, run, sweep
+from ppdac_cli import bench, inspect, plot, privacy, run, sweep
 
 app = typer.Typer(
     help="Privacy-preserving decentralized actor-critic: train, sweep, plot and account for privacy.",
@@ -21,6 +21,7 @@ app.command("sweeps")(sweep.sweeps)
 app.command("plot")(plot.plot)
 app.command("export")(plot.export)
 app.command("privacy-eps")(privacy.privacy_eps)
+app.command("bench")(bench.bench)
 
 
 def main() -> None:

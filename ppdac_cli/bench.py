@@ -1,0 +1,44 @@
+"""`ppdac bench`: training speed, CPU time, memory and start-up of one algorithm on one environment."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ppdac_cli.common import ConfigOption, console, user_errors
+from ppdac_core.bench import bench as run_bench
+from ppdac_core.config import ConfigError, load_experiments
+
+
+def bench(
+    algo: Annotated[str, typer.Option(help="Algorithm: iac, seac or ppdac.")] = "ppdac",
+    env: Annotated[str, typer.Option(help="Environment preset.")] = "coin2",
+    runs: Annotated[int, typer.Option(help="Runs (seeds) stacked into one batched computation.")] = 1,
+    steps: Annotated[int, typer.Option(help="Training steps per run and repeat.")] = 20_000,
+    repeats: Annotated[int, typer.Option(help="Fresh processes measured; medians are reported.")] = 3,
+    json_: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+    config: ConfigOption = None,
+) -> None:
+    """Measure env steps/s of training (paper configuration, no evaluation), CPU s per 1,000 steps,
+    peak memory, time to first step, and the bare env's steps/s."""
+    with user_errors():
+        load_experiments(config).resolve(algo, env)
+        for name, value in (("runs", runs), ("steps", steps), ("repeats", repeats)):
+            if value <= 0:
+                raise ConfigError(f"--{name} {value}; allowed: an integer >= 1")
+    result = run_bench(algo, env, runs, steps, repeats)
+    if json_:
+        typer.echo(result.to_json())
+        return
+    table = Table(title=f"{algo} on {env}: {runs} run(s), {steps:,} steps, median of {repeats}")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    table.add_row("training env steps/s (all runs)", f"{result.steps_per_second:,.0f}")
+    table.add_row("CPU s per 1,000 steps", f"{result.cpu_s_per_1000:.3f}")
+    table.add_row("peak memory (MB)", f"{result.peak_rss_mb:,.0f}")
+    table.add_row("time to first step (s)", f"{result.first_step_s:.2f}")
+    table.add_row("bare env steps/s (training copies)", f"{result.bare_env_steps_per_second:,.0f}")
+    table.add_row("bare env steps/s (1,024 copies)", f"{result.bare_env_1024_steps_per_second:,.0f}")
+    console.print(table)

@@ -1,0 +1,146 @@
+"""Speed and memory measurements behind `ppdac bench` (never timed unit tests).
+
+Each repeat trains in a fresh child process (`python -m ppdac_core.bench`), so
+start-up is measured as a user sees it: from launching the process to its first
+environment step. Training speed is counted from the first step to the last,
+with evaluation switched off, in the paper's configuration (4 copies, 25-step
+rollouts, the same update schedule). The bare environment is measured with
+random actions in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TrainSample:
+    """One child process's measurements."""
+
+    first_step_s: float
+    """Seconds from launching the process to its first environment step."""
+    steps_per_second: float
+    """Environment steps per second of all runs together, first step to last."""
+    cpu_s_per_1000: float
+    """CPU seconds (user + system) per 1,000 environment steps, after start-up."""
+    peak_rss_mb: float
+    """Peak resident memory of the process."""
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    algo: str
+    env: str
+    runs: int
+    steps: int
+    repeats: int
+    first_step_s: float
+    steps_per_second: float
+    cpu_s_per_1000: float
+    peak_rss_mb: float
+    bare_env_steps_per_second: float
+    """The bare vectorised env with `num_envs` copies (random actions)."""
+    bare_env_1024_steps_per_second: float
+    """The bare env with 1,024 copies."""
+    samples: list[dict]
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+def bare_env_speed(env_name: str, copies: int, steps: int) -> float:
+    """Random-action steps per second of `copies` copies of the bare env (median of 3)."""
+    from envs import make_vec_env
+    from ppdac_core.config import load_experiments
+
+    env = make_vec_env(load_experiments().envs[env_name].env, copies)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = [rng.integers(0, env.num_actions, (copies, env.num_agents)) for _ in range(64)]
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        for i in range(steps):
+            env.step(actions[i % 64])
+        times.append(time.perf_counter() - start)
+    return steps * copies / statistics.median(times)
+
+
+def child(algo: str, env: str, runs: int, steps: int, launched: float) -> TrainSample:
+    """Train `runs` stacked seeds for `steps` steps each without evaluation; measure it."""
+    from ppdac_core.config import load_experiments
+    from ppdac_core.trainer import Trainer
+
+    experiments = load_experiments()
+    configs = [
+        experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps})
+        for seed in range(1, runs + 1)
+    ]
+    trainer = Trainer(configs)
+    train = configs[0].train
+    trainer.env.step(trainer.act(trainer.layout, trainer.obs, trainer.noise_keys, 0))
+    first_step = time.time() - launched
+    cpu0, wall0 = _cpu(), time.perf_counter()
+    while trainer.steps < steps:
+        trainer.collect()
+        rollout = trainer.buffer.rollout()
+        trainer.algo.observe(rollout)
+        if trainer.steps >= train.warmup_steps:
+            trainer.algo.update(rollout)
+    wall, cpu = time.perf_counter() - wall0, _cpu() - cpu0
+    total = runs * trainer.steps
+    return TrainSample(
+        first_step_s=first_step,
+        steps_per_second=total / wall,
+        cpu_s_per_1000=1000 * cpu / total,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    )
+
+
+def _cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def bench(algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int = 3) -> BenchResult:
+    """Medians over `repeats` fresh processes, plus the bare env's speed."""
+    samples = []
+    for _ in range(repeats):
+        launched = time.time()
+        out = subprocess.run(
+            [sys.executable, "-m", "ppdac_core.bench", algo, env, str(runs), str(steps), repr(launched)],
+            capture_output=True, text=True, check=False,
+        )
+        if out.returncode != 0:
+            last = (out.stderr.strip().splitlines() or ["no output"])[-1]
+            raise RuntimeError(f"benchmark process failed: {last}")
+        samples.append(TrainSample(**json.loads(out.stdout.strip().splitlines()[-1])))
+    from ppdac_core.config import load_experiments
+
+    copies = load_experiments().resolve(algo, env).train.num_envs
+
+    def median(field: str) -> float:
+        return statistics.median(getattr(s, field) for s in samples)
+
+    return BenchResult(
+        algo=algo, env=env, runs=runs, steps=steps, repeats=repeats,
+        first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
+        cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
+        bare_env_steps_per_second=bare_env_speed(env, copies, 5000),
+        bare_env_1024_steps_per_second=bare_env_speed(env, 1024, 200),
+        samples=[asdict(s) for s in samples],
+    )
+
+
+if __name__ == "__main__":
+    algo_, env_, runs_, steps_, launched_ = sys.argv[1:6]
+    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_))
+    print(json.dumps(asdict(sample)))
