@@ -90,14 +90,19 @@ class CoinGatheringVecEnv:
         self.single_action_space = spaces.MultiDiscrete([self.num_actions] * self.num_agents)
         self._own_cdf = np.cumsum([lv.own for lv in config.levers], axis=1)
         self._other_cdf = np.cumsum([lv.other for lv in config.levers], axis=1)
-        moves = np.zeros((self.num_actions, 2), np.int64)
-        moves[:4] = MOVES
-        self._moves = moves
-        self._upper = np.array([self.width - 1, self.height - 1])
-        rows = np.arange(self.height)
-        self._rows_below = rows > self.middle
-        self._rows_above = rows < self.middle
-        self._rows_middle = rows == self.middle
+        cells = self.width * self.height
+        self._cell_xy = np.stack([np.arange(cells) % self.width, np.arange(cells) // self.width], -1)
+        moved = self._cell_xy[:, None, :] + np.concatenate([MOVES, np.zeros((len(config.levers), 2), np.int64)])
+        moved = np.clip(moved, 0, [self.width - 1, self.height - 1])
+        self._successor = moved[..., 1] * self.width + moved[..., 0]
+        """(cells, actions): the cell an action leads to; off the grid and lever pulls stay put."""
+        row = self._cell_xy[:, 1]
+        below, above, middle = row > self.middle, row < self.middle, row == self.middle
+        self._regions = np.zeros((4, 2, cells), bool)
+        """(effect, agent's half, cells): where each effect may place its item."""
+        self._regions[COIN] = [below, above]
+        self._regions[STAR] = [above, below]
+        self._regions[BOMB] = [middle, middle]
         self._agent_ids = np.arange(self.num_agents)
         self._b, self._a = np.indices((num_envs, self.num_agents))
         self.keys = rng.stream_keys(np.random.SeedSequence().generate_state(1), num_envs, purpose=0)
@@ -154,9 +159,13 @@ class CoinGatheringVecEnv:
         return obs
 
     def _move_and_collect(self, actions: np.ndarray) -> np.ndarray:
-        """Moves (a move off the grid is a no-op, i.e. a clip), then pick-ups; returns rewards (B, N)."""
+        """Moves (a table of each cell's successor; off the grid is a no-op), then pick-ups.
+
+        Returns rewards (B, N).
+        """
         s = self.state
-        s.pos = np.clip(s.pos + self._moves[actions], 0, self._upper)
+        cell = s.pos[..., 1] * self.width + s.pos[..., 0]
+        s.pos = self._cell_xy[self._successor[cell, actions]]
         got_coin = s.coin & (s.coin_pos == s.pos).all(-1)
         s.coin &= ~got_coin
         x = s.pos[..., 0]
@@ -169,54 +178,54 @@ class CoinGatheringVecEnv:
         return got_coin * np.float32(COIN_REWARD) + bomb_here * np.float32(BOMB_REWARD)
 
     def _pull_levers(self, actions: np.ndarray) -> None:
-        """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest."""
-        lever = actions - 4
-        pulled = lever >= 0
+        """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest.
+
+        Only the copies where agent i pulled are touched, and only they draw.
+        """
         for i in range(self.num_agents):
-            if not pulled[:, i].any():
+            rows = np.flatnonzero(actions[:, i] >= 4)
+            if rows.size == 0:
                 continue
-            k = np.where(pulled[:, i], lever[:, i], 0)
-            draws = rng.uniform(self.keys, self.counters, site=3 * i, shape=(2,))
+            k = actions[rows, i] - 4
+            draws = rng.uniform(self.keys[rows], self.counters[rows], site=i, shape=(2 + self.num_agents,))
             own = (draws[:, :1] >= self._own_cdf[k]).sum(1)
-            other = (draws[:, 1:] >= self._other_cdf[k]).sum(1)
+            other = (draws[:, 1:2] >= self._other_cdf[k]).sum(1)
             effect = np.where(self._agent_ids == i, own[:, None], other[:, None])
-            effect[~pulled[:, i]] = NOTHING
-            self._spawn(effect, site=3 * i + 1)
+            self._spawn(rows, effect, draws[:, 2:])
 
-    def _spawn(self, effect: np.ndarray, site: int) -> None:
-        """Apply one effect (B, N) of COIN/BOMB/STAR/NOTHING to every room at once."""
-        s = self.state
-        coin = (effect == COIN) & ~s.coin
-        bomb = effect == BOMB
-        star = effect == STAR
-        if not (coin.any() or bomb.any() or star.any()):
-            return
-        upper_half = (s.pos[..., 1] <= self.middle)[..., None]
-        rows = coin[..., None] & np.where(upper_half, self._rows_below, self._rows_above)
-        rows |= star[..., None] & np.where(upper_half, self._rows_above, self._rows_below)
-        rows |= bomb[..., None] & self._rows_middle
-        found, cell = self._random_free_cell(rows, site)
-        placed = np.stack([cell % self.width, cell // self.width], -1)
-        b_idx, a_idx = np.nonzero(found & bomb)
-        s.bombs[b_idx, a_idx, placed[b_idx, a_idx, 0]] = True
-        for present, where, mask in ((s.coin, s.coin_pos, coin), (s.star, s.star_pos, star)):
-            new = found & mask
-            present |= new
-            where[new] = placed[new]
+    def _spawn(self, rows: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
+        """Apply effects (len(rows), N) of COIN/BOMB/STAR/NOTHING to every room of copies `rows`.
 
-    def _random_free_cell(self, rows: np.ndarray, site: int) -> tuple[np.ndarray, np.ndarray]:
-        """A uniform random empty cell among the allowed `rows` (B, N, H) of each room.
-
-        Returns whether one exists (B, N) and its flat index y * width + x.
+        Each room's new item goes to a uniformly chosen empty cell of the region
+        its effect allows (one of `draws` (len(rows), N) per room); a room with no
+        such cell gets nothing.
         """
         s = self.state
-        b, a = self._b, self._a
-        free = np.repeat(rows[..., None], self.width, axis=-1)
-        free[b, a, s.pos[..., 1], s.pos[..., 0]] = False
-        free[b, a, s.coin_pos[..., 1], s.coin_pos[..., 0]] &= ~s.coin
-        free[b, a, s.star_pos[..., 1], s.star_pos[..., 0]] &= ~s.star
-        free[:, :, self.middle, :] &= ~s.bombs
-        free = free.reshape(self.num_envs, self.num_agents, -1)
-        draws = rng.uniform(self.keys, self.counters, site=site, shape=free.shape[1:])
-        scores = np.where(free, draws, -1.0)
-        return free.any(-1), scores.argmax(-1)
+        pos, coin, star = s.pos[rows], s.coin[rows], s.star[rows]
+        effect = np.where((effect == COIN) & coin, NOTHING, effect)
+        if (effect == NOTHING).all():
+            return
+        a = self._agent_ids
+        r = np.arange(len(rows))[:, None]
+        half = (pos[..., 1] > self.middle).astype(np.int64)
+        free = self._regions[effect, half].copy()
+        free[r, a, pos[..., 1] * self.width + pos[..., 0]] = False
+        coin_cell = s.coin_pos[rows, :, 1] * self.width + s.coin_pos[rows, :, 0]
+        star_cell = s.star_pos[rows, :, 1] * self.width + s.star_pos[rows, :, 0]
+        free[r, a, coin_cell] &= ~coin
+        free[r, a, star_cell] &= ~star
+        free[..., self.middle * self.width:(self.middle + 1) * self.width] &= ~s.bombs[rows]
+        counts = free.sum(-1)
+        chosen = (free.cumsum(-1) > (draws * counts)[..., None].astype(np.int64)).argmax(-1)
+        placed = self._cell_xy[chosen]
+        found = counts > 0
+        for kind, present, where in ((COIN, s.coin, s.coin_pos), (STAR, s.star, s.star_pos)):
+            new = found & (effect == kind)
+            if new.any():
+                b_idx, a_idx = rows[np.nonzero(new)[0]], np.nonzero(new)[1]
+                present[b_idx, a_idx] = True
+                where[b_idx, a_idx] = placed[new]
+        new_bomb = found & (effect == BOMB)
+        if new_bomb.any():
+            b_idx, a_idx = rows[np.nonzero(new_bomb)[0]], np.nonzero(new_bomb)[1]
+            s.bombs[b_idx, a_idx, placed[new_bomb][:, 0]] = True

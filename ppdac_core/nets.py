@@ -64,8 +64,8 @@ def clip_grad_norm_per_member(params: Iterable[nn.Parameter], max_norm: float) -
     Returns the members' norms before clipping, shape (G,).
     """
     grads = [p.grad for p in params if p.grad is not None]
-    squares = torch.stack([g.pow(2).flatten(1).sum(1) for g in grads]).sum(0)
-    norms = squares.sqrt()
+    flat = torch.cat([g.flatten(1) for g in grads], 1)
+    norms = torch.linalg.vector_norm(flat, dim=1)
     scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
     for g in grads:
         g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))

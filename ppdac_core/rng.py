@@ -10,6 +10,8 @@ alone.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _M64 = (1 << 64) - 1
@@ -38,14 +40,20 @@ def stream_keys(seeds: np.ndarray | list[int], copies: int, purpose: int) -> np.
     return mix(base[:, None] + (np.arange(copies, dtype=np.uint64) + np.uint64(1)) * np.uint64(_K1)).reshape(-1)
 
 
+_INNER: dict[tuple[int, int], np.ndarray] = {}
+
+
 def uniform(keys: np.ndarray, counters: np.ndarray, site: int, shape: tuple[int, ...] = ()) -> np.ndarray:
     """Uniform [0, 1) draws of shape (len(keys), *shape), one independent stream per key.
 
     `counters` (len(keys),) is each stream's position (e.g. its step count);
-    `site` tells apart the different draws made within one step.
+    `site` tells apart the different draws made within one step. Each draw is
+    the SplitMix64 output of key + counter·K1 + site·K2 + index·K3.
     """
-    size = int(np.prod(shape)) if shape else 1
-    inner = np.arange(size, dtype=np.uint64) * np.uint64(_K3) + _scalar(site * _K2)
-    outer = mix(keys ^ (counters.astype(np.uint64) * np.uint64(_K1)))
+    size = math.prod(shape)
+    inner = _INNER.get((site, size))
+    if inner is None:
+        inner = _INNER[site, size] = np.arange(size, dtype=np.uint64) * np.uint64(_K3) + _scalar(site * _K2)
+    outer = keys + counters.astype(np.uint64) * np.uint64(_K1)
     bits = mix(outer[:, None] + inner)
     return ((bits >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)).reshape(len(keys), *shape)

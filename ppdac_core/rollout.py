@@ -76,22 +76,27 @@ def nstep_returns(
     """n-step targets Y_t = r_t + γ Y_{t+1}, cut at episode ends and at the rollout's end.
 
     rewards and next_values (value of next_obs) are (T, B, ...); terminated and
-    truncated are (T, B, ...) with as many or fewer trailing dims. At a truncation and at the last step the target
-    bootstraps from next_values; at a termination it does not bootstrap at all.
+    truncated are (T, B, ...) with as many or fewer trailing dims. At a truncation
+    and at the last step the target bootstraps from next_values; at a
+    termination it does not bootstrap at all.
+
+    Computed without a loop over t: with a_k = r_k + γ·V_k where step k bootstraps
+    (else r_k), Y_t = Σ_k γ^(k−t) a_k over k from t up to the first step at or after
+    t that ends the sum (a cut or a termination).
     """
     steps = rewards.shape[0]
     extra = (1,) * (rewards.dim() - terminated.dim())
-    live = (~terminated).to(rewards.dtype).view(*terminated.shape, *extra)
     cut = truncated.clone()
     cut[-1] = True
-    cut = cut.view(*truncated.shape, *extra)
-    returns = torch.empty_like(rewards)
-    carry = next_values[-1]
-    for t in reversed(range(steps)):
-        carry = torch.where(cut[t], next_values[t], carry)
-        carry = rewards[t] + gamma * live[t] * carry
-        returns[t] = carry
-    return returns
+    stop = (cut | terminated).view(*terminated.shape, *extra)
+    bootstrap = (cut & ~terminated).view(*terminated.shape, *extra)
+    a = rewards + gamma * bootstrap * next_values
+    ends_before = torch.cumsum(stop, 0) - stop.long()
+    t = torch.arange(steps)
+    lag = (t[None, :] - t[:, None]).view(steps, steps, *([1] * (rewards.dim() - 1)))
+    same_segment = ends_before[None] == ends_before[:, None]
+    weights = torch.where((lag >= 0) & same_segment, gamma ** lag.clamp(min=0).to(rewards.dtype), 0.0)
+    return (weights * a[None]).sum(1)
 
 
 def normalise(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:

@@ -47,7 +47,7 @@ class ActorCritic:
         self.critic = StackedMLP(self.members, obs_dim, train.hidden, 1)
         self.networks: list[nn.Module] = [self.actor, self.critic, *self.extra_networks(obs_dim)]
         params = [p for net in self.networks for p in net.parameters()]
-        self.optimizer = torch.optim.Adam(params, lr=train.lr, eps=train.adam_eps)
+        self.optimizer = torch.optim.Adam(params, lr=train.lr, eps=train.adam_eps, foreach=True)
 
     def per_member(self, values: Sequence[float]) -> torch.Tensor:
         """A per-run hyperparameter as a (G,) tensor, repeated for each agent of the run."""

@@ -84,7 +84,7 @@ class PPDAC(ActorCritic):
             self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh()
         )
         self.estimator_optimizer = torch.optim.Adam(
-            self.estimators.parameters(), lr=self.train.lr, eps=self.train.adam_eps
+            self.estimators.parameters(), lr=self.train.lr, eps=self.train.adam_eps, foreach=True
         )
         self.servers: list[TrajectoryServer] = []
         self.answer_generators: list[torch.Generator] = []
