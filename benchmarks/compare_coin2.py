@@ -1,65 +1,58 @@
-"""Compare PPDAC, IAC and SEAC on coin2 with several seeds (issue: PPDAC and SEAC on the shared core).
+"""Compare PPDAC, IAC and SEAC on coin2 with several seeds (the PPDAC/SEAC issue's benchmark).
 
-Runs every (algorithm, seed) to the same budget in a process pool, records them
-in an SQLite file, and prints the mean total return over seeds, with its 95%
-Student-t half-width, at regular points of training.
+Each algorithm's seeds train stacked in one process (identical to training them
+alone); the algorithms run in parallel processes. Everything is recorded in an
+SQLite file; at the end the mean total return over seeds, with its 95%
+Student-t half-width, is printed at regular points of training.
 
-    python benchmarks/compare_coin2.py --steps 1000000 --seeds 3 --workers 2
+    python benchmarks/compare_coin2.py --steps 5000000 --seeds 3
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 from concurrent.futures import ProcessPoolExecutor
-from statistics import mean, stdev
 
 from ppdac_core.config import load_experiments
+from ppdac_core.report import t_interval
 from ppdac_core.storage import Database
-from ppdac_core.trainer import train
+from ppdac_core.trainer import train_group
 
-T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
+ALGOS = {"iac": {}, "seac": {}, "ppdac": {"zeta": 0.0}}
 
 
-def one_run(args: tuple[str, int, int, str, dict]) -> tuple[str, int, float]:
-    algo, seed, steps, url, extra = args
-    config = load_experiments().resolve(algo, "coin2", {"seed": seed, "steps": steps} | extra)
-    result = train(config, Database(url))
-    return algo, seed, result.steps_per_second
+def one_group(args: tuple[str, int, int, str]) -> tuple[str, list[float]]:
+    algo, seeds, steps, url = args
+    experiments = load_experiments()
+    configs = [experiments.resolve(algo, "coin2", {"seed": s, "steps": steps} | ALGOS[algo]) for s in range(1, seeds + 1)]
+    return algo, [r.steps_per_second * len(configs) for r in train_group(configs, Database(url))]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=1_000_000)
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=3)
     parser.add_argument("--db", default="sqlite:///results/compare_coin2.db")
-    parser.add_argument("--every", type=int, default=100_000, help="steps between printed rows")
+    parser.add_argument("--every", type=int, default=250_000, help="steps between printed rows")
     args = parser.parse_args()
-    db = Database(args.db)
-    labels = {"iac": ("iac", {}), "seac": ("seac", {}), "ppdac": ("ppdac", {"zeta": 0.0})}
-    jobs = [(algo, seed, args.steps, args.db, extra) for algo, extra in labels.values() for seed in range(1, args.seeds + 1)]
+    jobs = [(algo, args.seeds, args.steps, args.db) for algo in ("ppdac", "iac", "seac")]
     with ProcessPoolExecutor(args.workers) as pool:
-        for algo, seed, speed in pool.map(one_run, jobs):
-            print(f"finished {algo} seed {seed}: {speed:,.0f} steps/s", flush=True)
+        for algo, speeds in pool.map(one_group, jobs):
+            print(f"finished {algo}: {speeds[0]:,.0f} env steps/s for its {args.seeds} stacked seeds", flush=True)
     curves: dict[str, dict[int, list[float]]] = {}
-    for run in db.runs(env="coin2"):
-        if run.status != "finished" or run.total_steps != args.steps:
-            continue
-        for ev in run.evaluations:
-            curves.setdefault(run.algo, {}).setdefault(ev.step, []).append(ev.mean_return)
-    header = f"{'step':>10} " + " ".join(f"{algo:>20}" for algo in labels)
-    print(header)
+    for run in Database(args.db).runs(env="coin2"):
+        if run.status == "finished" and run.total_steps == args.steps:
+            for ev in run.evaluations:
+                curves.setdefault(run.algo, {}).setdefault(ev.step, []).append(ev.mean_return)
+    print(f"{'step':>10} " + " ".join(f"{algo:>22}" for algo in ALGOS))
     for step in range(args.every, args.steps + 1, args.every):
         cells = []
-        for algo in labels:
+        for algo in ALGOS:
             values = curves.get(algo, {}).get(step, [])
-            if len(values) >= 2:
-                half = T_95.get(len(values) - 1, 1.96) * stdev(values) / math.sqrt(len(values))
-                cells.append(f"{mean(values):>9.2f} ± {half:<8.2f}")
-            else:
-                cells.append(f"{(values or [math.nan])[0]:>20.2f}")
-        print(f"{step:>10,} " + " ".join(f"{c:>20}" for c in cells))
+            mean, half = t_interval(values) if values else (float("nan"), float("nan"))
+            cells.append(f"{mean:8.2f} ± {half:<6.2f} (n={len(values)})")
+        print(f"{step:>10,} " + " ".join(f"{c:>22}" for c in cells))
 
 
 if __name__ == "__main__":
