@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
+import torch
 from gymnasium import spaces
 
 from ppdac_core import rng
@@ -121,6 +122,20 @@ class CoinGatheringVecEnv:
             self.counters = np.zeros(self.num_envs, np.uint64)
         self.state = CoinState.empty(self.num_envs, self.num_agents, self.width)
         return self.observe(), {}
+
+    def state_dict(self) -> dict:
+        """The copies' full state and random-stream positions, as tensors (for checkpoints)."""
+        fields_ = {f.name: torch.from_numpy(getattr(self.state, f.name).copy()) for f in fields(self.state)}
+        return {
+            "state": fields_,
+            "keys": torch.from_numpy(self.keys.view(np.int64).copy()),
+            "counters": torch.from_numpy(self.counters.view(np.int64).copy()),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.state = CoinState(**{name: value.numpy().copy() for name, value in state["state"].items()})
+        self.keys = state["keys"].numpy().view(np.uint64).copy()
+        self.counters = state["counters"].numpy().view(np.uint64).copy()
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Advance every copy one step with `actions` (B, N) of ints.

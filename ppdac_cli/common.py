@@ -13,6 +13,7 @@ from rich.markup import escape
 
 from ppdac_core.config import ConfigError
 from ppdac_core.storage import DEFAULT_URL, DatabaseError
+from ppdac_core.trainer import CheckpointError
 
 console = Console()
 err_console = Console(stderr=True)
@@ -36,5 +37,5 @@ def user_errors() -> Iterator[None]:
     """Turn the core's user-facing errors into one line on stderr and exit status 2."""
     try:
         yield
-    except (ConfigError, DatabaseError) as err:
+    except (ConfigError, DatabaseError, CheckpointError) as err:
         raise fail(str(err)) from None

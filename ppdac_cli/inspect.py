@@ -10,7 +10,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
 from ppdac_core.config import load_experiments
-from ppdac_core.storage import Database
+from ppdac_core.storage import Database, is_stale
 
 
 def runs(
@@ -27,7 +27,7 @@ def runs(
     for run in rows:
         last = run.evaluations[-1].mean_return if run.evaluations else None
         table.add_row(
-            str(run.id), run.algo, run.env, str(run.seed), run.status,
+            str(run.id), run.algo, run.env, str(run.seed), "stale" if is_stale(run) else run.status,
             f"{run.steps_done:,}/{run.total_steps:,}",
             f"{run.steps_per_second:,.0f}" if run.steps_per_second else "",
             f"{last:.3f}" if last is not None else "",

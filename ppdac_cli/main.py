@@ -13,6 +13,7 @@ app = typer.Typer(
     add_completion=False,
 )
 app.command("run")(run.run)
+app.command("resume")(run.resume)
 app.command("runs")(inspect.runs)
 app.command("show")(inspect.show)
 app.command("envs")(inspect.envs)

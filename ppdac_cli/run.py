@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -9,10 +10,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
-from ppdac_core.config import ConfigError, load_experiments, parse_assignment
-from ppdac_core.storage import Database
+from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
+from ppdac_cli.signals import stop_on_signals
+from ppdac_core.storage import Database, checkpoint_dir_for, is_stale
+from ppdac_core.trainer import Interrupted, TrainResult, train_group
 from ppdac_core.trainer import Progress as TrainProgress
-from ppdac_core.trainer import train
 
 
 def run(
@@ -46,6 +48,44 @@ def run(
         f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/], seed {run_config.train.seed}, "
         f"{run_config.train.steps:,} steps -> {db}"
     )
+    for result in train_with_progress([run_config], database, db, checkpoint_dir_for(db)):
+        show_result(result)
+
+
+def resume(
+    run_id: Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")],
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Continue an interrupted, failed or stale run from its last checkpoint, exactly as if it had not stopped."""
+    with user_errors():
+        database = Database(db)
+        run = database.run(run_id)
+        if run.status == "finished":
+            raise ConfigError(f"run {run_id} already finished; nothing to resume")
+        if run.status == "running" and not is_stale(run):
+            raise ConfigError(f"run {run_id} is still running (its heartbeat is recent); stop it first")
+        if not run.checkpoint or not Path(run.checkpoint).exists():
+            raise ConfigError(
+                f"run {run_id} has no checkpoint (it stopped before its first evaluation, or its "
+                f"environment cannot be checkpointed); start it again with `ppdac run`"
+            )
+        group = [r for r in database.runs() if r.checkpoint == run.checkpoint]
+        group.sort(key=lambda r: r.member or 0)
+        configs = [RunConfig.from_json(r.config) for r in group]
+    names = ", ".join(str(r.id) for r in group)
+    console.print(f"resuming run(s) {names} from {run.checkpoint} at step {run.steps_done:,}")
+    for result in train_with_progress(configs, database, db, Path(run.checkpoint).parent, [r.id for r in group]):
+        show_result(result)
+
+
+def train_with_progress(
+    configs: list[RunConfig],
+    database: Database,
+    db: str,
+    checkpoint_dir: Path,
+    resume: list[int] | None = None,
+) -> list[TrainResult]:
+    """Train (or resume) with a progress bar; Ctrl-C or SIGTERM checkpoints and exits non-zero."""
     bar = Progress(
         TextColumn("[progress.description]{task.description}"),
         BarColumn(),
@@ -55,18 +95,28 @@ def run(
         TextColumn("{task.fields[latest]}"),
         console=console,
     )
-    with bar:
-        task = bar.add_task("training", total=run_config.train.steps, speed=0.0, latest="")
+    with bar, stop_on_signals() as stop:
+        task = bar.add_task("training", total=configs[0].train.steps, speed=0.0, latest="")
 
         def report(p: TrainProgress) -> None:
             latest = f"return {p.last_eval[1].mean_return:.2f} @ {p.last_eval[0]:,}" if p.last_eval else ""
             bar.update(task, completed=p.steps, speed=p.steps_per_second, latest=latest)
 
         try:
-            result = train(run_config, database, report)
-        except KeyboardInterrupt:
-            console.print("[yellow]interrupted[/]: the run is marked interrupted in the database")
-            raise typer.Exit(130) from None
+            with user_errors():
+                return train_group(configs, database, report, checkpoint_dir=checkpoint_dir, stop=stop, resume=resume)
+        except Interrupted as stopped:
+            bar.stop()
+            first = stopped.run_ids[0]
+            console.print(
+                f"[yellow]interrupted[/]: run {first} is marked interrupted; continue it with "
+                f"`ppdac resume {first} --db {db}`"
+            )
+            raise typer.Exit(stop.exit_code) from None
+
+
+def show_result(result: TrainResult) -> None:
+    """The summary table printed when training ends."""
     table = Table(title=f"run {result.run_id}: {result.status}")
     for column in ("step", "mean return", "std", "per agent"):
         table.add_column(column, justify="right")

@@ -11,6 +11,7 @@ privacy account.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 
 class TrajectoryServer:
@@ -63,6 +64,23 @@ class TrajectoryServer:
         """Take every agent's answers (N, pairs); return each agent's target: the others' mean (N, pairs)."""
         self.rankings += answers.shape[1]
         return (answers.sum(0, keepdims=True) - answers) / (answers.shape[0] - 1)
+
+    def state_dict(self) -> dict:
+        """Everything the server holds, for checkpoints: ids, counts and its generator's state."""
+        return {
+            "ids": torch.from_numpy(self.ids.copy()),
+            "times_ranked": torch.from_numpy(self.times_ranked.copy()),
+            "steps": self.steps,
+            "max_times_ranked": self.max_times_ranked,
+            "rankings": self.rankings,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ids[:] = state["ids"].numpy()
+        self.times_ranked[:] = state["times_ranked"].numpy()
+        self.steps, self.max_times_ranked, self.rankings = state["steps"], state["max_times_ranked"], state["rankings"]
+        self.rng.bit_generator.state = state["rng"]
 
     @property
     def most_ranked(self) -> int:

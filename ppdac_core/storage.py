@@ -24,8 +24,12 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     create_engine,
+    delete,
     event,
+    inspect,
     select,
+    text,
+    update,
 )
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
@@ -34,7 +38,16 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, rela
 from ppdac_core import __version__
 
 DEFAULT_URL = "sqlite:///results/ppdac.db"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+MIGRATIONS: dict[int, tuple[str, ...]] = {
+    1: (
+        "ALTER TABLE runs ADD COLUMN checkpoint VARCHAR(512)",
+        "ALTER TABLE runs ADD COLUMN member INTEGER",
+    ),
+}
+"""SQL that takes a database from version k to k + 1."""
+STALE_AFTER_S = 300
+"""A running run with no heartbeat for this long is taken to be dead (killed, machine off)."""
 RUN_STATUSES = ("running", "finished", "failed", "interrupted")
 
 
@@ -44,6 +57,13 @@ class DatabaseError(RuntimeError):
 
 def utcnow() -> datetime:
     return datetime.now(timezone.utc).replace(tzinfo=None)
+
+
+def is_stale(run: Run) -> bool:
+    """A run still marked running whose process has stopped saying so."""
+    return run.status == "running" and (
+        run.heartbeat_at is None or (utcnow() - run.heartbeat_at).total_seconds() > STALE_AFTER_S
+    )
 
 
 class Base(DeclarativeBase):
@@ -101,6 +121,10 @@ class Run(Base):
     sweep_value: Mapped[float | None] = mapped_column(Float)
     """The swept parameter's value, for runs that belong to a sweep."""
     sweep: Mapped[Sweep | None] = relationship(back_populates="runs")
+    checkpoint: Mapped[str | None] = mapped_column(String(512))
+    """File of the latest checkpoint of the run's (stacked) group."""
+    member: Mapped[int | None] = mapped_column(Integer)
+    """The run's index in its group's checkpoint."""
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )
@@ -172,22 +196,56 @@ class Database:
         self.url = url
         self.engine = _engine(url)
         try:
-            Base.metadata.create_all(self.engine)
-            self._check_version()
+            self._migrate()
         except SQLAlchemyError as err:
             raise DatabaseError(f"database {url!r} cannot be used: {_first_line(err)}") from None
 
-    def _check_version(self) -> None:
+    def _migrate(self) -> None:
+        """Refuse a newer schema; bring an older one forward; create what is missing."""
+        tables = set(inspect(self.engine).get_table_names())
+        version = SCHEMA_VERSION if "runs" not in tables else 1
+        if "meta" in tables:
+            with self.engine.connect() as conn:
+                row = conn.execute(select(Meta.value).where(Meta.key == "schema_version")).first()
+            version = int(row[0]) if row else version
+        if version > SCHEMA_VERSION:
+            raise DatabaseError(
+                f"database {self.url!r} has schema version {version}, written by a newer ppdac; "
+                f"this ppdac {__version__} reads versions up to {SCHEMA_VERSION}"
+            )
+        with self.engine.begin() as conn:
+            for step in range(version, SCHEMA_VERSION):
+                for statement in MIGRATIONS[step]:
+                    conn.execute(text(statement))
+        Base.metadata.create_all(self.engine)
         with Session(self.engine) as session:
-            row = session.get(Meta, "schema_version")
-            if row is None:
-                session.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
-                session.commit()
-            elif int(row.value) > SCHEMA_VERSION:
-                raise DatabaseError(
-                    f"database {self.url!r} has schema version {row.value}, written by a newer ppdac; "
-                    f"this ppdac {__version__} reads versions up to {SCHEMA_VERSION}"
+            session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
+            session.commit()
+
+    def heartbeat(self, run_ids: Sequence[int]) -> None:
+        """Say the runs are alive (a run whose heartbeat stops is shown as stale)."""
+        with self.session() as session:
+            session.execute(update(Run).where(Run.id.in_(run_ids)).values(heartbeat_at=utcnow()))
+            session.commit()
+
+    def set_checkpoint(self, run_ids: Sequence[int], path: str) -> None:
+        """Point the group's runs at their checkpoint file, each with its member index."""
+        with self.session() as session:
+            for member, run_id in enumerate(run_ids):
+                run = session.get_one(Run, run_id)
+                run.checkpoint, run.member = path, member
+            session.commit()
+
+    def reopen(self, run_ids: Sequence[int], step: int) -> None:
+        """Mark runs running again from `step`, dropping any evaluation recorded after it."""
+        with self.session() as session:
+            session.execute(delete(Evaluation).where(Evaluation.run_id.in_(run_ids), Evaluation.step > step))
+            session.execute(
+                update(Run).where(Run.id.in_(run_ids)).values(
+                    status="running", steps_done=step, finished_at=None, error=None, heartbeat_at=utcnow()
                 )
+            )
+            session.commit()
 
     def session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
@@ -270,6 +328,14 @@ class Database:
                 known = f"runs 1 to {last}" if last else "no runs yet"
                 raise DatabaseError(f"no run {run_id} in {self.url}; this database has {known}")
             return run
+
+
+def checkpoint_dir_for(url: str) -> Path:
+    """Checkpoints live beside an SQLite file, else under results/checkpoints."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database and parsed.database != ":memory:":
+        return Path(parsed.database).parent / "checkpoints"
+    return Path("results/checkpoints")
 
 
 def _finite(value: float) -> float | None:

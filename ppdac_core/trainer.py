@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -62,6 +64,34 @@ class TrainResult:
     @property
     def steps_per_second(self) -> float:
         return self.steps / self.wall_time if self.wall_time > 0 else 0.0
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be written or read; the message is one line for the user."""
+
+
+class Interrupted(Exception):
+    """Training stopped because the user asked (Ctrl-C, SIGTERM); `run_ids` are the runs it stopped."""
+
+    def __init__(self, run_ids: Sequence[int]) -> None:
+        super().__init__(f"runs {', '.join(map(str, run_ids))} interrupted")
+        self.run_ids = list(run_ids)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write atomically: a crash mid-write leaves the previous checkpoint intact."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """Read a checkpoint without unpickling arbitrary objects (tensors and plain values only)."""
+    try:
+        return torch.load(path, weights_only=True)
+    except (OSError, RuntimeError) as err:
+        raise CheckpointError(f"checkpoint {path} cannot be read: {str(err).splitlines()[0]}") from None
 
 
 def eval_seed(seed: int, index: int) -> int:
@@ -143,6 +173,24 @@ class Trainer:
         """Environment steps of each run so far."""
         self.evals_done = 0
 
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly: counters, observations, env and algorithm state."""
+        if not hasattr(self.env, "state_dict"):
+            raise CheckpointError(f"{self.configs[0].env.kind} environments cannot be checkpointed yet")
+        return {
+            "steps": self.steps,
+            "evals_done": self.evals_done,
+            "obs": torch.from_numpy(self.obs.copy()),
+            "env": self.env.state_dict(),
+            "algo": self.algo.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.steps, self.evals_done = state["steps"], state["evals_done"]
+        self.obs = state["obs"].numpy().copy()
+        self.env.load_state_dict(state["env"])
+        self.algo.load_state_dict(state["algo"])
+
     def act(self, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int) -> np.ndarray:
         """Every run's actions (R*B, N) for observations (R*B, N, D), with counter-based noise."""
         counters = np.full(len(keys), counter, np.uint64)
@@ -204,37 +252,73 @@ def _per_run(metrics: dict[str, torch.Tensor], runs: int) -> list[dict[str, floa
     return [{key: values[r] for key, values in means.items()} for r in range(runs)]
 
 
+HEARTBEAT_EVERY_S = 30.0
+
+
 def train_group(
     configs: Sequence[RunConfig],
     db: Database,
     progress: Callable[[Progress], None] | None = None,
     sweep: tuple[int, Sequence[float]] | None = None,
+    checkpoint_dir: Path | None = None,
+    stop: Callable[[], bool] | None = None,
+    resume: Sequence[int] | None = None,
 ) -> list[TrainResult]:
     """Train a group of runs to their step budget, recording each in `db`.
 
-    `sweep` is (sweep id, each run's swept value) for runs that belong to a
-    sweep. A run whose loss turns NaN or infinite is marked failed at that step
-    and recorded no further; the others go on (their members never mix). Ctrl-C
-    marks every unfinished run interrupted and re-raises; any other error marks
-    them failed with the reason and re-raises.
+    `sweep` is (sweep id, each run's swept value) for runs of a sweep. With
+    `checkpoint_dir`, the group is checkpointed at every evaluation and when
+    `stop()` turns true (checked after every update), which ends training with
+    `Interrupted`. `resume` gives the run ids of a checkpointed group to
+    continue exactly where its checkpoint left off.
+
+    A run whose loss turns NaN or infinite is marked failed at that step and
+    recorded no further; the others go on (their members never mix). Ctrl-C or
+    `stop` marks every unfinished run interrupted and re-raises; any other
+    error marks them failed with the reason and re-raises.
     """
     train_cfg = configs[0].train
-    run_ids = [
-        db.start_run(
-            c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
-            sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None,
-        )
-        for r, c in enumerate(configs)
-    ]
+    if resume is None:
+        run_ids = [
+            db.start_run(
+                c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
+                sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None,
+            )
+            for r, c in enumerate(configs)
+        ]
+    else:
+        run_ids = list(resume)
     results = [TrainResult(run_id=i, status="running", steps=0, wall_time=0.0) for i in run_ids]
     start = time.perf_counter()
     try:
         trainer = Trainer(configs)
         runs = len(configs)
-        updates = math.ceil(train_cfg.steps / train_cfg.batch_steps)
         sums: dict[str, torch.Tensor] = {}
         count = 0
-        for update in range(updates):
+        path = checkpoint_dir / f"group-{run_ids[0]}.pt" if checkpoint_dir is not None else None
+        if resume is not None:
+            assert path is not None, "resuming needs the checkpoint folder"
+            state = load_checkpoint(path)
+            trainer.load_state_dict(state["trainer"])
+            sums, count, start = state["sums"], state["count"], start - state["wall_time"]
+            db.reopen(run_ids, trainer.steps)
+        elif path is not None and hasattr(trainer.env, "state_dict"):
+            db.set_checkpoint(run_ids, str(path))
+        else:
+            path = None
+
+        def checkpoint() -> None:
+            if path is not None:
+                save_checkpoint(path, {
+                    "trainer": trainer.state_dict(), "sums": sums, "count": count,
+                    "wall_time": time.perf_counter() - start, "run_ids": run_ids,
+                })
+
+        updates = math.ceil(train_cfg.steps / train_cfg.batch_steps)
+        beat = time.perf_counter()
+        for result in results:
+            result.steps = trainer.steps
+        for update in range(trainer.steps // train_cfg.batch_steps, updates):
             trainer.collect()
             rollout = trainer.buffer.rollout()
             trainer.algo.observe(rollout)
@@ -259,11 +343,19 @@ def train_group(
                         time.perf_counter() - start, accounts[r],
                     )
                     result.evaluations.append((trainer.steps, evaluations[r]))
+                if update < updates - 1:
+                    checkpoint()
             for result in results:
                 if result.status == "running":
                     result.steps = trainer.steps
             if all(r.status != "running" for r in results):
                 break
+            if time.perf_counter() - beat > HEARTBEAT_EVERY_S:
+                db.heartbeat([r.run_id for r in results if r.status == "running"])
+                beat = time.perf_counter()
+            if stop is not None and stop() and update < updates - 1:
+                checkpoint()
+                raise Interrupted(run_ids)
             if progress is not None:
                 elapsed = time.perf_counter() - start
                 progress(
@@ -274,13 +366,15 @@ def train_group(
                         last_eval=results[0].evaluations[-1] if results[0].evaluations else None,
                     )
                 )
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Interrupted):
         _close(results, "interrupted", None, db, start)
-        raise
+        raise Interrupted(run_ids) from None
     except Exception as err:
         _close(results, "failed", f"{type(err).__name__}: {err}", db, start)
         raise
     _close(results, "finished", None, db, start)
+    if path is not None:
+        path.unlink(missing_ok=True)
     return results
 
 

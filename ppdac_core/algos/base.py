@@ -112,6 +112,18 @@ class ActorCritic:
         """Per-member −log π · A minus the entropy bonus, averaged over samples: (G,)."""
         return -(logp * advantages.detach()).mean((0, 1)) - self.train.entropy_coef * entropy.mean((0, 1))
 
+    def state_dict(self) -> dict:
+        """Networks and optimiser state, for checkpoints (tensors and plain values only)."""
+        return {
+            "modules": [m.state_dict() for m in self.stacked_modules()],
+            "optimizer": self.optimizer.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for module, saved in zip(self.stacked_modules(), state["modules"]):
+            module.load_state_dict(saved)
+        self.optimizer.load_state_dict(state["optimizer"])
+
     def accounting(self) -> list[list[dict[str, float]]]:
         """Per run, per agent privacy figures to record; empty for algorithms that share no private data."""
         return [[] for _ in range(self.runs)]

@@ -200,6 +200,24 @@ class PPDAC(ActorCritic):
             "entropy": entropy.detach().mean((0, 1)),
         }
 
+    def state_dict(self) -> dict:
+        return super().state_dict() | {
+            "estimator_optimizer": self.estimator_optimizer.state_dict(),
+            "servers": [server.state_dict() for server in self.servers],
+            "answer_generators": [g.get_state() for g in self.answer_generators],
+            "history": {"obs": self.history.obs, "actions": self.history.actions, "rewards": self.history.rewards},
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.estimator_optimizer.load_state_dict(state["estimator_optimizer"])
+        for server, saved in zip(self.servers, state["servers"]):
+            server.load_state_dict(saved)
+        for generator, saved in zip(self.answer_generators, state["answer_generators"]):
+            generator.set_state(saved)
+        for name, value in state["history"].items():
+            getattr(self.history, name).copy_(value)
+
     def accounting(self) -> list[list[dict[str, float]]]:
         accounts = []
         for params, server in zip(self.params, self.servers):

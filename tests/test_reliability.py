@@ -1,0 +1,185 @@
+"""Crash safety: signals, SIGKILL, resume, NaN, schema versions, concurrent writers, bad paths."""
+
+import math
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from envs.coin import CoinGatheringVecEnv
+from ppdac_cli.main import app
+from ppdac_core.config import Experiments
+from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError, EvalResult
+from ppdac_core.trainer import train, train_group
+
+runner = CliRunner()
+RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
+OVERRIDES = {"steps": 4000, "eval_every": 500, "seed": 3, "eval_episodes": 10}
+
+
+def start_run(db_url: str, cwd: Path) -> subprocess.Popen:
+    code = "from ppdac_cli.main import main; main()"
+    return subprocess.Popen([sys.executable, "-c", code, "run", *RUN_ARGS, "--db", db_url], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_for_evaluations(path: str, count: int, process: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        assert process.poll() is None, process.stdout.read()
+        if os.path.exists(path):
+            with sqlite3.connect(path) as raw:
+                try:
+                    if raw.execute("select count(*) from evaluations").fetchone()[0] >= count:
+                        return
+                except sqlite3.OperationalError:
+                    pass
+        time.sleep(0.05)
+    raise AssertionError("no evaluations appeared")
+
+
+def evaluations(path: str, run_id: int) -> list[tuple]:
+    with sqlite3.connect(path) as raw:
+        return raw.execute(
+            "select step, mean_return, agent_returns from evaluations where run_id = ? order by step", (run_id,)
+        ).fetchall()
+
+
+def straight(experiments: Experiments, tmp_path: Path) -> list[tuple]:
+    url = f"sqlite:///{tmp_path / 'straight.db'}"
+    run_id = train(experiments.resolve("ppdac", "coin2", OVERRIDES), Database(url)).run_id
+    return evaluations(str(tmp_path / "straight.db"), run_id)
+
+
+def test_sigterm_checkpoints_and_resume_matches_a_straight_run(experiments: Experiments, db_url: str, tmp_path: Path) -> None:
+    path = db_url.removeprefix("sqlite:///")
+    process = start_run(db_url, tmp_path)
+    wait_for_evaluations(path, 2, process)
+    process.send_signal(signal.SIGTERM)
+    output = process.communicate(timeout=60)[0]
+    assert process.returncode == 143, output
+    assert "ppdac resume 1" in " ".join(output.split())
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select status from runs").fetchone() == ("interrupted",)
+    resumed = runner.invoke(app, ["resume", "1", "--db", db_url])
+    assert resumed.exit_code == 0, resumed.output
+    assert evaluations(path, 1) == straight(experiments, tmp_path)
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select status, steps_done from runs").fetchone() == ("finished", 4000)
+
+
+def test_after_sigkill_the_run_is_stale_and_resumes_from_its_checkpoint(
+    experiments: Experiments, db_url: str, tmp_path: Path
+) -> None:
+    path = db_url.removeprefix("sqlite:///")
+    process = start_run(db_url, tmp_path)
+    wait_for_evaluations(path, 3, process)
+    process.kill()
+    process.wait(timeout=30)
+    with sqlite3.connect(path) as raw:  # consistent: readable, the run still says running
+        assert raw.execute("pragma integrity_check").fetchone() == ("ok",)
+        assert raw.execute("select status from runs").fetchone() == ("running",)
+    refused = runner.invoke(app, ["resume", "1", "--db", db_url])
+    assert refused.exit_code == 2 and "still running" in refused.output
+    with sqlite3.connect(path) as raw:  # as if the process had been silent for an hour
+        raw.execute("update runs set heartbeat_at = datetime(heartbeat_at, '-1 hour')")
+    listing = runner.invoke(app, ["runs", "--db", db_url])
+    assert "stale" in listing.output
+    resumed = runner.invoke(app, ["resume", "1", "--db", db_url])
+    assert resumed.exit_code == 0, resumed.output
+    assert evaluations(path, 1) == straight(experiments, tmp_path)
+
+
+def test_resume_refuses_finished_and_unknown_runs(experiments: Experiments, db_url: str) -> None:
+    train(experiments.resolve("iac", "coin2", {"steps": 500, "eval_every": 500, "eval_episodes": 4}), Database(db_url))
+    finished = runner.invoke(app, ["resume", "1", "--db", db_url])
+    assert finished.exit_code == 2 and "already finished" in finished.output
+    unknown = runner.invoke(app, ["resume", "7", "--db", db_url])
+    assert unknown.exit_code == 2 and "no run 7" in unknown.output
+
+
+def test_a_nan_marks_the_run_failed_with_step_and_quantity(
+    experiments: Experiments, db_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_step = CoinGatheringVecEnv.step
+
+    def poisoned(self, actions):  # type: ignore[no-untyped-def]
+        obs, rewards, terminated, truncated, infos = real_step(self, actions)
+        if self.num_envs == 4 and self.counters[0] > 400:  # from env step 1,604 on
+            rewards = rewards + np.float32("nan")
+        return obs, rewards, terminated, truncated, infos
+
+    monkeypatch.setattr(CoinGatheringVecEnv, "step", poisoned)
+    db = Database(db_url)
+    (result,) = train_group([experiments.resolve("iac", "coin2", {"steps": 3000, "eval_every": 1000, "eval_episodes": 4})], db)
+    assert result.status == "failed"
+    assert "value_loss became non-finite at step 1700" in result.error  # the first update that saw it
+    run = db.run(result.run_id)
+    assert run.status == "failed" and run.error == result.error
+    assert [e.step for e in run.evaluations] == [1000]  # nothing recorded after the fault
+    assert all(math.isfinite(e.mean_return) for e in run.evaluations)
+
+
+def test_an_older_schema_is_migrated_forward(db_url: str) -> None:
+    Database(db_url)
+    path = db_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as raw:  # turn it into a version-1 database
+        raw.execute("alter table runs drop column checkpoint")
+        raw.execute("alter table runs drop column member")
+        raw.execute("update meta set value = '1' where key = 'schema_version'")
+    Database(db_url)
+    with sqlite3.connect(path) as raw:
+        columns = {row[1] for row in raw.execute("pragma table_info(runs)")}
+        assert {"checkpoint", "member"} <= columns
+        assert raw.execute("select value from meta").fetchone() == (str(SCHEMA_VERSION),)
+
+
+def test_a_newer_schema_is_refused_and_left_untouched(db_url: str) -> None:
+    Database(db_url)
+    path = db_url.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as raw:
+        raw.execute("update meta set value = '99' where key = 'schema_version'")
+        raw.execute("drop table sweeps")
+    before = Path(path).read_bytes()
+    with pytest.raises(DatabaseError, match="schema version 99, written by a newer ppdac"):
+        Database(db_url)
+    result = runner.invoke(app, ["runs", "--db", db_url])
+    assert result.exit_code == 2 and "newer ppdac" in result.output and len(result.output.strip().splitlines()) == 1
+    assert Path(path).read_bytes() == before
+
+
+def test_an_unwritable_database_path_is_a_one_line_error() -> None:
+    result = runner.invoke(app, ["run", "--algo", "iac", "--env", "coin2", "--steps", "100", "--db", "sqlite:////proc/ppdac/x.db"])
+    assert result.exit_code == 2
+    assert "cannot create /proc/ppdac" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def _writer(url: str, worker: int, seconds: float) -> int:
+    db = Database(url)
+    written = 0
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        run_id = db.start_run("iac", "coin2", worker, "{}", 1000)
+        for step in range(1, 6):
+            db.add_evaluation(run_id, step * 100, EvalResult(1, float(step), 0.0, [float(step)]), {}, 0.0)
+            written += 1
+        db.finish_run(run_id, "finished", 500, 1.0)
+    return written
+
+
+def test_concurrent_writers_lose_no_evaluation(db_url: str) -> None:
+    Database(db_url)
+    with get_context("spawn").Pool(4) as pool:
+        counts = pool.starmap(_writer, [(db_url, w, 3.0) for w in range(4)])
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        assert raw.execute("select count(*) from evaluations").fetchone() == (sum(counts),)
+        assert raw.execute("select count(*) from runs where status != 'finished'").fetchone() == (0,)
+    assert min(counts) > 0
