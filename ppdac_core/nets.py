@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -56,6 +57,20 @@ class StackedMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (G, batch, in) -> (G, batch, out)."""
         return self.net(x)
+
+    def numpy_forward(self, x: np.ndarray) -> np.ndarray:
+        """The same map in numpy on views of the parameters, for acting on the CPU.
+
+        Per environment step the batch is tiny and numpy's per-call cost is a
+        fraction of torch's; the views share memory with the parameters, so they
+        always see the latest update. Not for an output activation or gradients.
+        """
+        layers = [m for m in self.net if isinstance(m, StackedLinear)]
+        for i, layer in enumerate(layers):
+            x = x @ layer.weight.detach().numpy() + layer.bias.detach().numpy()
+            if i < len(layers) - 1:
+                np.maximum(x, 0, out=x)
+        return x
 
 
 def clip_grad_norm_per_member(params: Iterable[nn.Parameter], max_norm: float) -> torch.Tensor:

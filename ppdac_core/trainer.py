@@ -195,10 +195,7 @@ class Trainer:
         """Every run's actions (R*B, N) for observations (R*B, N, D), with counter-based noise."""
         counters = np.full(len(keys), counter, np.uint64)
         noise = rng.uniform(keys, counters, site=0, shape=(layout.agents, self.env.num_actions))
-        actions = self.algo.act(
-            torch.from_numpy(layout.to_members(obs)), torch.from_numpy(layout.to_members(noise).astype(np.float32))
-        )
-        return layout.to_env(actions.numpy())
+        return layout.to_env(self.algo.act(layout.to_members(obs), layout.to_members(noise)))
 
     def collect(self) -> None:
         """Fill the rollout buffer with n_steps steps of every copy of every run."""

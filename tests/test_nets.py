@@ -54,3 +54,14 @@ def test_clip_per_member_matches_clip_grad_norm_per_network() -> None:
     for g in range(2):
         for p, e in zip(net.parameters(), expected[g]):
             assert torch.allclose(p.grad[g], e, atol=1e-6)
+
+
+def test_numpy_forward_matches_torch_and_follows_updates() -> None:
+    torch.manual_seed(0)
+    net = StackedMLP(3, 5, (8, 8), 4)
+    x = torch.randn(3, 7, 5)
+    assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(0.5)
+    assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import ClassVar
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -23,11 +24,6 @@ from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, 
 
 Metrics = dict[str, torch.Tensor]
 """Diagnostics of one update, each a (G,) tensor of per-member values."""
-
-
-def gumbel_argmax(logits: torch.Tensor, uniform: torch.Tensor) -> torch.Tensor:
-    """One categorical draw per row of `logits` (..., A) from uniform noise of the same shape."""
-    return (logits - (-uniform.clamp(min=1e-20).log()).log()).argmax(-1)
 
 
 class ActorCritic:
@@ -61,11 +57,10 @@ class ActorCritic:
         """Every module with member-stacked parameters, in construction order."""
         return list(self.networks)
 
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """Sample actions (B, G) from observations (B, G, D) with uniform noise (B, G, A)."""
-        logits = self.actor(obs.transpose(0, 1))
-        return gumbel_argmax(logits, noise.transpose(0, 1)).transpose(0, 1)
+    def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """Sample actions (B, G) from observations (B, G, D) with uniform noise (B, G, A), by Gumbel-max."""
+        logits = self.actor.numpy_forward(obs.swapaxes(0, 1)).swapaxes(0, 1)
+        return (logits - np.log(-np.log(np.maximum(noise, 1e-20)))).argmax(-1)
 
     def observe(self, rollout: Rollout) -> None:
         """Called with every collected rollout, before any update (PPDAC keeps its private history)."""
