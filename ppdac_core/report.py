@@ -164,31 +164,31 @@ def summarize(group: Group, last: int = LAST_EVALUATIONS) -> Summary:
     return Summary(group, mean, half, min(last, max(len(run.evaluations) for run in group.runs)))
 
 
-def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
-    """One row per curve and step: the mean over seeds and its 95% interval."""
+def _write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[object]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="", encoding="utf-8") as f:
         writer = csv.writer(f)
-        writer.writerow(CURVE_COLUMNS)
-        for c in curves:
-            for step, mean, half in zip(c.steps, c.mean, c.half):
-                writer.writerow([c.group.label, c.group.algo, c.group.env, step, c.n_seeds, mean, mean - half, mean + half])
+        writer.writerow(header)
+        writer.writerows(rows)
     return path
+
+
+def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
+    """One row per curve and step: the mean over seeds and its 95% interval."""
+    return _write_csv(path, CURVE_COLUMNS, (
+        [c.group.label, c.group.algo, c.group.env, step, c.n_seeds, mean, mean - half, mean + half]
+        for c in curves
+        for step, mean, half in zip(c.steps, c.mean, c.half)
+    ))
 
 
 def write_summary_csv(summaries: Sequence[Summary], path: Path) -> Path:
     """One row per swept value: the last-evaluations score over seeds and its 95% interval."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        writer.writerow(SUMMARY_COLUMNS)
-        for s in summaries:
-            g = s.group
-            writer.writerow(
-                [g.label, g.algo, g.env, g.param or "", "" if g.value is None else g.value, len(g.runs), s.last,
-                 s.mean, s.mean - s.half, s.mean + s.half]
-            )
-    return path
+    return _write_csv(path, SUMMARY_COLUMNS, (
+        [s.group.label, s.group.algo, s.group.env, s.group.param or "", "" if s.group.value is None else s.group.value,
+         len(s.group.runs), s.last, s.mean, s.mean - s.half, s.mean + s.half]
+        for s in summaries
+    ))
 
 
 def render_curves(curves: Sequence[Curve], env: str, stem: Path, formats: Iterable[str] = ("png", "svg")) -> list[Path]:
