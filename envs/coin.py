@@ -12,12 +12,15 @@ observation of the ended one is in `infos["final_obs"]`.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 from dataclasses import dataclass, fields
 
 import numpy as np
-import torch
-from gymnasium import spaces
+
+if TYPE_CHECKING:
+    from gymnasium import spaces
 
 from ppdac_core import rng
 from ppdac_core.config import CoinEnvConfig
@@ -82,13 +85,6 @@ class CoinGatheringVecEnv:
         self.middle = config.height // 2
         self.obs_dim = config.obs_dim
         self.num_actions = config.num_actions
-        self.single_observation_space = spaces.Box(
-            low=-float(max(self.width, self.height)),
-            high=float(max(self.width, self.height)),
-            shape=(self.num_agents, self.obs_dim),
-            dtype=np.float32,
-        )
-        self.single_action_space = spaces.MultiDiscrete([self.num_actions] * self.num_agents)
         self._own_cdf = np.cumsum([lv.own for lv in config.levers], axis=1)
         self._other_cdf = np.cumsum([lv.other for lv in config.levers], axis=1)
         cells = self.width * self.height
@@ -111,6 +107,20 @@ class CoinGatheringVecEnv:
         """Steps each copy has taken since it was seeded: the position of its random stream."""
         self.state = CoinState.empty(num_envs, self.num_agents, self.width)
 
+    @functools.cached_property
+    def single_observation_space(self) -> spaces.Box:
+        """Gymnasium's space of one copy's (N, 8 + width) observations (gymnasium loads on first use)."""
+        from gymnasium import spaces
+
+        bound = float(max(self.width, self.height))
+        return spaces.Box(low=-bound, high=bound, shape=(self.num_agents, self.obs_dim), dtype=np.float32)
+
+    @functools.cached_property
+    def single_action_space(self) -> spaces.MultiDiscrete:
+        from gymnasium import spaces
+
+        return spaces.MultiDiscrete([self.num_actions] * self.num_agents)
+
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Start every copy afresh. `seed` fixes all randomness that follows: one int for all
         copies, or one seed per run for copies laid out run by run (num_envs / len(seed) each)."""
@@ -125,6 +135,8 @@ class CoinGatheringVecEnv:
 
     def state_dict(self) -> dict:
         """The copies' full state and random-stream positions, as tensors (for checkpoints)."""
+        import torch
+
         fields_ = {f.name: torch.from_numpy(getattr(self.state, f.name).copy()) for f in fields(self.state)}
         return {
             "state": fields_,
