@@ -40,6 +40,7 @@ class BenchResult:
     algo: str
     env: str
     runs: int
+    threads: int
     steps: int
     repeats: int
     first_step_s: float
@@ -74,7 +75,7 @@ def bare_env_speed(env_name: str, copies: int, steps: int) -> float:
     return steps * copies / statistics.median(times)
 
 
-def child(algo: str, env: str, runs: int, steps: int, launched: float) -> TrainSample:
+def child(algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1) -> TrainSample:
     """Train `runs` stacked seeds for `steps` steps each without evaluation; measure it."""
     from ppdac_core.config import load_experiments
     from ppdac_core.trainer import Trainer
@@ -84,7 +85,7 @@ def child(algo: str, env: str, runs: int, steps: int, launched: float) -> TrainS
         experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps})
         for seed in range(1, runs + 1)
     ]
-    trainer = Trainer(configs)
+    trainer = Trainer(configs, threads)
     train = configs[0].train
     trainer.env.step(trainer.act(trainer.layout, trainer.obs, trainer.noise_keys, 0))
     first_step = time.time() - launched
@@ -110,13 +111,15 @@ def _cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def bench(algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int = 3) -> BenchResult:
+def bench(
+    algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int = 3, threads: int = 1
+) -> BenchResult:
     """Medians over `repeats` fresh processes, plus the bare env's speed."""
     samples = []
     for _ in range(repeats):
         launched = time.time()
         out = subprocess.run(
-            [sys.executable, "-m", "ppdac_core.bench", algo, env, str(runs), str(steps), repr(launched)],
+            [sys.executable, "-m", "ppdac_core.bench", algo, env, str(runs), str(steps), repr(launched), str(threads)],
             capture_output=True, text=True, check=False,
         )
         if out.returncode != 0:
@@ -131,7 +134,7 @@ def bench(algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int 
         return statistics.median(getattr(s, field) for s in samples)
 
     return BenchResult(
-        algo=algo, env=env, runs=runs, steps=steps, repeats=repeats,
+        algo=algo, env=env, runs=runs, threads=threads, steps=steps, repeats=repeats,
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         bare_env_steps_per_second=bare_env_speed(env, copies, 5000),
@@ -141,6 +144,6 @@ def bench(algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int 
 
 
 if __name__ == "__main__":
-    algo_, env_, runs_, steps_, launched_ = sys.argv[1:6]
-    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_))
+    algo_, env_, runs_, steps_, launched_, threads_ = sys.argv[1:7]
+    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_))
     print(json.dumps(asdict(sample)))

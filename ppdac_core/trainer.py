@@ -127,12 +127,15 @@ class RunLayout:
         return np.repeat(x.reshape(self.runs, self.copies).T, self.agents, axis=1)
 
 
-def build_algorithm(configs: Sequence[RunConfig], obs_dim: int, num_actions: int, num_agents: int) -> ActorCritic:
+def build_algorithm(
+    configs: Sequence[RunConfig], obs_dim: int, num_actions: int, num_agents: int, threads: int = 1
+) -> ActorCritic:
     """Build the group's algorithm with each run's networks initialised from its own seed.
 
-    One intra-op thread: the matrices are tiny, and more threads only add overhead.
+    One intra-op thread by default: a single run's matrices are tiny and more
+    threads only add overhead; a large stacked group may gain from more.
     """
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     cls = ALGORITHMS[configs[0].algo]
     singles = []
     for config in configs:
@@ -152,7 +155,7 @@ def build_algorithm(configs: Sequence[RunConfig], obs_dim: int, num_actions: int
 class Trainer:
     """Owns the environments, the algorithm and the random streams of a group of runs."""
 
-    def __init__(self, configs: Sequence[RunConfig]) -> None:
+    def __init__(self, configs: Sequence[RunConfig], threads: int = 1) -> None:
         if len({group_key(c) for c in configs}) != 1:
             raise ConfigError("runs trained together must differ only in seed, lam, rho or zeta")
         first = configs[0]
@@ -165,7 +168,7 @@ class Trainer:
         n = self.env.num_agents
         self.layout = RunLayout(runs, train.num_envs, n)
         self.eval_layout = RunLayout(runs, train.eval_episodes, n)
-        self.algo = build_algorithm(configs, self.env.obs_dim, self.env.num_actions, n)
+        self.algo = build_algorithm(configs, self.env.obs_dim, self.env.num_actions, n, threads)
         self.noise_keys = rng.stream_keys(self.seeds, train.num_envs, ACTION_NOISE)
         self.buffer = RolloutBuffer(train.n_steps, train.num_envs, runs * n, self.env.obs_dim)
         self.obs, _ = self.env.reset(seed=self.seeds)

@@ -1,0 +1,56 @@
+"""The performance table of README: `ppdac bench` on the configurations the targets name.
+
+    python benchmarks/perf_table.py [--repeats 3] [--steps 20000]
+
+Prints a markdown table (and writes results/bench.json) with training env
+steps/s, CPU s per 1,000 steps, peak memory and time to first step, plus the
+bare environments' speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from ppdac_core.bench import bench
+
+CASES = [
+    ("ppdac", "coin2", 1, 1),
+    ("iac", "coin2", 1, 1),
+    ("seac", "coin2", 1, 1),
+    ("iac", "coin2", 15, 1),
+    ("iac", "coin2", 15, 2),
+    ("ppdac", "coin2", 15, 1),
+    ("ppdac", "coin2", 15, 2),
+    ("ppdac", "lbf2", 1, 1),
+    ("iac", "lbf2", 1, 1),
+    ("seac", "lbf2", 1, 1),
+]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=20_000)
+    args = parser.parse_args()
+    rows = []
+    print("| algo | env | runs | threads | env steps/s | CPU s / 1k steps | peak MB | first step s | bare env steps/s (4 / 1024 copies) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for algo, env, runs, threads in CASES:
+        steps = args.steps if runs == 1 else max(args.steps // 4, 5000)
+        r = bench(algo, env, runs, steps, args.repeats, threads)
+        rows.append(asdict(r))
+        print(
+            f"| {algo} | {env} | {runs} | {threads} | {r.steps_per_second:,.0f} | {r.cpu_s_per_1000:.3f} | "
+            f"{r.peak_rss_mb:,.0f} | {r.first_step_s:.2f} | {r.bare_env_steps_per_second:,.0f} / "
+            f"{r.bare_env_1024_steps_per_second:,.0f} |",
+            flush=True,
+        )
+    Path("results").mkdir(exist_ok=True)
+    Path("results/bench.json").write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
