@@ -85,8 +85,9 @@ class CoinGatheringVecEnv:
         self.middle = config.height // 2
         self.obs_dim = config.obs_dim
         self.num_actions = config.num_actions
-        self._own_cdf = np.cumsum([lv.own for lv in config.levers], axis=1)
-        self._other_cdf = np.cumsum([lv.other for lv in config.levers], axis=1)
+        own, other = (np.cumsum([getattr(lv, side) for lv in config.levers], axis=1) for side in ("own", "other"))
+        self._own_cdf, self._other_cdf = own / own[:, -1:], other / other[:, -1:]
+        """Normalised: a distribution summing to 1 within rounding still covers [0, 1) exactly."""
         cells = self.width * self.height
         self._cell_xy = np.stack([np.arange(cells) % self.width, np.arange(cells) // self.width], -1)
         moved = self._cell_xy[:, None, :] + np.concatenate([MOVES, np.zeros((len(config.levers), 2), np.int64)])

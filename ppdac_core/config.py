@@ -26,6 +26,9 @@ EFFECTS = ("coin", "bomb", "star", "nothing")
 class ConfigError(ValueError):
     """A bad configuration value; its message is one line meant for the user."""
 
+    def __init__(self, message: str) -> None:
+        super().__init__(message.replace("\r", "\\r").replace("\n", "\\n"))
+
 
 def check(predicate: Callable[[Any], bool], allowed: str) -> dict[str, Any]:
     """Field metadata: `predicate` must hold for the value, `allowed` says what may be given."""
@@ -277,11 +280,16 @@ def _convert(value: Any, annotation: Any, key: str, where: str) -> Any:
             return value
         if isinstance(value, float) and value.is_integer():
             return int(value)
-        raise ConfigError(f"{where}: {key} = {value!r}; allowed: an integer")
+        raise ConfigError(f"{where}: {key} = {_short(value)}; allowed: an integer")
     if annotation is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-            return float(value)
-        raise ConfigError(f"{where}: {key} = {value!r}; allowed: a finite number")
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if math.isfinite(number):
+                return number
+        raise ConfigError(f"{where}: {key} = {_short(value)}; allowed: a finite number")
     if annotation is str:
         if isinstance(value, str):
             return value
@@ -294,6 +302,19 @@ def _convert(value: Any, annotation: Any, key: str, where: str) -> Any:
             return tuple(_lever(item, f"{key}[{i}]", where) for i, item in enumerate(value))
         return tuple(_convert(item, item_type, key, where) for item in value)
     raise TypeError(f"unsupported config annotation {annotation!r}")
+
+
+def _short(value: Any) -> str:
+    """repr of a value, cut short (TOML integers may have hundreds of digits)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _table(value: Any, key: str, where: str) -> dict[str, Any]:
+    """`value` if it is a TOML table, else a one-line ConfigError."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: {key} = {_short(value)}; allowed: a table")
+    return value
 
 
 def _distribution(value: Any, key: str, where: str) -> tuple[float, ...]:
@@ -333,7 +354,7 @@ def build(cls: type, table: Mapping[str, Any], where: str, prefix: str = "") -> 
         value = _convert(table[name], hints[name], prefix + name, where)
         if "check" in spec.metadata and not spec.metadata["check"](value):
             raise ConfigError(
-                f"{where}: {prefix}{name} = {table[name]!r}; allowed: {spec.metadata['allowed']}"
+                f"{where}: {prefix}{name} = {_short(table[name])}; allowed: {spec.metadata['allowed']}"
             )
         values[name] = value
     try:
@@ -462,19 +483,25 @@ def load_experiments(path: Path | None = None) -> Experiments:
     for key in data:
         if key not in allowed_top:
             raise ConfigError(f"{where}: unknown table [{key}]; allowed: {', '.join(sorted(allowed_top))}")
-    train = build(TrainConfig, data.get("train", {}), where, "train.")
-    algo_tables = data.get("algos", {})
-    for name in algo_tables:
+    tables = {key: _table(data.get(key, {}), key, where) for key in allowed_top}
+    train = build(TrainConfig, tables["train"], where, "train.")
+    for name in tables["algos"]:
         if name not in ALGO_CONFIGS:
             raise ConfigError(f"{where}: unknown algorithm [algos.{name}]; allowed: {', '.join(ALGORITHMS)}")
     algos = {
-        name: build(cls, algo_tables.get(name, {}), where, f"algos.{name}.")
+        name: build(cls, _table(tables["algos"].get(name, {}), f"algos.{name}", where), where, f"algos.{name}.")
         for name, cls in ALGO_CONFIGS.items()
     }
-    envs = {name: _preset(name, table, train, where) for name, table in data.get("envs", {}).items()}
+    envs = {
+        name: _preset(name, _table(table, f"envs.{name}", where), train, where)
+        for name, table in tables["envs"].items()
+    }
     if not envs:
         raise ConfigError(f"{where}: no [envs.*] presets; at least one is needed")
-    sweeps = {name: _sweep(name, table, envs, where) for name, table in data.get("sweeps", {}).items()}
+    sweeps = {
+        name: _sweep(name, _table(table, f"sweeps.{name}", where), envs, where)
+        for name, table in tables["sweeps"].items()
+    }
     return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=sweeps)
 
 
@@ -491,13 +518,15 @@ def _preset(name: str, table: Mapping[str, Any], train: TrainConfig, where: str)
     prefix = f"envs.{name}."
     table = dict(table)
     kind = table.pop("kind", None)
-    if kind not in ENV_KINDS:
-        raise ConfigError(f"{where}: {prefix}kind = {kind!r}; allowed: {', '.join(ENV_KINDS)}")
-    budget = _convert(table.pop("budget", train.steps), int, prefix + "budget", where)
-    eval_every = _convert(table.pop("eval_every", train.eval_every), int, prefix + "eval_every", where)
-    if budget <= 0 or eval_every <= 0:
-        raise ConfigError(f"{where}: {prefix}budget and eval_every must be integers >= 1")
-    overrides = table.pop("train", {})
+    if not isinstance(kind, str) or kind not in ENV_KINDS:
+        raise ConfigError(f"{where}: {prefix}kind = {_short(kind)}; allowed: {', '.join(ENV_KINDS)}")
+    counts = {}
+    for name, default in (("budget", train.steps), ("eval_every", train.eval_every)):
+        counts[name] = _convert(table.pop(name, default), int, prefix + name, where)
+        if counts[name] <= 0:
+            raise ConfigError(f"{where}: {prefix}{name} = {counts[name]}; allowed: an integer >= 1")
+    budget, eval_every = counts["budget"], counts["eval_every"]
+    overrides = _table(table.pop("train", {}), prefix + "train", where)
     build(TrainConfig, dataclasses.asdict(train) | overrides, where, prefix + "train.")
     env = build(ENV_KINDS[kind], table, where, prefix)
     return EnvPreset(name=name, env=env, budget=budget, eval_every=eval_every, train=overrides)
