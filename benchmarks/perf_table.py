@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ppdac_core.bench import bench
 
-CASES = [
+CASES = [  # algo, env, stacked runs, processes they are split over
     ("ppdac", "coin2", 1, 1),
     ("iac", "coin2", 1, 1),
     ("seac", "coin2", 1, 1),
@@ -36,14 +36,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20_000)
     args = parser.parse_args()
     rows = []
-    print("| algo | env | runs | threads | env steps/s | CPU s / 1k steps | peak MB | first step s | bare env steps/s (4 / 1024 copies) |")
+    print("| algo | env | runs | processes | env steps/s | CPU s / 1k steps | peak MB | first step s | bare env steps/s (4 / 1024 copies) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for algo, env, runs, threads in CASES:
+    for algo, env, runs, processes in CASES:
         steps = args.steps if runs == 1 else max(args.steps // 4, 5000)
-        r = bench(algo, env, runs, steps, args.repeats, threads)
+        r = bench(algo, env, runs, steps, args.repeats, processes=processes)
         rows.append(asdict(r))
         print(
-            f"| {algo} | {env} | {runs} | {threads} | {r.steps_per_second:,.0f} | {r.cpu_s_per_1000:.3f} | "
+            f"| {algo} | {env} | {runs} | {processes} | {r.steps_per_second:,.0f} | {r.cpu_s_per_1000:.3f} | "
             f"{r.peak_rss_mb:,.0f} | {r.first_step_s:.2f} | {r.bare_env_steps_per_second:,.0f} / "
             f"{r.bare_env_1024_steps_per_second:,.0f} |",
             flush=True,

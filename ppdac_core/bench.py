@@ -40,6 +40,7 @@ class BenchResult:
     algo: str
     env: str
     runs: int
+    processes: int
     threads: int
     steps: int
     repeats: int
@@ -112,20 +113,40 @@ def _cpu() -> float:
 
 
 def bench(
-    algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int = 3, threads: int = 1
+    algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int = 3, threads: int = 1, processes: int = 1
 ) -> BenchResult:
-    """Medians over `repeats` fresh processes, plus the bare env's speed."""
+    """Medians over `repeats` fresh measurements, plus the bare env's speed.
+
+    With `processes` > 1 the runs are split over that many concurrent processes
+    (as `ppdac sweep --workers` does): speeds add up, CPU time and memory are
+    per process.
+    """
     samples = []
     for _ in range(repeats):
         launched = time.time()
-        out = subprocess.run(
-            [sys.executable, "-m", "ppdac_core.bench", algo, env, str(runs), str(steps), repr(launched), str(threads)],
-            capture_output=True, text=True, check=False,
+        shares = [runs // processes + (p < runs % processes) for p in range(processes)]
+        children = [
+            subprocess.Popen(
+                [sys.executable, "-m", "ppdac_core.bench", algo, env, str(share), str(steps), repr(launched), str(threads)],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            )
+            for share in shares if share > 0
+        ]
+        parts = []
+        for child_process in children:
+            out, err = child_process.communicate()
+            if child_process.returncode != 0:
+                last = (err.strip().splitlines() or ["no output"])[-1]
+                raise RuntimeError(f"benchmark process failed: {last}")
+            parts.append(TrainSample(**json.loads(out.strip().splitlines()[-1])))
+        samples.append(
+            TrainSample(
+                first_step_s=max(p.first_step_s for p in parts),
+                steps_per_second=sum(p.steps_per_second for p in parts),
+                cpu_s_per_1000=statistics.mean(p.cpu_s_per_1000 for p in parts),
+                peak_rss_mb=max(p.peak_rss_mb for p in parts),
+            )
         )
-        if out.returncode != 0:
-            last = (out.stderr.strip().splitlines() or ["no output"])[-1]
-            raise RuntimeError(f"benchmark process failed: {last}")
-        samples.append(TrainSample(**json.loads(out.stdout.strip().splitlines()[-1])))
     from ppdac_core.config import load_experiments
 
     copies = load_experiments().resolve(algo, env).train.num_envs
@@ -134,7 +155,7 @@ def bench(
         return statistics.median(getattr(s, field) for s in samples)
 
     return BenchResult(
-        algo=algo, env=env, runs=runs, threads=threads, steps=steps, repeats=repeats,
+        algo=algo, env=env, runs=runs, processes=processes, threads=threads, steps=steps, repeats=repeats,
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         bare_env_steps_per_second=bare_env_speed(env, copies, 5000),
