@@ -271,6 +271,38 @@ class LBFVecEnv:
                 steps[b] = 0
         return obs, rewards, terminated, truncated, infos
 
+    def state_dict(self) -> dict:
+        """Every copy's game state and random-stream position, as tensors and plain values."""
+        import torch
+
+        copies = []
+        for env in self.envs:
+            copies.append({
+                "field": torch.from_numpy(env.field.copy()),
+                "players": torch.tensor([[*p.position, p.level] for p in env.players], dtype=torch.int64),
+                "scores": [float(p.score) for p in env.players],
+                "rewards": [float(p.reward) for p in env.players],
+                "current_step": int(env.current_step),
+                "game_over": bool(env._game_over),
+                "food_spawned": float(env._food_spawned),
+                "rng": env.np_random.bit_generator.state,
+            })
+        return {"copies": copies, "steps": list(self._steps)}
+
+    def load_state_dict(self, state: dict) -> None:
+        for env, saved in zip(self.envs, state["copies"]):
+            env.field = saved["field"].numpy().copy()
+            for player, (y, x, level), score, reward in zip(
+                env.players, saved["players"].tolist(), saved["scores"], saved["rewards"]
+            ):
+                player.setup((y, x), level, env.field_size)
+                player.score, player.reward = score, reward
+            env.current_step, env._game_over = saved["current_step"], saved["game_over"]
+            env._food_spawned = saved["food_spawned"]
+            env.np_random.bit_generator.state = saved["rng"]
+            env._gen_valid_moves()
+        self._steps = list(state["steps"])
+
     @property
     def t(self) -> np.ndarray:
         """(B,) steps taken in each copy's current episode."""

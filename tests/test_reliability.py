@@ -18,7 +18,7 @@ from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError, EvalResult
-from ppdac_core.trainer import train, train_group
+from ppdac_core.trainer import Interrupted, train, train_group
 
 runner = CliRunner()
 RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
@@ -183,3 +183,21 @@ def test_concurrent_writers_lose_no_evaluation(db_url: str) -> None:
         assert raw.execute("select count(*) from evaluations").fetchone() == (sum(counts),)
         assert raw.execute("select count(*) from runs where status != 'finished'").fetchone() == (0,)
     assert min(counts) > 0
+
+
+@pytest.mark.parametrize("env", ["lbf2", "coin3"])
+def test_stop_between_evaluations_then_resume_matches_a_straight_run(
+    env: str, experiments: Experiments, tmp_path: Path
+) -> None:
+    algo = "iac" if env == "lbf2" else "ppdac"
+    config = experiments.resolve(algo, env, {"steps": 1500, "eval_every": 500, "eval_episodes": 5, "seed": 2})
+    url = f"sqlite:///{tmp_path / 'stopped.db'}"
+    db = Database(url)
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group([config], db, checkpoint_dir=tmp_path / "ckpt", stop=lambda: next(updates) >= 7)
+    assert db.run(1).status == "interrupted" and db.run(1).steps_done == 800  # the 8th update asked to stop
+    train_group([config], db, checkpoint_dir=tmp_path / "ckpt", resume=[1])
+    other = f"sqlite:///{tmp_path / 'straight.db'}"
+    run_id = train(config, Database(other)).run_id
+    assert evaluations(str(tmp_path / "stopped.db"), 1) == evaluations(str(tmp_path / "straight.db"), run_id)
