@@ -2,12 +2,12 @@
 
 import math
 import os
+import re
 import signal
 import sqlite3
 import subprocess
 import sys
 import time
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError, EvalResult
+from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError
 from ppdac_core.trainer import Interrupted, train, train_group
 
 runner = CliRunner()
@@ -162,27 +162,14 @@ def test_an_unwritable_database_path_is_a_one_line_error() -> None:
     assert "cannot create /proc/ppdac" in result.output and len(result.output.strip().splitlines()) == 1
 
 
-def _writer(url: str, worker: int, seconds: float) -> int:
-    db = Database(url)
-    written = 0
-    deadline = time.time() + seconds
-    while time.time() < deadline:
-        run_id = db.start_run("iac", "coin2", worker, "{}", 1000)
-        for step in range(1, 6):
-            db.add_evaluation(run_id, step * 100, EvalResult(1, float(step), 0.0, [float(step)]), {}, 0.0)
-            written += 1
-        db.finish_run(run_id, "finished", 500, 1.0)
-    return written
-
-
-def test_concurrent_writers_lose_no_evaluation(db_url: str) -> None:
-    Database(db_url)
-    with get_context("spawn").Pool(4) as pool:
-        counts = pool.starmap(_writer, [(db_url, w, 3.0) for w in range(4)])
-    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
-        assert raw.execute("select count(*) from evaluations").fetchone() == (sum(counts),)
-        assert raw.execute("select count(*) from runs where status != 'finished'").fetchone() == (0,)
-    assert min(counts) > 0
+def test_concurrent_writers_lose_no_evaluation() -> None:
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "db_concurrency.py"
+    out = subprocess.run([sys.executable, str(script), "--processes", "4", "--seconds", "3"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    written, stored = re.search(r"([\d,]+) evaluations written, ([\d,]+) stored", out.stdout).groups()
+    assert written == stored and int(written.replace(",", "")) > 0
+    assert out.stdout.strip().endswith("lost 0")
 
 
 @pytest.mark.parametrize("env", ["lbf2", "coin3"])
