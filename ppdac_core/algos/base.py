@@ -20,6 +20,7 @@ from torch import nn
 
 from ppdac_core.config import RunConfig
 from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
+from ppdac_core.optim import Adam
 from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, time_major
 
 Metrics = dict[str, torch.Tensor]
@@ -43,7 +44,7 @@ class ActorCritic:
         self.critic = StackedMLP(self.members, obs_dim, train.hidden, 1)
         self.networks: list[nn.Module] = [self.actor, self.critic, *self.extra_networks(obs_dim)]
         params = [p for net in self.networks for p in net.parameters()]
-        self.optimizer = torch.optim.Adam(params, lr=train.lr, eps=train.adam_eps, foreach=True)
+        self.optimizer = Adam(params, lr=train.lr, eps=train.adam_eps)
 
     def per_member(self, values: Sequence[float]) -> torch.Tensor:
         """A per-run hyperparameter as a (G,) tensor, repeated for each agent of the run."""
@@ -68,7 +69,7 @@ class ActorCritic:
     def update(self, rollout: Rollout) -> Metrics:
         """One gradient step of every member on its loss; returns per-member diagnostics."""
         loss, metrics = self.loss(rollout)
-        self.optimizer.zero_grad(set_to_none=True)
+        self.optimizer.zero_grad()
         loss.backward()
         for net in self.networks:
             clip_grad_norm_per_member(net.parameters(), self.train.max_grad_norm)

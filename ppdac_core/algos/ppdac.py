@@ -28,6 +28,7 @@ from torch import nn
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
 from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
+from ppdac_core.optim import Adam
 from ppdac_core.privacy import composed_epsilon, epsilon, randomized_response
 from ppdac_core.rollout import Rollout, member_major, time_major
 from ppdac_core.server import TrajectoryServer
@@ -83,9 +84,7 @@ class PPDAC(ActorCritic):
         self.estimators = StackedMLP(
             self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh()
         )
-        self.estimator_optimizer = torch.optim.Adam(
-            self.estimators.parameters(), lr=self.train.lr, eps=self.train.adam_eps, foreach=True
-        )
+        self.estimator_optimizer = Adam(self.estimators.parameters(), lr=self.train.lr, eps=self.train.adam_eps)
         self.servers: list[TrajectoryServer] = []
         self.answer_generators: list[torch.Generator] = []
         for config, p in zip(configs, params):
@@ -146,7 +145,7 @@ class PPDAC(ActorCritic):
         p, m = pairs.shape[1], pairs.shape[3]
         sums = self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m).sum(-1)
         losses = preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
-        self.estimator_optimizer.zero_grad(set_to_none=True)
+        self.estimator_optimizer.zero_grad()
         losses.sum().backward()
         clip_grad_norm_per_member(self.estimators.parameters(), self.train.max_grad_norm)
         self.estimator_optimizer.step()
