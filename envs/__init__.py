@@ -10,7 +10,11 @@ from ppdac_core.config import CoinEnvConfig, EnvConfig
 
 
 class VecEnv(Protocol):
-    """What the training loop needs of an environment: gymnasium's vector names, per-agent arrays."""
+    """What the training loop needs of an environment: gymnasium's vector names, per-agent arrays.
+
+    `reset(seed)` takes one seed, or one per run for copies laid out run by run,
+    and a copy's random stream may depend only on its run's seed and its index.
+    """
 
     num_envs: int
     num_agents: int
@@ -22,6 +26,12 @@ class VecEnv(Protocol):
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]: ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly, as tensors and plain values (for checkpoints)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 def make_vec_env(config: EnvConfig, num_envs: int) -> VecEnv:

@@ -178,8 +178,6 @@ class Trainer:
 
     def state_dict(self) -> dict:
         """Everything needed to continue exactly: counters, observations, env and algorithm state."""
-        if not hasattr(self.env, "state_dict"):
-            raise CheckpointError(f"{self.configs[0].env.kind} environments cannot be checkpointed yet")
         return {
             "steps": self.steps,
             "evals_done": self.evals_done,
@@ -302,10 +300,8 @@ def train_group(
             trainer.load_state_dict(state["trainer"])
             sums, count, start = state["sums"], state["count"], start - state["wall_time"]
             db.reopen(run_ids, trainer.steps)
-        elif path is not None and hasattr(trainer.env, "state_dict"):
+        elif path is not None:
             db.set_checkpoint(run_ids, str(path))
-        else:
-            path = None
 
         def checkpoint() -> None:
             if path is not None:
