@@ -194,12 +194,12 @@ class CoinGatheringVecEnv:
         s = self.state
         cell = s.pos[..., 1] * self.width + s.pos[..., 0]
         s.pos = self._cell_xy[self._successor[cell, actions]]
-        got_coin = s.coin & (s.coin_pos == s.pos).all(-1)
+        x, y = s.pos[..., 0], s.pos[..., 1]
+        got_coin = s.coin & (s.coin_pos[..., 0] == x) & (s.coin_pos[..., 1] == y)
         s.coin &= ~got_coin
-        x = s.pos[..., 0]
-        bomb_here = (s.pos[..., 1] == self.middle) & s.bombs[self._b, self._a, x]
+        bomb_here = (y == self.middle) & s.bombs[self._b, self._a, x]
         s.bombs[self._b, self._a, x] &= ~bomb_here
-        got_star = s.star & (s.star_pos == s.pos).all(-1)
+        got_star = s.star & (s.star_pos[..., 0] == x) & (s.star_pos[..., 1] == y)
         if got_star.any():
             s.star &= ~got_star
             s.bombs &= ~got_star[..., None]
@@ -243,8 +243,9 @@ class CoinGatheringVecEnv:
         free[r, a, coin_cell] &= ~coin
         free[r, a, star_cell] &= ~star
         free[..., self.middle * self.width:(self.middle + 1) * self.width] &= ~s.bombs[rows]
-        counts = free.sum(-1)
-        chosen = (free.cumsum(-1) > (draws * counts)[..., None].astype(np.int64)).argmax(-1)
+        running = free.cumsum(-1, dtype=np.int16)
+        counts = running[..., -1]
+        chosen = (running > (draws * counts).astype(np.int16)[..., None]).argmax(-1)
         placed = self._cell_xy[chosen]
         found = counts > 0
         for kind, present, where in ((COIN, s.coin, s.coin_pos), (STAR, s.star, s.star_pos)):
