@@ -1149,8 +1149,9 @@ def test_stacking_runs_into_one_batch_changes_nothing(config, runs, per_run, see
     seeds = seeds[:runs]
     stacked = CoinGatheringVecEnv(config, runs * per_run)
     alone = [CoinGatheringVecEnv(config, per_run) for _ in seeds]
-    outs = [stacked.reset(seed=seeds)[0]]
-    outs_alone = [[env.reset(seed=s)[0]] for env, s in zip(alone, seeds)]
+    first = stacked.reset(seed=seeds)[0]
+    for r, (env, s) in enumerate(zip(alone, seeds)):
+        np.testing.assert_array_equal(first[r * per_run:(r + 1) * per_run], env.reset(seed=s)[0])
     gen = np.random.default_rng(action_seed)
     for _ in range(steps):
         actions = gen.integers(0, config.num_actions, (runs * per_run, config.agents))
@@ -1162,7 +1163,7 @@ def test_stacking_runs_into_one_batch_changes_nothing(config, runs, per_run, see
                 np.testing.assert_array_equal(got[part], want)
 
 
-# =========================================================================== known bugs
+# =========================================================================== inputs that once broke the loader
 
 
 @pytest.mark.parametrize(
