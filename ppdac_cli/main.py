@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from ppdac_cli import bench, inspect, plot, privacy, run, sweep
+from ppdac_cli import bench, inspect, plot, privacy, reproduce, run, sweep
 
 app = typer.Typer(
     help="Privacy-preserving decentralized actor-critic: train, sweep, plot and account for privacy.",
@@ -23,6 +23,7 @@ app.command("plot")(plot.plot)
 app.command("export")(plot.export)
 app.command("privacy-eps")(privacy.privacy_eps)
 app.command("bench")(bench.bench)
+app.command("reproduce")(reproduce.reproduce)
 
 
 def main() -> None:

@@ -5,18 +5,19 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
+from collections.abc import Callable, Sequence
 from enum import Enum
 from typing import Annotated, Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from sqlalchemy import select
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
 from ppdac_core.config import SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
-from ppdac_core.storage import Database, Sweep
-from ppdac_core.sweep import Job, plan_sweep, run_local, run_ray, sweep_progress
+from ppdac_core.storage import Database, Run, Sweep
+from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_progress
 
 
 class Backend(str, Enum):
@@ -70,11 +71,35 @@ def sweep(
     )
     if not plan.jobs:
         return
-    failures: list[str] = []
+    failed = execute_plan(
+        plan, database, db, workers, backend, address,
+        lambda: sweep_progress(database, plan.sweep_id),
+        lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}",
+    )
+    if failed:
+        raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
+    console.print(f"sweep {plan.sweep_id} complete: `ppdac plot --sweep {plan.sweep_id}` draws it")
+
+
+def execute_plan(
+    plan: Plan,
+    database: Database,
+    db: str,
+    workers: int,
+    backend: Backend,
+    address: str | None,
+    runs: Callable[[], Sequence[Run]],
+    label: Callable[[Run], str],
+) -> str | None:
+    """Run a plan's jobs in the background with a progress bar per run (read from the database).
+
+    Returns None when every run finished, else a one-line account of what did not.
+    """
+    unfinished: list[str] = []
     errors: list[BaseException] = []
 
     def on_done(job: Job, statuses: list[str]) -> None:
-        failures.extend(f"{spec.key}={v}" for v, s in zip(job.values, statuses) if s != "finished")
+        unfinished.extend(s for s in statuses if s != "finished")
 
     def execute() -> None:
         try:
@@ -90,30 +115,30 @@ def sweep(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TextColumn("{task.fields[status]}"), console=console,
     )
-    tasks: dict[tuple[float, int], int] = {}
+    tasks: dict[str, TaskID] = {}
+
+    def refresh() -> None:
+        for run in runs():
+            key = label(run)
+            if key not in tasks:
+                tasks[key] = bars.add_task(key, total=run.total_steps, status="")
+            bars.update(tasks[key], completed=run.steps_done, status=run.status)
+
     try:
         with bars:
             worker.start()
             while worker.is_alive():
-                _refresh(bars, tasks, database, plan.sweep_id, spec)
+                refresh()
                 worker.join(timeout=1.0)
-            _refresh(bars, tasks, database, plan.sweep_id, spec)
+            refresh()
     except KeyboardInterrupt:
         console.print("[yellow]interrupted[/]: run the same command again to resume")
         raise typer.Exit(130) from None
     if errors:
-        raise fail(f"sweep {plan.sweep_id} stopped: {type(errors[0]).__name__}: {errors[0]}")
-    if failures:
-        raise fail(f"sweep {plan.sweep_id}: runs did not finish ({', '.join(failures)}); run again to retry them")
-    console.print(f"sweep {plan.sweep_id} complete: `ppdac plot --sweep {plan.sweep_id}` draws it")
-
-
-def _refresh(bars: Progress, tasks: dict, db: Database, sweep_id: int, spec: SweepConfig) -> None:
-    for run in sweep_progress(db, sweep_id):
-        key = (run.sweep_value, run.seed)
-        if key not in tasks:
-            tasks[key] = bars.add_task(f"{spec.key}={run.sweep_value:g} seed {run.seed}", total=run.total_steps, status="")
-        bars.update(tasks[key], completed=run.steps_done, status=run.status)
+        return f"stopped: {type(errors[0]).__name__}: {errors[0]}"
+    if unfinished:
+        return f"{len(unfinished)} runs did not finish ({', '.join(sorted(set(unfinished)))})"
+    return None
 
 
 def sweeps(db: DbOption = DEFAULT_DB) -> None:

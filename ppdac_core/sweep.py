@@ -33,7 +33,8 @@ class Job:
 
 @dataclass(frozen=True)
 class Plan:
-    sweep_id: int
+    sweep_id: int | None
+    """The sweep the jobs belong to; None for runs that belong to no sweep."""
     total: int
     """Runs the sweep has in all."""
     done: int
@@ -81,16 +82,20 @@ def plan_sweep(
                 continue
             overrides = {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value}
             pending.append((float(value), experiments.resolve("ppdac", sweep.env, overrides)))
+    total = len(sweep.values) * sweep.seeds
+    return Plan(sweep_id=sweep_id, total=total, done=total - len(pending), jobs=pack(pending, workers, stack))
+
+
+def pack(pending: Sequence[tuple[float, RunConfig]], workers: int, stack: bool = True) -> tuple[Job, ...]:
+    """Group (value, config) pairs that can be stacked, and split the groups so `workers` stay busy."""
     groups: dict[str, list[tuple[float, RunConfig]]] = {}
     for index, (value, config) in enumerate(pending):
         groups.setdefault(group_key(config) if stack else str(index), []).append((value, config))
-    jobs = [
+    return tuple(
         Job(configs=tuple(c.to_json() for _, c in chunk), values=tuple(v for v, _ in chunk))
         for members in groups.values()
         for chunk in _split(members, max(1, workers // len(groups)) if stack else 1)
-    ]
-    total = len(sweep.values) * sweep.seeds
-    return Plan(sweep_id=sweep_id, total=total, done=total - len(pending), jobs=tuple(jobs))
+    )
 
 
 def _split(items: list, parts: int) -> list[list]:
@@ -105,10 +110,11 @@ def _split(items: list, parts: int) -> list[list]:
     return out
 
 
-def run_job(job: Job, db_url: str, sweep_id: int) -> list[str]:
+def run_job(job: Job, db_url: str, sweep_id: int | None) -> list[str]:
     """Train one job's stacked group into the database at `db_url`; returns the runs' statuses."""
     configs = [RunConfig.from_json(text) for text in job.configs]
-    results = train_group(configs, Database(db_url), sweep=(sweep_id, job.values))
+    sweep = (sweep_id, job.values) if sweep_id is not None else None
+    results = train_group(configs, Database(db_url), sweep=sweep)
     return [r.status for r in results]
 
 

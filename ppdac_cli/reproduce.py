@@ -1,0 +1,73 @@
+"""`ppdac reproduce FIGURE`: run (or resume) the experiment behind one of the paper's figures and draw it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
+from ppdac_cli.plot import Selection, _draw, _select
+from ppdac_cli.sweep import Backend, execute_plan
+from ppdac_core.config import ConfigError, RunConfig, load_experiments
+from ppdac_core.report import group_runs
+from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure, figure_runs, plan_figure
+from ppdac_core.storage import Database
+
+FIT_HOURS = 4.0
+"""The default budget is the paper's when that fits in this many hours on 2 cores."""
+
+
+def reproduce(
+    name: Annotated[str, typer.Argument(metavar="FIGURE", help=f"One of {', '.join(FIGURES)}.")],
+    budget: Annotated[
+        Optional[str], typer.Option(help=f"paper or quick (default: paper if it fits {FIT_HOURS:g} h, else quick).")
+    ] = None,
+    seeds: Annotated[int, typer.Option(help="Seeds per curve.")] = 3,
+    steps: Annotated[Optional[int], typer.Option(help="Steps per run, instead of a named budget.")] = None,
+    workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = os.cpu_count() or 1,
+    out: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("results/plots"),
+    db: DbOption = DEFAULT_DB,
+    config: ConfigOption = None,
+) -> None:
+    """Run the runs of one paper figure (resumable: finished runs are kept) and render the figure."""
+    with user_errors():
+        experiments = load_experiments(config)
+        fig = figure(name)
+        for option, value in (("seeds", seeds), ("workers", workers), ("steps", steps or 1)):
+            if value <= 0:
+                raise ConfigError(f"--{option} {value}; allowed: an integer >= 1")
+        if budget is None:
+            paper = budget_steps(experiments, fig, "paper")
+            fits = fig.sweep is not None or estimate_hours(figure_runs(experiments, fig, paper, seeds)) <= FIT_HOURS
+            budget = "paper" if fits and fig.sweep is None else "quick"
+        if steps is None:
+            steps = budget_steps(experiments, fig, budget)
+        else:
+            budget = "custom"
+        database = Database(db)
+        plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers)
+    left = [RunConfig.from_json(text) for job in plan.jobs for text in job.configs]
+    console.print(
+        f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget); "
+        f"{plan.done} finished already; expect about {estimate_hours(left):.1f} h on 2 cores"
+    )
+    if plan.jobs:
+        wanted = {c.to_json() for c in configs}
+        failed = execute_plan(
+            plan, database, db, workers, Backend.local, None,
+            lambda: [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "running"],
+            lambda run: f"{run.algo} seed {run.seed} run {run.id}",
+        )
+        if failed:
+            raise fail(f"{fig.name}: {failed}; run the same command again to resume")
+    if plan.sweep_id is not None:
+        selection = _select(db, None, None, None, plan.sweep_id)
+    else:
+        wanted = {c.to_json() for c in configs}
+        runs = [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "finished"]
+        selection = Selection(group_runs(runs), None)
+    for path, what in _draw(selection, out / fig.name if plan.sweep_id is None else out, ("png", "svg", "csv")):
+        console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)

@@ -1,0 +1,111 @@
+"""The experiments behind the paper's figures (SPEC 5), as plans of runs.
+
+Figure 3 compares IAC, SEAC and PPDAC (ζ ∈ {0, 0.2, 0.4, 0.8}) on one
+environment; Figure 4 is one of the coin2 ablations, i.e. a sweep. A figure's
+runs are resumable: a run whose fully resolved configuration already finished
+in the database is not run again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from sqlalchemy import select
+
+from ppdac_core.config import ConfigError, Experiments, RunConfig
+from ppdac_core.storage import Database, Run
+from ppdac_core.sweep import Plan, pack, plan_sweep
+
+ZETAS = (0.0, 0.2, 0.4, 0.8)
+COMPARISON: tuple[tuple[str, Mapping[str, float]], ...] = (
+    ("iac", {}), ("seac", {}), *(("ppdac", {"zeta": z}) for z in ZETAS)
+)
+BUDGETS = ("paper", "quick")
+
+
+@dataclass(frozen=True)
+class Figure:
+    name: str
+    env: str
+    quick_steps: int
+    """The documented smaller budget of `--budget quick`."""
+    sweep: str | None = None
+    """For Figure 4: the swept parameter; otherwise the figure compares COMPARISON."""
+
+
+FIGURES = {
+    f.name: f
+    for f in (
+        Figure("fig3a", "coin2", 1_000_000),
+        Figure("fig3b", "coin3", 1_000_000),
+        Figure("fig3c", "lbf2", 1_000_000),
+        Figure("fig3d", "lbf3", 2_000_000),
+        Figure("fig3e", "lbf3_4", 2_000_000),
+        Figure("fig3f", "lbf2_coop", 2_000_000),
+        Figure("fig4-lambda", "coin2", 200_000, sweep="lambda"),
+        Figure("fig4-trajectory", "coin2", 200_000, sweep="trajectory-length"),
+        Figure("fig4-rho", "coin2", 200_000, sweep="rho"),
+    )
+}
+
+SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 60_000, ("coin", "ppdac"): 26_000,
+         ("lbf", "iac"): 12_000, ("lbf", "seac"): 11_000, ("lbf", "ppdac"): 9_000}
+"""Env steps/s of stacked runs on both cores of the development machine (`ppdac bench`), for estimates."""
+
+
+def figure(name: str) -> Figure:
+    if name not in FIGURES:
+        raise ConfigError(f"unknown figure {name!r}; allowed: {', '.join(FIGURES)}")
+    return FIGURES[name]
+
+
+def budget_steps(experiments: Experiments, fig: Figure, budget: str) -> int:
+    """Steps per run: the paper's (the preset's budget, or the sweep's) or the quick one."""
+    if budget not in BUDGETS:
+        raise ConfigError(f"--budget {budget!r}; allowed: {', '.join(BUDGETS)}")
+    if budget == "quick":
+        return fig.quick_steps
+    return experiments.sweeps[fig.sweep].steps if fig.sweep else experiments.envs[fig.env].budget
+
+
+def figure_runs(experiments: Experiments, fig: Figure, steps: int, seeds: int) -> list[RunConfig]:
+    """Every run of a Figure-3 comparison at `steps` steps per run."""
+    return [
+        experiments.resolve(algo, fig.env, {"seed": seed, "steps": steps, **overrides})
+        for algo, overrides in COMPARISON
+        for seed in range(1, seeds + 1)
+    ]
+
+
+def estimate_hours(configs: list[RunConfig]) -> float:
+    """Rough wall time on the 2-core machine, from SPEED."""
+    return sum(c.train.steps / SPEED[(c.env.kind, c.algo)] for c in configs) / 3600
+
+
+def finished_configs(db: Database, env: str) -> set[str]:
+    """Configurations (as stored JSON) of the finished runs on `env`."""
+    with db.session() as session:
+        return set(session.scalars(select(Run.config).where(Run.env == env, Run.status == "finished")))
+
+
+def plan_figure(
+    experiments: Experiments, db: Database, fig: Figure, steps: int, seeds: int, workers: int
+) -> tuple[Plan, list[RunConfig]]:
+    """The jobs still to run for `fig`, and all of its runs' configurations."""
+    if fig.sweep is not None:
+        base = experiments.sweeps[fig.sweep]
+        sweep = dataclasses.replace(base, steps=steps, seeds=seeds)
+        plan = plan_sweep(experiments, db, sweep, workers)
+        configs = [
+            experiments.resolve("ppdac", sweep.env, {"seed": s, "steps": steps, "eval_every": sweep.eval_every, sweep.key: v})
+            for v in sweep.values
+            for s in range(1, seeds + 1)
+        ]
+        return plan, configs
+    configs = figure_runs(experiments, fig, steps, seeds)
+    done = finished_configs(db, fig.env)
+    pending = [(0.0, c) for c in configs if c.to_json() not in done]
+    plan = Plan(sweep_id=None, total=len(configs), done=len(configs) - len(pending), jobs=pack(pending, workers))
+    return plan, configs

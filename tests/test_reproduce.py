@@ -1,0 +1,44 @@
+"""`ppdac reproduce`: a figure's runs, resumed by configuration, and the figure drawn."""
+
+import sqlite3
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from ppdac_cli.main import app
+from ppdac_core.config import Experiments
+from ppdac_core.reproduce import FIGURES, budget_steps, figure_runs
+
+runner = CliRunner()
+
+
+def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path) -> None:
+    args = ["reproduce", "fig3a", "--steps", "600", "--seeds", "1", "--workers", "2", "--out", str(tmp_path), "--db", db_url]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    assert "6 runs on coin2 at 600 steps each" in " ".join(first.output.split())
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        rows = raw.execute("select algo, status from runs order by id").fetchall()
+    assert sorted(a for a, _ in rows) == ["iac", "ppdac", "ppdac", "ppdac", "ppdac", "seac"]
+    assert {s for _, s in rows} == {"finished"}
+    png = tmp_path / "fig3a" / "coin2.png"
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and "6 finished already" in " ".join(again.output.split())
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        assert raw.execute("select count(*) from runs").fetchone() == (6,)
+
+
+def test_budgets_follow_spec(experiments: Experiments) -> None:
+    assert budget_steps(experiments, FIGURES["fig3a"], "paper") == 10_000_000
+    assert budget_steps(experiments, FIGURES["fig3f"], "paper") == 150_000_000
+    assert budget_steps(experiments, FIGURES["fig3c"], "quick") == 1_000_000
+    runs = figure_runs(experiments, FIGURES["fig3b"], 1000, 3)
+    assert len(runs) == 18 and {r.env_name for r in runs} == {"coin3"}
+    assert sorted({r.params.zeta for r in runs if r.algo == "ppdac"}) == [0.0, 0.2, 0.4, 0.8]
+
+
+def test_bad_figure_and_budget_are_one_line_errors(db_url: str) -> None:
+    for args, expected in ((["reproduce", "fig9"], "unknown figure 'fig9'"), (["reproduce", "fig3a", "--budget", "huge"], "--budget 'huge'")):
+        result = runner.invoke(app, [*args, "--db", db_url])
+        assert result.exit_code == 2 and expected in result.output and len(result.output.strip().splitlines()) == 1
