@@ -42,8 +42,12 @@ def bare_run(config, actions: np.ndarray, seed: int) -> float:
     envs = [ForagingEnv(**foraging_kwargs(config)) for _ in range(NUM_ENVS)]
     for env, s in zip(envs, copy_seeds(seed, NUM_ENVS)):
         env.reset(seed=s)
-    limit = config.episode_length
-    steps = [0] * NUM_ENVS
+    return bare_loop(envs, actions, config.episode_length)
+
+
+def bare_loop(envs: list, actions: np.ndarray, limit: int) -> float:
+    """Seconds to step `envs` one by one through `actions`, resetting each at its end or at `limit`."""
+    steps = [0] * len(envs)
     gc.collect()
     start = clock()
     for step_actions in actions:
@@ -95,22 +99,12 @@ def bookkeeping_us(config, actions: np.ndarray) -> float:
     env = LBFVecEnv(config, NUM_ENVS)
     env.envs = [_ReplayEnv(e) for e in env.envs]
     stand_ins = [_ReplayEnv(e) for e in LBFVecEnv(config, NUM_ENVS).envs]
-    limit, steps = config.episode_length, [0] * NUM_ENVS
     gc.collect()
     start = clock()
     for step_actions in actions:
         env.step(step_actions)
     wrapped = clock() - start
-    start = clock()
-    for step_actions in actions:
-        acts = step_actions.tolist()
-        for b, e in enumerate(stand_ins):
-            _obs, _rew, done, _trunc, _info = e.step(acts[b])
-            steps[b] += 1
-            if done or steps[b] >= limit:
-                e.reset()
-                steps[b] = 0
-    bare = clock() - start
+    bare = bare_loop(stand_ins, actions, config.episode_length)
     return (wrapped - bare) / len(actions) * 1e6
 
 

@@ -65,19 +65,19 @@ def plot(
         raise fail(f"--format {format_!r}; allowed: {', '.join(FORMATS)}")
     formats = FORMATS[format_] if format_ else DEFAULT_FORMATS
     if sweep is not None or run:
-        selections = [_select(db, env, algo, run, sweep)]
+        selections = [select_runs(db, env, algo, run, sweep)]
     else:
-        selections = [_select(db, env, algo, None, None, required=False)]
-        selections += [_select(db, env, algo, None, i, required=False) for i in _sweep_ids(db)]
+        selections = [select_runs(db, env, algo, None, None, required=False)]
+        selections += [select_runs(db, env, algo, None, i, required=False) for i in _sweep_ids(db)]
         if not any(s.groups for s in selections):
             raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}")
     written: list[tuple[Path, str]] = []
     for selection in selections:
-        written += _draw(selection, out, formats)
+        written += draw(selection, out, formats)
     _print_written(written)
 
 
-def _draw(selection: Selection, out: Path, formats: Sequence[str]) -> list[tuple[Path, str]]:
+def draw(selection: Selection, out: Path, formats: Sequence[str]) -> list[tuple[Path, str]]:
     """Write one selection's figures (and CSV); returns (path, description) per file."""
     images = [f for f in formats if f != "csv"]
     written: list[tuple[Path, str]] = []
@@ -122,7 +122,7 @@ def export(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Write the curves' numbers as CSV; with --sweep also its summary, to <out>-summary.csv."""
-    selection = _select(db, env, algo, run, sweep)
+    selection = select_runs(db, env, algo, run, sweep)
     curves = [curve(g) for g in selection.groups]
     written = [(write_curves_csv(curves, out), f"{len(curves)} curves")]
     if selection.sweep is not None:
@@ -131,7 +131,7 @@ def export(
     _print_written(written)
 
 
-def _select(
+def select_runs(
     db: str,
     env: str | None,
     algos: Sequence[str] | None,

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
-from ppdac_cli.plot import Selection, _draw, _select
+from ppdac_cli.plot import Selection, draw, select_runs
 from ppdac_cli.sweep import Backend, execute_plan
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
 from ppdac_core.report import group_runs
@@ -54,8 +54,8 @@ def reproduce(
         f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget); "
         f"{plan.done} finished already; expect about {estimate_hours(left):.1f} h on 2 cores"
     )
+    wanted = {c.to_json() for c in configs}
     if plan.jobs:
-        wanted = {c.to_json() for c in configs}
         failed = execute_plan(
             plan, database, db, workers, Backend.local, None,
             lambda: [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "running"],
@@ -64,10 +64,9 @@ def reproduce(
         if failed:
             raise fail(f"{fig.name}: {failed}; run the same command again to resume")
     if plan.sweep_id is not None:
-        selection = _select(db, None, None, None, plan.sweep_id)
+        selection = select_runs(db, None, None, None, plan.sweep_id)
     else:
-        wanted = {c.to_json() for c in configs}
         runs = [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "finished"]
         selection = Selection(group_runs(runs), None)
-    for path, what in _draw(selection, out / fig.name if plan.sweep_id is None else out, ("png", "svg", "csv")):
+    for path, what in draw(selection, out / fig.name if plan.sweep_id is None else out, ("png", "svg", "csv")):
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
