@@ -101,6 +101,12 @@ class CoinGatheringVecEnv:
         self._regions[COIN] = [below, above]
         self._regions[STAR] = [above, below]
         self._regions[BOMB] = [middle, middle]
+        self._cells = cells
+        self._room_offsets = np.arange(num_envs * self.num_agents) * cells
+        """Where each room's cells start in a flattened (copies, agents, cells) array."""
+        self._middle_cells = slice(self.middle * self.width, (self.middle + 1) * self.width)
+        self._columns = np.arange(self.width)
+        self._upper = np.triu(np.ones((cells, cells), np.float32))
         self._agent_ids = np.arange(self.num_agents)
         self._b, self._a = np.indices((num_envs, self.num_agents))
         self.keys = rng.stream_keys(np.random.SeedSequence().generate_state(1), num_envs, purpose=0)
@@ -186,14 +192,17 @@ class CoinGatheringVecEnv:
         obs[..., 8:] = s.bombs
         return obs
 
+    def _cell_of(self, xy: np.ndarray) -> np.ndarray:
+        """Flat cell indices of (..., 2) (x, y) cells."""
+        return xy[..., 1] * self.width + xy[..., 0]
+
     def _move_and_collect(self, actions: np.ndarray) -> np.ndarray:
         """Moves (a table of each cell's successor; off the grid is a no-op), then pick-ups.
 
         Returns rewards (B, N).
         """
         s = self.state
-        cell = s.pos[..., 1] * self.width + s.pos[..., 0]
-        s.pos = self._cell_xy[self._successor[cell, actions]]
+        s.pos = self._cell_xy[self._successor[self._cell_of(s.pos), actions]]
         x, y = s.pos[..., 0], s.pos[..., 1]
         got_coin = s.coin & (s.coin_pos[..., 0] == x) & (s.coin_pos[..., 1] == y)
         s.coin &= ~got_coin
@@ -229,32 +238,28 @@ class CoinGatheringVecEnv:
         such cell gets nothing.
         """
         s = self.state
-        pos, coin, star = s.pos[rows], s.coin[rows], s.star[rows]
+        coin, star = s.coin[rows], s.star[rows]
         effect = np.where((effect == COIN) & coin, NOTHING, effect)
         if (effect == NOTHING).all():
             return
-        a = self._agent_ids
-        r = np.arange(len(rows))[:, None]
-        half = (pos[..., 1] > self.middle).astype(np.int64)
-        free = self._regions[effect, half].copy()
-        free[r, a, pos[..., 1] * self.width + pos[..., 0]] = False
-        coin_cell = s.coin_pos[rows, :, 1] * self.width + s.coin_pos[rows, :, 0]
-        star_cell = s.star_pos[rows, :, 1] * self.width + s.star_pos[rows, :, 0]
-        free[r, a, coin_cell] &= ~coin
-        free[r, a, star_cell] &= ~star
-        free[..., self.middle * self.width:(self.middle + 1) * self.width] &= ~s.bombs[rows]
-        running = free.cumsum(-1, dtype=np.int16)
+        pos, coin_pos, star_pos = s.pos[rows], s.coin_pos[rows], s.star_pos[rows]
+        free = self._regions[effect, (pos[..., 1] > self.middle).astype(np.int64)]
+        flat = free.reshape(-1)
+        room = self._room_offsets[: flat.size // self._cells].reshape(coin.shape)
+        flat[room + self._cell_of(pos)] = False
+        flat[(room + self._cell_of(coin_pos))[coin]] = False
+        flat[(room + self._cell_of(star_pos))[star]] = False
+        free[..., self._middle_cells] &= ~s.bombs[rows]
+        running = (free.reshape(-1, self._cells).astype(np.float32) @ self._upper).reshape(free.shape)
+        """Free cells up to each cell: a BLAS product, exact for these small counts, beats cumsum."""
         counts = running[..., -1]
         chosen = (running > (draws * counts).astype(np.int16)[..., None]).argmax(-1)
         placed = self._cell_xy[chosen]
         found = counts > 0
-        for kind, present, where in ((COIN, s.coin, s.coin_pos), (STAR, s.star, s.star_pos)):
-            new = found & (effect == kind)
-            if new.any():
-                b_idx, a_idx = rows[np.nonzero(new)[0]], np.nonzero(new)[1]
-                present[b_idx, a_idx] = True
-                where[b_idx, a_idx] = placed[new]
+        new_coin, new_star = found & (effect == COIN), found & (effect == STAR)
+        s.coin[rows] = coin | new_coin
+        s.coin_pos[rows] = np.where(new_coin[..., None], placed, coin_pos)
+        s.star[rows] = star | new_star
+        s.star_pos[rows] = np.where(new_star[..., None], placed, star_pos)
         new_bomb = found & (effect == BOMB)
-        if new_bomb.any():
-            b_idx, a_idx = rows[np.nonzero(new_bomb)[0]], np.nonzero(new_bomb)[1]
-            s.bombs[b_idx, a_idx, placed[new_bomb][:, 0]] = True
+        s.bombs[rows] |= new_bomb[..., None] & (self._columns == placed[..., None, 0])
