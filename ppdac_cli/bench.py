@@ -7,9 +7,10 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import ConfigOption, console, user_errors
+from ppdac_cli.common import ConfigOption, DeviceOption, console, user_errors
 from ppdac_core.bench import bench as run_bench
 from ppdac_core.config import ConfigError, load_experiments
+from ppdac_core.trainer import resolve_device
 
 
 def bench(
@@ -20,6 +21,7 @@ def bench(
     repeats: Annotated[int, typer.Option(help="Fresh processes measured; medians are reported.")] = 3,
     threads: Annotated[int, typer.Option(help="Intra-op threads of torch (1 suits single runs).")] = 1,
     processes: Annotated[int, typer.Option(help="Split the runs over this many concurrent processes.")] = 1,
+    device: DeviceOption = "cpu",
     json_: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
     config: ConfigOption = None,
 ) -> None:
@@ -27,14 +29,15 @@ def bench(
     peak memory, time to first step, and the bare env's steps/s."""
     with user_errors():
         load_experiments(config).resolve(algo, env)
+        resolve_device(device)
         for name, value in (("runs", runs), ("steps", steps), ("repeats", repeats), ("threads", threads), ("processes", processes)):
             if value <= 0:
                 raise ConfigError(f"--{name} {value}; allowed: an integer >= 1")
-    result = run_bench(algo, env, runs, steps, repeats, threads, processes)
+    result = run_bench(algo, env, runs, steps, repeats, threads, processes, device)
     if json_:
         typer.echo(result.to_json())
         return
-    table = Table(title=f"{algo} on {env}: {runs} run(s) in {processes} process(es), {threads} thread(s), {steps:,} steps, median of {repeats}")
+    table = Table(title=f"{algo} on {env}: {runs} run(s) in {processes} process(es), {threads} thread(s) on {device}, {steps:,} steps, median of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_row("training env steps/s (all runs)", f"{result.steps_per_second:,.0f}")

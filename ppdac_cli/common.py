@@ -24,6 +24,9 @@ ConfigOption = Annotated[
     typer.Option("--config", help="experiments.toml to read (default: ./experiments.toml, else the bundled one)."),
 ]
 DEFAULT_DB = DEFAULT_URL
+DeviceOption = Annotated[
+    str, typer.Option("--device", help="Where the learner runs: cpu, cuda or cuda:N (envs and acting stay on the CPU).")
+]
 
 
 def fail(message: str) -> typer.Exit:

@@ -8,9 +8,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, fail, user_errors
 from ppdac_cli.plot import Selection, draw, select_runs
 from ppdac_cli.sweep import Backend, execute_plan
+from ppdac_core.trainer import resolve_device
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
 from ppdac_core.report import group_runs
 from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure, figure_runs, plan_figure
@@ -29,6 +30,7 @@ def reproduce(
     steps: Annotated[Optional[int], typer.Option(help="Steps per run, instead of a named budget.")] = None,
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = os.cpu_count() or 1,
     out: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("results/plots"),
+    device: DeviceOption = "cpu",
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
 ) -> None:
@@ -47,6 +49,7 @@ def reproduce(
             steps = budget_steps(experiments, fig, budget)
         else:
             budget = "custom"
+        resolve_device(device)
         database = Database(db)
         plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers)
     left = [RunConfig.from_json(text) for job in plan.jobs for text in job.configs]
@@ -60,6 +63,7 @@ def reproduce(
             plan, database, db, workers, Backend.local, None,
             lambda: [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "running"],
             lambda run: f"{run.algo} seed {run.seed} run {run.id}",
+            device,
         )
         if failed:
             raise fail(f"{fig.name}: {failed}; run the same command again to resume")

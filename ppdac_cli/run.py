@@ -9,11 +9,11 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, user_errors
 from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
 from ppdac_cli.signals import stop_on_signals
 from ppdac_core.storage import Database, checkpoint_dir_for, is_stale
-from ppdac_core.trainer import Interrupted, TrainResult, train_group
+from ppdac_core.trainer import Interrupted, TrainResult, resolve_device, train_group
 from ppdac_core.trainer import Progress as TrainProgress
 
 
@@ -30,6 +30,7 @@ def run(
     set_: Annotated[
         Optional[list[str]], typer.Option("--set", help="Override any value: key=value (e.g. lr=3e-4, env.width=3).")
     ] = None,
+    device: DeviceOption = "cpu",
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
 ) -> None:
@@ -43,21 +44,24 @@ def run(
                 raise ConfigError(f"--{key.replace('_', '-')} applies to --algo ppdac only, not {algo!r}")
         overrides |= {key: value for key, value in (flags | ppdac_flags).items() if value is not None}
         run_config = load_experiments(config).resolve(algo, env, overrides)
+        resolve_device(device)
         database = Database(db)
     console.print(
         f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/], seed {run_config.train.seed}, "
         f"{run_config.train.steps:,} steps -> {db}"
     )
-    for result in train_with_progress([run_config], database, db, checkpoint_dir_for(db)):
+    for result in train_with_progress([run_config], database, db, checkpoint_dir_for(db), device=device):
         show_result(result)
 
 
 def resume(
     run_id: Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")],
+    device: DeviceOption = "cpu",
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Continue an interrupted, failed or stale run from its last checkpoint, exactly as if it had not stopped."""
     with user_errors():
+        resolve_device(device)
         database = Database(db)
         run = database.run(run_id)
         if run.status == "finished":
@@ -74,7 +78,7 @@ def resume(
         configs = [RunConfig.from_json(r.config) for r in group]
     names = ", ".join(str(r.id) for r in group)
     console.print(f"resuming run(s) {names} from {run.checkpoint} at step {run.steps_done:,}")
-    for result in train_with_progress(configs, database, db, Path(run.checkpoint).parent, [r.id for r in group]):
+    for result in train_with_progress(configs, database, db, Path(run.checkpoint).parent, [r.id for r in group], device):
         show_result(result)
 
 
@@ -84,6 +88,7 @@ def train_with_progress(
     db: str,
     checkpoint_dir: Path,
     resume: list[int] | None = None,
+    device: str = "cpu",
 ) -> list[TrainResult]:
     """Train (or resume) with a progress bar; Ctrl-C or SIGTERM checkpoints and exits non-zero."""
     bar = Progress(
@@ -104,7 +109,9 @@ def train_with_progress(
 
         try:
             with user_errors():
-                return train_group(configs, database, report, checkpoint_dir=checkpoint_dir, stop=stop, resume=resume)
+                return train_group(
+                    configs, database, report, checkpoint_dir=checkpoint_dir, stop=stop, resume=resume, device=device
+                )
         except Interrupted as stopped:
             bar.stop()
             first = stopped.run_ids[0]

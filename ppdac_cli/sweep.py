@@ -14,9 +14,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextC
 from rich.table import Table
 from sqlalchemy import select
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, fail, user_errors
 from ppdac_core.config import SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
 from ppdac_core.storage import Database, Run, Sweep
+from ppdac_core.trainer import resolve_device
 from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_progress
 
 
@@ -43,6 +44,7 @@ def sweep(
     stack: Annotated[bool, typer.Option("--stack/--no-stack", help="Train runs that can share an env as one batched computation.")] = True,
     backend: Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")] = Backend.local,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (with --backend ray; default: a local Ray).")] = None,
+    device: DeviceOption = "cpu",
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
 ) -> None:
@@ -62,6 +64,7 @@ def sweep(
             raise ConfigError(f"--workers {workers}; allowed: an integer >= 1")
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
+        resolve_device(device)
         database = Database(db)
         plan = plan_sweep(experiments, database, spec, workers, stack)
     console.print(
@@ -75,6 +78,7 @@ def sweep(
         plan, database, db, workers, backend, address,
         lambda: sweep_progress(database, plan.sweep_id),
         lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}",
+        device,
     )
     if failed:
         raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
@@ -90,6 +94,7 @@ def execute_plan(
     address: str | None,
     runs: Callable[[], Sequence[Run]],
     label: Callable[[Run], str],
+    device: str = "cpu",
 ) -> str | None:
     """Run a plan's jobs in the background with a progress bar per run (read from the database).
 
@@ -104,9 +109,9 @@ def execute_plan(
     def execute() -> None:
         try:
             if backend is Backend.ray:
-                run_ray(plan, db, address, on_done)
+                run_ray(plan, db, address, on_done, device)
             else:
-                run_local(plan, db, workers, on_done)
+                run_local(plan, db, workers, on_done, device)
         except BaseException as err:  # reported by the main thread below
             errors.append(err)
 

@@ -42,6 +42,7 @@ class BenchResult:
     runs: int
     processes: int
     threads: int
+    device: str
     steps: int
     repeats: int
     first_step_s: float
@@ -76,7 +77,9 @@ def bare_env_speed(env_name: str, copies: int, steps: int) -> float:
     return steps * copies / statistics.median(times)
 
 
-def child(algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1) -> TrainSample:
+def child(
+    algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1, device: str = "cpu"
+) -> TrainSample:
     """Train `runs` stacked seeds for `steps` steps each without evaluation; measure it."""
     from ppdac_core.config import load_experiments
     from ppdac_core.trainer import Trainer
@@ -86,14 +89,14 @@ def child(algo: str, env: str, runs: int, steps: int, launched: float, threads: 
         experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps})
         for seed in range(1, runs + 1)
     ]
-    trainer = Trainer(configs, threads)
+    trainer = Trainer(configs, threads, device)
     train = configs[0].train
     trainer.env.step(trainer.act(trainer.layout, trainer.obs, trainer.noise_keys, 0))
     first_step = time.time() - launched
     cpu0, wall0 = _cpu(), time.perf_counter()
     while trainer.steps < steps:
         trainer.collect()
-        rollout = trainer.buffer.rollout()
+        rollout = trainer.rollout()
         trainer.algo.observe(rollout)
         if trainer.steps >= train.warmup_steps:
             trainer.algo.update(rollout)
@@ -113,7 +116,14 @@ def _cpu() -> float:
 
 
 def bench(
-    algo: str, env: str, runs: int = 1, steps: int = 20_000, repeats: int = 3, threads: int = 1, processes: int = 1
+    algo: str,
+    env: str,
+    runs: int = 1,
+    steps: int = 20_000,
+    repeats: int = 3,
+    threads: int = 1,
+    processes: int = 1,
+    device: str = "cpu",
 ) -> BenchResult:
     """Medians over `repeats` fresh measurements, plus the bare env's speed.
 
@@ -127,7 +137,7 @@ def bench(
         shares = [runs // processes + (p < runs % processes) for p in range(processes)]
         children = [
             subprocess.Popen(
-                [sys.executable, "-m", "ppdac_core.bench", algo, env, str(share), str(steps), repr(launched), str(threads)],
+                [sys.executable, "-m", "ppdac_core.bench", algo, env, str(share), str(steps), repr(launched), str(threads), device],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             )
             for share in shares if share > 0
@@ -155,7 +165,7 @@ def bench(
         return statistics.median(getattr(s, field) for s in samples)
 
     return BenchResult(
-        algo=algo, env=env, runs=runs, processes=processes, threads=threads, steps=steps, repeats=repeats,
+        algo=algo, env=env, runs=runs, processes=processes, threads=threads, device=device, steps=steps, repeats=repeats,
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         bare_env_steps_per_second=bare_env_speed(env, copies, 5000),
@@ -165,6 +175,6 @@ def bench(
 
 
 if __name__ == "__main__":
-    algo_, env_, runs_, steps_, launched_, threads_ = sys.argv[1:7]
-    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_))
+    algo_, env_, runs_, steps_, launched_, threads_, device_ = sys.argv[1:8]
+    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_), device_)
     print(json.dumps(asdict(sample)))

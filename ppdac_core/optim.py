@@ -29,6 +29,11 @@ class Adam:
         self.exp_avg = [torch.zeros_like(p) for p in self.params]
         self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
 
+    def to(self, device: torch.device) -> None:
+        """Move the moment estimates beside parameters that moved to `device`."""
+        self.exp_avg = [m.to(device) for m in self.exp_avg]
+        self.exp_avg_sq = [v.to(device) for v in self.exp_avg_sq]
+
     def zero_grad(self) -> None:
         for p in self.params:
             p.grad = None

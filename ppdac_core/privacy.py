@@ -36,7 +36,11 @@ def composed_epsilon(zeta: float, times: int) -> float:
 
 
 def randomized_response(answers: torch.Tensor, zeta: float, generator: torch.Generator) -> torch.Tensor:
-    """Replace each answer, with probability ζ, by a uniform draw from {0, 0.5, 1}."""
-    lie = torch.rand(answers.shape, generator=generator) < zeta
-    uniform = torch.randint(0, 3, answers.shape, generator=generator).to(answers.dtype) / 2
+    """Replace each answer, with probability ζ, by a uniform draw from {0, 0.5, 1}.
+
+    The draws come from the agent's CPU generator wherever the answers live, so
+    a run's answers are the same on every device.
+    """
+    lie = (torch.rand(answers.shape, generator=generator) < zeta).to(answers.device)
+    uniform = torch.randint(0, 3, answers.shape, generator=generator).to(answers.device, answers.dtype) / 2
     return torch.where(lie, uniform, answers)

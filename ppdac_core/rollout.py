@@ -8,7 +8,7 @@ as CleanRL does. Networks want member-major `(members, samples, ...)`;
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -32,6 +32,10 @@ class Rollout:
     """(T, B, G) bool, the episode was cut by a time limit (bootstrap from next_obs)."""
     ids: torch.Tensor
     """(T, B) int64 unique timestep ids, the only thing about a step the trajectory server sees."""
+
+    def to(self, device: torch.device) -> Rollout:
+        """The same rollout on `device` (itself where it already is there)."""
+        return Rollout(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
     @property
     def steps(self) -> int:
@@ -92,7 +96,7 @@ def nstep_returns(
     bootstrap = (cut & ~terminated).view(*terminated.shape, *extra)
     a = rewards + gamma * bootstrap * next_values
     ends_before = torch.cumsum(stop, 0) - stop.long()
-    t = torch.arange(steps)
+    t = torch.arange(steps, device=rewards.device)
     lag = (t[None, :] - t[:, None]).view(steps, steps, *([1] * (rewards.dim() - 1)))
     same_segment = ends_before[None] == ends_before[:, None]
     weights = torch.where((lag >= 0) & same_segment, gamma ** lag.clamp(min=0).to(rewards.dtype), 0.0)

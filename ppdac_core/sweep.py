@@ -110,29 +110,36 @@ def _split(items: list, parts: int) -> list[list]:
     return out
 
 
-def run_job(job: Job, db_url: str, sweep_id: int | None) -> list[str]:
+def run_job(job: Job, db_url: str, sweep_id: int | None, device: str = "cpu") -> list[str]:
     """Train one job's stacked group into the database at `db_url`; returns the runs' statuses."""
     configs = [RunConfig.from_json(text) for text in job.configs]
     sweep = (sweep_id, job.values) if sweep_id is not None else None
-    results = train_group(configs, Database(db_url), sweep=sweep)
+    results = train_group(configs, Database(db_url), sweep=sweep, device=device)
     return [r.status for r in results]
 
 
-def run_local(plan: Plan, db_url: str, workers: int, on_done: Callable[[Job, list[str]], None]) -> None:
+def run_local(
+    plan: Plan, db_url: str, workers: int, on_done: Callable[[Job, list[str]], None], device: str = "cpu"
+) -> None:
     """Run the plan's jobs in a process pool of `workers` processes."""
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(run_job, job, db_url, plan.sweep_id): job for job in plan.jobs}
+        futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device): job for job in plan.jobs}
         for future in as_completed(futures):
             on_done(futures[future], future.result())
 
 
-def run_ray(plan: Plan, db_url: str, address: str | None, on_done: Callable[[Job, list[str]], None]) -> None:
-    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance)."""
+def run_ray(
+    plan: Plan, db_url: str, address: str | None, on_done: Callable[[Job, list[str]], None], device: str = "cpu"
+) -> None:
+    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance).
+
+    With a CUDA `device` each task asks Ray for a GPU, so the cluster places it on a node with one.
+    """
     import ray
 
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(run_job)
-    pending = {remote.remote(job, db_url, plan.sweep_id): job for job in plan.jobs}
+    remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0)(run_job)
+    pending = {remote.remote(job, db_url, plan.sweep_id, device): job for job in plan.jobs}
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
         for ref in ready:

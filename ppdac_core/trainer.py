@@ -31,7 +31,7 @@ from ppdac_core import rng
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, RunConfig
-from ppdac_core.rollout import RolloutBuffer
+from ppdac_core.rollout import Rollout, RolloutBuffer
 from ppdac_core.storage import Database, EvalResult
 
 PER_RUN_PARAMS = ("lam", "rho", "zeta")
@@ -89,7 +89,7 @@ def save_checkpoint(path: Path, state: dict) -> None:
 def load_checkpoint(path: Path) -> dict:
     """Read a checkpoint without unpickling arbitrary objects (tensors and plain values only)."""
     try:
-        return torch.load(path, weights_only=True)
+        return torch.load(path, weights_only=True, map_location="cpu")
     except (OSError, RuntimeError) as err:
         raise CheckpointError(f"checkpoint {path} cannot be read: {str(err).splitlines()[0]}") from None
 
@@ -127,13 +127,36 @@ class RunLayout:
         return np.repeat(x.reshape(self.runs, self.copies).T, self.agents, axis=1)
 
 
+def resolve_device(name: str) -> torch.device:
+    """`--device` as a torch device this machine has: cpu, or cuda / cuda:N where torch sees CUDA."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device {name!r}; allowed: cpu, cuda, cuda:N")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {name!r}: torch {torch.__version__} sees no CUDA device here; allowed: cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"--device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
+
 def build_algorithm(
-    configs: Sequence[RunConfig], obs_dim: int, num_actions: int, num_agents: int, threads: int = 1
+    configs: Sequence[RunConfig],
+    obs_dim: int,
+    num_actions: int,
+    num_agents: int,
+    threads: int = 1,
+    device: torch.device | str = "cpu",
 ) -> ActorCritic:
     """Build the group's algorithm with each run's networks initialised from its own seed.
 
     One intra-op thread by default: a single run's matrices are tiny and more
     threads only add overhead; a large stacked group may gain from more.
+    Networks are initialised on the CPU (the same weights on every device),
+    then the learner moves to `device`.
     """
     torch.set_num_threads(threads)
     cls = ALGORITHMS[configs[0].algo]
@@ -142,20 +165,22 @@ def build_algorithm(
         torch.manual_seed(config.train.seed)
         singles.append(cls([config], obs_dim, num_actions, num_agents))
     if len(singles) == 1:
-        return singles[0]
-    group = cls(configs, obs_dim, num_actions, num_agents)
-    with torch.no_grad():
-        modules = zip(group.stacked_modules(), *(s.stacked_modules() for s in singles))
-        for stacked, *parts in modules:
-            for target, *sources in zip(stacked.parameters(), *(p.parameters() for p in parts)):
-                target.copy_(torch.cat(sources))
+        group = singles[0]
+    else:
+        group = cls(configs, obs_dim, num_actions, num_agents)
+        with torch.no_grad():
+            modules = zip(group.stacked_modules(), *(s.stacked_modules() for s in singles))
+            for stacked, *parts in modules:
+                for target, *sources in zip(stacked.parameters(), *(p.parameters() for p in parts)):
+                    target.copy_(torch.cat(sources))
+    group.to(device)
     return group
 
 
 class Trainer:
     """Owns the environments, the algorithm and the random streams of a group of runs."""
 
-    def __init__(self, configs: Sequence[RunConfig], threads: int = 1) -> None:
+    def __init__(self, configs: Sequence[RunConfig], threads: int = 1, device: torch.device | str = "cpu") -> None:
         if len({group_key(c) for c in configs}) != 1:
             raise ConfigError("runs trained together must differ only in seed, lam, rho or zeta")
         first = configs[0]
@@ -168,7 +193,7 @@ class Trainer:
         n = self.env.num_agents
         self.layout = RunLayout(runs, train.num_envs, n)
         self.eval_layout = RunLayout(runs, train.eval_episodes, n)
-        self.algo = build_algorithm(configs, self.env.obs_dim, self.env.num_actions, n, threads)
+        self.algo = build_algorithm(configs, self.env.obs_dim, self.env.num_actions, n, threads, device)
         self.noise_keys = rng.stream_keys(self.seeds, train.num_envs, ACTION_NOISE)
         self.buffer = RolloutBuffer(train.n_steps, train.num_envs, runs * n, self.env.obs_dim)
         self.obs, _ = self.env.reset(seed=self.seeds)
@@ -191,6 +216,10 @@ class Trainer:
         self.obs = state["obs"].numpy().copy()
         self.env.load_state_dict(state["env"])
         self.algo.load_state_dict(state["algo"])
+
+    def rollout(self) -> Rollout:
+        """The collected rollout, on the learner's device."""
+        return self.buffer.rollout().to(self.algo.device)
 
     def act(self, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int) -> np.ndarray:
         """Every run's actions (R*B, N) for observations (R*B, N, D), with counter-based noise."""
@@ -261,6 +290,7 @@ def train_group(
     checkpoint_dir: Path | None = None,
     stop: Callable[[], bool] | None = None,
     resume: Sequence[int] | None = None,
+    device: torch.device | str = "cpu",
 ) -> list[TrainResult]:
     """Train a group of runs to their step budget, recording each in `db`.
 
@@ -268,7 +298,8 @@ def train_group(
     `checkpoint_dir`, the group is checkpointed at every evaluation and when
     `stop()` turns true (checked after every update), which ends training with
     `Interrupted`. `resume` gives the run ids of a checkpointed group to
-    continue exactly where its checkpoint left off.
+    continue exactly where its checkpoint left off. The learner runs on
+    `device`; environments and acting stay on the CPU.
 
     A run whose loss turns NaN or infinite is marked failed at that step and
     recorded no further; the others go on (their members never mix). Ctrl-C or
@@ -289,7 +320,7 @@ def train_group(
     results = [TrainResult(run_id=i, status="running", steps=0, wall_time=0.0) for i in run_ids]
     start = time.perf_counter()
     try:
-        trainer = Trainer(configs)
+        trainer = Trainer(configs, device=device)
         runs = len(configs)
         sums: dict[str, torch.Tensor] = {}
         count = 0
@@ -298,7 +329,8 @@ def train_group(
             assert path is not None, "resuming needs the checkpoint folder"
             state = load_checkpoint(path)
             trainer.load_state_dict(state["trainer"])
-            sums, count, start = state["sums"], state["count"], start - state["wall_time"]
+            sums = {key: value.to(trainer.algo.device) for key, value in state["sums"].items()}
+            count, start = state["count"], start - state["wall_time"]
             db.reopen(run_ids, trainer.steps)
         elif path is not None:
             db.set_checkpoint(run_ids, str(path))
@@ -316,7 +348,7 @@ def train_group(
             result.steps = trainer.steps
         for update in range(trainer.steps // train_cfg.batch_steps, updates):
             trainer.collect()
-            rollout = trainer.buffer.rollout()
+            rollout = trainer.rollout()
             trainer.algo.observe(rollout)
             if trainer.steps >= train_cfg.warmup_steps:
                 metrics = trainer.algo.update(rollout)

@@ -11,6 +11,7 @@ Data are member-major inside a rollout: (T, B, G, ...), B copies per run.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import ClassVar
 
@@ -45,10 +46,31 @@ class ActorCritic:
         self.networks: list[nn.Module] = [self.actor, self.critic, *self.extra_networks(obs_dim)]
         params = [p for net in self.networks for p in net.parameters()]
         self.optimizer = Adam(params, lr=train.lr, eps=train.adam_eps)
+        self.device = torch.device("cpu")
+        self.acting_actor = self.actor
+        """The actor acting runs through: the actor itself on the CPU, a CPU copy synced after every update otherwise."""
+
+    def to(self, device: torch.device | str) -> None:
+        """Move the learner (networks, optimiser state) to `device`; acting stays on the CPU.
+
+        Environments are numpy on the CPU and a step's batch is tiny, so actions
+        come from a CPU copy of the actor rather than a device round trip per step.
+        """
+        self.device = torch.device(device)
+        if self.device.type != "cpu":
+            self.acting_actor = copy.deepcopy(self.actor)
+        for module in self.stacked_modules():
+            module.to(self.device)
+        self.optimizer.to(self.device)
+
+    def sync_acting(self) -> None:
+        """Bring the CPU acting copy up to date with the actor (nothing to do on the CPU)."""
+        if self.acting_actor is not self.actor:
+            self.acting_actor.load_state_dict(self.actor.state_dict())
 
     def per_member(self, values: Sequence[float]) -> torch.Tensor:
         """A per-run hyperparameter as a (G,) tensor, repeated for each agent of the run."""
-        return torch.tensor(values, dtype=torch.float32).repeat_interleave(self.num_agents)
+        return torch.tensor(values, dtype=torch.float32, device=self.device).repeat_interleave(self.num_agents)
 
     def extra_networks(self, obs_dim: int) -> list[nn.Module]:
         """Networks beyond actor and critic that share the actor-critic optimiser."""
@@ -60,7 +82,7 @@ class ActorCritic:
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         """Sample actions (B, G) from observations (B, G, D) with uniform noise (B, G, A), by Gumbel-max."""
-        logits = self.actor.numpy_forward(obs.swapaxes(0, 1)).swapaxes(0, 1)
+        logits = self.acting_actor.numpy_forward(obs.swapaxes(0, 1)).swapaxes(0, 1)
         return (logits - np.log(-np.log(np.maximum(noise, 1e-20)))).argmax(-1)
 
     def observe(self, rollout: Rollout) -> None:
@@ -74,6 +96,7 @@ class ActorCritic:
         for net in self.networks:
             clip_grad_norm_per_member(net.parameters(), self.train.max_grad_norm)
         self.optimizer.step()
+        self.sync_acting()
         return metrics
 
     def loss(self, rollout: Rollout) -> tuple[torch.Tensor, Metrics]:
@@ -119,6 +142,7 @@ class ActorCritic:
         for module, saved in zip(self.stacked_modules(), state["modules"]):
             module.load_state_dict(saved)
         self.optimizer.load_state_dict(state["optimizer"])
+        self.sync_acting()
 
     def accounting(self) -> list[list[dict[str, float]]]:
         """Per run, per agent privacy figures to record; empty for algorithms that share no private data."""

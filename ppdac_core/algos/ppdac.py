@@ -53,6 +53,9 @@ class PrivateHistory:
         self.actions = torch.zeros(members, capacity, dtype=torch.int64)
         self.rewards = torch.zeros(members, capacity)
 
+    def to(self, device: torch.device) -> None:
+        self.obs, self.actions, self.rewards = (x.to(device) for x in (self.obs, self.actions, self.rewards))
+
     def store(self, rollout: Rollout) -> None:
         slots = rollout.ids.flatten() % self.capacity
         self.obs[:, slots] = member_major(rollout.obs)
@@ -61,7 +64,7 @@ class PrivateHistory:
 
     def lookup(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Member g's own obs (G, ..., D), actions and rewards (G, ...) at ids[g] (G, ...)."""
-        rows = torch.arange(ids.shape[0]).view(-1, *([1] * (ids.dim() - 1)))
+        rows = torch.arange(ids.shape[0], device=ids.device).view(-1, *([1] * (ids.dim() - 1)))
         slots = ids % self.capacity
         return self.obs[rows, slots], self.actions[rows, slots], self.rewards[rows, slots]
 
@@ -104,9 +107,15 @@ class PPDAC(ActorCritic):
     def stacked_modules(self) -> list[nn.Module]:
         return [*self.networks, self.estimators]
 
+    def to(self, device: torch.device | str) -> None:
+        super().to(device)
+        self.lam, self.rho = self.lam.to(self.device), self.rho.to(self.device)
+        self.estimator_optimizer.to(self.device)
+        self.history.to(self.device)
+
     def observe(self, rollout: Rollout) -> None:
         self.history.store(rollout)
-        ids = rollout.ids.numpy()
+        ids = rollout.ids.cpu().numpy()
         for server in self.servers:
             server.register(ids)
 
@@ -164,13 +173,13 @@ class PPDAC(ActorCritic):
         drawn = [server.draw_pairs() for server in self.servers]
         if any(d is None for d in drawn):
             return None
-        pairs = torch.from_numpy(np.stack(drawn)).repeat_interleave(self.num_agents, 0)
+        pairs = torch.from_numpy(np.stack(drawn)).to(self.device).repeat_interleave(self.num_agents, 0)
         answers, truthful = self.rank(pairs)
         n = self.num_agents
         targets = np.concatenate([
-            server.collect(answers[r * n:(r + 1) * n].numpy()) for r, server in enumerate(self.servers)
+            server.collect(answers[r * n:(r + 1) * n].cpu().numpy()) for r, server in enumerate(self.servers)
         ])
-        return pairs, truthful, torch.from_numpy(targets)
+        return pairs, truthful, torch.from_numpy(targets).to(self.device)
 
     def update(self, rollout: Rollout) -> Metrics:
         metrics: Metrics = {}

@@ -33,8 +33,9 @@ class SEAC(ActorCritic):
 
     def loss(self, rollout: Rollout) -> tuple[torch.Tensor, Metrics]:
         n = self.num_agents
-        shared = torch.tensor([c.params.shared_coef for c in self.configs]).repeat_interleave(n)
-        weights = torch.where(torch.eye(n, dtype=torch.bool).repeat(self.runs, 1), 1.0, shared[:, None])
+        shared = torch.tensor([c.params.shared_coef for c in self.configs], device=self.device).repeat_interleave(n)
+        own = torch.eye(n, dtype=torch.bool, device=self.device).repeat(self.runs, 1)
+        weights = torch.where(own, 1.0, shared[:, None])
         values = self.cross(self.critic, rollout.obs)[..., 0]
         with torch.no_grad():
             next_values = self.cross(self.critic, rollout.next_obs)[..., 0]
@@ -44,13 +45,14 @@ class SEAC(ActorCritic):
         )
         logp_all = torch.log_softmax(self.cross(self.actor, rollout.obs), -1)
         logp = logp_all.gather(-1, self.within_run(rollout.actions).unsqueeze(-1)).squeeze(-1)
-        own_index = torch.arange(self.members) % n
-        behaviour = logp.detach()[:, :, torch.arange(self.members), own_index]  # π_k(a^k|o^k), (T, B, G)
+        members = torch.arange(self.members, device=self.device)
+        own_index = members % n
+        behaviour = logp.detach()[:, :, members, own_index]  # π_k(a^k|o^k), (T, B, G)
         ratio = (logp.detach() - self.within_run(behaviour)).exp()
         advantages = normalise(returns - values.detach(), (0, 1))
         policy = (-(ratio * logp * advantages).mean((0, 1)) * weights).sum(-1)
         value = ((ratio * (returns - values).pow(2)).mean((0, 1)) * weights).sum(-1)
-        entropy = -(logp_all.exp() * logp_all).sum(-1)[:, :, torch.arange(self.members), own_index].mean((0, 1))
+        entropy = -(logp_all.exp() * logp_all).sum(-1)[:, :, members, own_index].mean((0, 1))
         loss = policy + self.train.value_coef * value - self.train.entropy_coef * entropy
         return loss.sum(), {
             "value_loss": value.detach(),
