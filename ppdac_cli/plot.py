@@ -103,6 +103,8 @@ def draw(selection: Selection, out: Path, formats: Sequence[str]) -> list[tuple[
             written += [(p, what) for p in render_curves(curves, env_name, out / env_name, images)]
         if "csv" in formats:
             written.append((write_curves_csv(curves, out / f"{env_name}.csv"), what))
+            summaries = [summarize(c.group) for c in curves]
+            written.append((write_summary_csv(summaries, out / f"{env_name}-summary.csv"), what))
     return written
 
 

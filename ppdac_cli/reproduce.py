@@ -7,15 +7,16 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, fail, user_errors
 from ppdac_cli.plot import Selection, draw, select_runs
 from ppdac_cli.sweep import Backend, execute_plan
-from ppdac_core.trainer import resolve_device
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
-from ppdac_core.report import group_runs
+from ppdac_core.report import LAST_EVALUATIONS, Summary, group_runs, summarize
 from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure, figure_runs, plan_figure
 from ppdac_core.storage import Database
+from ppdac_core.trainer import resolve_device
 
 FIT_HOURS = 4.0
 """The default budget is the paper's when that fits in this many hours on 2 cores."""
@@ -74,3 +75,17 @@ def reproduce(
         selection = Selection(group_runs(runs), None)
     for path, what in draw(selection, out / fig.name if plan.sweep_id is None else out, ("png", "svg", "csv")):
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
+    console.print(summary_table([summarize(g) for g in selection.groups], fig.name))
+
+
+def summary_table(summaries: list[Summary], title: str) -> Table:
+    """Each curve's final score: the mean over seeds of each seed's last evaluations, with its 95% interval."""
+    table = Table(title=f"{title}: mean of each seed's last {LAST_EVALUATIONS} evaluations, 95% Student-t interval")
+    for column in ("curve", "seeds", "mean", "95% interval", "per seed"):
+        table.add_column(column, justify="left" if column == "curve" else "right")
+    for s in summaries:
+        table.add_row(
+            s.group.label, str(len(s.per_seed)), f"{s.mean:.2f}", f"{s.mean - s.half:.2f} to {s.mean + s.half:.2f}",
+            " ".join(f"{v:.2f}" for v in s.per_seed),
+        )
+    return table

@@ -152,6 +152,8 @@ class Summary:
     half: float
     last: int
     """Most evaluations averaged per seed (fewer when a run has fewer)."""
+    per_seed: tuple[float, ...]
+    """Each seed's own score, in the order of the group's runs."""
 
 
 def summarize(group: Group, last: int = LAST_EVALUATIONS) -> Summary:
@@ -161,7 +163,7 @@ def summarize(group: Group, last: int = LAST_EVALUATIONS) -> Summary:
         tail = sorted(run.evaluations, key=lambda ev: ev.step)[-last:]
         per_seed.append(float(np.mean([ev.mean_return for ev in tail])))
     mean, half = t_interval(per_seed)
-    return Summary(group, mean, half, min(last, max(len(run.evaluations) for run in group.runs)))
+    return Summary(group, mean, half, min(last, max(len(run.evaluations) for run in group.runs)), tuple(per_seed))
 
 
 def _write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[object]]) -> Path:
@@ -183,7 +185,7 @@ def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
 
 
 def write_summary_csv(summaries: Sequence[Summary], path: Path) -> Path:
-    """One row per swept value: the last-evaluations score over seeds and its 95% interval."""
+    """One row per curve (a swept value, or an algorithm): the last-evaluations score over seeds and its 95% interval."""
     return _write_csv(path, SUMMARY_COLUMNS, (
         [s.group.label, s.group.algo, s.group.env, s.group.param or "", "" if s.group.value is None else s.group.value,
          len(s.group.runs), s.last, s.mean, s.mean - s.half, s.mean + s.half]

@@ -74,7 +74,10 @@ def test_csv_format_and_export_write_the_curves(recorded: tuple[str, int], tmp_p
     url, _ = recorded
     result = invoke("plot", "--db", url, "--out", str(tmp_path), "--format", "csv")
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["coin2.csv", "sweep-1-zeta-summary.csv", "sweep-1-zeta.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "coin2-summary.csv", "coin2.csv", "sweep-1-zeta-summary.csv", "sweep-1-zeta.csv"
+    ]
+    assert [(r["group"], r["n_seeds"]) for r in read_csv(tmp_path / "coin2-summary.csv")] == [("PPDAC (ζ=0.4)", "2"), ("IAC", "2")]
     rows = read_csv(tmp_path / "coin2.csv")
     assert [(r["group"], r["step"], r["n_seeds"]) for r in rows] == [
         ("PPDAC (ζ=0.4)", "500", "2"), ("PPDAC (ζ=0.4)", "1000", "2"), ("PPDAC (ζ=0.4)", "1500", "2"),

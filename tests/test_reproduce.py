@@ -1,7 +1,10 @@
 """`ppdac reproduce`: a figure's runs, resumed by configuration, and the figure drawn."""
 
+import csv
 import sqlite3
 from pathlib import Path
+
+import pytest
 
 from typer.testing import CliRunner
 
@@ -23,6 +26,17 @@ def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path)
     assert {s for _, s in rows} == {"finished"}
     png = tmp_path / "fig3a" / "coin2.png"
     assert png.read_bytes()[:4] == b"\x89PNG"
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        finals = raw.execute(
+            "select r.algo, e.mean_return from runs r join evaluations e on e.run_id = r.id "
+            "where e.step = (select max(step) from evaluations where run_id = r.id) order by r.id"
+        ).fetchall()
+    with (tmp_path / "fig3a" / "coin2-summary.csv").open() as f:
+        summary = list(csv.DictReader(f))
+    assert sorted(float(row["mean"]) for row in summary) == pytest.approx(sorted(m for _, m in finals))
+    assert {row["n_seeds"] for row in summary} == {"1"}
+    table = " ".join(first.output.split())
+    assert "last 20 evaluations" in table and all(row["group"] in table for row in summary)
     again = runner.invoke(app, args)
     assert again.exit_code == 0 and "6 finished already" in " ".join(again.output.split())
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
