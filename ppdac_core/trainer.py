@@ -15,9 +15,11 @@ committed to the database at once.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -143,6 +145,26 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def keep_freed_memory() -> None:
+    """Have glibc keep freed blocks for reuse rather than hand them back to the OS.
+
+    An update allocates and frees megabytes of activations (8 MB per layer for 8
+    stacked PPDAC runs' estimators). By default glibc serves such blocks with
+    fresh mmaps or trims them off the heap, and the page faults of touching new
+    memory then cost a quarter of the update. Peak memory is unchanged; elsewhere
+    than glibc this does nothing.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 32 * 2**20)
+    libc.mallopt(m_trim_threshold, 2**30)
+
+
 def build_algorithm(
     configs: Sequence[RunConfig],
     obs_dim: int,
@@ -159,6 +181,7 @@ def build_algorithm(
     then the learner moves to `device`.
     """
     torch.set_num_threads(threads)
+    keep_freed_memory()
     cls = ALGORITHMS[configs[0].algo]
     singles = []
     for config in configs:
