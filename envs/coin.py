@@ -12,8 +12,9 @@ observation of the ended one is in `infos["final_obs"]`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 from dataclasses import dataclass, fields
 
@@ -77,7 +78,8 @@ class CoinGatheringVecEnv:
     copies (seeded with one seed per run) behaves exactly like the runs alone.
     """
 
-    def __init__(self, config: CoinEnvConfig, num_envs: int) -> None:
+    def __init__(self, config: CoinEnvConfig, num_envs: int, tables: bool | None = None) -> None:
+        """`tables`: step through `RoomTables` (default: where the setting is small enough)."""
         self.config = config
         self.num_envs = num_envs
         self.num_agents = config.agents
@@ -113,6 +115,10 @@ class CoinGatheringVecEnv:
         self.counters = np.zeros(num_envs, np.uint64)
         """Steps each copy has taken since it was seeded: the position of its random stream."""
         self.state = CoinState.empty(num_envs, self.num_agents, self.width)
+        if tables is None:
+            cells = config.width * config.height
+            tables = room_states(config) * 4 * cells <= TABLE_ENTRIES
+        self._tables = room_tables(config) if tables else None
 
     @functools.cached_property
     def single_observation_space(self) -> spaces.Box:
@@ -164,15 +170,25 @@ class CoinGatheringVecEnv:
         """
         actions = np.asarray(actions, dtype=np.int64)
         s = self.state
-        rewards = self._move_and_collect(actions)
-        if (actions >= 4).any():
-            self._pull_levers(actions)
+        pulled = (actions >= 4).any()
+        if self._tables is None:
+            rewards = self._move_and_collect(actions)
+            if pulled:
+                self._pull_levers(actions, self._spawn)
+        else:
+            tables = self._tables
+            rooms = tables.encode(s)
+            rewards = tables.move_reward[rooms, actions]
+            rooms = tables.move_next[rooms, actions]
+            if pulled:
+                self._pull_levers(actions, lambda rows, effect, draws: tables.spawn(rooms, rows, effect, draws))
+            tables.decode_into(rooms, s)
         s.t += 1
         self.counters += np.uint64(1)
         truncated = s.t >= self.config.episode_length
         terminated = np.zeros(self.num_envs, bool)
         infos: dict = {}
-        obs = self.observe()
+        obs = self.observe() if self._tables is None else self._tables.obs[rooms]
         if truncated.any():
             infos["final_obs"] = obs.copy()
             infos["_final_obs"] = truncated.copy()
@@ -214,10 +230,11 @@ class CoinGatheringVecEnv:
             s.bombs &= ~got_star[..., None]
         return got_coin * np.float32(COIN_REWARD) + bomb_here * np.float32(BOMB_REWARD)
 
-    def _pull_levers(self, actions: np.ndarray) -> None:
+    def _pull_levers(self, actions: np.ndarray, apply: Callable[[np.ndarray, np.ndarray, np.ndarray], None]) -> None:
         """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest.
 
-        Only the copies where agent i pulled are touched, and only they draw.
+        Only the copies where agent i pulled are touched, and only they draw;
+        `apply(rows, effects, draws)` puts the effects into those copies' rooms.
         """
         for i in range(self.num_agents):
             rows = np.flatnonzero(actions[:, i] >= 4)
@@ -227,8 +244,7 @@ class CoinGatheringVecEnv:
             draws = rng.uniform(self.keys[rows], self.counters[rows], site=i, shape=(2 + self.num_agents,))
             own = (draws[:, :1] >= self._own_cdf[k]).sum(1)
             other = (draws[:, 1:2] >= self._other_cdf[k]).sum(1)
-            effect = np.where(self._agent_ids == i, own[:, None], other[:, None])
-            self._spawn(rows, effect, draws[:, 2:])
+            apply(rows, np.where(self._agent_ids == i, own[:, None], other[:, None]), draws[:, 2:])
 
     def _spawn(self, rows: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
         """Apply effects (len(rows), N) of COIN/BOMB/STAR/NOTHING to every room of copies `rows`.
@@ -237,29 +253,122 @@ class CoinGatheringVecEnv:
         its effect allows (one of `draws` (len(rows), N) per room); a room with no
         such cell gets nothing.
         """
-        s = self.state
-        coin, star = s.coin[rows], s.star[rows]
-        effect = np.where((effect == COIN) & coin, NOTHING, effect)
+        effect = np.where((effect == COIN) & self.state.coin[rows], NOTHING, effect)
         if (effect == NOTHING).all():
             return
-        pos, coin_pos, star_pos = s.pos[rows], s.coin_pos[rows], s.star_pos[rows]
-        free = self._regions[effect, (pos[..., 1] > self.middle).astype(np.int64)]
-        flat = free.reshape(-1)
-        room = self._room_offsets[: flat.size // self._cells].reshape(coin.shape)
-        flat[room + self._cell_of(pos)] = False
-        flat[(room + self._cell_of(coin_pos))[coin]] = False
-        flat[(room + self._cell_of(star_pos))[star]] = False
-        free[..., self._middle_cells] &= ~s.bombs[rows]
-        running = (free.reshape(-1, self._cells).astype(np.float32) @ self._upper).reshape(free.shape)
-        """Free cells up to each cell: a BLAS product, exact for these small counts, beats cumsum."""
+        running = self._free_running(rows, effect)
         counts = running[..., -1]
         chosen = (running > (draws * counts).astype(np.int16)[..., None]).argmax(-1)
+        self._place(rows, effect, chosen, counts > 0)
+
+    def _free_running(self, rows: np.ndarray, effect: np.ndarray) -> np.ndarray:
+        """(len(rows), N, cells) float32: how many cells up to each one are free for each room's effect."""
+        s = self.state
+        pos = s.pos[rows]
+        free = self._regions[effect, (pos[..., 1] > self.middle).astype(np.int64)]
+        flat = free.reshape(-1)
+        room = self._room_offsets[: flat.size // self._cells].reshape(effect.shape)
+        flat[room + self._cell_of(pos)] = False
+        flat[(room + self._cell_of(s.coin_pos[rows]))[s.coin[rows]]] = False
+        flat[(room + self._cell_of(s.star_pos[rows]))[s.star[rows]]] = False
+        free[..., self._middle_cells] &= ~s.bombs[rows]
+        return (free.reshape(-1, self._cells).astype(np.float32) @ self._upper).reshape(free.shape)
+        """A BLAS product with a triangle of ones: exact for these small counts, and beats cumsum."""
+
+    def _place(self, rows: np.ndarray, effect: np.ndarray, chosen: np.ndarray, found: np.ndarray) -> None:
+        """Put each room's item (its effect) on cell `chosen` (len(rows), N) where `found`."""
+        s = self.state
         placed = self._cell_xy[chosen]
-        found = counts > 0
         new_coin, new_star = found & (effect == COIN), found & (effect == STAR)
-        s.coin[rows] = coin | new_coin
-        s.coin_pos[rows] = np.where(new_coin[..., None], placed, coin_pos)
-        s.star[rows] = star | new_star
-        s.star_pos[rows] = np.where(new_star[..., None], placed, star_pos)
+        s.coin[rows] |= new_coin
+        s.coin_pos[rows] = np.where(new_coin[..., None], placed, s.coin_pos[rows])
+        s.star[rows] |= new_star
+        s.star_pos[rows] = np.where(new_star[..., None], placed, s.star_pos[rows])
         new_bomb = found & (effect == BOMB)
         s.bombs[rows] |= new_bomb[..., None] & (self._columns == placed[..., None, 0])
+
+
+TABLE_ENTRIES = 4_000_000
+"""Settings whose spawn table (room states x effects x cells) stays within this step through tables."""
+
+
+def room_states(config: CoinEnvConfig) -> int:
+    """How many states one room can be in: agent cell x (coin cell or none) x (star cell or none) x bombs."""
+    cells = config.width * config.height
+    return cells * (cells + 1) ** 2 * 2**config.width
+
+
+class RoomTables:
+    """Every room state's successor under each action and each spawn, computed once by the array code.
+
+    A room's state is one integer; a small setting (coin2: 25,992 states) then
+    steps with a few lookups per call instead of some hundred array operations,
+    and gives exactly what the array code gives: the tables are that code's
+    output on every state. Tables of one setting are shared within a process.
+    """
+
+    def __init__(self, config: CoinEnvConfig) -> None:
+        scratch = CoinGatheringVecEnv(dataclasses.replace(config, agents=1), room_states(config), tables=False)
+        cells, width = scratch._cells, config.width
+        self.shape = (cells, cells + 1, cells + 1, 2**width)
+        """(agent cell, coin cell + 1 or 0, star cell + 1 or 0, bomb bits) of a state index."""
+        self.powers = 2 ** np.arange(width)
+        ids = np.arange(room_states(config))
+        agent, coin, star, bombs = np.unravel_index(ids, self.shape)
+        self.decoded = CoinState(
+            pos=scratch._cell_xy[agent][:, None], coin=(coin > 0)[:, None],
+            coin_pos=scratch._cell_xy[np.maximum(coin - 1, 0)][:, None], star=(star > 0)[:, None],
+            star_pos=scratch._cell_xy[np.maximum(star - 1, 0)][:, None],
+            bombs=((bombs[:, None] & self.powers) > 0)[:, None], t=np.zeros(len(ids), np.int64),
+        )
+        """Each state as a one-room CoinState (state s is copy s)."""
+
+        def fresh() -> CoinState:
+            scratch.state = CoinState(**{f.name: getattr(self.decoded, f.name).copy() for f in fields(CoinState)})
+            return scratch.state
+
+        fresh()
+        self.obs = scratch.observe()[:, 0]
+        self.move_next = np.empty((len(ids), config.num_actions), np.int32)
+        self.move_reward = np.empty((len(ids), config.num_actions), np.float32)
+        for a in range(config.num_actions):
+            fresh()
+            self.move_reward[:, a] = scratch._move_and_collect(np.full((len(ids), 1), a))[:, 0]
+            self.move_next[:, a] = self.encode(scratch.state)[:, 0]
+        self.free_count = np.zeros((len(ids), 4), np.int64)
+        self.spawn_next = np.repeat(ids.astype(np.int32)[:, None, None], 4 * cells, 1).reshape(-1, 4, cells)
+        for effect in (COIN, BOMB, STAR):
+            fresh()
+            effects = np.full((len(ids), 1), effect)
+            running = scratch._free_running(ids, effects)[:, 0]
+            count = running[:, -1].astype(np.int64) * ~(self.decoded.coin[:, 0] & (effect == COIN))
+            self.free_count[:, effect] = count
+            for k in range(int(count.max(initial=0))):
+                fresh()
+                found = count > k
+                scratch._place(ids, effects, (running > k).argmax(-1)[:, None], found[:, None])
+                self.spawn_next[found, effect, k] = self.encode(scratch.state)[found, 0]
+
+    def encode(self, s: CoinState) -> np.ndarray:
+        """The state index of every room: (B, N)."""
+        width = self.powers.size
+        agent = s.pos[..., 1] * width + s.pos[..., 0]
+        coin = np.where(s.coin, s.coin_pos[..., 1] * width + s.coin_pos[..., 0] + 1, 0)
+        star = np.where(s.star, s.star_pos[..., 1] * width + s.star_pos[..., 0] + 1, 0)
+        return np.ravel_multi_index((agent, coin, star, s.bombs @ self.powers), self.shape)
+
+    def decode_into(self, rooms: np.ndarray, s: CoinState) -> None:
+        """Write the rooms' states (B, N) into `s` in place."""
+        for f in ("pos", "coin", "coin_pos", "star", "star_pos", "bombs"):
+            getattr(s, f)[...] = getattr(self.decoded, f)[rooms, 0]
+
+    def spawn(self, rooms: np.ndarray, rows: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
+        """`CoinGatheringVecEnv._spawn` on state indices: rooms (B, N) updated in place."""
+        before = rooms[rows]
+        k = (draws * self.free_count[before, effect]).astype(np.int64)
+        rooms[rows] = self.spawn_next[before, effect, k]
+
+
+@functools.lru_cache(maxsize=8)
+def room_tables(config: CoinEnvConfig) -> RoomTables:
+    return RoomTables(config)

@@ -34,7 +34,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, note, settings
 from hypothesis import strategies as st
 
-from envs.coin import CoinGatheringVecEnv
+from envs.coin import TABLE_ENTRIES, CoinGatheringVecEnv, room_states
 from ppdac_core import rng
 from ppdac_core.config import (
     CoinEnvConfig,
@@ -934,6 +934,36 @@ def state_layout(env: CoinGatheringVecEnv) -> np.ndarray:
 
 def in_grid(xy: np.ndarray, width: int, height: int) -> np.ndarray:
     return (xy[..., 0] >= 0) & (xy[..., 0] < width) & (xy[..., 1] >= 0) & (xy[..., 1] < height)
+
+
+def _meaningful(env: CoinGatheringVecEnv) -> tuple[np.ndarray, ...]:
+    """The state without the item cells of absent items (which carry no meaning)."""
+    s = env.state
+    return s.pos, s.coin, s.coin_pos * s.coin[..., None], s.star, s.star_pos * s.star[..., None], s.bombs, s.t
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(roll=rollouts())
+def test_room_tables_step_exactly_like_the_array_code(roll: Rollout) -> None:
+    cfg = roll.config
+    cells = cfg.width * cfg.height
+    small = room_states(cfg) * 4 * cells <= TABLE_ENTRIES
+    event(f"tables: {small}")
+    if not small:
+        return
+    tabled, plain = CoinGatheringVecEnv(cfg, roll.num_envs, tables=True), CoinGatheringVecEnv(cfg, roll.num_envs, tables=False)
+    assert tabled._tables is not None and plain._tables is None
+    for env in (tabled, plain):
+        env.reset(seed=roll.seed)
+    for step, actions in enumerate(roll.actions):
+        mine, theirs = tabled.step(actions), plain.step(actions)
+        for a, b in zip(mine[:4], theirs[:4]):
+            np.testing.assert_array_equal(a, b, err_msg=f"step {step}")
+        assert mine[4].keys() == theirs[4].keys()
+        for key in mine[4]:
+            np.testing.assert_array_equal(mine[4][key], theirs[4][key])
+        for a, b in zip(_meaningful(tabled), _meaningful(plain)):
+            np.testing.assert_array_equal(a, b, err_msg=f"state after step {step}")
 
 
 @settings(max_examples=50, **SETTINGS)
