@@ -16,7 +16,7 @@ from sqlalchemy import select
 
 from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.storage import Database, Run
-from ppdac_core.sweep import Plan, pack, plan_sweep
+from ppdac_core.sweep import Plan, pack, plan_sweep, run_cost
 
 ZETAS = (0.0, 0.2, 0.4, 0.8)
 COMPARISON: tuple[tuple[str, Mapping[str, float]], ...] = (
@@ -50,11 +50,6 @@ FIGURES = {
     )
 }
 
-SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 60_000, ("coin", "ppdac"): 26_000,
-         ("lbf", "iac"): 12_000, ("lbf", "seac"): 11_000, ("lbf", "ppdac"): 9_000}
-"""Env steps/s of stacked runs on both cores of the development machine (`ppdac bench`), for estimates."""
-
-
 def figure(name: str) -> Figure:
     if name not in FIGURES:
         raise ConfigError(f"unknown figure {name!r}; allowed: {', '.join(FIGURES)}")
@@ -80,8 +75,8 @@ def figure_runs(experiments: Experiments, fig: Figure, steps: int, seeds: int) -
 
 
 def estimate_hours(configs: list[RunConfig]) -> float:
-    """Rough wall time on the 2-core machine, from SPEED."""
-    return sum(c.train.steps / SPEED[(c.env.kind, c.algo)] for c in configs) / 3600
+    """Rough wall time on the 2-core machine, from the sweep module's SPEED."""
+    return sum(run_cost(c) for c in configs) / 3600
 
 
 def finished_configs(db: Database, env: str) -> set[str]:

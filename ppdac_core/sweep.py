@@ -86,28 +86,43 @@ def plan_sweep(
     return Plan(sweep_id=sweep_id, total=total, done=total - len(pending), jobs=pack(pending, workers, stack))
 
 
+SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 60_000, ("coin", "ppdac"): 26_000,
+         ("lbf", "iac"): 12_000, ("lbf", "seac"): 11_000, ("lbf", "ppdac"): 9_000}
+"""Env steps/s of stacked runs on both cores of the development machine (`ppdac bench`): relative costs."""
+BALANCE_SLACK = 1.25
+"""A job may cost this much more than an even share of the work before it is split further."""
+
+
+def run_cost(config: RunConfig) -> float:
+    """Rough seconds a run takes on the 2-core machine, from SPEED."""
+    return config.train.steps / SPEED[(config.env.kind, config.algo)]
+
+
 def pack(pending: Sequence[tuple[float, RunConfig]], workers: int, stack: bool = True) -> tuple[Job, ...]:
-    """Group (value, config) pairs that can be stacked, and split the groups so `workers` stay busy."""
+    """Group (value, config) pairs that can be stacked, split the groups so `workers` share the work evenly.
+
+    The costliest job is halved until none costs much more than an even share
+    (12 PPDAC runs beside 3 of IAC become two jobs of 6, not one that keeps a
+    single worker busy for hours); jobs are handed out costliest first.
+    """
     groups: dict[str, list[tuple[float, RunConfig]]] = {}
     for index, (value, config) in enumerate(pending):
         groups.setdefault(group_key(config) if stack else str(index), []).append((value, config))
-    return tuple(
-        Job(configs=tuple(c.to_json() for _, c in chunk), values=tuple(v for v, _ in chunk))
-        for members in groups.values()
-        for chunk in _split(members, max(1, workers // len(groups)) if stack else 1)
-    )
+    jobs = list(groups.values())
 
+    def cost(job: list[tuple[float, RunConfig]]) -> float:
+        return sum(run_cost(c) for _, c in job)
 
-def _split(items: list, parts: int) -> list[list]:
-    """`items` in `parts` contiguous chunks of near-equal size (none empty)."""
-    parts = min(parts, len(items))
-    size, extra = divmod(len(items), parts)
-    out, start = [], 0
-    for p in range(parts):
-        end = start + size + (p < extra)
-        out.append(items[start:end])
-        start = end
-    return out
+    share = sum(cost(job) for job in jobs) / workers
+    while jobs:
+        largest = max(jobs, key=cost)
+        if len(largest) == 1 or (len(jobs) >= workers and cost(largest) <= BALANCE_SLACK * share):
+            break
+        jobs.remove(largest)
+        half = (len(largest) + 1) // 2
+        jobs += [largest[:half], largest[half:]]
+    jobs.sort(key=cost, reverse=True)
+    return tuple(Job(configs=tuple(c.to_json() for _, c in job), values=tuple(v for v, _ in job)) for job in jobs)
 
 
 def run_job(job: Job, db_url: str, sweep_id: int | None, device: str = "cpu") -> list[str]:

@@ -7,9 +7,10 @@ import pytest
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
-from ppdac_core.config import Experiments, SweepConfig
+from ppdac_core.config import Experiments, RunConfig, SweepConfig
 from ppdac_core.storage import Database
-from ppdac_core.sweep import plan_sweep, run_local
+from ppdac_core.reproduce import FIGURES, figure_runs
+from ppdac_core.sweep import pack, plan_sweep, run_local
 
 runner = CliRunner()
 TINY = {"steps": 600, "eval_every": 200}
@@ -35,6 +36,15 @@ def test_plan_stacks_runs_that_share_an_env_and_splits_them_over_workers(experim
     assert unstacked.sweep_id == plan.sweep_id and len(unstacked.jobs) == 9
     by_length = plan_sweep(experiments, db, tiny_sweep("trajectory-length", (5.0, 10.0)), workers=2)
     assert sorted(len(job.configs) for job in by_length.jobs) == [2, 2]  # m changes shapes: one group per value
+
+
+def test_packing_spreads_the_costliest_group_over_the_workers(experiments: Experiments) -> None:
+    fig3a = figure_runs(experiments, FIGURES["fig3a"], 10_000_000, seeds=3)
+    jobs = pack([(0.0, c) for c in fig3a], workers=2)
+    algos = [{RunConfig.from_json(text).algo for text in job.configs} for job in jobs]
+    assert [len(job.configs) for job in jobs] == [6, 6, 3, 3]
+    assert algos == [{"ppdac"}, {"ppdac"}, {"seac"}, {"iac"}]  # costliest first
+    assert sorted(text for job in jobs for text in job.configs) == sorted(c.to_json() for c in fig3a)
 
 
 def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiments: Experiments, db_url: str) -> None:
