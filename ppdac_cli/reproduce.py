@@ -62,7 +62,7 @@ def reproduce(
     if plan.jobs:
         failed = execute_plan(
             plan, database, db, workers, Backend.local, None,
-            lambda: [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "running"],
+            lambda: [r for r in database.runs(env=fig.env, evaluations=False) if r.config in wanted and r.status == "running"],
             lambda run: f"{run.algo} seed {run.seed} run {run.id}",
             device,
         )

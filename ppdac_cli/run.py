@@ -73,7 +73,7 @@ def resume(
                 f"run {run_id} has no checkpoint (it stopped before its first evaluation, or its "
                 f"environment cannot be checkpointed); start it again with `ppdac run`"
             )
-        group = [r for r in database.runs() if r.checkpoint == run.checkpoint]
+        group = [r for r in database.runs(evaluations=False) if r.checkpoint == run.checkpoint]
         group.sort(key=lambda r: r.member or 0)
         configs = [RunConfig.from_json(r.config) for r in group]
     names = ", ".join(str(r.id) for r in group)

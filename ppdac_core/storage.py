@@ -310,9 +310,12 @@ class Database:
             run.error = error
             session.commit()
 
-    def runs(self, algo: str | None = None, env: str | None = None) -> Sequence[Run]:
+    def runs(self, algo: str | None = None, env: str | None = None, evaluations: bool = True) -> Sequence[Run]:
+        """Runs in id order, with their evaluations loaded unless `evaluations` is false (for cheap polling)."""
         with self.session() as session:
-            query = select(Run).options(selectinload(Run.evaluations)).order_by(Run.id)
+            query = select(Run).order_by(Run.id)
+            if evaluations:
+                query = query.options(selectinload(Run.evaluations))
             if algo is not None:
                 query = query.where(Run.algo == algo)
             if env is not None:
