@@ -86,9 +86,10 @@ def plan_sweep(
     return Plan(sweep_id=sweep_id, total=total, done=total - len(pending), jobs=pack(pending, workers, stack))
 
 
-SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 60_000, ("coin", "ppdac"): 26_000,
-         ("lbf", "iac"): 12_000, ("lbf", "seac"): 11_000, ("lbf", "ppdac"): 9_000}
-"""Env steps/s of stacked runs on both cores of the development machine (`ppdac bench`): relative costs."""
+SPEED = {("coin", "iac"): 30_000, ("coin", "seac"): 28_000, ("coin", "ppdac"): 24_000,
+         ("lbf", "iac"): 11_000, ("lbf", "seac"): 10_000, ("lbf", "ppdac"): 9_000}
+"""Env steps/s of a figure's runs over both cores of the development machine, evaluations included, as
+`ppdac reproduce fig3a` ran them (stacks of 3 to 6 runs; `ppdac bench` on 15 stacked runs is faster)."""
 BALANCE_SLACK = 1.25
 """A job may cost this much more than an even share of the work before it is split further."""
 
