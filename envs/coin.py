@@ -262,7 +262,11 @@ class CoinGatheringVecEnv:
         self._place(rows, effect, chosen, counts > 0)
 
     def _free_running(self, rows: np.ndarray, effect: np.ndarray) -> np.ndarray:
-        """(len(rows), N, cells) float32: how many cells up to each one are free for each room's effect."""
+        """(len(rows), N, cells) float32: how many cells up to each one are free for each room's effect.
+
+        The running count is a BLAS product with a triangle of ones: exact for
+        these small counts, and faster than cumsum.
+        """
         s = self.state
         pos = s.pos[rows]
         free = self._regions[effect, (pos[..., 1] > self.middle).astype(np.int64)]
@@ -273,7 +277,6 @@ class CoinGatheringVecEnv:
         flat[(room + self._cell_of(s.star_pos[rows]))[s.star[rows]]] = False
         free[..., self._middle_cells] &= ~s.bombs[rows]
         return (free.reshape(-1, self._cells).astype(np.float32) @ self._upper).reshape(free.shape)
-        """A BLAS product with a triangle of ones: exact for these small counts, and beats cumsum."""
 
     def _place(self, rows: np.ndarray, effect: np.ndarray, chosen: np.ndarray, found: np.ndarray) -> None:
         """Put each room's item (its effect) on cell `chosen` (len(rows), N) where `found`."""
@@ -371,4 +374,5 @@ class RoomTables:
 
 @functools.lru_cache(maxsize=8)
 def room_tables(config: CoinEnvConfig) -> RoomTables:
+    """One setting's tables, built once per process (about 0.2 s for coin2) and shared by its envs."""
     return RoomTables(config)
