@@ -96,6 +96,8 @@ def symbol(param: str) -> str:
 def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = None) -> list[Group]:
     """Group runs into curves: by algorithm and environment, then by swept value or PPDAC's ζ.
 
+    Within a curve the runs are in seed order, so per-seed values line up across curves.
+
     `sweep_params` maps sweep ids to their parameter; runs of those sweeps are
     told apart by their swept value, other PPDAC runs by ζ.
     """
@@ -110,7 +112,10 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
         rank = order.index(algo) if algo in order else len(order)
         return env, rank, algo, param or "", value if value is not None else 0.0
 
-    return [Group(*key, runs=tuple(members[key])) for key in sorted(members, key=sort_key)]
+    return [
+        Group(*key, runs=tuple(sorted(members[key], key=lambda r: r.seed)))
+        for key in sorted(members, key=sort_key)
+    ]
 
 
 def _group_key(run: Run, sweep_params: Mapping[int, str]) -> tuple[str, str, str | None, float | None]:
@@ -153,7 +158,7 @@ class Summary:
     last: int
     """Most evaluations averaged per seed (fewer when a run has fewer)."""
     per_seed: tuple[float, ...]
-    """Each seed's own score, in the order of the group's runs."""
+    """Each seed's own score, in seed order (the group's run order)."""
 
 
 def summarize(group: Group, last: int = LAST_EVALUATIONS) -> Summary:

@@ -101,6 +101,17 @@ def test_summary_is_mean_of_each_seeds_last_20_evaluations() -> None:
     assert summary.last == 20
 
 
+def test_per_seed_scores_are_in_seed_order_whatever_order_the_runs_came_in() -> None:
+    runs = []
+    for seed, value in ((3, 0.0), (1, 17.0), (2, 15.0)):
+        run = make_run("ppdac", {step: value for step in range(25)})
+        run.seed = seed
+        runs.append(run)
+    (group,) = group_runs(runs)
+    assert [r.seed for r in group.runs] == [1, 2, 3]
+    assert summarize(group).per_seed == (17.0, 15.0, 0.0)
+
+
 def test_summary_uses_the_last_evaluations_by_step_not_by_insertion_order() -> None:
     run = make_run("iac", {step: 0.0 if step < 5 else 1.0 for step in reversed(range(25))})
     assert summarize(Group("iac", "coin2", None, None, (run,)), last=20).mean == 1.0
