@@ -150,16 +150,20 @@ def run_ray(
     """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance).
 
     With a CUDA `device` each task asks Ray for a GPU, so the cluster places it on a node with one.
+    The driver disconnects at the end (a local instance it started stops with it).
     """
     import ray
 
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-    remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0)(run_job)
-    pending = {remote.remote(job, db_url, plan.sweep_id, device): job for job in plan.jobs}
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
-        for ref in ready:
-            on_done(pending.pop(ref), ray.get(ref))
+    try:
+        remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0)(run_job)
+        pending = {remote.remote(job, db_url, plan.sweep_id, device): job for job in plan.jobs}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                on_done(pending.pop(ref), ray.get(ref))
+    finally:
+        ray.shutdown()
 
 
 def sweep_progress(db: Database, sweep_id: int) -> Sequence[Run]:

@@ -98,3 +98,6 @@ def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path:
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert len(evaluations(db_url)) == 4
+    import ray
+
+    assert not ray.is_initialized(), "the sweep leaves no Ray instance behind"
