@@ -1,9 +1,11 @@
 """Coin-gathering (SPEC 1.1), vectorised: one `step` advances every copy with array operations.
 
 Each of the N agents lives alone in its own `width x height` room. Moving onto a
-coin pays +1, onto a bomb -0.5, onto a star clears the room's bombs. Levers spawn
-items in the puller's room and, through one shared draw, in every other room:
-that is the only way agents influence each other.
+coin pays +1, onto a star clears the room's bombs. A bomb cell either cannot be
+entered (`bombs = "block"`: the move is a no-op, like one off the grid) or costs
+-0.5 and goes away (`"penalty"`). Levers spawn items in the puller's room and,
+through one shared draw, in every other room: that is the only way agents
+influence each other.
 
 Arrays are `(envs, agents, ...)`. Autoreset follows gymnasium's same-step mode:
 a copy that ends returns its first observation of the next episode, and the last
@@ -87,6 +89,7 @@ class CoinGatheringVecEnv:
         self.middle = config.height // 2
         self.obs_dim = config.obs_dim
         self.num_actions = config.num_actions
+        self._block = config.bombs == "block"
         own, other = (np.cumsum([getattr(lv, side) for lv in config.levers], axis=1) for side in ("own", "other"))
         self._own_cdf, self._other_cdf = own / own[:, -1:], other / other[:, -1:]
         """Normalised: a distribution summing to 1 within rounding still covers [0, 1) exactly."""
@@ -215,20 +218,27 @@ class CoinGatheringVecEnv:
     def _move_and_collect(self, actions: np.ndarray) -> np.ndarray:
         """Moves (a table of each cell's successor; off the grid is a no-op), then pick-ups.
 
+        Under `block` a move into a bomb cell stays put, so only coins pay;
+        under `penalty` the bomb entered pays -0.5 and is removed.
         Returns rewards (B, N).
         """
         s = self.state
-        s.pos = self._cell_xy[self._successor[self._cell_of(s.pos), actions]]
+        target = self._cell_xy[self._successor[self._cell_of(s.pos), actions]]
+        bomb_there = (target[..., 1] == self.middle) & s.bombs[self._b, self._a, target[..., 0]]
+        if self._block:
+            s.pos = np.where(bomb_there[..., None], s.pos, target)
+        else:
+            s.pos = target
+            s.bombs[self._b, self._a, target[..., 0]] &= ~bomb_there
         x, y = s.pos[..., 0], s.pos[..., 1]
         got_coin = s.coin & (s.coin_pos[..., 0] == x) & (s.coin_pos[..., 1] == y)
         s.coin &= ~got_coin
-        bomb_here = (y == self.middle) & s.bombs[self._b, self._a, x]
-        s.bombs[self._b, self._a, x] &= ~bomb_here
         got_star = s.star & (s.star_pos[..., 0] == x) & (s.star_pos[..., 1] == y)
         if got_star.any():
             s.star &= ~got_star
             s.bombs &= ~got_star[..., None]
-        return got_coin * np.float32(COIN_REWARD) + bomb_here * np.float32(BOMB_REWARD)
+        rewards = got_coin * np.float32(COIN_REWARD)
+        return rewards if self._block else rewards + bomb_there * np.float32(BOMB_REWARD)
 
     def _pull_levers(self, actions: np.ndarray, apply: Callable[[np.ndarray, np.ndarray, np.ndarray], None]) -> None:
         """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest.

@@ -21,6 +21,8 @@ from typing import Any, Union
 
 ALGORITHMS = ("iac", "seac", "ppdac")
 EFFECTS = ("coin", "bomb", "star", "nothing")
+BOMB_RULES = ("block", "penalty")
+"""How a bomb cell treats an agent moving into it (SPEC 1.1, issue 12)."""
 
 
 class ConfigError(ValueError):
@@ -71,6 +73,10 @@ class CoinEnvConfig:
     """The levers, each pulled by its own action 4 + k."""
     episode_length: int = field(default=100, metadata=check(positive, "an integer >= 1"))
     """Steps before the time limit truncates an episode."""
+    bombs: str = field(default="penalty", metadata=check(lambda b: b in BOMB_RULES, '"block" or "penalty"'))
+    """`block`: a bomb cell cannot be entered (the reference code, which made the paper's figures);
+    `penalty`: entering one pays -0.5 and removes it (the paper's text). The default is the rule
+    every run stored before this key existed was trained under."""
 
     kind: typing.ClassVar[str] = "coin"
 

@@ -4,6 +4,10 @@ Figure 3 compares IAC, SEAC and PPDAC (ζ ∈ {0, 0.2, 0.4, 0.8}) on one
 environment; Figure 4 is one of the coin2 ablations, i.e. a sweep. A figure's
 runs are resumable: a run whose fully resolved configuration already finished
 in the database is not run again.
+
+fig3a and fig3b run coin2 and coin3, whose bombs block as in the authors' code
+that drew the paper's figures; fig3a-penalty and fig3b-penalty run the same
+comparisons on coin2_penalty and coin3_penalty, the paper text's −0.5 rule.
 """
 
 from __future__ import annotations
@@ -40,6 +44,8 @@ FIGURES = {
     for f in (
         Figure("fig3a", "coin2", 1_000_000),
         Figure("fig3b", "coin3", 1_000_000),
+        Figure("fig3a-penalty", "coin2_penalty", 1_000_000),
+        Figure("fig3b-penalty", "coin3_penalty", 1_000_000),
         Figure("fig3c", "lbf2", 1_000_000),
         Figure("fig3d", "lbf3", 2_000_000),
         Figure("fig3e", "lbf3_4", 2_000_000),
