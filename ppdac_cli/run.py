@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, err_console, user_errors
 from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
 from ppdac_cli.signals import stop_on_signals
-from ppdac_core.storage import Database, checkpoint_dir_for, is_stale
+from ppdac_core.storage import Database, is_stale
 from ppdac_core.trainer import Interrupted, TrainResult, resolve_device, train_group
 from ppdac_core.trainer import Progress as TrainProgress
 
@@ -50,8 +50,7 @@ def run(
         f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/], seed {run_config.train.seed}, "
         f"{run_config.train.steps:,} steps -> {db}"
     )
-    for result in train_with_progress([run_config], database, db, checkpoint_dir_for(db), device=device):
-        show_result(result)
+    show_results(train_with_progress([run_config], database, db, device=device))
 
 
 def resume(
@@ -67,26 +66,27 @@ def resume(
         if run.status == "finished":
             raise ConfigError(f"run {run_id} already finished; nothing to resume")
         if run.status == "running" and not is_stale(run):
-            raise ConfigError(f"run {run_id} is still running (its heartbeat is recent); stop it first")
-        if not run.checkpoint or not Path(run.checkpoint).exists():
             raise ConfigError(
-                f"run {run_id} has no checkpoint (it stopped before its first evaluation, or its "
-                f"environment cannot be checkpointed); start it again with `ppdac run`"
+                f"run {run_id} is still running (process {run.pid} on {run.host}); stop it first"
+            )
+        path = database.checkpoint_path(run)
+        if path is None or not path.exists():
+            raise ConfigError(
+                f"run {run_id} has no checkpoint (it stopped before its first evaluation); start it again with "
+                f"`ppdac run`, or `ppdac sweep` / `ppdac reproduce` again for a run of theirs"
             )
         group = [r for r in database.runs(evaluations=False) if r.checkpoint == run.checkpoint]
         group.sort(key=lambda r: r.member or 0)
         configs = [RunConfig.from_json(r.config) for r in group]
     names = ", ".join(str(r.id) for r in group)
-    console.print(f"resuming run(s) {names} from {run.checkpoint} at step {run.steps_done:,}")
-    for result in train_with_progress(configs, database, db, Path(run.checkpoint).parent, [r.id for r in group], device):
-        show_result(result)
+    console.print(f"resuming run(s) {names} from {path} at step {run.steps_done:,}")
+    show_results(train_with_progress(configs, database, db, [r.id for r in group], device))
 
 
 def train_with_progress(
     configs: list[RunConfig],
     database: Database,
     db: str,
-    checkpoint_dir: Path,
     resume: list[int] | None = None,
     device: str = "cpu",
 ) -> list[TrainResult]:
@@ -99,8 +99,9 @@ def train_with_progress(
         TimeRemainingColumn(),
         TextColumn("{task.fields[latest]}"),
         console=console,
+        transient=True,
     )
-    with bar, stop_on_signals() as stop:
+    with user_errors(), bar, stop_on_signals() as stop:
         task = bar.add_task("training", total=configs[0].train.steps, speed=0.0, latest="")
 
         def report(p: TrainProgress) -> None:
@@ -108,10 +109,7 @@ def train_with_progress(
             bar.update(task, completed=p.steps, speed=p.steps_per_second, latest=latest)
 
         try:
-            with user_errors():
-                return train_group(
-                    configs, database, report, checkpoint_dir=checkpoint_dir, stop=stop, resume=resume, device=device
-                )
+            return train_group(configs, database, report, checkpoints=True, stop=stop, resume=resume, device=device)
         except Interrupted as stopped:
             bar.stop()
             first = stopped.run_ids[0]
@@ -120,6 +118,17 @@ def train_with_progress(
                 f"`ppdac resume {first} --db {db}`"
             )
             raise typer.Exit(stop.exit_code) from None
+
+
+def show_results(results: list[TrainResult]) -> None:
+    """Each run's summary table; a run that failed is an error line and exit status 1."""
+    for result in results:
+        show_result(result)
+    failed = [r for r in results if r.status != "finished"]
+    for result in failed:
+        err_console.print(f"[bold red]error:[/] run {result.run_id} {result.status}: {escape(result.error or '')}", soft_wrap=True)
+    if failed:
+        raise typer.Exit(1)
 
 
 def show_result(result: TrainResult) -> None:

@@ -8,6 +8,9 @@ timeout, so several processes can write one file at once.
 
 from __future__ import annotations
 
+import os
+import socket
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -38,11 +41,18 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, rela
 from ppdac_core import __version__
 
 DEFAULT_URL = "sqlite:///results/ppdac.db"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MIGRATIONS: dict[int, tuple[str, ...]] = {
     1: (
         "ALTER TABLE runs ADD COLUMN checkpoint VARCHAR(512)",
         "ALTER TABLE runs ADD COLUMN member INTEGER",
+    ),
+    2: (
+        "ALTER TABLE runs ADD COLUMN host VARCHAR(255)",
+        "ALTER TABLE runs ADD COLUMN pid INTEGER",
+        "ALTER TABLE runs ADD COLUMN policy VARCHAR(512)",
+        "ALTER TABLE sweeps ADD COLUMN fingerprint VARCHAR(64)",
+        "ALTER TABLE privacy_accounts ADD COLUMN histogram JSON",
     ),
 }
 """SQL that takes a database from version k to k + 1."""
@@ -59,11 +69,35 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc).replace(tzinfo=None)
 
 
+HOST = socket.gethostname()
+
+
+def process_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this host (a zombie counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
 def is_stale(run: Run) -> bool:
-    """A run still marked running whose process has stopped saying so."""
-    return run.status == "running" and (
-        run.heartbeat_at is None or (utcnow() - run.heartbeat_at).total_seconds() > STALE_AFTER_S
-    )
+    """A run still marked running whose process is gone.
+
+    On the host that runs it, a missing process says so at once; elsewhere
+    (another machine of a cluster) the heartbeat stopping for STALE_AFTER_S does.
+    """
+    if run.status != "running":
+        return False
+    if run.host == HOST and run.pid is not None and not process_alive(run.pid):
+        return True
+    return run.heartbeat_at is None or (utcnow() - run.heartbeat_at).total_seconds() > STALE_AFTER_S
 
 
 class Base(DeclarativeBase):
@@ -92,6 +126,8 @@ class Sweep(Base):
     values: Mapped[list[float]] = mapped_column(JSON)
     seeds: Mapped[list[float]] = mapped_column(JSON)
     steps: Mapped[int] = mapped_column(Integer)
+    fingerprint: Mapped[str | None] = mapped_column(String(64))
+    """Digest of everything the sweep's runs share (the full configuration but seed and swept value)."""
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id")
 
@@ -122,9 +158,14 @@ class Run(Base):
     """The swept parameter's value, for runs that belong to a sweep."""
     sweep: Mapped[Sweep | None] = relationship(back_populates="runs")
     checkpoint: Mapped[str | None] = mapped_column(String(512))
-    """File of the latest checkpoint of the run's (stacked) group."""
+    """File name of the latest checkpoint of the run's (stacked) group, in the database's checkpoint folder."""
     member: Mapped[int | None] = mapped_column(Integer)
     """The run's index in its group's checkpoint."""
+    policy: Mapped[str | None] = mapped_column(String(512))
+    """File name of a finished run's final policy, in the database's policy folder."""
+    host: Mapped[str | None] = mapped_column(String(255))
+    pid: Mapped[int | None] = mapped_column(Integer)
+    """Host and process training the run, so a dead process is noticed at once."""
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )
@@ -168,6 +209,8 @@ class PrivacyAccount(Base):
     """Times the most-ranked trajectory was ranked."""
     composed_epsilon: Mapped[float | None] = mapped_column(Float)
     """ε of the most-ranked trajectory by basic composition; NULL means ∞."""
+    histogram: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    """How often trajectories were ranked: times ranked (as a string) -> number of trajectories."""
     run: Mapped[Run] = relationship(back_populates="privacy")
 
 
@@ -220,7 +263,25 @@ class Database:
         Base.metadata.create_all(self.engine)
         with Session(self.engine) as session:
             session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
+            if session.get(Meta, "db_id") is None:
+                session.add(Meta(key="db_id", value=uuid.uuid4().hex))
             session.commit()
+            self.db_id = session.get_one(Meta, "db_id").value
+        """This database's own identity: checkpoints and policies carry it, so no other database's are used."""
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        """Checkpoints live beside an SQLite file, else under results/checkpoints."""
+        return checkpoint_dir_for(self.url)
+
+    @property
+    def policy_dir(self) -> Path:
+        """Finished runs' final policies, beside the checkpoints."""
+        return self.checkpoint_dir.parent / "policies"
+
+    def file_stem(self, run_id: int) -> str:
+        """The name stem of run `run_id`'s files: unique across databases sharing a folder."""
+        return f"{self.db_id[:12]}-run-{run_id}"
 
     def heartbeat(self, run_ids: Sequence[int]) -> None:
         """Say the runs are alive (a run whose heartbeat stops is shown as stale)."""
@@ -228,21 +289,32 @@ class Database:
             session.execute(update(Run).where(Run.id.in_(run_ids)).values(heartbeat_at=utcnow()))
             session.commit()
 
-    def set_checkpoint(self, run_ids: Sequence[int], path: str) -> None:
-        """Point the group's runs at their checkpoint file, each with its member index."""
+    def set_checkpoint(self, run_ids: Sequence[int], name: str) -> None:
+        """Point the group's runs at their checkpoint file (a name in `checkpoint_dir`), each with its member index."""
         with self.session() as session:
             for member, run_id in enumerate(run_ids):
                 run = session.get_one(Run, run_id)
-                run.checkpoint, run.member = path, member
+                run.checkpoint, run.member = name, member
+            session.commit()
+
+    def checkpoint_path(self, run: Run) -> Path | None:
+        """Where the run's checkpoint file is (names are relative to the database's folder), if it has one."""
+        return self.checkpoint_dir / Path(run.checkpoint).name if run.checkpoint else None
+
+    def set_policy(self, run_id: int, name: str) -> None:
+        """Record the file (a name in `policy_dir`) that holds a finished run's final policy."""
+        with self.session() as session:
+            session.get_one(Run, run_id).policy = name
             session.commit()
 
     def reopen(self, run_ids: Sequence[int], step: int) -> None:
-        """Mark runs running again from `step`, dropping any evaluation recorded after it."""
+        """Mark runs running again from `step` in this process, dropping any evaluation recorded after it."""
         with self.session() as session:
             session.execute(delete(Evaluation).where(Evaluation.run_id.in_(run_ids), Evaluation.step > step))
             session.execute(
                 update(Run).where(Run.id.in_(run_ids)).values(
-                    status="running", steps_done=step, finished_at=None, error=None, heartbeat_at=utcnow()
+                    status="running", steps_done=step, finished_at=None, error=None, heartbeat_at=utcnow(),
+                    host=HOST, pid=os.getpid(),
                 )
             )
             session.commit()
@@ -265,6 +337,7 @@ class Database:
             run = Run(
                 algo=algo, env=env, seed=seed, config=config_json, total_steps=total_steps,
                 status="running", heartbeat_at=utcnow(), sweep_id=sweep_id, sweep_value=sweep_value,
+                host=HOST, pid=os.getpid(),
             )
             session.add(run)
             session.commit()

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from sqlalchemy import select
 
 from envs import VecEnv, make_vec_env
 from ppdac_core import rng
@@ -34,7 +35,7 @@ from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.rollout import Rollout, RolloutBuffer
-from ppdac_core.storage import Database, EvalResult
+from ppdac_core.storage import Database, EvalResult, Run
 
 PER_RUN_PARAMS = ("lam", "rho", "zeta")
 """Algorithm values that may differ between the runs of one stacked group."""
@@ -80,6 +81,11 @@ class Interrupted(Exception):
         self.run_ids = list(run_ids)
 
 
+CHECKPOINT_FORMAT = 2
+"""Version of the checkpoint layout; a checkpoint carries it with the identity of what it belongs to."""
+POLICY_FORMAT = 1
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     """Write atomically: a crash mid-write leaves the previous checkpoint intact."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -89,11 +95,35 @@ def save_checkpoint(path: Path, state: dict) -> None:
 
 
 def load_checkpoint(path: Path) -> dict:
-    """Read a checkpoint without unpickling arbitrary objects (tensors and plain values only)."""
+    """Read a checkpoint without unpickling arbitrary objects (tensors and plain values only).
+
+    Whatever is wrong with the file (missing, empty, truncated, not a torch
+    file, holding something other than tensors and plain values) is one
+    CheckpointError line.
+    """
     try:
-        return torch.load(path, weights_only=True, map_location="cpu")
-    except (OSError, RuntimeError) as err:
-        raise CheckpointError(f"checkpoint {path} cannot be read: {str(err).splitlines()[0]}") from None
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # torch and pickle raise many kinds for a damaged file; each means the same here
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"checkpoint {path} cannot be read: {first[:200]}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} is not a ppdac checkpoint (it holds a {type(state).__name__})")
+    return state
+
+
+def check_identity(state: dict, path: Path, db_id: str, run_ids: Sequence[int], configs: Sequence[str]) -> None:
+    """Refuse a checkpoint that is not this group's of this database, in this layout."""
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"checkpoint {path} has layout {state.get('format', 'unknown')!r}, not {CHECKPOINT_FORMAT}: written by "
+            f"another ppdac version, it cannot be checked to belong to these runs"
+        )
+    if state.get("db_id") != db_id:
+        raise CheckpointError(f"checkpoint {path} belongs to another database, not to this one")
+    if list(state.get("run_ids", [])) != list(run_ids):
+        raise CheckpointError(f"checkpoint {path} is of runs {state.get('run_ids')}, not of runs {list(run_ids)}")
+    if list(state.get("configs", [])) != list(configs):
+        raise CheckpointError(f"checkpoint {path} was written for other configurations than runs {list(run_ids)}")
 
 
 def eval_seed(seed: int, index: int) -> int:
@@ -310,7 +340,7 @@ def train_group(
     db: Database,
     progress: Callable[[Progress], None] | None = None,
     sweep: tuple[int, Sequence[float]] | None = None,
-    checkpoint_dir: Path | None = None,
+    checkpoints: bool = False,
     stop: Callable[[], bool] | None = None,
     resume: Sequence[int] | None = None,
     device: torch.device | str = "cpu",
@@ -318,11 +348,13 @@ def train_group(
     """Train a group of runs to their step budget, recording each in `db`.
 
     `sweep` is (sweep id, each run's swept value) for runs of a sweep. With
-    `checkpoint_dir`, the group is checkpointed at every evaluation and when
-    `stop()` turns true (checked after every update), which ends training with
-    `Interrupted`. `resume` gives the run ids of a checkpointed group to
-    continue exactly where its checkpoint left off. The learner runs on
-    `device`; environments and acting stay on the CPU.
+    `checkpoints`, the group is checkpointed in the database's checkpoint folder
+    at every evaluation and when `stop()` turns true (checked after every
+    update), which ends training with `Interrupted`. `resume` gives the run ids
+    of a checkpointed group to continue exactly where its checkpoint left off;
+    a checkpoint that is unreadable or not this group's is a CheckpointError
+    and changes nothing. The learner runs on `device`; environments and acting
+    stay on the CPU. Every run that finishes keeps its final policy.
 
     A run whose loss turns NaN or infinite is marked failed at that step and
     recorded no further; the others go on (their members never mix). Ctrl-C or
@@ -330,7 +362,15 @@ def train_group(
     error marks them failed with the reason and re-raises.
     """
     train_cfg = configs[0].train
-    if resume is None:
+    trainer = Trainer(configs, device=device)
+    state = None
+    if resume is not None:
+        run_ids = list(resume)
+        state = _resume_state(trainer, db, run_ids, configs)
+    else:
+        if checkpoints:
+            _check_writable(db.checkpoint_dir)
+        _check_writable(db.policy_dir)
         run_ids = [
             db.start_run(
                 c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
@@ -338,37 +378,30 @@ def train_group(
             )
             for r, c in enumerate(configs)
         ]
-    else:
-        run_ids = list(resume)
-    results = [TrainResult(run_id=i, status="running", steps=0, wall_time=0.0) for i in run_ids]
+    path = db.checkpoint_dir / f"{db.file_stem(run_ids[0])}.pt" if checkpoints or resume is not None else None
+    results = [TrainResult(run_id=i, status="running", steps=trainer.steps, wall_time=0.0) for i in run_ids]
     start = time.perf_counter()
+    sums: dict[str, torch.Tensor] = {}
+    count = 0
+    if state is not None:
+        sums = {key: value.to(trainer.algo.device) for key, value in state["sums"].items()}
+        count, start = state["count"], start - state["wall_time"]
+        db.reopen(run_ids, trainer.steps)
+    elif path is not None:
+        db.set_checkpoint(run_ids, path.name)
+    identity = {"format": CHECKPOINT_FORMAT, "db_id": db.db_id, "run_ids": run_ids, "configs": _stored_configs(db, run_ids)}
+
+    def checkpoint() -> None:
+        if path is not None:
+            save_checkpoint(path, identity | {
+                "trainer": trainer.state_dict(), "sums": sums, "count": count,
+                "wall_time": time.perf_counter() - start,
+            })
+
     try:
-        trainer = Trainer(configs, device=device)
         runs = len(configs)
-        sums: dict[str, torch.Tensor] = {}
-        count = 0
-        path = checkpoint_dir / f"group-{run_ids[0]}.pt" if checkpoint_dir is not None else None
-        if resume is not None:
-            assert path is not None, "resuming needs the checkpoint folder"
-            state = load_checkpoint(path)
-            trainer.load_state_dict(state["trainer"])
-            sums = {key: value.to(trainer.algo.device) for key, value in state["sums"].items()}
-            count, start = state["count"], start - state["wall_time"]
-            db.reopen(run_ids, trainer.steps)
-        elif path is not None:
-            db.set_checkpoint(run_ids, str(path))
-
-        def checkpoint() -> None:
-            if path is not None:
-                save_checkpoint(path, {
-                    "trainer": trainer.state_dict(), "sums": sums, "count": count,
-                    "wall_time": time.perf_counter() - start, "run_ids": run_ids,
-                })
-
         updates = math.ceil(train_cfg.steps / train_cfg.batch_steps)
         beat = time.perf_counter()
-        for result in results:
-            result.steps = trainer.steps
         for update in range(trainer.steps // train_cfg.batch_steps, updates):
             trainer.collect()
             rollout = trainer.rollout()
@@ -417,6 +450,9 @@ def train_group(
                         last_eval=results[0].evaluations[-1] if results[0].evaluations else None,
                     )
                 )
+        for r, result in enumerate(results):
+            if result.status == "running":
+                _save_policy(trainer, db, r, result.run_id)
     except (KeyboardInterrupt, Interrupted):
         _close(results, "interrupted", None, db, start)
         raise Interrupted(run_ids) from None
@@ -427,6 +463,61 @@ def train_group(
     if path is not None:
         path.unlink(missing_ok=True)
     return results
+
+
+def _resume_state(trainer: Trainer, db: Database, run_ids: list[int], configs: Sequence[RunConfig]) -> dict:
+    """The group's checkpoint, checked to be theirs and loaded into `trainer`; CheckpointError otherwise."""
+    with db.session() as session:
+        first = session.get(Run, run_ids[0])
+        path = db.checkpoint_path(first) if first is not None else None
+    if path is None:
+        raise CheckpointError(f"run {run_ids[0]} has no checkpoint")
+    state = load_checkpoint(path)
+    check_identity(state, path, db.db_id, run_ids, _stored_configs(db, run_ids))
+    try:
+        trainer.load_state_dict(state["trainer"])
+        if not isinstance(state["sums"], dict) or not isinstance(state["count"], int):
+            raise TypeError("sums and count have the wrong types")
+        float(state["wall_time"])
+    except Exception as err:  # a wrong key, shape or type anywhere in the file means the same
+        raise CheckpointError(
+            f"checkpoint {path} does not fit runs {run_ids}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
+        ) from None
+    return state
+
+
+def _stored_configs(db: Database, run_ids: Sequence[int]) -> list[str]:
+    """The runs' configurations as the database holds them: a checkpoint's claim to be theirs."""
+    with db.session() as session:
+        texts = dict(session.execute(select(Run.id, Run.config).where(Run.id.in_(run_ids))).all())
+    return [texts.get(i, "") for i in run_ids]
+
+
+def _check_writable(folder: Path) -> None:
+    """Fail before training, not at the first evaluation, when files cannot be written in `folder`."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise CheckpointError(f"cannot write in {folder} ({err.strerror or err}); choose a --db in a writable folder") from None
+
+
+def _save_policy(trainer: Trainer, db: Database, r: int, run_id: int) -> None:
+    """Keep run r's final actor and critic (its members' slices), loadable with weights_only=True."""
+    n = trainer.algo.num_agents
+    members = slice(r * n, (r + 1) * n)
+
+    def part(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+        return {key: value[members].detach().cpu().clone() for key, value in module.state_dict().items()}
+
+    name = f"{db.file_stem(run_id)}-policy.pt"
+    save_checkpoint(db.policy_dir / name, {
+        "format": POLICY_FORMAT, "db_id": db.db_id, "run_id": run_id, "config": trainer.configs[r].to_json(),
+        "steps": trainer.steps, "actor": part(trainer.algo.actor), "critic": part(trainer.algo.critic),
+    })
+    db.set_policy(run_id, name)
 
 
 def _fail_non_finite(

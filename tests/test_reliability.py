@@ -87,15 +87,22 @@ def test_after_sigkill_the_run_is_stale_and_resumes_from_its_checkpoint(
     with sqlite3.connect(path) as raw:  # consistent: readable, the run still says running
         assert raw.execute("pragma integrity_check").fetchone() == ("ok",)
         assert raw.execute("select status from runs").fetchone() == ("running",)
-    refused = runner.invoke(app, ["resume", "1", "--db", db_url])
-    assert refused.exit_code == 2 and "still running" in refused.output
-    with sqlite3.connect(path) as raw:  # as if the process had been silent for an hour
-        raw.execute("update runs set heartbeat_at = datetime(heartbeat_at, '-1 hour')")
-    listing = runner.invoke(app, ["runs", "--db", db_url])
+    listing = runner.invoke(app, ["runs", "--db", db_url])  # its process is gone: stale at once, no 5-minute wait
     assert "stale" in listing.output
     resumed = runner.invoke(app, ["resume", "1", "--db", db_url])
     assert resumed.exit_code == 0, resumed.output
     assert evaluations(path, 1) == straight(experiments, tmp_path)
+
+
+def test_a_run_whose_process_is_alive_is_not_resumed(experiments: Experiments, db_url: str) -> None:
+    db = Database(db_url)
+    run_id = db.start_run("iac", "coin2", 1, experiments.resolve("iac", "coin2").to_json(), 1000)
+    db.set_checkpoint([run_id], "x.pt")  # recorded as trained by this very process, which is alive
+    refused = runner.invoke(app, ["resume", str(run_id), "--db", db_url])
+    assert refused.exit_code == 2 and "still running" in refused.output
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:  # another host, silent for an hour
+        raw.execute("update runs set host = 'elsewhere', heartbeat_at = datetime(heartbeat_at, '-1 hour')")
+    assert "stale" in runner.invoke(app, ["runs", "--db", db_url]).output
 
 
 def test_resume_refuses_finished_and_unknown_runs(experiments: Experiments, db_url: str) -> None:
@@ -132,14 +139,16 @@ def test_an_older_schema_is_migrated_forward(db_url: str) -> None:
     Database(db_url)
     path = db_url.removeprefix("sqlite:///")
     with sqlite3.connect(path) as raw:  # turn it into a version-1 database
-        raw.execute("alter table runs drop column checkpoint")
-        raw.execute("alter table runs drop column member")
+        for table, column in (("runs", "checkpoint"), ("runs", "member"), ("runs", "host"), ("runs", "pid"),
+                              ("runs", "policy"), ("sweeps", "fingerprint"), ("privacy_accounts", "histogram")):
+            raw.execute(f"alter table {table} drop column {column}")
         raw.execute("update meta set value = '1' where key = 'schema_version'")
     Database(db_url)
     with sqlite3.connect(path) as raw:
         columns = {row[1] for row in raw.execute("pragma table_info(runs)")}
-        assert {"checkpoint", "member"} <= columns
-        assert raw.execute("select value from meta").fetchone() == (str(SCHEMA_VERSION),)
+        assert {"checkpoint", "member", "host", "pid", "policy"} <= columns
+        assert {row[1] for row in raw.execute("pragma table_info(privacy_accounts)")} >= {"histogram"}
+        assert raw.execute("select value from meta where key = 'schema_version'").fetchone() == (str(SCHEMA_VERSION),)
 
 
 def test_a_newer_schema_is_refused_and_left_untouched(db_url: str) -> None:
@@ -182,9 +191,9 @@ def test_stop_between_evaluations_then_resume_matches_a_straight_run(
     db = Database(url)
     updates = iter(range(1000))
     with pytest.raises(Interrupted):
-        train_group([config], db, checkpoint_dir=tmp_path / "ckpt", stop=lambda: next(updates) >= 7)
+        train_group([config], db, checkpoints=True, stop=lambda: next(updates) >= 7)
     assert db.run(1).status == "interrupted" and db.run(1).steps_done == 800  # the 8th update asked to stop
-    train_group([config], db, checkpoint_dir=tmp_path / "ckpt", resume=[1])
+    train_group([config], db, checkpoints=True, resume=[1])
     other = f"sqlite:///{tmp_path / 'straight.db'}"
     run_id = train(config, Database(other)).run_id
     assert evaluations(str(tmp_path / "stopped.db"), 1) == evaluations(str(tmp_path / "straight.db"), run_id)

@@ -1,0 +1,149 @@
+"""Results that belong to exactly one run of one database: checkpoints, resume and kept policies."""
+
+import os
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from ppdac_cli.main import app
+from ppdac_core.config import Experiments
+from ppdac_core.storage import Database
+from ppdac_core.trainer import CheckpointError, Interrupted, train_group
+
+runner = CliRunner()
+OVERRIDES = {"steps": 1500, "eval_every": 500, "eval_episodes": 4}
+
+
+def interrupted_run(experiments: Experiments, url: str, seed: int) -> Database:
+    """A database whose run 1 stopped after 8 updates with a checkpoint."""
+    db = Database(url)
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group([experiments.resolve("iac", "coin2", OVERRIDES | {"seed": seed})], db, checkpoints=True,
+                    stop=lambda: next(updates) >= 7)
+    return db
+
+
+def evaluations(db: Database, run_id: int) -> list[tuple[int, float]]:
+    return [(e.step, e.mean_return) for e in db.run(run_id).evaluations]
+
+
+def test_two_databases_in_one_folder_never_share_a_checkpoint(experiments: Experiments, tmp_path: Path) -> None:
+    x = interrupted_run(experiments, f"sqlite:///{tmp_path / 'x.db'}", seed=1)
+    y = interrupted_run(experiments, f"sqlite:///{tmp_path / 'y.db'}", seed=2)
+    assert x.run(1).checkpoint != y.run(1).checkpoint
+    assert runner.invoke(app, ["resume", "1", "--db", x.url]).exit_code == 0
+    assert y.checkpoint_path(y.run(1)).exists()  # x's resume neither used nor deleted y's checkpoint
+    straight = Database(f"sqlite:///{tmp_path / 'straight.db'}")
+    train_group([experiments.resolve("iac", "coin2", OVERRIDES | {"seed": 1})], straight)
+    assert evaluations(x, 1) == evaluations(straight, 1)
+
+
+def test_a_checkpoint_of_another_database_is_refused_and_changes_nothing(experiments: Experiments, tmp_path: Path) -> None:
+    x = interrupted_run(experiments, f"sqlite:///{tmp_path / 'x.db'}", seed=1)
+    y = interrupted_run(experiments, f"sqlite:///{tmp_path / 'y.db'}", seed=2)
+    shutil.copy(y.checkpoint_path(y.run(1)), x.checkpoint_path(x.run(1)))  # y's file under x's name
+    before = evaluations(x, 1), x.run(1).steps_done, x.run(1).status
+    result = runner.invoke(app, ["resume", "1", "--db", x.url])
+    assert result.exit_code == 2 and "belongs to another database" in result.output
+    assert (evaluations(x, 1), x.run(1).steps_done, x.run(1).status) == before
+
+
+def test_a_moved_results_folder_still_resumes(experiments: Experiments, tmp_path: Path) -> None:
+    interrupted_run(experiments, f"sqlite:///{tmp_path / 'old' / 'ppdac.db'}", seed=1)
+    shutil.move(tmp_path / "old", tmp_path / "new")
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    os.chdir(elsewhere)
+    moved = f"sqlite:///{tmp_path / 'new' / 'ppdac.db'}"
+    result = runner.invoke(app, ["resume", "1", "--db", moved])
+    assert result.exit_code == 0, result.output
+    assert Database(moved).run(1).status == "finished"
+
+
+def damage_empty(path: Path) -> None:
+    path.write_bytes(b"")
+
+
+def damage_truncated(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def damage_random(path: Path) -> None:
+    path.write_bytes(os.urandom(4096))
+
+
+def damage_wrong_key(path: Path) -> None:
+    state = torch.load(path, weights_only=True)
+    del state["trainer"]["algo"]
+    torch.save(state, path)
+
+
+def damage_wrong_shape(path: Path) -> None:
+    state = torch.load(path, weights_only=True)
+    weight = next(iter(state["trainer"]["algo"]["modules"][0]))
+    state["trainer"]["algo"]["modules"][0][weight] = torch.zeros(3, 3)
+    torch.save(state, path)
+
+
+def damage_not_a_dict(path: Path) -> None:
+    torch.save([1, 2, 3], path)
+
+
+@pytest.mark.parametrize("damage", [damage_empty, damage_truncated, damage_random, damage_wrong_key,
+                                    damage_wrong_shape, damage_not_a_dict])
+def test_a_bad_checkpoint_is_one_line_and_changes_nothing(damage, experiments: Experiments, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    db = interrupted_run(experiments, f"sqlite:///{tmp_path / 'x.db'}", seed=1)
+    damage(db.checkpoint_path(db.run(1)))
+    with sqlite3.connect(tmp_path / "x.db") as raw:
+        before = raw.execute("select status, steps_done, error from runs").fetchall(), \
+            raw.execute("select * from evaluations").fetchall()
+    result = runner.invoke(app, ["resume", "1", "--db", db.url])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert lines[-1].startswith("error: checkpoint") and "Traceback" not in result.output
+    with sqlite3.connect(tmp_path / "x.db") as raw:
+        after = raw.execute("select status, steps_done, error from runs").fetchall(), \
+            raw.execute("select * from evaluations").fetchall()
+    assert after == before and before[0] == [("interrupted", 800, None)]
+
+
+def test_resume_in_core_refuses_foreign_run_ids(experiments: Experiments, tmp_path: Path) -> None:
+    db = interrupted_run(experiments, f"sqlite:///{tmp_path / 'x.db'}", seed=1)
+    config = experiments.resolve("iac", "coin2", OVERRIDES | {"seed": 1})
+    second = db.start_run("iac", "coin2", 1, config.to_json(), 1500)
+    db.set_checkpoint([second], db.run(1).checkpoint)
+    with pytest.raises(CheckpointError, match=r"is of runs \[1\], not of runs \[2\]"):
+        train_group([config], db, checkpoints=True, resume=[second])
+
+
+def test_a_finished_run_keeps_its_final_policy(experiments: Experiments, tmp_path: Path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'x.db'}")
+    configs = [experiments.resolve("ppdac", "coin2", OVERRIDES | {"seed": s, "steps": 2000}) for s in (1, 2)]
+    results = train_group(configs, db, checkpoints=True)
+    assert not list(db.checkpoint_dir.glob("*.pt"))  # the checkpoint goes, the policy stays
+    for r, result in enumerate(results):
+        run = db.run(result.run_id)
+        policy = torch.load(db.policy_dir / run.policy, weights_only=True)
+        assert policy["run_id"] == run.id and policy["db_id"] == db.db_id and policy["config"] == run.config
+        assert policy["steps"] == 2000
+        weights = policy["actor"]["net.0.weight"]
+        assert weights.shape[0] == 2  # this run's two agents only
+    alone = Database(f"sqlite:///{tmp_path / 'alone.db'}")
+    train_group(configs[1:], alone)
+    stacked, single = (torch.load(d.policy_dir / d.run(i).policy, weights_only=True) for d, i in ((db, 2), (alone, 1)))
+    for part in ("actor", "critic"):  # the slice kept is run 2's networks as trained alone (to float rounding)
+        assert stacked[part].keys() == single[part].keys()
+        assert all(torch.allclose(stacked[part][k], single[part][k], atol=1e-5) for k in stacked[part])
+
+
+def test_a_failed_run_exits_non_zero_and_says_why(db_url: str) -> None:
+    result = runner.invoke(app, ["run", "--algo", "iac", "--env", "coin2", "--steps", "3000", "--eval-every", "1000",
+                                 "--set", "lr=1e30", "--set", "eval_episodes=4", "--db", db_url])
+    assert result.exit_code == 1
+    assert "run 1 failed: NumericalError:" in " ".join(result.output.split())
+    assert Database(db_url).run(1).status == "failed"
