@@ -51,7 +51,7 @@ SETTINGS = dict(deadline=None, database=None, suppress_health_check=[HealthCheck
 
 # =========================================================================== oracle
 
-INT, FLOAT, INTLIST = "int", "float", "intlist"
+INT, FLOAT, INTLIST, CHOICE = "int", "float", "intlist", "choice"
 
 
 class _Bad:
@@ -131,7 +131,10 @@ COIN_FIELDS: dict[str, Spec] = {
     "width": Spec(INT, lambda v: v >= 1, st.integers(1, 6)),
     "height": Spec(INT, lambda v: v >= 3, st.integers(3, 12)),
     "episode_length": int_at_least(1, 200),
+    "bombs": Spec(CHOICE, lambda v: v in ("block", "penalty"), st.sampled_from(["block", "penalty"])),
 }
+COIN_DEFAULTS = {"episode_length": 100, "bombs": "penalty"}
+"""The coin keys a preset may leave out, and what they then are."""
 LBF_FIELDS = {"size", "players", "foods", "coop", "episode_length"}
 PRESET_KEYS = {"kind", "budget", "eval_every", "train", "levers"} | set(COIN_FIELDS)
 BUDGET = int_at_least(1, 10**8)
@@ -159,6 +162,8 @@ def as_float(raw: Any) -> Any:
 
 def expect_value(spec: Spec, raw: Any) -> Any:
     """The value the loader must produce from `raw`, or BAD."""
+    if spec.kind == CHOICE:
+        return raw if type(raw) is str and spec.ok(raw) else BAD
     if spec.kind == INTLIST:
         if type(raw) is not list:
             return BAD
@@ -311,7 +316,8 @@ RAW_INTLIST = st.one_of(
     st.lists(st.one_of(st.integers(-2, 100), st.sampled_from([2.0, 1.5, True, "X", 0])), max_size=3),
     JUNK,
 )
-RAW = {INT: RAW_INT, FLOAT: RAW_FLOAT, INTLIST: RAW_INTLIST}
+RAW_CHOICE = st.one_of(st.sampled_from(["block", "penalty", "Block", "PENALTY", "penalty ", "blocking", ""]), JUNK)
+RAW = {INT: RAW_INT, FLOAT: RAW_FLOAT, INTLIST: RAW_INTLIST, CHOICE: RAW_CHOICE}
 RAW = {k: st.one_of(v, st.integers(10**308, 10**400)) for k, v in RAW.items()}  # beyond the float range
 
 UNKNOWN_KEY = st.from_regex(r"[a-z][a-z_]{0,7}", fullmatch=True)
@@ -347,6 +353,7 @@ TYPICAL_MISTAKES = {
     INT: [True, False, "3", [1], {"A": 1}, math.nan, math.inf, 2.5, 1e-300, -1, 0, 1, 2],
     FLOAT: [True, False, "0.1", [0.1], {"A": 1}, math.nan, math.inf, -math.inf, -1e-300, -0.5, 0, 1.0000001, 1.5],
     INTLIST: [[], [0], [-1], [1.5], [True], ["64"], 64, "64", [[64]], {"A": 1}, [64, 0]],
+    CHOICE: ["Block", "blocked", "", "none", 1, True, ["block"], {"A": 1}],
 }
 """Wrong types and values at the bounds, for the one mistake of mode "one" (valid ones are dropped)."""
 
@@ -460,11 +467,11 @@ def coin_presets(draw: Callable, faults: Faults, prefix: str) -> tuple:
     kind = draw(st.sampled_from(bad_kinds)) if faults.here(draw, 8) else "coin"
     if kind is not MISSING:
         table["kind"] = kind
-    env: dict[str, Any] = {"episode_length": 100}
+    env: dict[str, Any] = dict(COIN_DEFAULTS)
     for name, spec in COIN_FIELDS.items():
-        if name == "episode_length" and draw(st.booleans()):
+        if name in COIN_DEFAULTS and draw(st.booleans()):
             continue  # optional
-        if name != "episode_length" and faults.here(draw, 10):
+        if name not in COIN_DEFAULTS and faults.here(draw, 10):
             problems.append(key_pattern(prefix + name))  # a required key left out
             continue
         table[name] = draw_value(draw, faults, spec)
@@ -884,6 +891,7 @@ def coin_configs(draw: Callable) -> CoinEnvConfig:
         height=height,
         levers=tuple(levers),
         episode_length=draw(st.one_of(st.integers(1, 20), st.just(100))),
+        bombs=draw(st.sampled_from(["block", "penalty"])),
     )
 
 
@@ -1018,15 +1026,18 @@ def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
         assert not (coin & (coin_pos == pos).all(-1)).any()
         assert not (star & (star_pos == pos).all(-1)).any()
         assert not ((pos[..., 1] == mid) & bombs[b_idx, a_idx, pos[..., 0]]).any()
-        # moves: clipped at the walls; lever pulls do not move
+        # moves: clipped at the walls; lever pulls do not move; under block a bomb cell stops the move
         delta = np.array([MOVES.get(int(a), (0, 0)) for a in actions.reshape(-1)]).reshape(B, N, 2)
-        np.testing.assert_array_equal(pos, np.clip(p_pos + delta, 0, [W - 1, H - 1]), err_msg="moves")
-        # rewards: +1 for entering the coin's cell, -0.5 for a bomb's, else 0; never both
+        target = np.clip(p_pos + delta, 0, [W - 1, H - 1])
+        into_bomb = (target[..., 1] == mid) & p_bombs[b_idx, a_idx, target[..., 0]]
+        block = cfg.bombs == "block"
+        np.testing.assert_array_equal(pos, np.where(into_bomb[..., None] & block, p_pos, target), err_msg="moves")
+        # rewards: +1 for entering the coin's cell, -0.5 for a bomb's under penalty, else 0; never both
         got_coin = p_coin & (p_coin_pos == pos).all(-1)
-        hit_bomb = (pos[..., 1] == mid) & p_bombs[b_idx, a_idx, pos[..., 0]]
+        hit_bomb = into_bomb & (not block)
         got_star = p_star & (p_star_pos == pos).all(-1)
         assert not (got_coin & hit_bomb).any()
-        assert set(np.unique(rewards).tolist()) <= {0.0, 1.0, -0.5}
+        assert set(np.unique(rewards).tolist()) <= ({0.0, 1.0} if block else {0.0, 1.0, -0.5})
         np.testing.assert_array_equal(rewards, got_coin * 1.0 - hit_bomb * 0.5, err_msg="rewards")
         # items vanish only when collected (a star takes the room's bombs with it)
         assert not (p_coin & ~coin & ~got_coin).any()
@@ -1105,10 +1116,12 @@ def model_step(rooms: list[Room], actions: np.ndarray, draws: np.ndarray, cfg: C
         reward = 0.0
         if action < 4:
             dx, dy = MOVES[int(action)]
-            room.pos = (min(max(room.pos[0] + dx, 0), W - 1), min(max(room.pos[1] + dy, 0), H - 1))
+            target = (min(max(room.pos[0] + dx, 0), W - 1), min(max(room.pos[1] + dy, 0), H - 1))
+            if not (cfg.bombs == "block" and target[1] == mid and target[0] in room.bombs):
+                room.pos = target
         if room.coin == room.pos:
             room.coin, reward = None, 1.0
-        if room.pos[1] == mid and room.pos[0] in room.bombs:
+        if cfg.bombs == "penalty" and room.pos[1] == mid and room.pos[0] in room.bombs:
             room.bombs.discard(room.pos[0])
             reward = -0.5
         if room.star == room.pos:
