@@ -162,7 +162,7 @@ class TrainConfig:
     max_grad_norm: float = field(default=0.5, metadata=check(positive, "a number > 0"))
     """Gradient-norm clip, applied per network and per agent."""
     value_coef: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
-    """Weight of the critic loss."""
+    """Weight of the critic loss on local rewards (PPDAC's local critic too)."""
     entropy_coef: float = field(default=0.01, metadata=check(non_negative, "a number >= 0"))
     """Weight of the entropy bonus."""
     hidden: tuple[int, ...] = field(
@@ -217,8 +217,6 @@ class PPDACConfig:
     """Disjoint trajectory pairs ranked per update."""
     ensemble_size: int = field(default=3, metadata=check(positive, "an integer >= 1"))
     """Reward estimators per agent."""
-    local_critic_coef: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
-    """Weight of the local critic loss."""
     coop_critic_coef: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
     """Weight of the cooperation critic loss."""
 
@@ -253,16 +251,24 @@ class RunConfig:
 
     @classmethod
     def from_json(cls, text: str) -> RunConfig:
-        """Re-create a stored configuration (the inverse of `to_json`)."""
+        """Re-create a stored configuration (the inverse of `to_json`).
+
+        PPDAC runs stored before its local critic's weight became `value_coef`
+        named it `params.local_critic_coef`; that value is the run's `value_coef`.
+        """
         data = json.loads(text)
         where = "stored run config"
         env_cls = ENV_KINDS[data["env_kind"]]
+        params = dict(data["params"])
+        train = dict(data["train"])
+        if "local_critic_coef" in params:
+            train["value_coef"] = params.pop("local_critic_coef")
         return cls(
             algo=data["algo"],
             env_name=data["env_name"],
             env=build(env_cls, _env_table(data["env"]), where),
-            train=build(TrainConfig, data["train"], where),
-            params=build(ALGO_CONFIGS[data["algo"]], data["params"], where),
+            train=build(TrainConfig, train, where),
+            params=build(ALGO_CONFIGS[data["algo"]], params, where),
         )
 
 

@@ -121,7 +121,6 @@ ALGO_FIELDS: dict[str, dict[str, Spec]] = {
         "server_capacity": int_at_least(1, 10**5),
         "pairs_per_update": int_at_least(1, 64),
         "ensemble_size": int_at_least(1, 5),
-        "local_critic_coef": number(NON_NEGATIVE, 0, 2),
         "coop_critic_coef": number(NON_NEGATIVE, 0, 2),
     },
 }

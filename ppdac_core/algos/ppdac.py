@@ -198,7 +198,7 @@ class PPDAC(ActorCritic):
         logp, entropy = self.log_probs(rollout.obs, rollout.actions)
         loss = (
             self.policy_loss(logp, local_adv + self.lam * coop_adv, entropy)
-            + first.local_critic_coef * local_loss
+            + self.train.value_coef * local_loss
             + first.coop_critic_coef * coop_loss
         )
         return loss.sum(), {
