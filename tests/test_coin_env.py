@@ -8,6 +8,9 @@ the results are checked exactly. Rows: y grows downward, the middle row is
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from gymnasium import spaces
@@ -33,6 +36,8 @@ def make_env(
     num_envs: int = 1,
     seed: int = 0,
     episode_length: int = 100,
+    bombs: str = "penalty",
+    tables: bool | None = None,
 ) -> CoinGatheringVecEnv:
     """An env with `levers` given as (own, other) pairs, already reset with `seed`."""
     config = CoinEnvConfig(
@@ -41,8 +46,9 @@ def make_env(
         height=height,
         levers=tuple(Lever(own=own, other=other) for own, other in levers),
         episode_length=episode_length,
+        bombs=bombs,
     )
-    env = CoinGatheringVecEnv(config, num_envs)
+    env = CoinGatheringVecEnv(config, num_envs, tables=tables)
     env.reset(seed=seed)
     return env
 
@@ -82,7 +88,7 @@ def assert_same_state(a: dict, b: dict) -> None:
 # --------------------------------------------------------------------------- gymnasium names
 
 
-@pytest.mark.parametrize("name", ["coin2", "coin3"])
+@pytest.mark.parametrize("name", ["coin2", "coin3", "coin10"])
 def test_gymnasium_names_and_spaces_of_presets(name: str) -> None:
     config = preset(name)
     env = CoinGatheringVecEnv(config, num_envs=3)
@@ -99,10 +105,25 @@ def test_gymnasium_names_and_spaces_of_presets(name: str) -> None:
 
 
 def test_preset_sizes_match_spec() -> None:
-    coin2, coin3 = preset("coin2"), preset("coin3")
+    coin2, coin3, coin10 = preset("coin2"), preset("coin3"), preset("coin10")
     assert (coin2.agents, coin2.width, coin2.height, len(coin2.levers)) == (2, 2, 9, 2)
     assert (coin3.agents, coin3.width, coin3.height, len(coin3.levers)) == (3, 5, 12, 4)
-    assert coin2.episode_length == coin3.episode_length == 100
+    assert (coin10.agents, coin10.width, coin10.height) == (10, 2, 9)
+    assert coin10.levers == (Lever((0, 0, 0, 1), (0.1, 0, 0, 0.9)), Lever((0, 0, 0, 1), (0, 0.1, 0, 0.9)))
+    assert coin2.episode_length == coin3.episode_length == coin10.episode_length == 100
+
+
+def test_presets_bomb_rules_and_penalty_twins() -> None:
+    """coin2, coin3 and coin10 block (the authors' code); the _penalty twins differ only in the rule."""
+    assert {name: preset(name).bombs for name in ("coin2", "coin3", "coin10")} == dict.fromkeys(
+        ("coin2", "coin3", "coin10"), "block"
+    )
+    experiments = load_experiments()
+    for name in ("coin2", "coin3"):
+        twin = experiments.envs[f"{name}_penalty"]
+        assert twin.env == dataclasses.replace(preset(name), bombs="penalty")
+        assert dict(twin.train) == dict(experiments.envs[name].train)
+        assert (twin.budget, twin.eval_every) == (experiments.envs[name].budget, experiments.envs[name].eval_every)
 
 
 def test_observations_stay_inside_the_observation_space() -> None:
@@ -234,8 +255,8 @@ def test_entering_a_coin_pays_one_and_removes_it() -> None:
     np.testing.assert_array_equal(rewards, [[0.0, 0.0]])
 
 
-def test_entering_a_bomb_costs_half_and_removes_only_that_bomb() -> None:
-    env = make_env(agents=2, width=4, height=5)  # middle row y = 2
+def test_penalty_entering_a_bomb_costs_half_and_removes_only_that_bomb() -> None:
+    env = make_env(agents=2, width=4, height=5, bombs="penalty")  # middle row y = 2
     s = env.state
     s.pos[0] = [(1, 1), (1, 1)]
     s.bombs[0] = [True, True, True, False]
@@ -275,6 +296,72 @@ def test_items_in_other_rooms_at_the_entered_cell_are_not_collected() -> None:
     _, rewards, *_ = act(env, DOWN, UP)
     np.testing.assert_array_equal(rewards, [[0.0, 0.0]])
     assert s.coin[0, 1] and s.bombs[0, 1, 1]
+
+
+# --------------------------------------------------------------------------- bombs: block and penalty
+
+BOMB_ENTRIES = {DOWN: (1, 1), UP: (1, 3), RIGHT: (0, 2), LEFT: (2, 2)}
+"""3 x 5 room, middle row 2, a bomb at (1, 2): the cell each move enters it from."""
+
+
+@pytest.mark.parametrize("tables", [True, False], ids=["tables", "arrays"])
+@pytest.mark.parametrize("bombs", ["block", "penalty"])
+@pytest.mark.parametrize("action", list(BOMB_ENTRIES))
+def test_moving_into_a_bomb_from_every_side(action: int, bombs: str, tables: bool) -> None:
+    """block: the move is a no-op with reward 0 and the bomb stays; penalty: -0.5 and the bomb goes."""
+    env = make_env(agents=2, width=3, height=5, bombs=bombs, tables=tables)
+    s = env.state
+    start = BOMB_ENTRIES[action]
+    s.pos[0] = [start, start]
+    s.bombs[0] = [[True, True, True], [False, False, False]]  # room 1: the same move, no bombs
+    s.bombs[0, 0, start[0]] = start[1] != 2  # an agent on the middle row stands on a free cell
+    before = env.observe()
+    obs, rewards, *_ = act(env, action, action)
+    assert tuple(s.pos[0, 1]) == (1, 2) and rewards[0, 1] == 0.0
+    if bombs == "block":
+        assert tuple(s.pos[0, 0]) == start and rewards[0, 0] == 0.0
+        np.testing.assert_array_equal(obs[0, 0], before[0, 0])
+        for _ in range(5):  # bumping again changes nothing either
+            _, rewards, *_ = act(env, action, UP)
+            assert tuple(s.pos[0, 0]) == start and rewards[0, 0] == 0.0 and s.bombs[0, 0, 1]
+    else:
+        assert tuple(s.pos[0, 0]) == (1, 2) and rewards[0, 0] == -0.5
+        assert not s.bombs[0, 0, 1] and obs[0, 0, 9] == 0.0
+
+
+@pytest.mark.parametrize("tables", [True, False], ids=["tables", "arrays"])
+def test_block_a_star_clears_the_bombs_and_opens_the_way(tables: bool) -> None:
+    env = make_env(width=3, height=5, bombs="block", tables=tables)
+    s = env.state
+    s.pos[0, 0] = (0, 1)
+    s.bombs[0, 0] = True
+    s.star[0, 0], s.star_pos[0, 0] = True, (1, 0)
+    s.coin[0, 0], s.coin_pos[0, 0] = True, (1, 4)
+    walk = [(DOWN, (0, 1), 0.0), (UP, (0, 0), 0.0), (RIGHT, (1, 0), 0.0), (DOWN, (1, 1), 0.0),
+            (DOWN, (1, 2), 0.0), (DOWN, (1, 3), 0.0), (DOWN, (1, 4), 1.0)]
+    for action, cell, reward in walk:
+        _, rewards, *_ = act(env, action)
+        assert (tuple(s.pos[0, 0]), rewards[0, 0]) == (cell, reward), action
+        if cell == (1, 0):
+            assert not s.star[0, 0] and not s.bombs[0, 0].any()
+
+
+def test_block_a_sealed_coin2_room_stays_sealed_until_the_episode_ends() -> None:
+    """coin2 has no star: two bombs keep agent 1 in its upper half, away from every coin it is given."""
+    env = CoinGatheringVecEnv(preset("coin2"), num_envs=512)
+    env.reset(seed=4)
+    s = env.state
+    s.bombs[:, 1] = True
+    s.pos[:, 1] = np.stack([np.arange(512) % 2, np.arange(512) % 4], -1)
+    gen = np.random.default_rng(4)
+    for step in range(99):
+        actions = np.stack([gen.integers(4, 6, 512), gen.integers(0, 6, 512)], -1)
+        _, rewards, _, truncated, _ = env.step(actions)
+        assert not truncated.any() and (rewards[:, 1] == 0).all()
+        assert (s.pos[:, 1, 1] < 4).all() and s.bombs[:, 1].all()
+    assert s.coin[:, 1].mean() > 0.9  # agent 0 did hand it coins, out of reach
+    _, _, _, truncated, _ = env.step(actions)
+    assert truncated.all() and not s.bombs.any() and not s.pos.any()
 
 
 # --------------------------------------------------------------------------- levers: effects and rooms
@@ -548,7 +635,7 @@ def test_spawn_avoids_the_cell_an_agent_moved_into_this_step() -> None:
 
 
 def test_item_spawned_next_to_agent_is_not_collected_in_the_same_step() -> None:
-    env = make_env(agents=2, width=2, height=3, levers=((P_NONE, P_BOMB),), num_envs=50)
+    env = make_env(agents=2, width=2, height=3, levers=((P_NONE, P_BOMB),), num_envs=50, bombs="penalty")
     s = env.state
     s.pos[:, 1] = (0, 0)
     _, rewards, *_ = act(env, LEVER0, DOWN)  # agent 1 moves to (0, 1); the bomb can only go to (1, 1)
@@ -803,3 +890,123 @@ def test_lever_pulls_in_one_copy_leave_other_copies_alone() -> None:
     assert s.coin[2, 1] and s.bombs[2, 0].sum() == 1
     assert empty_room(env, 1, 0) and empty_room(env, 1, 1)
     np.testing.assert_array_equal(s.pos, before["pos"])
+
+
+# --------------------------------------------------------------------------- scripted policies, many episodes
+#
+# Policies written here from the observation alone (x, y, coin flag, coin dx, dy, ..., bombs),
+# played through reset/step for whole episodes in thousands of copies. Every step's rewards
+# and moves are checked against what the rules imply from the observation before it.
+
+DELTAS = np.array([(1, 0), (-1, 0), (0, -1), (0, 1)])
+"""(dx, dy) of RIGHT, LEFT, UP, DOWN."""
+Policy = Callable[[int, np.ndarray], np.ndarray]
+"""(step of the episode, observations (B, N, D)) -> actions (B, N)."""
+
+
+def walk_to_coin(obs: np.ndarray, otherwise: int) -> np.ndarray:
+    """Vertical first towards the room's coin, heedless of bombs; `otherwise` where there is none."""
+    dx, dy = obs[..., 3], obs[..., 4]
+    toward = np.select([dy > 0, dy < 0, dx > 0], [DOWN, UP, RIGHT], LEFT)
+    return np.where(obs[..., 2] > 0, toward, otherwise)
+
+
+def feeder_and_walker(t: int, obs: np.ndarray) -> np.ndarray:
+    """coin2: agent 0 gives agent 1 a coin (lever 1), every 8th step a bomb (lever 2); agent 1 fetches."""
+    feed = np.full(len(obs), LEVER1 if t % 8 == 7 else LEVER0)
+    return np.stack([feed, walk_to_coin(obs[:, 1], LEVER0)], -1)
+
+
+def coins_only(t: int, obs: np.ndarray) -> np.ndarray:
+    """coin2: as `feeder_and_walker`, but agent 0 never spawns a bomb."""
+    return np.stack([np.full(len(obs), LEVER0), walk_to_coin(obs[:, 1], LEVER0)], -1)
+
+
+def sealer(t: int, obs: np.ndarray) -> np.ndarray:
+    """coin2: agent 0 bombs both of agent 1's middle cells first (agent 1 waits at the origin), then feeds it."""
+    if t < 2:
+        return np.tile([LEVER1, UP], (len(obs), 1))
+    return np.stack([np.full(len(obs), LEVER0), walk_to_coin(obs[:, 1], UP)], -1)
+
+
+def uniform(config: CoinEnvConfig, seed: int = 0) -> Policy:
+    """Every action of every agent equally likely."""
+    gen = np.random.default_rng(seed)
+    return lambda t, obs: gen.integers(0, config.num_actions, obs.shape[:2])
+
+
+@dataclasses.dataclass
+class Played:
+    totals: np.ndarray
+    """(episodes, agents) episode returns."""
+    coins: np.ndarray
+    """(episodes, agents) coins collected."""
+    bombs_entered: np.ndarray
+    """(episodes, agents) moves into a bomb cell (blocked or paid for)."""
+
+
+def play(config: CoinEnvConfig, policy: Policy, episodes: int = 2000, seed: int = 0) -> Played:
+    """One episode in each of `episodes` copies, each step checked against the rules."""
+    env = CoinGatheringVecEnv(config, episodes)
+    obs, _ = env.reset(seed=seed)
+    shape = (episodes, config.agents)
+    played = Played(np.zeros(shape), np.zeros(shape, np.int64), np.zeros(shape, np.int64))
+    middle, block = config.height // 2, config.bombs == "block"
+    for t in range(config.episode_length):
+        actions = policy(t, obs)
+        pos = obs[..., :2].astype(np.int64)
+        move = np.where((actions < 4)[..., None], DELTAS[np.minimum(actions, 3)], 0)
+        target = np.clip(pos + move, 0, [config.width - 1, config.height - 1])
+        into_bomb = (target[..., 1] == middle) & (np.take_along_axis(obs[..., 8:], target[..., :1], -1)[..., 0] > 0)
+        coin_there = (obs[..., 2] > 0) & (pos + obs[..., 3:5] == target).all(-1)
+        obs, rewards, _, truncated, infos = env.step(actions)
+        seen = infos["final_obs"] if truncated.any() else obs
+        expected_pos = np.where((block & into_bomb)[..., None], pos, target)
+        np.testing.assert_array_equal(seen[..., :2], expected_pos, err_msg=f"step {t}: moves")
+        expected = coin_there * 1.0 - (~block & into_bomb) * 0.5
+        np.testing.assert_array_equal(rewards, expected, err_msg=f"step {t}: rewards")
+        played.totals += rewards
+        played.coins += coin_there
+        played.bombs_entered += into_bomb
+    assert truncated.all()
+    return played
+
+
+@pytest.mark.parametrize(("name", "episodes"), [("coin2", 2000), ("coin3", 400), ("coin10", 500)])
+def test_block_uniform_actions_never_end_an_episode_below_zero(name: str, episodes: int) -> None:
+    config = preset(name)
+    played = play(config, uniform(config, 1), episodes, seed=1)
+    assert config.bombs == "block" and played.bombs_entered.sum() > 0  # they do run into bombs, in vain
+    np.testing.assert_array_equal(played.totals, played.coins)
+    assert played.totals.sum(1).min() >= 0
+
+
+def test_penalty_uniform_actions_pay_for_every_bomb_they_enter() -> None:
+    played = play(preset("coin2_penalty"), uniform(preset("coin2_penalty"), 1), seed=1)
+    np.testing.assert_array_equal(played.totals, played.coins - 0.5 * played.bombs_entered)
+    assert played.totals.sum(1).mean() < -1  # the issue measured about -2.0 a episode
+
+
+def test_a_walker_through_the_middle_row_is_stopped_by_block_and_pays_under_penalty() -> None:
+    block, penalty = (play(preset(name), feeder_and_walker, seed=1) for name in ("coin2", "coin2_penalty"))
+    np.testing.assert_array_equal(block.totals, block.coins)
+    assert block.totals.min() >= 0 and (block.bombs_entered[:, 1] > 0).all()
+    np.testing.assert_array_equal(penalty.totals, penalty.coins - 0.5 * penalty.bombs_entered)
+    assert (penalty.bombs_entered[:, 1] > 0).all()  # a bomb every 8 steps: every episode pays
+    assert penalty.coins[:, 1].mean() > 4 * block.coins[:, 1].mean()  # walking through pays off
+
+
+def test_without_bombs_the_two_rules_are_the_same_game() -> None:
+    block, penalty = (play(preset(name), coins_only, seed=1) for name in ("coin2", "coin2_penalty"))
+    assert not block.bombs_entered.any() and not penalty.bombs_entered.any()
+    np.testing.assert_array_equal(block.totals, penalty.totals)
+    assert block.totals[:, 1].min() > 0
+
+
+def test_a_sealed_walker_earns_nothing_under_block_and_pays_its_way_out_under_penalty() -> None:
+    block, penalty = (play(preset(name), sealer, seed=1) for name in ("coin2", "coin2_penalty"))
+    assert not block.totals.any() and (block.bombs_entered[:, 1] > 0).all()
+    # penalty: the way down column 0 crosses the first bomb; only the two placed ever exist
+    assert ((penalty.bombs_entered[:, 1] >= 1) & (penalty.bombs_entered[:, 1] <= 2)).all()
+    np.testing.assert_array_equal(penalty.totals, penalty.coins - 0.5 * penalty.bombs_entered)
+    assert (penalty.coins[:, 1] >= 1).all()
