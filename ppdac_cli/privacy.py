@@ -14,7 +14,7 @@ import typer
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail, user_errors
-from ppdac_core.privacy import epsilon, truthful_probability
+from ppdac_core.privacy import composed_epsilon, epsilon, truthful_probability
 from ppdac_core.storage import Database, Run
 
 NO_ACCOUNT = {
@@ -94,4 +94,19 @@ def _print_run(run: Run) -> None:
             f"{account.most_ranked:,}", eps_text(account.composed_epsilon),
         )
     console.print(table)
+    _print_histogram(run)
     console.print(ASSUMPTION, highlight=False, soft_wrap=True)
+
+
+def _print_histogram(run: Run) -> None:
+    """How many trajectories were ranked how often, with each count's composed ε (every agent answered alike)."""
+    account = run.privacy[0]
+    if account.histogram is None:
+        console.print("how often each trajectory was ranked: not recorded (run from before the histogram)", highlight=False)
+        return
+    table = Table(title="trajectories by times ranked (the same for every agent)")
+    for column in ("times ranked k", "trajectories", "composed ε (k·ε)"):
+        table.add_column(column, justify="right")
+    for times, count in sorted(account.histogram.items(), key=lambda item: int(item[0])):
+        table.add_row(times, f"{count:,}", eps_text(composed_epsilon(account.zeta, int(times))))
+    console.print(table)

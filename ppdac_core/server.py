@@ -5,7 +5,8 @@ of each collected step, laid out (steps, envs) so that a column is one env copy'
 consecutive steps; it cuts the recent window into trajectories of m consecutive
 steps of one copy, draws disjoint pairs of them, and collects every agent's
 (perturbed) answer. It also counts how often each trajectory was ranked, for the
-privacy account.
+privacy account: a histogram over every trajectory it ever cut, those that left
+the window included (counts it holds anyway, so it learns nothing new).
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ class TrajectoryServer:
         """Steps registered per env copy."""
         self.slots = self.window // trajectory_length + 2
         self.times_ranked = np.zeros((num_envs, self.slots), np.int64)
-        self.max_times_ranked = 0
-        """Most rankings any one trajectory received (including those that left the window)."""
+        """Rankings of the trajectories of the last `slots` chunks of each copy, chunk k in slot k % slots."""
+        self.retired = np.zeros(1, np.int64)
+        """Histogram of the trajectories whose slot was reused: retired[k] of them were ranked k times."""
         self.rankings = 0
         """Queries each agent has answered."""
         self.rng = np.random.default_rng(seed)
@@ -38,9 +40,10 @@ class TrajectoryServer:
         for t in range(ids.shape[0]):
             self.ids[:, self.steps % self.window] = ids[t]
             self.steps += 1
-            if self.steps % self.length == 0:
-                slot = (self.steps // self.length - 1) % self.slots
-                self.max_times_ranked = max(self.max_times_ranked, int(self.times_ranked[:, slot].max()))
+            chunk = self.steps // self.length - 1
+            if self.steps % self.length == 0 and chunk >= self.slots:
+                slot = chunk % self.slots
+                self.retired = _merged(self.retired, np.bincount(self.times_ranked[:, slot]))
                 self.times_ranked[:, slot] = 0
 
     def _available(self) -> np.ndarray:
@@ -71,7 +74,7 @@ class TrajectoryServer:
             "ids": torch.from_numpy(self.ids.copy()),
             "times_ranked": torch.from_numpy(self.times_ranked.copy()),
             "steps": self.steps,
-            "max_times_ranked": self.max_times_ranked,
+            "retired": torch.from_numpy(self.retired.copy()),
             "rankings": self.rankings,
             "rng": self.rng.bit_generator.state,
         }
@@ -79,10 +82,25 @@ class TrajectoryServer:
     def load_state_dict(self, state: dict) -> None:
         self.ids[:] = state["ids"].numpy()
         self.times_ranked[:] = state["times_ranked"].numpy()
-        self.steps, self.max_times_ranked, self.rankings = state["steps"], state["max_times_ranked"], state["rankings"]
+        self.steps, self.rankings = state["steps"], state["rankings"]
+        self.retired = state["retired"].numpy().copy()
         self.rng.bit_generator.state = state["rng"]
+
+    def histogram(self) -> np.ndarray:
+        """h[k]: how many of the complete trajectories cut so far were ranked k times."""
+        live = min(self.steps // self.length, self.slots)
+        slots = (self.steps // self.length - 1 - np.arange(live)) % self.slots
+        return _merged(self.retired, np.bincount(self.times_ranked[:, slots].ravel()))
 
     @property
     def most_ranked(self) -> int:
         """How many times the most-ranked trajectory so far was ranked."""
-        return max(self.max_times_ranked, int(self.times_ranked.max()))
+        return int(np.flatnonzero(self.histogram()).max(initial=0))
+
+
+def _merged(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The sum of two histograms of different lengths."""
+    out = np.zeros(max(a.size, b.size), np.int64)
+    out[: a.size] = a
+    out[: b.size] += b
+    return out

@@ -2,6 +2,7 @@
 
 import csv
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -9,7 +10,7 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.privacy import epsilon
+from ppdac_core.privacy import composed_epsilon, epsilon
 from ppdac_core.storage import Database, Run, Sweep
 from ppdac_core.trainer import train
 
@@ -166,12 +167,15 @@ def test_privacy_eps_of_a_real_ppdac_run(db_url: str) -> None:
     )
     assert trained.exit_code == 0, trained.output
     (account, *_) = Database(db_url).run(1).privacy
-    assert account.rankings > 0 and account.most_ranked > 0
+    assert account.rankings == 32 * 6  # updates at steps 1000, 1100, ..., 1500
+    assert sum(int(k) * n for k, n in account.histogram.items()) == 2 * account.rankings
     result = invoke("privacy-eps", "--run", "1", "--db", db_url)
     assert result.exit_code == 0, result.output
     composed = account.most_ranked * epsilon(0.4)
     assert "1.705" in result.output and f"{composed:.4g}" in result.output
     assert f"{account.rankings:,}" in result.output
+    for times, count in account.histogram.items():  # one row per count: k, trajectories, k·ε
+        assert re.search(rf"│ +{times} │ +{count:,} │ +{composed_epsilon(0.4, int(times)):.4g} │", result.output)
     assert "disjoint" in result.output and math.isclose(account.composed_epsilon, composed)
 
 

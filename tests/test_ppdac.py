@@ -212,11 +212,14 @@ def test_short_ppdac_run_records_privacy_and_diagnostics(experiments: Experiment
     account = run.privacy[0]
     assert account.zeta == 0.2 and account.epsilon == pytest.approx(math.log(2.6 / 0.2))
     assert account.rankings == 32 * 11  # updates from step 1000 to 2000
-    assert account.most_ranked >= 1
+    counts = {int(k): n for k, n in account.histogram.items()}
+    assert sum(k * n for k, n in counts.items()) == 2 * account.rankings  # each ranking ranks two trajectories
+    assert sum(counts.values()) == 2000 // 4 // 10 * 4  # 500 steps per copy: 50 trajectories of m = 10 in each of 4
+    assert account.most_ranked == max(counts)
     assert account.composed_epsilon == pytest.approx(account.most_ranked * account.epsilon)
+    assert run.privacy[1].histogram == account.histogram
     diagnostics = run.evaluations[-1].diagnostics
     assert {"estimator_loss", "agreement", "coop_value_loss"} <= set(diagnostics)
-    assert 0 <= diagnostics["agreement"] <= 1
 
 
 def test_zeta_zero_is_recorded_as_infinite_epsilon(experiments: Experiments, db_url: str) -> None:

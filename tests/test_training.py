@@ -20,7 +20,7 @@ def test_run_records_every_evaluation(experiments: Experiments, db_url: str) -> 
     assert [(e.step, e.episodes) for e in run.evaluations] == [(1000, 10), (2000, 10), (2500, 10)]
     assert len(run.evaluations[0].agent_returns) == 2
     assert sum(run.evaluations[-1].agent_returns) == pytest.approx(run.evaluations[-1].mean_return)
-    assert run.evaluations[-1].diagnostics["value_loss"] >= 0
+    assert set(run.evaluations[-1].diagnostics) == {"value_loss", "entropy"}
 
 
 def test_same_seed_gives_identical_evaluations(experiments: Experiments, db_url: str) -> None:

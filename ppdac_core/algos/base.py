@@ -144,6 +144,6 @@ class ActorCritic:
         self.optimizer.load_state_dict(state["optimizer"])
         self.sync_acting()
 
-    def accounting(self) -> list[list[dict[str, float]]]:
+    def accounting(self) -> list[list[dict[str, float | dict[str, int]]]]:
         """Per run, per agent privacy figures to record; empty for algorithms that share no private data."""
         return [[] for _ in range(self.runs)]

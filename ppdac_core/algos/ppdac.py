@@ -226,7 +226,12 @@ class PPDAC(ActorCritic):
         for name, value in state["history"].items():
             getattr(self.history, name).copy_(value)
 
-    def accounting(self) -> list[list[dict[str, float]]]:
+    def accounting(self) -> list[list[dict[str, float | dict[str, int]]]]:
+        """Per run, per agent: ε per ranking, rankings answered, and how often each trajectory was ranked.
+
+        `histogram` maps times ranked (as text, a JSON key) to how many trajectories
+        were ranked that often; every agent of a run answered the same queries.
+        """
         accounts = []
         for params, server in zip(self.params, self.servers):
             most = server.most_ranked
@@ -236,6 +241,7 @@ class PPDAC(ActorCritic):
                 "rankings": server.rankings,
                 "most_ranked": most,
                 "composed_epsilon": composed_epsilon(params.zeta, most),
+                "histogram": {str(k): int(n) for k, n in enumerate(server.histogram()) if n},
             }
             accounts.append([{"agent": i, **row} for i in range(self.num_agents)])
         return accounts
