@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.reproduce import FIGURES, budget_steps, figure_runs
+from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure_runs
 
 runner = CliRunner()
 
@@ -56,3 +56,13 @@ def test_bad_figure_and_budget_are_one_line_errors(db_url: str) -> None:
     for args, expected in ((["reproduce", "fig9"], "unknown figure 'fig9'"), (["reproduce", "fig3a", "--budget", "huge"], "--budget 'huge'")):
         result = runner.invoke(app, [*args, "--db", db_url])
         assert result.exit_code == 2 and expected in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_fig3_coin_figures_run_the_block_presets_and_their_penalty_variants(experiments: Experiments) -> None:
+    """fig3a/fig3b: bombs block, as in the code behind the paper's figures; -penalty: the text's -0.5 rule."""
+    expected = {"fig3a": ("coin2", "block"), "fig3b": ("coin3", "block"),
+                "fig3a-penalty": ("coin2_penalty", "penalty"), "fig3b-penalty": ("coin3_penalty", "penalty")}
+    for name, (env, bombs) in expected.items():
+        runs = figure_runs(experiments, FIGURES[name], budget_steps(experiments, FIGURES[name], "paper"), 3)
+        assert {(r.env_name, r.env.bombs) for r in runs} == {(env, bombs)} and len(runs) == 18
+        assert estimate_hours(runs) == pytest.approx(estimate_hours(figure_runs(experiments, FIGURES[name[:5]], 10**7, 3)))
