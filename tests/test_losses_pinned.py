@@ -77,7 +77,7 @@ def seac_reference(algo, rollout: Rollout, runs: int, shared: float):  # type: i
     terms weighted by shared · π_i(a^k|o^k) / π_k(a^k|o^k)."""
     g = 2 * runs
     actors, critics = members(algo.actor, g), members(algo.critic, g)
-    total, ratios, value_losses = torch.tensor(0.0), [], []
+    total, ratios, value_losses, entropies = torch.tensor(0.0), [], [], []
     for me in range(g):
         run, i = divmod(me, 2)
         value_total, ratio_means = torch.tensor(0.0), []
@@ -98,14 +98,15 @@ def seac_reference(algo, rollout: Rollout, runs: int, shared: float):  # type: i
         total = total - 0.07 * entropy.mean()
         ratios.append(sum(ratio_means) / 2)
         value_losses.append(value_total.item())
-    return total, ratios, value_losses, actors, critics
+        entropies.append(entropy.mean().item())
+    return total, ratios, value_losses, entropies, actors, critics
 
 
 def test_seac_loss_term_by_term_on_two_stacked_runs(experiments: Experiments) -> None:
     configs = [experiments.resolve("seac", "coin2", SMALL | {"shared_coef": 0.6, "seed": s}) for s in (0, 1)]
     algo = build(configs)
     rollout = tiny_rollout(4)
-    expected, ratios, value_losses, actors, critics = seac_reference(algo, rollout, 2, 0.6)
+    expected, ratios, value_losses, entropies, actors, critics = seac_reference(algo, rollout, 2, 0.6)
     # the members' policies differ, so the other agent's ratio is not 1: the test sees its direction
     assert all(abs(r - 1) > 0.01 for r in ratios)
 
@@ -113,6 +114,7 @@ def test_seac_loss_term_by_term_on_two_stacked_runs(experiments: Experiments) ->
     assert loss.item() == pytest.approx(expected.item(), rel=1e-5, abs=1e-6)
     assert metrics["importance_weight"].tolist() == pytest.approx(ratios, rel=1e-5)
     assert metrics["value_loss"].tolist() == pytest.approx(value_losses, rel=1e-5)
+    assert metrics["entropy"].tolist() == pytest.approx(entropies, rel=1e-5)  # of the own policy on own data
     loss.backward()
     assert_grads_close(stacked_grads(algo.actor), grads(expected, actors))
     assert_grads_close(stacked_grads(algo.critic), grads(expected, critics))

@@ -88,20 +88,32 @@ def test_the_server_returns_each_agent_the_mean_of_the_others_answers(experiment
     config = experiments.resolve("ppdac", "coin3", SMALL | {"zeta": 0.0})
     torch.manual_seed(0)
     algo = PPDAC([config], OBS, ACTIONS, 3)
-    g = torch.Generator().manual_seed(4)
+    # zero observations: V = 0 (zero biases). Agents 0 and 1 earn nothing: every pair ties (0.5). Agent 2
+    # earns 2t + b at step t of copy b: trajectories differ by at least 2 > ρ, so it answers 0 or 1.
+    rewards = torch.zeros(STEPS, ENVS, 3)
+    rewards[:, :, 2] = 2 * torch.arange(STEPS)[:, None] + torch.arange(ENVS)
     flags = torch.zeros(STEPS, ENVS, 3, dtype=torch.bool)
-    algo.observe(Rollout(
-        obs=torch.randn(STEPS, ENVS, 3, OBS, generator=g), actions=torch.zeros(STEPS, ENVS, 3, dtype=torch.int64),
-        rewards=torch.randn(STEPS, ENVS, 3, generator=g) * 3, next_obs=torch.zeros(STEPS, ENVS, 3, OBS),
+    rollout = Rollout(
+        obs=torch.zeros(STEPS, ENVS, 3, OBS), actions=torch.zeros(STEPS, ENVS, 3, dtype=torch.int64),
+        rewards=rewards, next_obs=torch.zeros(STEPS, ENVS, 3, OBS),
         terminated=flags, truncated=flags, ids=torch.arange(STEPS * ENVS).view(STEPS, ENVS),
-    ))
+    )
+    algo.observe(rollout)
+    twin = copy.deepcopy(algo)
     pairs, truthful, targets = algo.query()
+    assert truthful[:2].eq(0.5).all() and truthful[2].ne(0.5).all()
     assert torch.equal(pairs[0], pairs[1]) and torch.equal(pairs[0], pairs[2])  # every agent gets the same query
     assert sorted(pairs[0].flatten().tolist()) == list(range(8))  # all 4 trajectories, disjoint
     for i in range(3):
         others = [j for j in range(3) if j != i]
         assert targets[i].tolist() == pytest.approx([sum(truthful[j, p].item() for j in others) / 2 for p in range(2)])
     assert algo.servers[0].rankings == 2
+    # agreement: the others' mean lies less than 0.25 from the agent's own truthful answer. Agents 0 and 1
+    # see (0.5 + 0 or 1) / 2, exactly 0.25 off: that is not agreement; agent 2 sees 0.5, 0.5 off.
+    gaps = [[abs(truthful[i, p].item() - targets[i, p].item()) for p in range(2)] for i in range(3)]
+    assert gaps == [[0.25, 0.25], [0.25, 0.25], [0.5, 0.5]]
+    agreement = twin.update(rollout)["agreement"]
+    assert agreement.tolist() == [sum(gap < 0.25 for gap in row) / 2 for row in gaps]
 
 
 def test_one_update_answers_then_trains_the_estimators_then_the_actor_critic(experiments: Experiments) -> None:

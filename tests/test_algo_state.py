@@ -1,0 +1,55 @@
+"""An algorithm restored from its state_dict continues exactly as the original (what resume relies on)."""
+
+import pytest
+import torch
+
+from ppdac_core.algos import ALGORITHMS
+from ppdac_core.config import Experiments
+from ppdac_core.rollout import Rollout
+
+OBS, ACTIONS, STEPS, ENVS, AGENTS = 4, 3, 4, 2, 2
+
+
+def rollout(update: int) -> Rollout:
+    g = torch.Generator().manual_seed(update)
+    flags = torch.zeros(STEPS, ENVS, AGENTS, dtype=torch.bool)
+    return Rollout(
+        obs=torch.randn(STEPS, ENVS, AGENTS, OBS, generator=g),
+        actions=torch.randint(0, ACTIONS, (STEPS, ENVS, AGENTS), generator=g),
+        rewards=torch.randn(STEPS, ENVS, AGENTS, generator=g),
+        next_obs=torch.randn(STEPS, ENVS, AGENTS, OBS, generator=g),
+        terminated=flags,
+        truncated=flags,
+        ids=torch.arange(STEPS * ENVS).view(STEPS, ENVS) + update * STEPS * ENVS,
+    )
+
+
+def learn(algo, updates: range) -> list[dict]:  # type: ignore[no-untyped-def]
+    out = []
+    for update in updates:
+        algo.observe(rollout(update))
+        out.append({k: v.tolist() for k, v in algo.update(rollout(update)).items()})
+    return out
+
+
+@pytest.mark.parametrize("name", ["iac", "seac", "ppdac"])
+def test_restored_algorithm_continues_identically(experiments: Experiments, name: str) -> None:
+    values = {"hidden": [6], "num_envs": ENVS, "lr": 0.01, "seed": 3}
+    if name == "ppdac":
+        values |= {"trajectory_length": 2, "pairs_per_update": 2, "server_capacity": 8, "zeta": 0.5}
+    config = experiments.resolve(name, "coin2", values)
+    torch.manual_seed(0)
+    original = ALGORITHMS[name]([config], OBS, ACTIONS, AGENTS)
+    learn(original, range(4))
+    state = original.state_dict()
+    torch.manual_seed(1)  # other initial weights: everything must come from the state
+    restored = ALGORITHMS[name]([config], OBS, ACTIONS, AGENTS)
+    restored.load_state_dict(state)
+
+    assert learn(restored, range(4, 7)) == learn(original, range(4, 7))
+    for a, b in zip(original.stacked_modules(), restored.stacked_modules()):
+        for p, q in zip(a.parameters(), b.parameters()):
+            assert torch.equal(p, q)
+    assert restored.accounting() == original.accounting()
+    if name == "ppdac":
+        assert original.accounting()[0][0]["rankings"] == 7 * 2  # a window of 4 steps: 2 pairs every update
