@@ -64,6 +64,23 @@ def normalised(x: torch.Tensor) -> torch.Tensor:
     return centred / ((centred.pow(2).sum() / (x.numel() - 1)).sqrt() + 1e-8)
 
 
+def random_rollout(
+    steps: int, envs: int, members_: int, obs_dim: int, actions: int, seed: int, first_id: int = 0
+) -> Rollout:
+    """Normal observations and rewards, uniform actions, no episode ends; ids t * envs + b from `first_id`."""
+    g = torch.Generator().manual_seed(seed)
+    flags = torch.zeros(steps, envs, members_, dtype=torch.bool)
+    return Rollout(
+        obs=torch.randn(steps, envs, members_, obs_dim, generator=g),
+        actions=torch.randint(0, actions, (steps, envs, members_), generator=g),
+        rewards=torch.randn(steps, envs, members_, generator=g),
+        next_obs=torch.randn(steps, envs, members_, obs_dim, generator=g),
+        terminated=flags,
+        truncated=flags.clone(),
+        ids=torch.arange(steps * envs).view(steps, envs) + first_id,
+    )
+
+
 def critic_terms(
     critic: PlainMLP, rollout: Rollout, agent: int, rewards: torch.Tensor, gamma: float
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -6,22 +6,13 @@ import torch
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.config import Experiments
 from ppdac_core.rollout import Rollout
+from reference import random_rollout
 
 OBS, ACTIONS, STEPS, ENVS, AGENTS = 4, 3, 4, 2, 2
 
 
 def rollout(update: int) -> Rollout:
-    g = torch.Generator().manual_seed(update)
-    flags = torch.zeros(STEPS, ENVS, AGENTS, dtype=torch.bool)
-    return Rollout(
-        obs=torch.randn(STEPS, ENVS, AGENTS, OBS, generator=g),
-        actions=torch.randint(0, ACTIONS, (STEPS, ENVS, AGENTS), generator=g),
-        rewards=torch.randn(STEPS, ENVS, AGENTS, generator=g),
-        next_obs=torch.randn(STEPS, ENVS, AGENTS, OBS, generator=g),
-        terminated=flags,
-        truncated=flags,
-        ids=torch.arange(STEPS * ENVS).view(STEPS, ENVS) + update * STEPS * ENVS,
-    )
+    return random_rollout(STEPS, ENVS, AGENTS, OBS, ACTIONS, seed=update, first_id=update * STEPS * ENVS)
 
 
 def learn(algo, updates: range) -> list[dict]:  # type: ignore[no-untyped-def]

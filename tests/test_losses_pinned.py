@@ -13,7 +13,9 @@ from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import Experiments, RunConfig
 from ppdac_core.rollout import Rollout
-from reference import assert_grads_close, clipped, critic_terms, grads, log_policy, members, stacked_grads
+from reference import (
+    assert_grads_close, clipped, critic_terms, grads, log_policy, members, random_rollout, stacked_grads,
+)
 
 OBS, ACTIONS, STEPS, ENVS = 3, 3, 4, 2
 SMALL = {
@@ -22,22 +24,12 @@ SMALL = {
 }
 
 
-def tiny_rollout(members_: int, seed: int = 0) -> Rollout:
+def tiny_rollout(members_: int) -> Rollout:
     """Random experience with a termination (t=1, copy 0) and a truncation (t=2, copy 1)."""
-    g = torch.Generator().manual_seed(seed)
-    terminated = torch.zeros(STEPS, ENVS, members_, dtype=torch.bool)
-    truncated = torch.zeros(STEPS, ENVS, members_, dtype=torch.bool)
-    terminated[1, 0] = True
-    truncated[2, 1] = True
-    return Rollout(
-        obs=torch.randn(STEPS, ENVS, members_, OBS, generator=g),
-        actions=torch.randint(0, ACTIONS, (STEPS, ENVS, members_), generator=g),
-        rewards=torch.randn(STEPS, ENVS, members_, generator=g),
-        next_obs=torch.randn(STEPS, ENVS, members_, OBS, generator=g),
-        terminated=terminated,
-        truncated=truncated,
-        ids=torch.arange(STEPS * ENVS).view(STEPS, ENVS),
-    )
+    rollout = random_rollout(STEPS, ENVS, members_, OBS, ACTIONS, seed=0)
+    rollout.terminated[1, 0] = True
+    rollout.truncated[2, 1] = True
+    return rollout
 
 
 def build(configs: list[RunConfig], agents: int = 2):  # type: ignore[no-untyped-def]
