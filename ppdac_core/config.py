@@ -17,11 +17,11 @@ import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Literal, Union
 
 ALGORITHMS = ("iac", "seac", "ppdac")
 EFFECTS = ("coin", "bomb", "star", "nothing")
-BOMB_RULES = ("block", "penalty")
+BombRule = Literal["block", "penalty"]
 """How a bomb cell treats an agent moving into it (SPEC 1.1, issue 12)."""
 
 
@@ -73,7 +73,7 @@ class CoinEnvConfig:
     """The levers, each pulled by its own action 4 + k."""
     episode_length: int = field(default=100, metadata=check(positive, "an integer >= 1"))
     """Steps before the time limit truncates an episode."""
-    bombs: str = field(default="penalty", metadata=check(lambda b: b in BOMB_RULES, '"block" or "penalty"'))
+    bombs: BombRule = "penalty"
     """`block`: a bomb cell cannot be entered (the reference code, which made the paper's figures);
     `penalty`: entering one pays -0.5 and removes it (the paper's text). The default is the rule
     every run stored before this key existed was trained under."""
@@ -306,6 +306,11 @@ def _convert(value: Any, annotation: Any, key: str, where: str) -> Any:
         if isinstance(value, str):
             return value
         raise ConfigError(f"{where}: {key} = {value!r}; allowed: a string")
+    if origin is Literal:
+        choices = typing.get_args(annotation)
+        if isinstance(value, str) and value in choices:
+            return value
+        raise ConfigError(f"{where}: {key} = {_short(value)}; allowed: {' or '.join(json.dumps(c) for c in choices)}")
     if origin is tuple:
         (item_type, _ellipsis) = typing.get_args(annotation)
         if not isinstance(value, (list, tuple)):

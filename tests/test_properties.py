@@ -684,6 +684,24 @@ def test_distribution_rules(tmp_dir: Path, side: str, probs: str, valid: bool) -
         assert_one_line_error(err.value, str(path), [key_pattern(f"envs.tiny.levers[0].{side}")])
 
 
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [('"block"', "block"), ('"penalty"', "penalty"), (None, "penalty"), ('"Block"', BAD), ('"blocking"', BAD),
+     ('""', BAD), ("1", BAD), ("true", BAD), ('["block"]', BAD), ("{ rule = 1 }", BAD)],
+)
+def test_bombs_rule_values(tmp_dir: Path, value: str | None, expected: Any) -> None:
+    """bombs is "block" or "penalty" (left out: "penalty"); anything else is a one-line error naming it."""
+    path = tmp_dir / "bombs.toml"
+    path.write_text(TINY + ("" if value is None else f"bombs = {value}\n"))
+    if expected is BAD:
+        with pytest.raises(ConfigError) as err:
+            load_experiments(path)
+        assert_one_line_error(err.value, str(path), [key_pattern("envs.tiny.bombs")])
+        assert str(err.value).endswith('allowed: "block" or "penalty"')
+    else:
+        assert load_experiments(path).envs["tiny"].env.bombs == expected
+
+
 # =========================================================================== property 1b: --set
 
 BASE = """
