@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from ppdac_core.config import ConfigError
+from ppdac_core.report import ReportError
 from ppdac_core.storage import DEFAULT_URL, DatabaseError
 from ppdac_core.trainer import CheckpointError
 
@@ -40,5 +41,5 @@ def user_errors() -> Iterator[None]:
     """Turn the core's user-facing errors into one line on stderr and exit status 2."""
     try:
         yield
-    except (ConfigError, DatabaseError, CheckpointError) as err:
+    except (ConfigError, DatabaseError, CheckpointError, ReportError) as err:
         raise fail(str(err)) from None

@@ -29,7 +29,7 @@ from ppdac_core.report import (
     write_curves_csv,
     write_summary_csv,
 )
-from ppdac_core.storage import Database, Sweep
+from ppdac_core.storage import Database, Run, Sweep, is_stale
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
 DEFAULT_FORMATS = ("png", "svg")
@@ -173,19 +173,26 @@ def select_runs(
         runs = [r for r in runs if r.env == env]
     if algos:
         runs = [r for r in runs if r.algo in algos]
-    usable = [r for r in runs if r.status in USABLE and r.evaluations]
+    usable = [r for r in runs if r.status in USABLE and not is_stale(r) and r.evaluations]
     if not usable and not required:
         return Selection([], sweep)
     if not usable:
         hint = "".join(f"; {note}" for note in notes)
         raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}{hint}")
-    left_out = [r for r in runs if not (r.status in USABLE and r.evaluations)]
+    left_out = [r for r in runs if r not in usable]
     if left_out:
-        why = ", ".join(f"{r.id} ({r.status if r.status not in USABLE else 'no evaluations'})" for r in left_out)
+        why = ", ".join(f"{r.id} ({_why_left_out(r)})" for r in left_out)
         notes.append(f"left out runs {why}")
     for note in notes:
         err_console.print(f"[dim]note:[/] {note}", soft_wrap=True, highlight=False)
-    return Selection(group_runs(usable, {i: s.param for i, s in sweeps.items()}), sweep)
+    with user_errors():
+        return Selection(group_runs(usable, {i: s.param for i, s in sweeps.items()}), sweep)
+
+
+def _why_left_out(run: Run) -> str:
+    if is_stale(run):
+        return "stale: its process is gone"
+    return run.status if run.status not in USABLE else "no evaluations"
 
 
 def _print_written(written: Sequence[tuple[Path, str]]) -> None:

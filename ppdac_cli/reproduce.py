@@ -71,8 +71,11 @@ def reproduce(
     if plan.sweep_id is not None:
         selection = select_runs(db, None, None, None, plan.sweep_id)
     else:
-        runs = [r for r in database.runs(env=fig.env) if r.config in wanted and r.status == "finished"]
-        selection = Selection(group_runs(runs), None)
+        first_finished = {}  # a configuration that finished twice (the same run, reproduced) counts once
+        for r in database.runs(env=fig.env):
+            if r.config in wanted and r.status == "finished":
+                first_finished.setdefault(r.config, r)
+        selection = Selection(group_runs(first_finished.values()), None)
     for path, what in draw(selection, out / fig.name if plan.sweep_id is None else out, ("png", "svg", "csv")):
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
     console.print(summary_table([summarize(g) for g in selection.groups], fig.name))

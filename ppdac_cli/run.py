@@ -11,7 +11,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, err_console, user_errors
 from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
-from ppdac_cli.signals import stop_on_signals
+from ppdac_core.signals import stop_on_signals
 from ppdac_core.storage import Database, is_stale
 from ppdac_core.trainer import Interrupted, TrainResult, resolve_device, train_group
 from ppdac_core.trainer import Progress as TrainProgress

@@ -16,6 +16,7 @@ from sqlalchemy import select
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, fail, user_errors
 from ppdac_core.config import SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
+from ppdac_core.signals import StopRequest, stop_on_signals
 from ppdac_core.storage import Database, Run, Sweep
 from ppdac_core.trainer import resolve_device
 from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_progress
@@ -69,8 +70,7 @@ def sweep(
         plan = plan_sweep(experiments, database, spec, workers, stack)
     console.print(
         f"sweep {plan.sweep_id}: {param} = {list(spec.values)} on {spec.env}, {spec.seeds} seeds, "
-        f"{spec.steps:,} steps each; {plan.done}/{plan.total} runs already finished, "
-        f"{plan.total - plan.done} to run in {len(plan.jobs)} job(s) on {backend.value}"
+        f"{spec.steps:,} steps each; {describe_plan(plan)} on {backend.value}"
     )
     if not plan.jobs:
         return
@@ -83,6 +83,15 @@ def sweep(
     if failed:
         raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
     console.print(f"sweep {plan.sweep_id} complete: `ppdac plot --sweep {plan.sweep_id}` draws it")
+
+
+def describe_plan(plan: Plan) -> str:
+    """How much of a plan is done, resumed, new, and left to another live process."""
+    new = plan.total - plan.done - plan.resumed - plan.elsewhere
+    text = f"{plan.done}/{plan.total} runs already finished, {plan.resumed} to resume, {new} to start"
+    if plan.elsewhere:
+        text += f", {plan.elsewhere} being trained by another live process (left to it)"
+    return f"{text}, in {len(plan.jobs)} job(s)"
 
 
 def execute_plan(
@@ -102,6 +111,7 @@ def execute_plan(
     """
     unfinished: list[str] = []
     errors: list[BaseException] = []
+    stop = StopRequest()
 
     def on_done(job: Job, statuses: list[str]) -> None:
         unfinished.extend(s for s in statuses if s != "finished")
@@ -111,7 +121,7 @@ def execute_plan(
             if backend is Backend.ray:
                 run_ray(plan, db, address, on_done, device)
             else:
-                run_local(plan, db, workers, on_done, device)
+                run_local(plan, db, workers, on_done, device, stop)
         except BaseException as err:  # reported by the main thread below
             errors.append(err)
 
@@ -129,16 +139,15 @@ def execute_plan(
                 tasks[key] = bars.add_task(key, total=run.total_steps, status="")
             bars.update(tasks[key], completed=run.steps_done, status=run.status)
 
-    try:
-        with bars:
-            worker.start()
-            while worker.is_alive():
-                refresh()
-                worker.join(timeout=1.0)
+    with bars, stop_on_signals(stop):
+        worker.start()
+        while worker.is_alive():
             refresh()
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/]: run the same command again to resume")
-        raise typer.Exit(130) from None
+            worker.join(timeout=1.0)
+        refresh()
+    if stop():
+        console.print("[yellow]interrupted[/]: the runs checkpointed; run the same command again to resume them")
+        raise typer.Exit(stop.exit_code)
     if errors:
         return f"stopped: {type(errors[0]).__name__}: {errors[0]}"
     if unfinished:

@@ -438,12 +438,44 @@ class Experiments:
             section, name = _override_target(key, train, params, env_table, algo)
             sections[section][name] = value
         where = "command line" if overrides else str(self.path)
-        return RunConfig(
+        config = RunConfig(
             algo=algo,
             env_name=env,
             env=build(type(preset.env), env_table, where, "env."),
             train=build(TrainConfig, train, where),
             params=build(ALGO_CONFIGS[algo], params, where),
+        )
+        if algo == "ppdac":
+            _check_protocol_can_run(config, where)
+        return config
+
+
+def _check_protocol_can_run(config: RunConfig, where: str) -> None:
+    """Refuse a PPDAC run whose trajectory server could never draw its pairs: it would train as IAC, silently.
+
+    The server cuts each copy's last max(server_capacity // num_envs, m) steps
+    into trajectories of m steps and draws 2 * pairs_per_update distinct ones;
+    the run must also collect that many before its budget ends.
+    """
+    train, p = config.train, config.params
+    assert isinstance(p, PPDACConfig)
+    copies, m, needed = train.num_envs, p.trajectory_length, 2 * p.pairs_per_update
+    window = max(p.server_capacity // copies, m)
+    held = window // m * copies
+    if held < needed:
+        raise ConfigError(
+            f"{where}: ppdac would never rank: with trajectory_length = {m}, server_capacity = {p.server_capacity} "
+            f"and num_envs = {copies} the server holds {held} trajectories, and pairs_per_update = "
+            f"{p.pairs_per_update} needs {needed}; allowed: server_capacity >= "
+            f"{copies * m * math.ceil(needed / copies)}, or pairs_per_update <= {held // 2}"
+        )
+    per_copy = math.ceil(train.steps / train.batch_steps) * train.n_steps
+    collected = per_copy // m * copies
+    if collected < needed:
+        raise ConfigError(
+            f"{where}: ppdac would never rank: steps = {train.steps} gives each of {copies} copies {per_copy} steps, "
+            f"{collected} trajectories of {m}, and pairs_per_update = {p.pairs_per_update} needs {needed}; "
+            f"allowed: steps >= {m * math.ceil(needed / copies) * copies}"
         )
 
 

@@ -14,7 +14,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -69,23 +69,31 @@ def t_interval(values: Sequence[float]) -> tuple[float, float]:
     return mean, t_quantile(len(values) - 1) * float(np.std(values, ddof=1)) / math.sqrt(len(values))
 
 
+class ReportError(ValueError):
+    """The runs asked for cannot make honest curves; the message is one line for the user."""
+
+
 @dataclass(frozen=True)
 class Group:
-    """Runs that differ only by seed: they make one curve."""
+    """Runs of one full configuration that differ only by seed: they make one curve."""
 
     algo: str
     env: str
     param: str | None
-    """The parameter that tells this group apart (zeta for PPDAC, or the swept one); None for IAC and SEAC."""
+    """The parameter that tells this group apart (the swept one, or the only one that differs); else None."""
     value: float | None
     runs: tuple[Run, ...]
+    differs: tuple[tuple[str, Any], ...] = ()
+    """(name, value) of every setting in which this curve differs from the others of its algorithm."""
 
     @property
     def label(self) -> str:
         name = ALGO_NAMES.get(self.algo, self.algo.upper())
+        if self.differs:
+            return f"{name} ({', '.join(f'{symbol(k)}={_show(v)}' for k, v in self.differs)})"
         if self.param is None:
             return name
-        return f"{name} ({symbol(self.param)}={self.value:g})"
+        return f"{name} ({symbol(self.param)}={_show(self.value)})"
 
 
 def symbol(param: str) -> str:
@@ -93,37 +101,105 @@ def symbol(param: str) -> str:
     return SYMBOLS.get(param, param)
 
 
+def _show(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
+
+
+def settings(run: Run) -> dict[str, Any]:
+    """A run's whole configuration but its seed, as flat dotted keys (`params.zeta`, `env.width`)."""
+    flat: dict[str, Any] = {}
+
+    def walk(value: Any, prefix: str) -> None:
+        if isinstance(value, dict):
+            for key, inner in value.items():
+                walk(inner, f"{prefix}{key}.")
+        else:
+            flat[prefix[:-1]] = json.dumps(value) if isinstance(value, list) else value
+
+    walk(json.loads(run.config), "")
+    flat.pop("train.seed", None)
+    return flat
+
+
+SECTION_ORDER = ("params", "train", "env")
+ALWAYS_NAMED = {"ppdac": ("params.zeta",)}
+"""Settings named in an algorithm's labels even when no other curve differs in them (PPDAC's privacy level)."""
+
+
 def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = None) -> list[Group]:
-    """Group runs into curves: by algorithm and environment, then by swept value or PPDAC's ζ.
+    """Group runs into curves: one curve per full configuration (everything but the seed).
 
-    Within a curve the runs are in seed order, so per-seed values line up across curves.
-
-    `sweep_params` maps sweep ids to their parameter; runs of those sweeps are
-    told apart by their swept value, other PPDAC runs by ζ.
+    Within a curve the runs are in seed order, so per-seed values line up
+    across curves; a seed that appears twice in one configuration is a
+    ReportError (two attempts would count as two seeds). Each curve is labelled
+    by the settings in which it differs from the other curves of its
+    algorithm on its environment. `sweep_params` maps sweep ids to their
+    parameter, which names the value of those sweeps' curves.
     """
     sweep_params = sweep_params or {}
-    members: dict[tuple[str, str, str | None, float | None], list[Run]] = {}
+    members: dict[tuple[str, str, str], list[Run]] = {}
+    flats: dict[tuple[str, str, str], dict[str, Any]] = {}
     for run in runs:
-        members.setdefault(_group_key(run, sweep_params), []).append(run)
+        flat = settings(run)
+        key = (run.env, run.algo, json.dumps(flat, sort_keys=True, default=str))
+        members.setdefault(key, []).append(run)
+        flats[key] = flat
+    for key, group in members.items():
+        seeds = [r.seed for r in group]
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        if twice:
+            ids = ", ".join(str(r.id) for r in group if r.seed == twice[0])
+            raise ReportError(
+                f"{ALGO_NAMES.get(key[1], key[1])} on {key[0]}: seed {twice[0]} appears in runs {ids} with one "
+                f"configuration; a seed may count once (choose runs with --run)"
+            )
     order = list(ALGO_NAMES)
+    groups = []
+    for env, algo in dict.fromkeys((k[0], k[1]) for k in members):
+        keys = [k for k in members if k[:2] == (env, algo)]
+        varying = _varying([flats[k] for k in keys], ALWAYS_NAMED.get(algo, ()))
+        for k in keys:
+            group = tuple(sorted(members[k], key=lambda r: r.seed))
+            differs = tuple((_name(name, varying), flats[k].get(name, "—")) for name in varying)
+            first = group[0]
+            if first.sweep_id in sweep_params and first.sweep_value is not None:
+                param, value = sweep_params[first.sweep_id], float(first.sweep_value)
+            elif len(differs) == 1 and isinstance(differs[0][1], (int, float)):
+                param, value = differs[0][0], float(differs[0][1])
+            else:
+                param, value = None, None
+            groups.append(Group(algo, env, param, value, group, differs))
 
-    def sort_key(key: tuple[str, str, str | None, float | None]) -> tuple[str, int, str, str, float]:
-        algo, env, param, value = key
-        rank = order.index(algo) if algo in order else len(order)
-        return env, rank, algo, param or "", value if value is not None else 0.0
+    def sort_key(g: Group) -> tuple[Any, ...]:
+        rank = order.index(g.algo) if g.algo in order else len(order)
+        return g.env, rank, g.algo, tuple((k, *_sortable(v)) for k, v in g.differs)
 
-    return [
-        Group(*key, runs=tuple(sorted(members[key], key=lambda r: r.seed)))
-        for key in sorted(members, key=sort_key)
-    ]
+    return sorted(groups, key=sort_key)
 
 
-def _group_key(run: Run, sweep_params: Mapping[int, str]) -> tuple[str, str, str | None, float | None]:
-    if run.sweep_id in sweep_params and run.sweep_value is not None:
-        return run.algo, run.env, sweep_params[run.sweep_id], float(run.sweep_value)
-    if run.algo == "ppdac":
-        return run.algo, run.env, "zeta", float(json.loads(run.config)["params"]["zeta"])
-    return run.algo, run.env, None, None
+def _varying(flats: Sequence[Mapping[str, Any]], always: Sequence[str]) -> list[str]:
+    """The keys whose values are not the same in every one of `flats` (and `always`), params first, then train, env."""
+    keys = {key for flat in flats for key in flat}
+    varying = [key for key in keys if len({json.dumps(f.get(key), default=str) for f in flats}) > 1 or key in always]
+
+    def rank(key: str) -> tuple[int, str]:
+        section = key.split(".", 1)[0]
+        return (SECTION_ORDER.index(section) if section in SECTION_ORDER else len(SECTION_ORDER), key)
+
+    return sorted(varying, key=rank)
+
+
+def _name(key: str, varying: Sequence[str]) -> str:
+    """A key's last part (`zeta`), or all of it where that part alone would be ambiguous."""
+    last = key.rsplit(".", 1)[-1]
+    return last if sum(1 for k in varying if k.rsplit(".", 1)[-1] == last) == 1 else key
+
+
+def _sortable(value: Any) -> tuple[int, float, str]:
+    """Numbers in numeric order before anything else in text order."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return 0, float(value), ""
+    return 1, 0.0, str(value)
 
 
 @dataclass(frozen=True)

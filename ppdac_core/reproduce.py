@@ -16,11 +16,9 @@ import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from sqlalchemy import select
-
 from ppdac_core.config import ConfigError, Experiments, RunConfig
-from ppdac_core.storage import Database, Run
-from ppdac_core.sweep import Plan, pack, plan_sweep, run_cost
+from ppdac_core.storage import Database
+from ppdac_core.sweep import Plan, plan_runs, plan_sweep, run_cost, sweep_configs
 
 ZETAS = (0.0, 0.2, 0.4, 0.8)
 COMPARISON: tuple[tuple[str, Mapping[str, float]], ...] = (
@@ -85,28 +83,13 @@ def estimate_hours(configs: list[RunConfig]) -> float:
     return sum(run_cost(c) for c in configs) / 3600
 
 
-def finished_configs(db: Database, env: str) -> set[str]:
-    """Configurations (as stored JSON) of the finished runs on `env`."""
-    with db.session() as session:
-        return set(session.scalars(select(Run.config).where(Run.env == env, Run.status == "finished")))
-
-
 def plan_figure(
     experiments: Experiments, db: Database, fig: Figure, steps: int, seeds: int, workers: int
 ) -> tuple[Plan, list[RunConfig]]:
-    """The jobs still to run for `fig`, and all of its runs' configurations."""
+    """The jobs still to run for `fig` (resuming its checkpointed runs), and all of its runs' configurations."""
     if fig.sweep is not None:
-        base = experiments.sweeps[fig.sweep]
-        sweep = dataclasses.replace(base, steps=steps, seeds=seeds)
+        sweep = dataclasses.replace(experiments.sweeps[fig.sweep], steps=steps, seeds=seeds)
         plan = plan_sweep(experiments, db, sweep, workers)
-        configs = [
-            experiments.resolve("ppdac", sweep.env, {"seed": s, "steps": steps, "eval_every": sweep.eval_every, sweep.key: v})
-            for v in sweep.values
-            for s in range(1, seeds + 1)
-        ]
-        return plan, configs
+        return plan, [config for _, config in sweep_configs(experiments, sweep)]
     configs = figure_runs(experiments, fig, steps, seeds)
-    done = finished_configs(db, fig.env)
-    pending = [(0.0, c) for c in configs if c.to_json() not in done]
-    plan = Plan(sweep_id=None, total=len(configs), done=len(configs) - len(pending), jobs=pack(pending, workers))
-    return plan, configs
+    return plan_runs(db, [(0.0, c) for c in configs], None, workers), configs

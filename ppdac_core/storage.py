@@ -228,7 +228,6 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA busy_timeout = 30000")
     cursor.execute("PRAGMA foreign_keys = ON")
-    cursor.execute("PRAGMA journal_mode = WAL")
     cursor.close()
 
 
@@ -246,6 +245,11 @@ class Database:
     def _migrate(self) -> None:
         """Refuse a newer schema; bring an older one forward; create what is missing."""
         tables = set(inspect(self.engine).get_table_names())
+        if tables and not tables & {"runs", "meta"}:
+            raise DatabaseError(
+                f"database {self.url!r} holds other tables ({', '.join(sorted(tables)[:5])}) and is not "
+                f"a ppdac database; ppdac adds nothing to it: give a new or a ppdac database"
+            )
         version = SCHEMA_VERSION if "runs" not in tables else 1
         if "meta" in tables:
             with self.engine.connect() as conn:
@@ -260,6 +264,9 @@ class Database:
             for step in range(version, SCHEMA_VERSION):
                 for statement in MIGRATIONS[step]:
                     conn.execute(text(statement))
+        if self.engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
+            with self.engine.connect() as conn:
+                conn.exec_driver_sql("PRAGMA journal_mode = WAL")
         Base.metadata.create_all(self.engine)
         with Session(self.engine) as session:
             session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
@@ -288,6 +295,16 @@ class Database:
         with self.session() as session:
             session.execute(update(Run).where(Run.id.in_(run_ids)).values(heartbeat_at=utcnow()))
             session.commit()
+
+    def close_dead_runs(self) -> list[int]:
+        """Mark interrupted every run still called running whose process is gone; returns their ids."""
+        with self.session() as session:
+            dead = [run for run in session.scalars(select(Run).where(Run.status == "running")) if is_stale(run)]
+            for run in dead:
+                run.status, run.finished_at = "interrupted", utcnow()
+                run.error = f"its process ({run.pid} on {run.host}) stopped without closing it"
+            session.commit()
+            return [run.id for run in dead]
 
     def set_checkpoint(self, run_ids: Sequence[int], name: str) -> None:
         """Point the group's runs at their checkpoint file (a name in `checkpoint_dir`), each with its member index."""

@@ -10,25 +10,34 @@ processes, or Ray tasks on a cluster.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import multiprocessing
+import os
+import signal
+import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 
 from sqlalchemy import select
 
 from ppdac_core.config import Experiments, RunConfig, SweepConfig
+from ppdac_core.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
 from ppdac_core.storage import Database, Run, Sweep
-from ppdac_core.trainer import group_key, train_group
+from ppdac_core.trainer import CheckpointError, Interrupted, group_key, train_group
 
 
 @dataclass(frozen=True)
 class Job:
-    """One stacked group of a sweep's runs, ready to send to a worker."""
+    """One stacked group of runs, ready to send to a worker: new runs, or a checkpointed group to resume."""
 
     configs: tuple[str, ...]
     """Each run's RunConfig as JSON (plain strings travel to any worker)."""
     values: tuple[float, ...]
     """Each run's swept value."""
+    resume: tuple[int, ...] = ()
+    """Run ids of the checkpointed group this job continues; empty for new runs."""
 
 
 @dataclass(frozen=True)
@@ -36,54 +45,105 @@ class Plan:
     sweep_id: int | None
     """The sweep the jobs belong to; None for runs that belong to no sweep."""
     total: int
-    """Runs the sweep has in all."""
+    """Runs the plan has in all."""
     done: int
     """Runs already finished, skipped now."""
     jobs: tuple[Job, ...]
+    elsewhere: int = 0
+    """Runs another live process is training now, left to it."""
+
+    @property
+    def resumed(self) -> int:
+        """Runs the jobs continue from checkpoints."""
+        return sum(len(job.resume) for job in self.jobs)
 
 
-def find_or_create_sweep(db: Database, sweep: SweepConfig, algo: str = "ppdac") -> int:
-    """The id of the sweep with exactly these settings, created if there is none yet."""
+def sweep_configs(experiments: Experiments, sweep: SweepConfig) -> list[tuple[float, RunConfig]]:
+    """Every (value, seed) run of the sweep, fully resolved; bad values fail here, before anything is written."""
+    return [
+        (float(value), experiments.resolve(
+            "ppdac", sweep.env, {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value}
+        ))
+        for value in sweep.values
+        for seed in range(1, sweep.seeds + 1)
+    ]
+
+
+def fingerprint(config: RunConfig, key: str) -> str:
+    """Digest of a sweep run's configuration without its seed and swept value: what all its runs share."""
+    data = json.loads(config.to_json())
+    data["train"].pop("seed")
+    data["params"].pop(key)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+def find_or_create_sweep(db: Database, sweep: SweepConfig, digest: str, algo: str = "ppdac") -> int:
+    """The id of the sweep with exactly these settings and shared configuration, created if there is none yet."""
+    seeds = list(range(1, sweep.seeds + 1))
     with db.session() as session:
         query = select(Sweep).where(
-            Sweep.param == sweep.param, Sweep.algo == algo, Sweep.env == sweep.env, Sweep.steps == sweep.steps
+            Sweep.param == sweep.param, Sweep.algo == algo, Sweep.env == sweep.env, Sweep.steps == sweep.steps,
+            Sweep.fingerprint == digest,
         )
         for row in session.scalars(query):
-            if list(row.values) == list(sweep.values) and list(row.seeds) == list(range(1, sweep.seeds + 1)):
+            if list(row.values) == list(sweep.values) and list(row.seeds) == seeds:
                 return row.id
         row = Sweep(
             param=sweep.param, key=sweep.key, algo=algo, env=sweep.env, values=list(sweep.values),
-            seeds=list(range(1, sweep.seeds + 1)), steps=sweep.steps,
+            seeds=seeds, steps=sweep.steps, fingerprint=digest,
         )
         session.add(row)
         session.commit()
         return row.id
 
 
-def finished_runs(db: Database, sweep_id: int) -> set[tuple[float, int]]:
-    """(value, seed) of the sweep's runs that finished."""
-    with db.session() as session:
-        rows = session.execute(
-            select(Run.sweep_value, Run.seed).where(Run.sweep_id == sweep_id, Run.status == "finished")
-        )
-        return {(float(value), int(seed)) for value, seed in rows}
-
-
 def plan_sweep(
     experiments: Experiments, db: Database, sweep: SweepConfig, workers: int, stack: bool = True
 ) -> Plan:
-    """Find or create the sweep and pack its unfinished runs into jobs for `workers` workers."""
-    sweep_id = find_or_create_sweep(db, sweep)
-    done = finished_runs(db, sweep_id)
-    pending: list[tuple[float, RunConfig]] = []
-    for value in sweep.values:
-        for seed in range(1, sweep.seeds + 1):
-            if (float(value), seed) in done:
+    """Find or create the sweep and plan its unfinished runs for `workers` workers."""
+    wanted = sweep_configs(experiments, sweep)
+    sweep_id = find_or_create_sweep(db, sweep, fingerprint(wanted[0][1], sweep.key))
+    return plan_runs(db, wanted, sweep_id, workers, stack)
+
+
+def plan_runs(
+    db: Database, wanted: Sequence[tuple[float, RunConfig]], sweep_id: int | None, workers: int, stack: bool = True
+) -> Plan:
+    """Jobs for the wanted (value, config) runs that have not finished, resuming checkpointed attempts.
+
+    A run counts as done only when a run of exactly its configuration (and,
+    for a sweep, of that sweep) finished. Attempts whose process died are
+    closed as interrupted; a checkpointed group of them is resumed whole
+    rather than started again, so a killed sweep never leaves a second copy
+    of a seed. Runs a live process is training are left to it.
+    """
+    texts = {config.to_json() for _, config in wanted}
+    db.close_dead_runs()
+    with db.session() as session:
+        query = select(Run).where(Run.config.in_(texts))
+        if sweep_id is not None:
+            query = query.where(Run.sweep_id == sweep_id)
+        attempts = session.scalars(query.order_by(Run.steps_done.desc(), Run.id)).all()
+        finished = {r.config for r in attempts if r.status == "finished"}
+        live = {r.config for r in attempts if r.status == "running"}
+        covered = finished | live
+        resumes: list[Job] = []
+        for name in dict.fromkeys(r.checkpoint for r in attempts if r.checkpoint and r.config not in covered):
+            group = session.scalars(select(Run).where(Run.checkpoint == name).order_by(Run.member)).all()
+            if any(r.config not in texts or r.config in covered or r.status in ("running", "finished") for r in group):
                 continue
-            overrides = {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value}
-            pending.append((float(value), experiments.resolve("ppdac", sweep.env, overrides)))
-    total = len(sweep.values) * sweep.seeds
-    return Plan(sweep_id=sweep_id, total=total, done=total - len(pending), jobs=pack(pending, workers, stack))
+            if not (db.checkpoint_dir / name).exists():
+                continue
+            resumes.append(Job(
+                configs=tuple(r.config for r in group), values=tuple(r.sweep_value or 0.0 for r in group),
+                resume=tuple(r.id for r in group),
+            ))
+            covered |= {r.config for r in group}
+    pending = [(value, config) for value, config in wanted if config.to_json() not in covered]
+    jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
+    done = sum(1 for _, config in wanted if config.to_json() in finished)
+    elsewhere = sum(1 for _, config in wanted if config.to_json() in live)
+    return Plan(sweep_id=sweep_id, total=len(wanted), done=done, jobs=tuple(jobs), elsewhere=elsewhere)
 
 
 SPEED = {("coin", "iac"): 30_000, ("coin", "seac"): 28_000, ("coin", "ppdac"): 24_000,
@@ -97,6 +157,11 @@ BALANCE_SLACK = 1.25
 def run_cost(config: RunConfig) -> float:
     """Rough seconds a run takes on the 2-core machine, from SPEED."""
     return config.train.steps / SPEED[(config.env.kind, config.algo)]
+
+
+def job_cost(job: Job) -> float:
+    """Rough seconds a job takes (a resumed job is costed whole: its progress is not read here)."""
+    return sum(run_cost(RunConfig.from_json(text)) for text in job.configs)
 
 
 def pack(pending: Sequence[tuple[float, RunConfig]], workers: int, stack: bool = True) -> tuple[Job, ...]:
@@ -126,22 +191,89 @@ def pack(pending: Sequence[tuple[float, RunConfig]], workers: int, stack: bool =
     return tuple(Job(configs=tuple(c.to_json() for _, c in job), values=tuple(v for v, _ in job)) for job in jobs)
 
 
+WORKER_STOP = StopRequest()
+"""A worker process's stop request: set by SIGINT, SIGTERM, SIGHUP or its parent's death."""
+WORKER_BUSY = threading.Lock()
+"""Held while a worker trains, so an orphaned worker exits only once its runs are closed."""
+
+
+def init_worker() -> None:
+    """Make this worker process stop cleanly (checkpoint, close its runs) when signalled, and exit when orphaned."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, WORKER_STOP._handle)
+    stop_when_orphaned(WORKER_STOP, then=_exit_when_idle)
+
+
+def _exit_when_idle() -> None:
+    with WORKER_BUSY:
+        os._exit(0)
+
+
 def run_job(job: Job, db_url: str, sweep_id: int | None, device: str = "cpu") -> list[str]:
-    """Train one job's stacked group into the database at `db_url`; returns the runs' statuses."""
+    """Train (or resume) one job's stacked group into the database at `db_url`, with checkpoints.
+
+    Returns the runs' statuses. A group whose checkpoint turns out unusable is
+    started again as new runs (the old attempt stays as it was).
+    """
     configs = [RunConfig.from_json(text) for text in job.configs]
     sweep = (sweep_id, job.values) if sweep_id is not None else None
-    results = train_group(configs, Database(db_url), sweep=sweep, device=device)
-    return [r.status for r in results]
+    db = Database(db_url)
+    with WORKER_BUSY:
+        if WORKER_STOP():
+            return ["interrupted"] * len(configs)
+        try:
+            try:
+                results = train_group(configs, db, sweep=sweep, checkpoints=True, stop=WORKER_STOP,
+                                      resume=job.resume or None, device=device)
+            except CheckpointError:
+                if not job.resume:
+                    raise
+                results = train_group(configs, db, sweep=sweep, checkpoints=True, stop=WORKER_STOP, device=device)
+        except Interrupted:
+            return ["interrupted"] * len(configs)
+        return [r.status for r in results]
 
 
 def run_local(
-    plan: Plan, db_url: str, workers: int, on_done: Callable[[Job, list[str]], None], device: str = "cpu"
+    plan: Plan,
+    db_url: str,
+    workers: int,
+    on_done: Callable[[Job, list[str]], None],
+    device: str = "cpu",
+    stop: Callable[[], bool] | None = None,
 ) -> None:
-    """Run the plan's jobs in a process pool of `workers` processes."""
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device): job for job in plan.jobs}
-        for future in as_completed(futures):
-            on_done(futures[future], future.result())
+    """Run the plan's jobs in `workers` fresh processes; when `stop()` turns true, stop them cleanly.
+
+    Workers are spawned, not forked: a fork of this threaded process could
+    inherit a lock (SQLite's, the allocator's) held by another thread and hang
+    forever. Stopping cancels the jobs not yet started and asks the running
+    ones to checkpoint and close their runs; it returns when they have.
+    """
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker)
+    futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device): job for job in plan.jobs}
+    pending = set(futures)
+
+    def stop_workers() -> None:
+        for future in pending:
+            future.cancel()
+        for child in multiprocessing.active_children():
+            child.terminate()
+
+    try:
+        while pending:
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in finished:
+                if not future.cancelled():
+                    on_done(futures[future], future.result())
+            if stop is not None and stop():
+                stop_workers()
+                stop = None
+    except BaseException:
+        stop_workers()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def run_ray(

@@ -2,7 +2,11 @@
 
 import os
 import shutil
+import signal
 import sqlite3
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -147,3 +151,91 @@ def test_a_failed_run_exits_non_zero_and_says_why(db_url: str) -> None:
     assert result.exit_code == 1
     assert "run 1 failed: NumericalError:" in " ".join(result.output.split())
     assert Database(db_url).run(1).status == "failed"
+
+
+def test_plot_keeps_configurations_apart_and_leaves_out_dead_attempts(
+    experiments: Experiments, db_url: str, tmp_path: Path
+) -> None:
+    db = Database(db_url)
+    tiny = {"steps": 1000, "eval_every": 500, "eval_episodes": 4}
+    for seed, extra in ((1, {"lr": 1e-4}), (1, {"lr": 3e-3}), (2, {"lr": 1e-4})):
+        train_group([experiments.resolve("iac", "coin2", tiny | {"seed": seed} | extra)], db)
+    config = experiments.resolve("iac", "coin2", tiny | {"seed": 3})
+    dead = db.start_run("iac", "coin2", 3, config.to_json(), 1000)  # a killed attempt: "running", process gone
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        raw.execute("insert into evaluations (run_id, step, episodes, mean_return, std_return, agent_returns, "
+                    "diagnostics, wall_time) values (?, 500, 4, 9.0, 0.0, '[4.5, 4.5]', '{}', 1.0)", (dead,))
+        raw.execute("update runs set pid = 999999999 where id = ?", (dead,))
+    result = runner.invoke(app, ["plot", "--db", db_url, "--out", str(tmp_path / "plots"), "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    assert f"left out runs {dead} (stale: its process is gone)" in " ".join(result.output.split())
+    with (tmp_path / "plots" / "coin2.csv").open() as f:
+        rows = [line.split(",")[:5] for line in f.read().splitlines()[1:]]
+    curves = {(group, n) for group, _, _, _, n in rows}
+    assert curves == {("IAC (lr=0.0001)", "2"), ("IAC (lr=0.003)", "1")}
+
+
+def test_plot_refuses_a_seed_counted_twice(experiments: Experiments, db_url: str, tmp_path: Path) -> None:
+    db = Database(db_url)
+    config = experiments.resolve("iac", "coin2", {"steps": 500, "eval_every": 500, "eval_episodes": 4, "seed": 1})
+    train_group([config], db)
+    train_group([config], db)
+    result = runner.invoke(app, ["plot", "--db", db_url, "--out", str(tmp_path / "plots")])
+    assert result.exit_code == 2
+    assert "seed 1 appears in runs 1, 2 with one configuration" in " ".join(result.output.split())
+
+
+@pytest.mark.parametrize(("flags", "expected"), [
+    (["--trajectory-length", "100000"], "the server holds 4 trajectories, and pairs_per_update = 32 needs 64"),
+    (["--set", "server_capacity=5"], "allowed: server_capacity >= 640, or pairs_per_update <= 2"),
+    (["--set", "pairs_per_update=100000"], "pairs_per_update <= 500"),
+    (["--steps", "600"], "steps = 600 gives each of 4 copies 150 steps, 60 trajectories of 10"),
+])
+def test_ppdac_that_could_never_rank_is_refused_before_anything_is_written(
+    flags: list[str], expected: str, db_url: str
+) -> None:
+    result = runner.invoke(app, ["run", "--algo", "ppdac", "--env", "coin2", "--steps", "2000", *flags, "--db", db_url])
+    assert result.exit_code == 2 and "ppdac would never rank" in result.output
+    assert expected in " ".join(result.output.split())
+    assert not Path(db_url.removeprefix("sqlite:///")).exists()
+
+
+def test_ppdac_at_the_smallest_budget_allowed_does_rank(experiments: Experiments, db_url: str) -> None:
+    db = Database(db_url)
+    (result,) = train_group([experiments.resolve("ppdac", "coin2", {"steps": 1100, "eval_every": 1100,
+                                                                    "eval_episodes": 4, "warmup_steps": 600})], db)
+    assert db.run(result.run_id).privacy[0].rankings == 32 * 5  # updates at 700, ..., 1100 rank 32 pairs each
+
+
+def test_sighup_stops_a_run_like_sigterm(db_url: str, tmp_path: Path) -> None:
+    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200000", "--eval-every", "500",
+            "--set", "eval_episodes=4", "--db", db_url]
+    process = subprocess.Popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args], cwd=tmp_path,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    path = Path(db_url.removeprefix("sqlite:///"))
+    deadline = time.time() + 120
+    while time.time() < deadline and not (path.exists() and count_evaluations(path) >= 1):
+        time.sleep(0.1)
+    process.send_signal(signal.SIGHUP)
+    output = process.communicate(timeout=60)[0]
+    assert process.returncode == 129, output
+    db = Database(db_url)
+    assert db.run(1).status == "interrupted" and db.checkpoint_path(db.run(1)).exists()
+
+
+def count_evaluations(path: Path) -> int:
+    with sqlite3.connect(path) as raw:
+        try:
+            return raw.execute("select count(*) from evaluations").fetchone()[0]
+        except sqlite3.OperationalError:  # the schema is not there yet
+            return 0
+
+
+def test_a_database_of_something_else_is_left_untouched(tmp_path: Path) -> None:
+    path = tmp_path / "theirs.db"
+    with sqlite3.connect(path) as raw:
+        raw.execute("create table invoices (id integer primary key, total real)")
+    before = path.read_bytes()
+    result = runner.invoke(app, ["runs", "--db", f"sqlite:///{path}"])
+    assert result.exit_code == 2 and "holds other tables (invoices) and is not a ppdac database" in result.output
+    assert path.read_bytes() == before

@@ -19,6 +19,7 @@ sum to 1 only within rounding) are generated too, and pinned by tests at the end
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -39,6 +40,7 @@ from ppdac_core import rng
 from ppdac_core.config import (
     CoinEnvConfig,
     ConfigError,
+    Experiments,
     Lever,
     load_experiments,
     parse_assignment,
@@ -615,13 +617,20 @@ def test_random_experiments_files_load_exactly_or_give_one_line_errors(tmp_dir: 
         assert_same(got.budget, preset["budget"], f"envs.{name}.budget")
         assert_same(got.eval_every, preset["eval_every"], f"envs.{name}.eval_every")
         assert dict(got.train) == preset["train_raw"]
-        run = experiments.resolve("ppdac", name)
+        run = experiments.resolve("iac", name)
         assert run.env == got.env
         resolved_train = expected["train"] | {"steps": preset["budget"], "eval_every": preset["eval_every"]}
         for key, value in (resolved_train | preset["train"]).items():
             assert_same(getattr(run.train, key), value, f"resolved train.{key} of {name}")
+        refusal = ppdac_refusal(run.train, experiments.algos["ppdac"], got.env.agents)
+        try:
+            ppdac = experiments.resolve("ppdac", name)
+        except ConfigError as err:
+            assert refusal is not None and refusal in str(err), str(err)
+            continue
+        assert refusal is None, f"ppdac accepted although it {refusal}"
         for key, value in expected["algos"].get("ppdac", {}).items():
-            assert_same(getattr(run.params, key), value, f"resolved ppdac.{key}")
+            assert_same(getattr(ppdac.params, key), value, f"resolved ppdac.{key}")
 
 
 @pytest.mark.parametrize("height", range(3, 13))
@@ -821,6 +830,25 @@ def assignment_sets(draw: Callable) -> tuple[str, list[str], Case]:
     return algo, texts, case
 
 
+def ppdac_refusal(train: Any, params: Any, agents: int) -> str | None:
+    """The oracle's own statement of the rules by which PPDAC refuses settings valid key by key."""
+    copies, m, needed = train.num_envs, params.trajectory_length, 2 * params.pairs_per_update
+    if max(params.server_capacity // copies, m) // m * copies < needed:
+        return "would never rank"
+    if math.ceil(train.steps / (copies * train.n_steps)) * train.n_steps // m * copies < needed:
+        return "would never rank"
+    return None
+
+
+def expected_settings(experiments: Experiments, algo: str, expected: dict) -> tuple[Any, Any, int]:
+    """The train and algorithm values and agent count that `expected` overrides make of the base."""
+    base = experiments.resolve("iac", "tiny")
+    part = {section: {n: v for (s, n), v in expected.items() if s == section} for section in ("train", "algo", "env")}
+    train = dataclasses.replace(base.train, **part["train"])
+    params = dataclasses.replace(experiments.algos[algo], **part["algo"])
+    return train, params, part["env"].get("agents", base.env.agents)
+
+
 @settings(max_examples=300, **SETTINGS)
 @given(drawn=assignment_sets())
 def test_random_set_overrides_apply_exactly_or_give_one_line_errors(tmp_dir: Path, drawn: tuple) -> None:
@@ -831,14 +859,20 @@ def test_random_set_overrides_apply_exactly_or_give_one_line_errors(tmp_dir: Pat
     experiments = load_experiments(path)
     note(f"{algo}: {texts}; oracle's bad keys: {case.problems}")
     overrides = dict(parse_assignment(text) for text in texts)
+    refusal = None if case.problems or algo != "ppdac" else ppdac_refusal(*expected_settings(experiments, algo, case.expected))
     try:
         run = experiments.resolve(algo, "tiny", overrides)
     except ConfigError as err:
+        if refusal is not None:
+            assert refusal in str(err) and len(str(err).splitlines()) == 1, str(err)
+            event("refused (ppdac could not run)")
+            return
         assert case.problems, f"valid overrides were rejected: {err}"
         assert_one_line_error(err, None, case.problems)
         event(f"rejected (bad input), mode {case.mode}")
         return
     assert not case.problems, f"accepted although the oracle expected an error naming one of {case.problems}"
+    assert refusal is None, f"accepted although ppdac {refusal}"
     event(f"applied (valid input), mode {case.mode}")
     targets = {"train": run.train, "algo": run.params, "env": run.env}
     for (section, name), value in case.expected.items():

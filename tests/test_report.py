@@ -1,6 +1,7 @@
 """Curves and sweep summaries on hand-made runs: t intervals, group labels, last-20 scores and CSV."""
 
 import csv
+import itertools
 import json
 import math
 from pathlib import Path
@@ -9,6 +10,7 @@ import pytest
 
 from ppdac_core.report import (
     Group,
+    ReportError,
     curve,
     group_runs,
     summarize,
@@ -20,13 +22,19 @@ from ppdac_core.report import (
 from ppdac_core.storage import Evaluation, Run
 
 
+SEEDS = itertools.count(1)
+
+
 def make_run(
     algo: str, returns: dict[int, float], env: str = "coin2", zeta: float = 0.0,
-    sweep_id: int | None = None, sweep_value: float | None = None,
+    sweep_id: int | None = None, sweep_value: float | None = None, seed: int | None = None,
+    train: dict | None = None,
 ) -> Run:
-    params = {"zeta": zeta} if algo == "ppdac" else {}
+    params = {"zeta": zeta, "lam": 0.5 if sweep_value is None else sweep_value} if algo == "ppdac" else {}
+    seed = next(SEEDS) if seed is None else seed
+    config = {"algo": algo, "env_name": env, "params": params, "train": {"seed": seed, "lr": 1e-4, **(train or {})}}
     return Run(
-        algo=algo, env=env, seed=0, config=json.dumps({"params": params}), status="finished",
+        id=seed, algo=algo, env=env, seed=seed, config=json.dumps(config), status="finished",
         sweep_id=sweep_id, sweep_value=sweep_value,
         evaluations=[Evaluation(step=step, mean_return=value) for step, value in returns.items()],
     )
@@ -58,7 +66,7 @@ def test_t_quantiles_table_and_beyond() -> None:
     assert all(a > b for a, b in zip(quantiles, quantiles[1:])) and quantiles[-1] > 1.96
 
 
-def test_groups_by_algorithm_zeta_and_swept_value() -> None:
+def test_a_curve_is_one_full_configuration_labelled_by_what_differs() -> None:
     runs = [
         make_run("iac", {1: 0.0}), make_run("iac", {1: 1.0}), make_run("seac", {1: 0.0}),
         make_run("ppdac", {1: 0.0}, zeta=0.4), make_run("ppdac", {1: 0.0}, zeta=0.2),
@@ -68,11 +76,29 @@ def test_groups_by_algorithm_zeta_and_swept_value() -> None:
     groups = group_runs(runs, {7: "lambda"})
     labels = [(g.env, g.label, len(g.runs)) for g in groups]
     assert labels == [
-        ("coin2", "PPDAC (λ=0.7)", 1), ("coin2", "PPDAC (ζ=0.2)", 2), ("coin2", "PPDAC (ζ=0.4)", 1),
+        ("coin2", "PPDAC (λ=0.5, ζ=0.2)", 2), ("coin2", "PPDAC (λ=0.5, ζ=0.4)", 1), ("coin2", "PPDAC (λ=0.7, ζ=0)", 1),
         ("coin2", "IAC", 2), ("coin2", "SEAC", 1), ("coin3", "IAC", 1),
     ]
-    # Without its sweep's parameter a sweep run is an ordinary PPDAC run, told apart by ζ.
-    assert [g.label for g in group_runs(runs[6:7])] == ["PPDAC (ζ=0)"]
+    assert [(g.param, g.value) for g in groups[:3]] == [(None, None), (None, None), ("lambda", 0.7)]
+    assert [g.label for g in group_runs(runs[6:7])] == ["PPDAC (ζ=0)"]  # alone, it still names its privacy level
+
+
+def test_runs_of_other_settings_never_share_a_curve() -> None:
+    runs = [make_run("iac", {1: 0.0}, seed=1), make_run("iac", {1: 1.0}, seed=1, train={"lr": 3e-3}),
+            make_run("iac", {1: 2.0}, seed=2, train={"hidden": [8]})]
+    groups = group_runs(runs)
+    assert [(g.label, len(g.runs)) for g in groups] == [
+        ("IAC (hidden=[8], lr=0.0001)", 1), ("IAC (hidden=—, lr=0.0001)", 1), ("IAC (hidden=—, lr=0.003)", 1),
+    ]
+    lam = [make_run("ppdac", {1: 0.0}, seed=1, sweep_value=0.0), make_run("ppdac", {1: 0.0}, seed=1, sweep_value=2.0)]
+    assert [(g.label, g.param) for g in group_runs(lam)] == [("PPDAC (λ=0, ζ=0)", None), ("PPDAC (λ=2, ζ=0)", None)]
+
+
+def test_a_seed_counted_twice_in_one_configuration_is_an_error() -> None:
+    runs = [make_run("iac", {1: 0.0}, seed=4), make_run("iac", {1: 1.0}, seed=4)]
+    runs[1].id = 9
+    with pytest.raises(ReportError, match="IAC on coin2: seed 4 appears in runs 4, 9 with one configuration"):
+        group_runs(runs)
 
 
 def test_curve_keeps_the_steps_every_seed_evaluated() -> None:

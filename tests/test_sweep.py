@@ -13,7 +13,7 @@ from ppdac_core.reproduce import FIGURES, figure_runs
 from ppdac_core.sweep import pack, plan_sweep, run_local
 
 runner = CliRunner()
-TINY = {"steps": 600, "eval_every": 200}
+TINY = {"steps": 900, "eval_every": 300}
 
 
 def tiny_sweep(param: str = "lambda", values: tuple[float, ...] = (0.0, 1.0), seeds: int = 2) -> SweepConfig:
@@ -59,7 +59,7 @@ def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiment
 
 
 def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: str) -> None:
-    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "600", "--eval-every", "200", "--workers", "1", "--db", db_url]
+    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "900", "--eval-every", "300", "--workers", "1", "--db", db_url]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     assert "0/4 runs already finished" in " ".join(first.output.split())
@@ -68,7 +68,7 @@ def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: st
         raw.execute("update runs set status = 'failed' where sweep_value = 1.0 and seed = 2")
     again = runner.invoke(app, args)
     assert again.exit_code == 0, again.output
-    assert "3/4 runs already finished, 1 to run" in " ".join(again.output.split())
+    assert "3/4 runs already finished, 0 to resume, 1 to start" in " ".join(again.output.split())
     with sqlite3.connect(path) as raw:
         assert raw.execute("select count(*) from runs where status = 'finished'").fetchone() == (4,)
         assert raw.execute("select count(*) from runs").fetchone() == (5,)
@@ -94,7 +94,7 @@ def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: 
 
 def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path: Path) -> None:
     pytest.importorskip("ray")
-    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "400", "--eval-every", "200", "--backend", "ray", "--db", db_url]
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "800", "--eval-every", "400", "--backend", "ray", "--db", db_url]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert len(evaluations(db_url)) == 4
