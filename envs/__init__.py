@@ -40,6 +40,10 @@ def make_vec_env(config: EnvConfig, num_envs: int) -> VecEnv:
         from envs.coin import CoinGatheringVecEnv
 
         return CoinGatheringVecEnv(config, num_envs)
+    if config.backend == "native":
+        from envs.lbf_native import NativeLBFVecEnv
+
+        return NativeLBFVecEnv(config, num_envs)
     from envs.lbf import LBFVecEnv
 
     return LBFVecEnv(config, num_envs)

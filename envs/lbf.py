@@ -1,4 +1,4 @@
-"""Level-based foraging (SPEC 1.2) through the real `lbforaging` package, as a VecEnv.
+"""Level-based foraging (SPEC 1.2) through the real `lbforaging` package, as a VecEnv (`backend = "lbforaging"`).
 
 `LBFVecEnv` steps B copies of lbforaging's raw `ForagingEnv` in a plain loop
 (no gymnasium wrappers: the package's own step costs ~80 us, so a process pool
@@ -10,8 +10,8 @@ Facts about lbforaging 2.0.0 this relies on (read from its source):
 
 - Each copy is built exactly as the package registers `config.gym_id`
   (player levels 1-2, food levels from 1 up to the sum of the three lowest
-  player levels, or exactly that sum with `coop`, full sight, vector
-  observations, no penalty), except for `max_episode_steps`.
+  player levels, or exactly that sum with `coop`, vector observations; the
+  presets have full sight and no penalty), except for `max_episode_steps`.
 - The package folds its own step limit into `done` and always returns
   `truncated=False`. Its limit is set to `sys.maxsize` here, so `done` can only
   mean "every food was eaten": that is the termination. ppdac counts the steps
@@ -21,7 +21,7 @@ Facts about lbforaging 2.0.0 this relies on (read from its source):
 - Observation of agent i: (y, x, level) per food slot, food in row-major order
   of the grid (eaten food drops out, so slots shift), then (y, x, level) per
   player with agent i first and the others in index order; empty slots are
-  (-1, -1, 0). Coordinates are absolute because sight covers the whole grid.
+  (-1, -1, 0). Coordinates are absolute when sight covers the whole grid.
 - Seeding: `ForagingEnv.reset(seed=s)` reseeds its gymnasium `np_random`;
   `reset()` continues the stream. `LBFVecEnv.reset(seed)` takes one seed, or
   one seed per run for copies laid out run by run (as the coin env and the
@@ -37,20 +37,15 @@ Facts about lbforaging 2.0.0 this relies on (read from its source):
 from __future__ import annotations
 
 import sys
-import warnings
 from collections.abc import Sequence
-from functools import lru_cache
 
 import numpy as np
 from gymnasium import spaces
 
-from ppdac_core.config import ConfigError, LBFEnvConfig
+from ppdac_core.config import LBFEnvConfig
 
 NUM_ACTIONS = 6
 """none, north, south, west, east, load."""
-
-_SEARCH_BUDGET = 200_000
-"""Most packings the food-layout checks examine before giving up."""
 
 
 def foraging_kwargs(config: LBFEnvConfig) -> dict:
@@ -59,6 +54,7 @@ def foraging_kwargs(config: LBFEnvConfig) -> dict:
     The same values `lbforaging/__init__.py` registers for `config.gym_id`, so any
     size, player or food count works, registered or not; only the package's own
     step limit is raised out of the way (ppdac applies `config.episode_length`).
+    `sight` 0 is the whole grid, as the registered full-sight ids have it.
     """
     return {
         "players": config.players,
@@ -68,117 +64,12 @@ def foraging_kwargs(config: LBFEnvConfig) -> dict:
         "min_food_level": 1,
         "max_food_level": None,
         "max_num_food": config.foods,
-        "sight": config.size,
+        "sight": config.sight or config.size,
         "max_episode_steps": sys.maxsize,
         "force_coop": config.coop,
         "grid_observation": False,
-        "penalty": 0.0,
+        "penalty": config.penalty,
     }
-
-
-def validate_lbf(config: LBFEnvConfig) -> None:
-    """Raise a one-line `ConfigError` if lbforaging cannot lay out `config`'s episodes.
-
-    lbforaging places players anywhere, then each food on an inner cell (not on the
-    border) that holds no player and has no food among its 8 neighbours or 2 cells
-    away in a straight line. A setting where that can never fit every food is an
-    error. One where an unlucky layout can leave no room for the last foods
-    (lbforaging then silently starts the episode with fewer) gets a warning.
-    Pure Python, no lbforaging import: `LBFEnvConfig` calls it when it is built.
-    """
-    size, players, foods = config.size, config.players, config.foods
-    where = f"lbf {size}x{size} with {players} players and {foods} foods"
-    if players + foods > size * size:
-        raise ConfigError(f"{where}: more players and foods than the {size * size} cells")
-    inner = size - 2
-    most = _max_foods(inner, foods)
-    if most < foods:
-        raise ConfigError(
-            f"{where}: lbforaging fits at most {most} foods on a {size}x{size} grid "
-            "(inner cells only, no two foods adjacent or 2 apart in a line); use a larger size or fewer foods"
-        )
-    if _may_jam(inner, players, foods):
-        warnings.warn(
-            f"{where}: lbforaging's random food placement can get stuck and start some episodes "
-            "with fewer foods; a larger grid avoids it",
-            stacklevel=2,
-        )
-
-
-@lru_cache(maxsize=None)
-def _blocks(inner: int) -> tuple[int, ...]:
-    """For each inner cell, the bitmask of inner cells a food there rules out (itself included)."""
-    masks = []
-    for r in range(inner):
-        for c in range(inner):
-            m = 0
-            for dr in range(-2, 3):
-                for dc in range(-2, 3):
-                    near = max(abs(dr), abs(dc)) <= 1 or (dr == 0 or dc == 0)
-                    rr, cc = r + dr, c + dc
-                    if near and 0 <= rr < inner and 0 <= cc < inner:
-                        m |= 1 << (rr * inner + cc)
-            masks.append(m)
-    return tuple(masks)
-
-
-@lru_cache(maxsize=None)
-def _max_foods(inner: int, wanted: int) -> int:
-    """min(wanted, the most foods lbforaging's spacing rule fits on an inner x inner area).
-
-    Branch and bound over the lowest free cell (food there or not); if the search
-    budget runs out first, `wanted` is assumed to fit (only proven misfits are errors).
-    """
-    if inner <= 0:
-        return 0
-    wanted = min(wanted, ((inner + 1) // 2) ** 2)  # at most one food per 2x2 block
-    blocks = _blocks(inner)
-    budget = [_SEARCH_BUDGET]
-    best = [0]
-
-    def place(free: int, count: int) -> None:
-        if count > best[0]:
-            best[0] = count
-        if best[0] >= wanted or count + free.bit_count() <= best[0]:
-            return
-        budget[0] -= 1
-        if budget[0] < 0:
-            best[0] = wanted
-            return
-        cell = (free & -free).bit_length() - 1
-        place(free & ~blocks[cell], count + 1)
-        place(free & ~(1 << cell), count)
-
-    place((1 << (inner * inner)) - 1, 0)
-    return best[0]
-
-
-@lru_cache(maxsize=None)
-def _may_jam(inner: int, players: int, foods: int) -> bool:
-    """Whether some placement of fewer than `foods` foods leaves no more free inner cells than players."""
-    blocks = _blocks(inner)
-    budget = [_SEARCH_BUDGET]
-
-    def jam(free: int, start: int, placed: int) -> bool:
-        n_free = free.bit_count()
-        if n_free <= players:
-            return True
-        left = foods - 1 - placed
-        if left == 0 or n_free - 13 * left > players:
-            return False
-        budget[0] -= 1
-        if budget[0] < 0:
-            return True  # could not rule it out
-        rest = free >> start
-        cell = start
-        while rest:
-            if rest & 1 and jam(free & ~blocks[cell], cell + 1, placed + 1):
-                return True
-            rest >>= 1
-            cell += 1
-        return False
-
-    return jam((1 << (inner * inner)) - 1, 0, 0)
 
 
 def copy_seeds(seed: int | Sequence[int], num_envs: int) -> list[int]:

@@ -70,6 +70,7 @@ def envs(config: ConfigOption = None) -> None:
         setting = (
             f"{e.width}x{e.height}, {len(e.levers)} levers" if e.kind == "coin"
             else f"{e.size}x{e.size}, {e.foods} foods{', coop' if e.coop else ''}"
+            f"{f', sight {e.sight}' if e.sight else ''}, {e.backend} backend"
         )
         table.add_row(name, e.kind, str(e.agents), setting, f"{preset.budget:,}", f"{preset.eval_every:,}")
     console.print(table)

@@ -14,15 +14,20 @@ import os
 import tomllib
 import types
 import typing
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Union
 
+from ppdac_core import lbf_layout
+
 ALGORITHMS = ("iac", "seac", "ppdac")
 EFFECTS = ("coin", "bomb", "star", "nothing")
 BombRule = Literal["block", "penalty"]
 """How a bomb cell treats an agent moving into it (SPEC 1.1, issue 12)."""
+LBFBackend = Literal["native", "lbforaging"]
+"""Which implementation of lbforaging 2.0.0's rules steps an LBF setting."""
 
 
 class ConfigError(ValueError):
@@ -97,7 +102,7 @@ class CoinEnvConfig:
 
 @dataclass(frozen=True)
 class LBFEnvConfig:
-    """Level-based foraging through the lbforaging package (SPEC 1.2)."""
+    """Level-based foraging (SPEC 1.2): lbforaging 2.0.0's rules, natively or through the package."""
 
     size: int = field(metadata=check(lambda s: s >= 5, "an integer >= 5"))
     """Side of the square grid."""
@@ -109,22 +114,47 @@ class LBFEnvConfig:
     """Whether every food needs all players to load it together."""
     episode_length: int = field(default=25, metadata=check(positive, "an integer >= 1"))
     """Steps before ppdac's time limit truncates an episode."""
+    sight: int = field(default=0, metadata=check(non_negative, "an integer >= 0"))
+    """Cells each agent sees in every direction; 0 is the whole grid (the presets; lbforaging's -2s ids use 2)."""
+    penalty: float = field(default=0.0, metadata=check(non_negative, "a number >= 0"))
+    """Taken from each loader's reward when a load fails (the presets: 0; lbforaging's -pen ids: 0.1)."""
+    backend: LBFBackend = "native"
+    """`native`: ppdac's vectorised env (envs/lbf_native.py); `lbforaging`: the package itself, the reference.
+    Stored runs that predate this key ran on the package and decode to it."""
 
     kind: typing.ClassVar[str] = "lbf"
 
     def __post_init__(self) -> None:
-        from envs.lbf import validate_lbf  # envs builds on this module: import at use
-
-        validate_lbf(self)
+        where = f"lbf {self.size}x{self.size} with {self.players} players and {self.foods} foods"
+        problem = lbf_layout.layout_problem(self.size, self.players, self.foods)
+        if problem:
+            raise ConfigError(f"{where}: {problem}")
+        if lbf_layout.may_start_short(self.size, self.players, self.foods):
+            warnings.warn(
+                f"{where}: the random food placement can get stuck and start some episodes with fewer foods; "
+                "a larger grid avoids it",
+                stacklevel=2,
+            )
 
     @property
     def gym_id(self) -> str:
+        """lbforaging's registered id of the full-sight, no-penalty setting."""
         coop = "-coop" if self.coop else ""
         return f"Foraging-{self.size}x{self.size}-{self.players}p-{self.foods}f{coop}-v3"
 
     @property
     def agents(self) -> int:
         return self.players
+
+    @property
+    def obs_dim(self) -> int:
+        """(y, x, level) per food slot, then per player."""
+        return 3 * (self.foods + self.players)
+
+    @property
+    def num_actions(self) -> int:
+        """none, north, south, west, east, load."""
+        return 6
 
 
 EnvConfig = Union[CoinEnvConfig, LBFEnvConfig]
@@ -255,6 +285,7 @@ class RunConfig:
 
         PPDAC runs stored before its local critic's weight became `value_coef`
         named it `params.local_critic_coef`; that value is the run's `value_coef`.
+        LBF runs stored before `backend` existed ran on the lbforaging package.
         """
         data = json.loads(text)
         where = "stored run config"
@@ -263,10 +294,13 @@ class RunConfig:
         train = dict(data["train"])
         if "local_critic_coef" in params:
             train["value_coef"] = params.pop("local_critic_coef")
+        env = dict(data["env"])
+        if data["env_kind"] == "lbf":
+            env.setdefault("backend", "lbforaging")
         return cls(
             algo=data["algo"],
             env_name=data["env_name"],
-            env=build(env_cls, _env_table(data["env"]), where),
+            env=build(env_cls, _env_table(env), where),
             train=build(TrainConfig, train, where),
             params=build(ALGO_CONFIGS[data["algo"]], params, where),
         )

@@ -1,21 +1,29 @@
-"""LBFVecEnv against the real lbforaging package (SPEC 1.2)."""
+"""The LBF settings, and LBFVecEnv (`backend = "lbforaging"`) against the real lbforaging package (SPEC 1.2).
+
+The native backend is checked against the package in tests/test_lbf_native.py.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import warnings
 from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 pytest.importorskip("lbforaging")
 
 import lbforaging  # noqa: E402,F401  (registers the Foraging-* ids)
 
 from envs import make_vec_env  # noqa: E402
-from envs.lbf import LBFVecEnv, copy_seeds, foraging_kwargs, validate_lbf  # noqa: E402
-from ppdac_core.config import ConfigError, LBFEnvConfig, load_experiments  # noqa: E402
+from envs.lbf import LBFVecEnv, copy_seeds, foraging_kwargs  # noqa: E402
+from envs.lbf_native import NativeLBFVecEnv  # noqa: E402
+from ppdac_cli.main import app  # noqa: E402
+from ppdac_core.config import ConfigError, LBFEnvConfig, RunConfig, load_experiments  # noqa: E402
 
 PRESETS = {
     "lbf2": (12, 2, 2, False, 10_000_000, 10_000),
@@ -52,14 +60,15 @@ def test_presets_load_from_experiments() -> None:
         assert run.train.lr == 3e-4 and run.train.steps == budget
 
 
+@pytest.mark.parametrize("backend", ["native", "lbforaging"])
 @pytest.mark.parametrize("name", sorted(PRESETS))
-def test_spaces_shapes_and_dtypes(name: str) -> None:
-    config = load_experiments().envs[name].env
+def test_spaces_shapes_and_dtypes(name: str, backend: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the paper's settings lay out without a warning
+        config = dataclasses.replace(load_experiments().envs[name].env, backend=backend)
         env = make_vec_env(config, 3)
     n, f = config.players, config.foods
-    assert isinstance(env, LBFVecEnv)
+    assert isinstance(env, {"native": NativeLBFVecEnv, "lbforaging": LBFVecEnv}[backend])
     assert (env.num_envs, env.num_agents, env.obs_dim, env.num_actions) == (3, n, 3 * (f + n), 6)
     assert env.single_observation_space.shape == (n, env.obs_dim)
     assert env.single_observation_space.dtype == np.float32
@@ -100,6 +109,9 @@ def test_kwargs_match_the_registered_ids_but_for_the_step_limit() -> None:
         assert registered.pop("max_episode_steps") == 50
         assert ours.pop("max_episode_steps") > 10**6
         assert ours == registered
+    near = LBFEnvConfig(size=10, players=3, foods=3, sight=2)
+    assert foraging_kwargs(near) | {"max_episode_steps": 50} == gymnasium.spec("Foraging-2s-10x10-3p-3f-v3").kwargs
+    assert foraging_kwargs(dataclasses.replace(near, penalty=0.1))["penalty"] == 0.1
     env = LBFVecEnv(LBF2, 2)
     assert all(e._max_episode_steps > 10 * LBF2.episode_length for e in env.envs)
 
@@ -274,7 +286,23 @@ def test_an_impossible_preset_fails_when_experiments_load(tmp_path: Path) -> Non
 
 def test_layouts_that_can_get_stuck_warn() -> None:
     with pytest.warns(UserWarning, match="fewer foods"):
-        validate_lbf(LBFEnvConfig(size=5, players=2, foods=2))  # a first food in the middle blocks all
+        LBFEnvConfig(size=5, players=2, foods=2)  # a first food in the middle blocks all
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        validate_lbf(LBFEnvConfig(size=12, players=9, foods=4))
+        LBFEnvConfig(size=12, players=9, foods=4)
+
+
+def test_backend_is_a_setting_and_stored_runs_keep_the_package() -> None:
+    exps = load_experiments()
+    run = exps.resolve("iac", "lbf2")
+    assert run.env.backend == "native"
+    assert RunConfig.from_json(run.to_json()) == run
+    package = exps.resolve("iac", "lbf2", {"env.backend": "lbforaging"})
+    assert isinstance(make_vec_env(package.env, 1), LBFVecEnv)
+    stored = json.loads(run.to_json())
+    del stored["env"]["backend"]  # a run stored before the key existed ran on the package
+    assert RunConfig.from_json(json.dumps(stored)).env.backend == "lbforaging"
+    with pytest.raises(ConfigError, match="backend.*native.*lbforaging"):
+        exps.resolve("iac", "lbf2", {"env.backend": "jax"})
+    listed = CliRunner().invoke(app, ["envs"])
+    assert listed.exit_code == 0 and listed.output.count("native") == len(PRESETS)

@@ -136,7 +136,7 @@ COIN_FIELDS: dict[str, Spec] = {
 }
 COIN_DEFAULTS = {"episode_length": 100, "bombs": "penalty"}
 """The coin keys a preset may leave out, and what they then are."""
-LBF_FIELDS = {"size", "players", "foods", "coop", "episode_length"}
+LBF_FIELDS = {"size", "players", "foods", "coop", "episode_length", "sight", "penalty", "backend"}
 PRESET_KEYS = {"kind", "budget", "eval_every", "train", "levers"} | set(COIN_FIELDS)
 BUDGET = int_at_least(1, 10**8)
 

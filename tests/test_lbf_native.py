@@ -1,0 +1,323 @@
+"""The native LBF env (envs/lbf_native.py) against lbforaging 2.0.0 itself, state by state.
+
+Differential tests set the same state into both and compare what one step
+gives (next state, rewards, done, observations). The states come from resets
+and random or food-seeking play (reachable states) and from hypothesis-made
+layouts that break the spawn's spacing rule, so that players stand next to two
+foods and share cells. Where the package's outcome depends on the order it pops
+loading players from a set, the state is run under every pop order: if they all
+agree the native env must agree too, otherwise the state is skipped and counted.
+"""
+
+from __future__ import annotations
+
+import collections
+import itertools
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+pytest.importorskip("lbforaging")
+
+from lbforaging.foraging.environment import ForagingEnv, Player  # noqa: E402
+
+from envs import make_vec_env  # noqa: E402
+from envs.lbf import LBFVecEnv, foraging_kwargs  # noqa: E402
+from envs.lbf_native import LOAD, LBFState, NativeLBFVecEnv  # noqa: E402
+from ppdac_core.config import LBFEnvConfig, load_experiments  # noqa: E402
+
+PRESETS = ("lbf2", "lbf3", "lbf3_4", "lbf2_coop")
+SETTINGS: dict[str, LBFEnvConfig] = {name: load_experiments().envs[name].env for name in PRESETS} | {
+    "sight2_penalty": LBFEnvConfig(size=10, players=3, foods=3, sight=2, penalty=0.1),
+    "six_players": LBFEnvConfig(size=12, players=6, foods=4),
+}
+"""The four presets, a partially observed setting with a failed-load penalty, and more players."""
+BATCH = 32
+HYPOTHESIS = dict(deadline=None, database=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+COUNTS: collections.Counter[tuple[str, str]] = collections.Counter()
+"""(setting, 'compared' / 'skipped') states, printed at the end of the module (pytest -s)."""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def report_counts() -> Iterator[None]:
+    yield
+    for (name, what), count in sorted(COUNTS.items()):
+        print(f"lbf differential: {name}: {count} states {what}")
+
+
+class RankedPlayer(Player):
+    """A package player whose hash is its `rank`: a set of them pops in ascending rank (CPython's small sets)."""
+
+    rank = 0
+
+    def __hash__(self) -> int:
+        return self.rank
+
+
+def package_env(config: LBFEnvConfig) -> ForagingEnv:
+    env = ForagingEnv(**foraging_kwargs(config))
+    for p in env.players:
+        p.__class__ = RankedPlayer
+    return env
+
+
+def into_package(env: ForagingEnv, s: LBFState, b: int, ranks: tuple[int, ...]) -> None:
+    """Set copy `b` of `s` into the package's env, its players hashed by `ranks`."""
+    size = env.field.shape[0]
+    env.field = np.zeros((size, size), np.int32)
+    for cell, level in zip(s.food[b], s.food_level[b]):
+        if level:
+            env.field[divmod(int(cell), size)] = level
+    for player, cell, level, rank in zip(env.players, s.pos[b], s.level[b], ranks):
+        player.setup(divmod(int(cell), size), int(level), env.field_size)
+        player.rank = rank
+    env._food_spawned = int(s.spawned[b])
+    env.current_step, env._game_over = int(s.t[b]), False
+    env._gen_valid_moves()
+
+
+def package_outcome(env: ForagingEnv, actions: np.ndarray) -> tuple:
+    """One package step: (positions, levels, field, rewards float32, done, observations)."""
+    nobs, rewards, done, _, _ = env.step(actions.tolist())
+    positions = tuple(tuple(int(x) for x in p.position) for p in env.players)
+    levels = tuple(int(p.level) for p in env.players)
+    return positions, levels, env.field.tobytes(), np.asarray(rewards, np.float32).tobytes(), bool(done), np.stack(nobs).tobytes()
+
+
+def native_outcome(env: NativeLBFVecEnv, b: int, out: tuple) -> tuple:
+    obs, rewards, terminated = out[:3]
+    s, size = env.state, env.size
+    field = np.zeros((size, size), np.int32)
+    for cell, level in zip(s.food[b], s.food_level[b]):
+        if level:
+            field[divmod(int(cell), size)] = level
+    positions = tuple(divmod(int(c), size) for c in s.pos[b])
+    return positions, tuple(int(x) for x in s.level[b]), field.tobytes(), rewards[b].tobytes(), bool(terminated[b]), obs[b].tobytes()
+
+
+def undetermined_risk(s: LBFState, b: int, actions: np.ndarray, size: int) -> list[int]:
+    """The players that load and stand next to two or more foods: only then can the pop order matter."""
+    foods = [divmod(int(c), size) for c, lv in zip(s.food[b], s.food_level[b]) if lv]
+    loaders = []
+    for i, (cell, a) in enumerate(zip(s.pos[b], actions)):
+        r, c = divmod(int(cell), size)
+        near = sum(abs(r - fr) + abs(c - fc) == 1 for fr, fc in foods)
+        if a == LOAD and near:
+            loaders.append((i, near))
+    return [i for i, _ in loaders] if any(near > 1 for _, near in loaders) else []
+
+
+def compare(name: str, config: LBFEnvConfig, s: LBFState, actions: np.ndarray, package: ForagingEnv) -> None:
+    """Step every copy of `s` natively (without its autoreset) and in the package; they must agree."""
+    env = NativeLBFVecEnv(config, len(s.t))
+    env.state = LBFState(**{k: v.copy() for k, v in vars(s).items()})
+    env._spawn = lambda rows: None  # compare the state the step left, not the next episode
+    out = env.step(actions)
+    truncated = out[3]
+    n = config.players
+    for b in range(len(s.t)):
+        mine = native_outcome(env, b, out)
+        assert truncated[b] == (not mine[4] and s.t[b] + 1 >= config.episode_length)
+        risky = undetermined_risk(s, b, actions[b], config.size)
+        orders = itertools.permutations(range(n)) if risky else [tuple(range(n))]
+        outcomes = set()
+        for ranks in orders:
+            into_package(package, s, b, ranks)
+            outcomes.add(package_outcome(package, actions[b]))
+        if len(outcomes) > 1:
+            COUNTS[name, "skipped (the package's outcome depends on its set order)"] += 1
+            continue
+        (theirs,) = outcomes
+        assert mine == theirs, f"{name} copy {b}: state {[v[b] for v in vars(s).values()]}, actions {actions[b]}"
+        COUNTS[name, "compared"] += 1
+
+
+def policy_actions(rng: np.random.Generator, obs: np.ndarray, config: LBFEnvConfig, greed: float, load: float) -> np.ndarray:
+    """Seek the nearest food with probability `greed`, else act at random with LOAD weighted `load`."""
+    weights = np.full(6, (1 - load) / 5)
+    weights[LOAD] = load
+    noise = rng.choice(6, size=obs.shape[:2], p=weights)
+    return np.where(rng.random(obs.shape[:2]) < greed, seek_food(obs, config), noise)
+
+
+def seek_food(obs: np.ndarray, config: LBFEnvConfig) -> np.ndarray:
+    """A scripted policy on observations alone: load when next to a food, else step toward the nearest seen one."""
+    foods = obs[..., : 3 * config.foods].reshape(*obs.shape[:2], config.foods, 3)
+    me = obs[..., 3 * config.foods : 3 * config.foods + 2]
+    dr = foods[..., 0] - me[..., None, 0]
+    dc = foods[..., 1] - me[..., None, 1]
+    dist = np.where(foods[..., 2] > 0, np.abs(dr) + np.abs(dc), np.inf)
+    k = dist.argmin(-1)[..., None]
+    dr, dc, dist = (np.take_along_axis(x, k, -1)[..., 0] for x in (dr, dc, dist))
+    vertical = np.where(dr < 0, 1, 2)
+    horizontal = np.where(dc < 0, 3, 4)
+    move = np.where(np.abs(dr) > np.abs(dc), vertical, horizontal)
+    return np.where(np.isinf(dist), 0, np.where(dist == 1, LOAD, move))
+
+
+def made_states(config: LBFEnvConfig, rng: np.random.Generator, crowd: float, overlap: float) -> LBFState:
+    """BATCH layouts of any food spacing: foods on inner cells, players often next to them or sharing a cell."""
+    size, cells = config.size, config.size * config.size
+    s = LBFState.empty(BATCH, config.players, config.foods, cells)
+    inner = [r * size + c for r in range(1, size - 1) for c in range(1, size - 1)]
+    top = 2 * min(3, config.players)
+    for b in range(BATCH):
+        count = int(rng.integers(1, config.foods + 1))
+        food = np.sort(rng.choice(inner, count, replace=False))
+        s.food[b, :count], s.food_level[b, :count] = food, rng.integers(1, top + 1, count)
+        free = sorted(set(range(cells)) - set(food.tolist()))
+        for i in range(config.players):
+            if rng.random() < crowd:
+                r, c = divmod(int(rng.choice(food)), size)
+                dr, dc = [(-1, 0), (1, 0), (0, -1), (0, 1)][rng.integers(4)]
+                cell = (r + dr) * size + c + dc
+                if cell in free:
+                    s.pos[b, i] = cell
+                    continue
+            taken = set() if rng.random() < overlap else set(s.pos[b, :i].tolist())
+            s.pos[b, i] = rng.choice([x for x in free if x not in taken])
+        s.level[b] = rng.integers(1, 3, config.players)
+        s.spawned[b] = s.food_level[b].sum() + rng.integers(0, 4)
+        s.t[b] = rng.integers(0, config.episode_length)
+    return s
+
+
+@pytest.mark.parametrize("name", sorted(SETTINGS))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    steps=st.integers(1, 30),
+    greed=st.sampled_from([0.0, 0.5, 0.9]),
+    load=st.floats(1 / 6, 0.8),
+)
+@settings(max_examples=6, **HYPOTHESIS)
+def test_reached_states_step_as_in_lbforaging(name: str, seed: int, steps: int, greed: float, load: float) -> None:
+    config = SETTINGS[name]
+    package = package_env(config)
+    env = NativeLBFVecEnv(config, BATCH)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        actions = policy_actions(rng, obs, config, greed, load)
+        compare(name, config, env.state, actions, package)
+        obs = env.step(actions)[0]
+
+
+@pytest.mark.parametrize("name", sorted(SETTINGS))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    crowd=st.floats(0, 1),
+    overlap=st.floats(0, 0.5),
+    load=st.floats(0, 1),
+)
+@settings(max_examples=12, **HYPOTHESIS)
+def test_made_states_step_as_in_lbforaging(name: str, seed: int, crowd: float, overlap: float, load: float) -> None:
+    config = SETTINGS[name]
+    rng = np.random.default_rng(seed)
+    s = made_states(config, rng, crowd, overlap)
+    weights = np.full(6, (1 - load) / 5)
+    weights[LOAD] = load
+    compare(name, config, s, rng.choice(6, size=(BATCH, config.players), p=weights), package_env(config))
+
+
+RESETS = 1000
+Z = 4.5
+"""Each statistic's tolerance is Z standard errors of the difference of two means of RESETS samples
+(a false alarm about once in 150,000 per statistic; the seeds are fixed, so the test is deterministic)."""
+
+
+def layout_features(pos: np.ndarray, level: np.ndarray, field: np.ndarray) -> dict[str, float]:
+    """Statistics of one episode start: levels, food count and levels, where players and foods are, what is next to what."""
+    size = field.shape[0]
+    foods = np.argwhere(field > 0)
+    out: dict[str, float] = {f"foods={k}": float(len(foods) == k) for k in range(1, 5)}
+    for v in range(1, 7):
+        out[f"food level {v}"] = float((field == v).sum())
+    for i, ((r, c), lv) in enumerate(zip(pos, level)):
+        out[f"player {i} level 2"] = float(lv == 2)
+        out[f"player {i} border"] = float(min(r, c) == 0 or max(r, c) == size - 1)
+        for k in range(size):
+            out[f"player {i} row {k}"] = float(r == k)
+            out[f"player {i} col {k}"] = float(c == k)
+    for k in range(size):
+        out[f"food row {k}"] = float((foods[:, 0] == k).sum())
+        out[f"food col {k}"] = float((foods[:, 1] == k).sum())
+    gaps = [max(abs(a - b)) for a, b in itertools.combinations(foods, 2)]
+    out["foods 2 apart"] = float(sum(g == 2 for g in gaps))
+    out["player next to food"] = float(any(abs(r - fr) + abs(c - fc) == 1 for r, c in pos for fr, fc in foods))
+    out["players share a cell"] = float(len({tuple(p) for p in pos}) < len(pos))
+    return out
+
+
+def native_starts(config: LBFEnvConfig, seed: int, again: bool) -> list[tuple]:
+    """(positions, levels, field, old positions) of RESETS native episode starts; `again`: the second start of each copy."""
+    env = NativeLBFVecEnv(config, RESETS)
+    env.reset(seed=seed)
+    old = env.state.pos.copy()
+    if again:
+        env.reset()
+    s, size = env.state, config.size
+    starts = []
+    for b in range(RESETS):
+        field = np.zeros((size, size), np.int64)
+        for cell, lv in zip(s.food[b], s.food_level[b]):
+            if lv:
+                field[divmod(int(cell), size)] = lv
+        starts.append((np.array(np.divmod(s.pos[b], size)).T, s.level[b].copy(), field, np.array(np.divmod(old[b], size)).T))
+    return starts
+
+
+def package_starts(config: LBFEnvConfig, seed: int, again: bool) -> list[tuple]:
+    env = ForagingEnv(**foraging_kwargs(config))
+    starts = []
+    for b in range(RESETS):
+        env.players = [Player() for _ in env.players]  # a fresh env's players stand nowhere
+        env.reset(seed=seed + b)
+        old = np.array([p.position for p in env.players])
+        if again:
+            env.reset()
+        pos = np.array([p.position for p in env.players])
+        starts.append((pos, np.array([p.level for p in env.players]), env.field.astype(np.int64), old))
+    return starts
+
+
+def assert_same_means(name: str, native: list[dict[str, float]], package: list[dict[str, float]]) -> None:
+    for key in native[0]:
+        a = np.array([x[key] for x in native])
+        b = np.array([x[key] for x in package])
+        tolerance = Z * np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+        assert abs(a.mean() - b.mean()) <= tolerance, f"{name}: {key}: native {a.mean():.4f}, package {b.mean():.4f}, tolerance {tolerance:.4f}"
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_resets_follow_the_package_distribution(name: str) -> None:
+    config = SETTINGS[name]
+    native = native_starts(config, seed=1, again=False)
+    package = package_starts(config, seed=10_000, again=False)
+    assert_same_means(name, [layout_features(*x[:3]) for x in native], [layout_features(*x[:3]) for x in package])
+    top = 2 * min(3, config.players)
+    for pos, level, field, _ in native:  # the rules hold in every native start
+        foods = np.argwhere(field > 0)
+        assert len({tuple(p) for p in pos}) == len(pos) and not field[tuple(pos.T)].any()
+        assert ((foods >= 1) & (foods <= config.size - 2)).all()
+        assert all(max(abs(a - b)) >= 2 and not (min(abs(a - b)) == 0 and max(abs(a - b)) == 2) for a, b in itertools.combinations(foods, 2))
+        assert set(level) <= {1, 2}
+        lowest = np.sort(level)[:3].sum()
+        assert (field[field > 0] == lowest).all() if config.coop else (field <= lowest).all()
+
+
+def test_later_starts_avoid_where_later_players_stood() -> None:
+    """The package checks every player's current cell when placing one, so player i never starts where
+    a later player ended the last episode, but may start where an earlier one did."""
+    config = SETTINGS["lbf2_coop"]
+
+    def rates(starts: list[tuple]) -> list[dict[str, float]]:
+        return [{"0 on 1's old": float((p[0] == o[1]).all()), "1 on 0's old": float((p[1] == o[0]).all())} for p, _, _, o in starts]
+
+    native = rates(native_starts(config, seed=2, again=True))
+    package = rates(package_starts(config, seed=20_000, again=True))
+    assert sum(x["0 on 1's old"] for x in native) == sum(x["0 on 1's old"] for x in package) == 0
+    assert sum(x["1 on 0's old"] for x in native) > 0
+    assert_same_means("lbf2_coop second starts", native, package)
