@@ -66,7 +66,7 @@ class TrajectoryServer:
     def collect(self, answers: np.ndarray) -> np.ndarray:
         """Take every agent's answers (N, pairs); return each agent's target: the others' mean (N, pairs)."""
         self.rankings += answers.shape[1]
-        return (answers.sum(0, keepdims=True) - answers) / (answers.shape[0] - 1)
+        return (answers.sum(0) - answers) / (answers.shape[0] - 1)
 
     def state_dict(self) -> dict:
         """Everything the server holds, for checkpoints: ids, counts and its generator's state."""

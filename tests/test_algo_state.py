@@ -44,3 +44,26 @@ def test_restored_algorithm_continues_identically(experiments: Experiments, name
     assert restored.accounting() == original.accounting()
     if name == "ppdac":
         assert original.accounting()[0][0]["rankings"] == 7 * 2  # a window of 4 steps: 2 pairs every update
+
+
+def tensors(state: object) -> list[torch.Tensor]:
+    """Every tensor in a nested state of dicts and lists."""
+    if isinstance(state, torch.Tensor):
+        return [state]
+    if isinstance(state, dict):
+        return [t for v in state.values() for t in tensors(v)]
+    if isinstance(state, (list, tuple)):
+        return [t for v in state for t in tensors(v)]
+    return []
+
+
+def test_to_moves_every_tensor_of_ppdacs_learner(experiments: Experiments) -> None:
+    values = {"hidden": [6], "num_envs": ENVS, "trajectory_length": 2, "pairs_per_update": 2, "server_capacity": 8}
+    algo = ALGORITHMS["ppdac"]([experiments.resolve("ppdac", "coin2", values)], OBS, ACTIONS, AGENTS)
+    algo.to("meta")
+    state = algo.state_dict()
+    on_cpu = tensors([state["servers"], state["answer_generators"]])  # numpy ids and CPU generators stay
+    learner = tensors({k: v for k, v in state.items() if k not in ("servers", "answer_generators")})
+    assert learner and all(t.device.type == "meta" for t in learner)
+    assert on_cpu and all(t.device.type == "cpu" for t in on_cpu)
+    assert algo.lam.device.type == algo.rho.device.type == "meta"

@@ -10,6 +10,7 @@ import torch
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import Experiments
 from ppdac_core.nets import StackedLinear
+from ppdac_core.privacy import composed_epsilon
 from ppdac_core.rollout import Rollout
 from ppdac_core.server import TrajectoryServer
 from reference import members
@@ -181,3 +182,11 @@ def test_accounting_rows_carry_the_histogram(experiments: Experiments) -> None:
             assert sum(int(k) * n for k, n in row["histogram"].items()) == 3 * 2 * 2  # 3 queries x 2 pairs x 2
             assert row["most_ranked"] == max(int(k) for k in row["histogram"])
             assert row["composed_epsilon"] == pytest.approx(row["most_ranked"] * np.log((3 - 2 * zeta) / zeta))
+
+
+@pytest.mark.parametrize("zeta", [0.0, 0.4])
+def test_composed_epsilon_of_k_rankings(zeta: float) -> None:
+    eps = np.log((3 - 2 * zeta) / zeta) if zeta else np.inf  # ln(5.5) = 1.7047 at ζ = 0.4
+    assert composed_epsilon(zeta, 0) == 0.0  # never ranked: nothing revealed, even without noise
+    assert composed_epsilon(zeta, 1) == pytest.approx(eps)
+    assert composed_epsilon(zeta, 3) == pytest.approx(3 * eps)
