@@ -1,8 +1,10 @@
-"""An algorithm restored from its state_dict continues exactly as the original (what resume relies on)."""
+"""An algorithm or coin env restored from its state_dict continues exactly as the original (what resume relies on)."""
 
+import numpy as np
 import pytest
 import torch
 
+from envs.coin import CoinGatheringVecEnv
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.config import Experiments
 from ppdac_core.rollout import Rollout
@@ -67,3 +69,24 @@ def test_to_moves_every_tensor_of_ppdacs_learner(experiments: Experiments) -> No
     assert learner and all(t.device.type == "meta" for t in learner)
     assert on_cpu and all(t.device.type == "cpu" for t in on_cpu)
     assert algo.lam.device.type == algo.rho.device.type == "meta"
+
+
+def test_a_restored_coin_env_continues_exactly(experiments: Experiments) -> None:
+    config = experiments.envs["coin3"].env
+    env = CoinGatheringVecEnv(config, num_envs=6, tables=False)
+    env.reset(seed=[1, 2, 3])
+    rng = np.random.default_rng(0)
+    for _ in range(80):
+        env.step(rng.integers(0, env.num_actions, (6, env.num_agents)))
+    restored = CoinGatheringVecEnv(config, num_envs=6, tables=False)
+    restored.reset(seed=9)
+    restored.load_state_dict(env.state_dict())
+    for _ in range(40):  # past the truncation at step 100, with lever draws from the restored counters
+        actions = rng.integers(0, env.num_actions, (6, env.num_agents))
+        for a, b in zip(env.step(actions), restored.step(actions)):
+            if isinstance(a, dict):
+                assert a.keys() == b.keys()
+                for key in a:
+                    np.testing.assert_array_equal(a[key], b[key])
+            else:
+                np.testing.assert_array_equal(a, b)
