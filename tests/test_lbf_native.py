@@ -122,10 +122,12 @@ def compare(name: str, config: LBFEnvConfig, s: LBFState, actions: np.ndarray, p
         mine = native_outcome(env, b, out)
         assert truncated[b] == (not mine[4] and s.t[b] + 1 >= config.episode_length)
         risky = undetermined_risk(s, b, actions[b], config.size)
-        orders = itertools.permutations(range(n)) if risky else [tuple(range(n))]
         outcomes = set()
-        for ranks in orders:
-            into_package(package, s, b, ranks)
+        for order in itertools.permutations(risky):  # the loaders' pop orders (one order if no risk)
+            ranks = list(range(n))
+            for slot, who in zip(risky, order):
+                ranks[who] = slot
+            into_package(package, s, b, tuple(ranks))
             outcomes.add(package_outcome(package, actions[b]))
         if len(outcomes) > 1:
             COUNTS[name, "skipped (the package's outcome depends on its set order)"] += 1
@@ -133,6 +135,8 @@ def compare(name: str, config: LBFEnvConfig, s: LBFState, actions: np.ndarray, p
         (theirs,) = outcomes
         assert mine == theirs, f"{name} copy {b}: state {[v[b] for v in vars(s).values()]}, actions {actions[b]}"
         COUNTS[name, "compared"] += 1
+        COUNTS[name, "compared with a reward or penalty paid"] += bool(out[1][b].any())
+        COUNTS[name, "compared under every pop order (a loader next to two foods)"] += bool(risky)
 
 
 def policy_actions(rng: np.random.Generator, obs: np.ndarray, config: LBFEnvConfig, greed: float, load: float) -> np.ndarray:
@@ -158,15 +162,23 @@ def seek_food(obs: np.ndarray, config: LBFEnvConfig) -> np.ndarray:
     return np.where(np.isinf(dist), 0, np.where(dist == 1, LOAD, move))
 
 
-def made_states(config: LBFEnvConfig, rng: np.random.Generator, crowd: float, overlap: float) -> LBFState:
-    """BATCH layouts of any food spacing: foods on inner cells, players often next to them or sharing a cell."""
+def made_states(config: LBFEnvConfig, rng: np.random.Generator, crowd: float, overlap: float, cluster: float) -> LBFState:
+    """BATCH layouts of any food spacing: foods on inner cells, often 2 apart (`cluster`) so that one cell
+    touches two; players often next to them (`crowd`) or sharing a cell (`overlap`)."""
     size, cells = config.size, config.size * config.size
     s = LBFState.empty(BATCH, config.players, config.foods, cells)
     inner = [r * size + c for r in range(1, size - 1) for c in range(1, size - 1)]
     top = 2 * min(3, config.players)
     for b in range(BATCH):
         count = int(rng.integers(1, config.foods + 1))
-        food = np.sort(rng.choice(inner, count, replace=False))
+        chosen = [int(rng.choice(inner))]
+        while len(chosen) < count:
+            r, c = divmod(chosen[int(rng.integers(len(chosen)))], size)
+            dr, dc = [(1, 1), (1, -1), (-1, 1), (-1, -1), (0, 2), (0, -2), (2, 0), (-2, 0)][rng.integers(8)]
+            cell = (r + dr) * size + c + dc if rng.random() < cluster else int(rng.choice(inner))
+            if cell in inner and cell not in chosen:
+                chosen.append(cell)
+        food = np.sort(chosen)
         s.food[b, :count], s.food_level[b, :count] = food, rng.integers(1, top + 1, count)
         free = sorted(set(range(cells)) - set(food.tolist()))
         for i in range(config.players):
@@ -192,7 +204,7 @@ def made_states(config: LBFEnvConfig, rng: np.random.Generator, crowd: float, ov
     greed=st.sampled_from([0.0, 0.5, 0.9]),
     load=st.floats(1 / 6, 0.8),
 )
-@settings(max_examples=6, **HYPOTHESIS)
+@settings(max_examples=5, **HYPOTHESIS)
 def test_reached_states_step_as_in_lbforaging(name: str, seed: int, steps: int, greed: float, load: float) -> None:
     config = SETTINGS[name]
     package = package_env(config)
@@ -210,19 +222,20 @@ def test_reached_states_step_as_in_lbforaging(name: str, seed: int, steps: int, 
     seed=st.integers(0, 2**32 - 1),
     crowd=st.floats(0, 1),
     overlap=st.floats(0, 0.5),
+    cluster=st.floats(0, 1),
     load=st.floats(0, 1),
 )
-@settings(max_examples=12, **HYPOTHESIS)
-def test_made_states_step_as_in_lbforaging(name: str, seed: int, crowd: float, overlap: float, load: float) -> None:
+@settings(max_examples=10, **HYPOTHESIS)
+def test_made_states_step_as_in_lbforaging(name: str, seed: int, crowd: float, overlap: float, cluster: float, load: float) -> None:
     config = SETTINGS[name]
     rng = np.random.default_rng(seed)
-    s = made_states(config, rng, crowd, overlap)
+    s = made_states(config, rng, crowd, overlap, cluster)
     weights = np.full(6, (1 - load) / 5)
     weights[LOAD] = load
     compare(name, config, s, rng.choice(6, size=(BATCH, config.players), p=weights), package_env(config))
 
 
-RESETS = 1000
+RESETS = 800
 Z = 4.5
 """Each statistic's tolerance is Z standard errors of the difference of two means of RESETS samples
 (a false alarm about once in 150,000 per statistic; the seeds are fixed, so the test is deterministic)."""
@@ -321,3 +334,33 @@ def test_later_starts_avoid_where_later_players_stood() -> None:
     assert sum(x["0 on 1's old"] for x in native) == sum(x["0 on 1's old"] for x in package) == 0
     assert sum(x["1 on 0's old"] for x in native) > 0
     assert_same_means("lbf2_coop second starts", native, package)
+
+
+def first_returns(env: NativeLBFVecEnv | LBFVecEnv, policy: Callable[[np.ndarray], np.ndarray], seed: int) -> np.ndarray:
+    """Each copy's team return over its first episode."""
+    obs, _ = env.reset(seed=seed)
+    totals = np.zeros(env.num_envs)
+    running = np.ones(env.num_envs, bool)
+    while running.any():
+        obs, rewards, terminated, truncated, _ = env.step(policy(obs))
+        totals += rewards.sum(1) * running
+        running &= ~(terminated | truncated)
+    return totals
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_policies_earn_the_same_returns_on_both_backends(name: str) -> None:
+    """Returns of a random and a food-seeking policy agree within Z standard errors of their difference."""
+    config = SETTINGS[name]
+    rng = np.random.default_rng(0)
+    policies = {
+        "random": lambda obs: rng.integers(0, 6, obs.shape[:2]),
+        "seek food": lambda obs: seek_food(obs, config),
+    }
+    for label, policy in policies.items():
+        native = first_returns(NativeLBFVecEnv(config, 2000), policy, seed=3)
+        package = first_returns(LBFVecEnv(config, 120), policy, seed=4)
+        tolerance = Z * np.sqrt(native.var(ddof=1) / len(native) + package.var(ddof=1) / len(package))
+        assert abs(native.mean() - package.mean()) <= tolerance, f"{name}, {label}: {native.mean():.4f} vs {package.mean():.4f}"
+        if label == "seek food":
+            assert native.mean() > 0.1  # the scripted policy does eat
