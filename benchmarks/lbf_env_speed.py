@@ -1,6 +1,10 @@
-"""Raw speed of LBFVecEnv against bare lbforaging envs stepped in a loop.
+"""Raw speed of the LBF envs: the native backend, and LBFVecEnv against bare lbforaging envs stepped in a loop.
 
-Both sides step 4 copies of the lbf2 preset (12x12, 2 players, 2 foods) with the
+The native env (envs/lbf_native.py) steps 4 and 1,024 copies of the preset
+with pre-drawn random actions, autoresets included; the issue's targets are
+1,000,000 env steps/s at 1,024 copies and 100,000 at 4 (lbf2).
+
+The package sides step 4 copies of the lbf2 preset (12x12, 2 players, 2 foods) with the
 same pre-drawn random actions for the same number of steps, resetting a copy
 when its episode ends (all food eaten or 25 steps). The bare side is the
 least work one can do with the package: raw `ForagingEnv`s, each step's
@@ -9,12 +13,13 @@ arrays, no bookkeeping beyond the step counter. Reports medians over a
 few repeats of CPU time, interleaved (alternating which side goes first) so
 that drift hits both sides alike.
 
-    python benchmarks/lbf_env_speed.py [--steps 5000] [--repeats 10]
+    python benchmarks/lbf_env_speed.py [--steps 5000] [--repeats 10] [--native-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import statistics
 import sys
@@ -26,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from envs.lbf import LBFVecEnv, copy_seeds, foraging_kwargs  # noqa: E402
+from envs.lbf_native import NativeLBFVecEnv  # noqa: E402
 from ppdac_core.config import load_experiments  # noqa: E402
 
 NUM_ENVS = 4
@@ -61,15 +67,19 @@ def bare_loop(envs: list, actions: np.ndarray, limit: int) -> float:
     return clock() - start
 
 
-def wrapper_run(config, actions: np.ndarray, seed: int) -> float:
-    """Seconds to step one LBFVecEnv of NUM_ENVS copies through `actions` (T, B, N)."""
-    env = LBFVecEnv(config, NUM_ENVS)
+def timed_steps(env, actions: np.ndarray, seed: int) -> float:
+    """Seconds to step a VecEnv, reset with `seed`, through `actions` (T, B, N)."""
     env.reset(seed=seed)
     gc.collect()
     start = clock()
     for step_actions in actions:
         env.step(step_actions)
     return clock() - start
+
+
+def wrapper_run(config, actions: np.ndarray, seed: int) -> float:
+    """Seconds to step one LBFVecEnv of NUM_ENVS copies through `actions` (T, B, N)."""
+    return timed_steps(LBFVecEnv(config, NUM_ENVS), actions, seed)
 
 
 class _ReplayEnv:
@@ -108,14 +118,28 @@ def bookkeeping_us(config, actions: np.ndarray) -> float:
     return (wrapped - bare) / len(actions) * 1e6
 
 
+def native_sps(config, copies: int, vector_steps: int, repeats: int) -> float:
+    """Median env steps per CPU second of the native env over `repeats` runs of `vector_steps` steps."""
+    actions = np.random.default_rng(0).integers(0, 6, size=(vector_steps, copies, config.players))
+    times = [timed_steps(NativeLBFVecEnv(config, copies), actions, seed) for seed in range(repeats)]
+    return vector_steps * copies / statistics.median(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5_000, help="vector steps per run (each steps 4 copies)")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--preset", default="lbf2")
+    parser.add_argument("--native-only", action="store_true", help="skip the package's envs")
     args = parser.parse_args()
 
     config = load_experiments().envs[args.preset].env
+    for copies, steps in ((4, args.steps), (1024, max(args.steps // 20, 100))):
+        sps = native_sps(config, copies, steps, args.repeats)
+        print(f"native, {copies:5d} copies: {sps:12,.0f} env steps/s ({steps} vector steps x {args.repeats}, median CPU time)")
+    if args.native_only:
+        return
+    config = dataclasses.replace(config, backend="lbforaging")
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 6, size=(args.steps, NUM_ENVS, config.players))
     bare, wrapped = [], []

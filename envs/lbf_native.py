@@ -123,8 +123,8 @@ class NativeLBFVecEnv:
         """(cells + 1,) row and column of a cell; -1 for the empty-slot cell."""
         moved = np.stack([row, col], -1)[:, None, :] + DELTAS
         inside = ((moved >= 0) & (moved < size)).all(-1)
-        self._move = np.where(inside, moved[..., 0] * size + moved[..., 1], -1)
-        """(cells, actions) the cell an action aims at; -1 off the grid."""
+        self._move = np.where(inside, moved[..., 0] * size + moved[..., 1], np.arange(cells)[:, None])
+        """(cells, actions) the cell an action aims at; off the grid (an invalid move) the player's own."""
         dr, dc = row[None, :] - row[:, None], col[None, :] - col[:, None]
         self._food_dir = np.full((cells, cells + 1), len(FOOD_ORDER), np.int8)
         """(player cell, food cell) rank of the food's direction in FOOD_ORDER, or 4 if not next to it."""
@@ -147,6 +147,11 @@ class NativeLBFVecEnv:
         food_index = np.broadcast_to(np.arange(foods3), (config.players, foods3))
         self._obs_index = np.concatenate([food_index, player_index.reshape(config.players, -1)], 1)
         """(N, obs_dim) where agent i's observation entries sit in one copy's flat (foods, players) triples."""
+        self._levels = max(self.max_food_level, PLAYER_LEVELS[1]) + 1
+        levels = np.arange(self._levels)
+        self._triple = np.stack(np.broadcast_arrays(self._row[:, None], self._col[:, None], levels), -1)
+        self._triple = self._triple.reshape(-1, 3).astype(np.float32)
+        """((cells + 1) * levels, 3) the (y, x, level) triple of cell * levels + level, (-1, -1, 0) for no food."""
         self.keys = rng.stream_keys(np.random.SeedSequence().generate_state(1), num_envs, RNG_PURPOSE)
         self.counters = np.zeros(num_envs, np.uint64)
         """Episodes each copy has started since it was seeded: the position of its random stream."""
@@ -203,17 +208,17 @@ class NativeLBFVecEnv:
         if actions.shape != self._action_shape:
             raise ValueError(f"actions of shape {actions.shape}; expected {self._action_shape}")
         s = self.state
-        food_dir = self._food_dir[s.pos[:, :, None], s.food[:, None, :]]
         target = self._move[s.pos, actions]
-        blocked = (target < 0) | (target[:, :, None] == s.food[:, None, :]).any(-1)
-        target = np.where(blocked, s.pos, target)
-        claims = (target[:, :, None] == target[:, None, :]).sum(-1)
-        loading = (actions == LOAD) & (food_dir.min(-1) < len(FOOD_ORDER))
-        s.pos = np.where(claims == 1, target, s.pos)
-        if loading.any():
-            rewards = self._load(loading, food_dir.argmin(-1))
-        else:
-            rewards = np.zeros(self._action_shape, np.float32)
+        target = np.where((target[:, :, None] == s.food[:, None, :]).any(-1), s.pos, target)
+        alone = (target[:, :, None] == target[:, None, :]).sum(-1) == 1
+        rewards = np.zeros(self._action_shape, np.float32)
+        rows = np.flatnonzero((actions == LOAD).any(1))
+        if rows.size:
+            food_dir = self._food_dir[s.pos[rows, :, None], s.food[rows, None, :]]
+            loading = (actions[rows] == LOAD) & (food_dir.min(-1) < len(FOOD_ORDER))
+            if loading.any():
+                rewards[rows] = self._load(rows, loading, food_dir.argmin(-1))
+        s.pos = np.where(alone, target, s.pos)
         s.t += 1
         terminated = s.food_level[:, 0] == 0
         truncated = ~terminated & (s.t >= self.config.episode_length)
@@ -228,26 +233,26 @@ class NativeLBFVecEnv:
             obs[rows] = self.observe(rows)
         return obs, rewards, terminated, truncated, infos
 
-    def _load(self, loading: np.ndarray, chosen: np.ndarray) -> np.ndarray:
-        """Load every copy's foods at once: `loading` (B, N) players load food slot `chosen` (B, N).
+    def _load(self, rows: np.ndarray, loading: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+        """Load the foods of copies `rows` at once: `loading` (R, N) players load food slot `chosen` (R, N).
 
-        Removes the foods loaded and returns the rewards (B, N) float32.
+        Removes the foods loaded and returns the rows' rewards (R, N) float32.
         """
         s = self.state
+        level, food_level = s.level[rows], s.food_level[rows]
         loads = loading[:, :, None] & (chosen[:, :, None] == self._food_ids)
-        team = (loads * s.level[:, :, None]).sum(1)
-        eaten = (team >= s.food_level) & (team > 0)
+        team = (loads * level[:, :, None]).sum(1)
+        eaten = (team >= food_level) & (team > 0)
         my_team = np.take_along_axis(team, chosen, 1)
-        my_food = np.take_along_axis(s.food_level, chosen, 1)
-        share = (s.level * my_food) / np.maximum(my_team * s.spawned[:, None], 1).astype(np.float64)
+        my_food = np.take_along_axis(food_level, chosen, 1)
+        share = (level * my_food) / np.maximum(my_team * s.spawned[rows, None], 1).astype(np.float64)
         won = np.take_along_axis(eaten, chosen, 1)
         rewards = np.where(loading, np.where(won, share, 0.0 - self.config.penalty), 0.0).astype(np.float32)
         if eaten.any():
-            s.food[eaten] = self.cells
-            s.food_level[eaten] = 0
-            order = np.argsort(s.food, axis=1, kind="stable")
-            s.food = np.take_along_axis(s.food, order, 1)
-            s.food_level = np.take_along_axis(s.food_level, order, 1)
+            food = np.where(eaten, self.cells, s.food[rows])
+            order = np.argsort(food, axis=1, kind="stable")
+            s.food[rows] = np.take_along_axis(food, order, 1)
+            s.food_level[rows] = np.take_along_axis(np.where(eaten, 0, food_level), order, 1)
         return rewards
 
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
@@ -258,14 +263,8 @@ class NativeLBFVecEnv:
             pos, level, food, food_level = pos[rows], level[rows], food[rows], food_level[rows]
         if not self._full_sight:
             return self._observe_near(pos, level, food, food_level)
-        triples = np.concatenate(
-            [
-                np.stack([self._row[food], self._col[food], food_level], -1).reshape(len(pos), -1),
-                np.stack([self._row[pos], self._col[pos], level], -1).reshape(len(pos), -1),
-            ],
-            1,
-        )
-        return triples[:, self._obs_index].astype(np.float32)
+        codes = np.concatenate([food * self._levels + food_level, pos * self._levels + level], 1)
+        return self._triple[codes].reshape(len(pos), -1)[:, self._obs_index]
 
     def _observe_near(self, pos: np.ndarray, level: np.ndarray, food: np.ndarray, food_level: np.ndarray) -> np.ndarray:
         """Observations under a limited sight: what lies in each agent's view, relative to its corner."""
@@ -360,7 +359,7 @@ def memory_bytes(config: LBFEnvConfig, copies: int) -> int:
 
 def _pick(free: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A uniformly chosen free cell per row of `free` (R, cells), from draws `u` (R,); and how many were free."""
-    running = np.cumsum(free, axis=1)
+    running = np.cumsum(free, axis=1, dtype=np.int16 if free.shape[1] < 2**15 else np.int64)
     count = running[:, -1]
     chosen = (running > (u * count).astype(np.int64)[:, None]).argmax(1)
     return chosen, count
