@@ -1,12 +1,16 @@
 """The one API-conformance test every environment preset passes (coin-gathering and LBF alike)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from envs import make_vec_env
-from ppdac_core.config import load_experiments
+from ppdac_core.config import EnvConfig, load_experiments
 
-PRESETS = sorted(load_experiments().envs)
+CONFIGS: dict[str, EnvConfig] = {name: preset.env for name, preset in load_experiments().envs.items()}
+CONFIGS["lbf2, lbforaging backend"] = dataclasses.replace(CONFIGS["lbf2"], backend="lbforaging")
+PRESETS = sorted(CONFIGS)
 
 
 def random_actions(env, steps: int, seed: int) -> list[np.ndarray]:  # type: ignore[no-untyped-def]
@@ -16,7 +20,7 @@ def random_actions(env, steps: int, seed: int) -> list[np.ndarray]:  # type: ign
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_environment_conformance(name: str) -> None:
-    config = load_experiments().envs[name].env
+    config = CONFIGS[name]
     env = make_vec_env(config, 3)
     obs, infos = env.reset(seed=5)
     assert obs.shape == (3, env.num_agents, env.obs_dim) and obs.dtype == np.float32 and infos == {}
@@ -46,7 +50,7 @@ def test_environment_conformance(name: str) -> None:
 
 @pytest.mark.parametrize("name", PRESETS)
 def test_per_run_seeds_and_checkpoint_state(name: str) -> None:
-    config = load_experiments().envs[name].env
+    config = CONFIGS[name]
     stacked = make_vec_env(config, 4)
     stacked.reset(seed=[7, 8])  # two runs of two copies each
     alone = make_vec_env(config, 2)
