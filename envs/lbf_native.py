@@ -126,10 +126,13 @@ class NativeLBFVecEnv:
         self._move = np.where(inside, moved[..., 0] * size + moved[..., 1], np.arange(cells)[:, None])
         """(cells, actions) the cell an action aims at; off the grid (an invalid move) the player's own."""
         dr, dc = row[None, :] - row[:, None], col[None, :] - col[:, None]
-        self._food_dir = np.full((cells, cells + 1), len(FOOD_ORDER), np.int8)
-        """(player cell, food cell) rank of the food's direction in FOOD_ORDER, or 4 if not next to it."""
+        self._food_dir = np.zeros((cells, cells + 1), np.uint8)
+        """(player cell, food cell) bit 2**rank of the food's direction's rank in FOOD_ORDER; 0 if not next to it."""
         for rank, action in enumerate(FOOD_ORDER):
-            self._food_dir[:, :cells][(dr == DELTAS[action, 0]) & (dc == DELTAS[action, 1])] = rank
+            self._food_dir[:, :cells][(dr == DELTAS[action, 0]) & (dc == DELTAS[action, 1])] = 1 << rank
+        self._move_bit = np.zeros(len(DELTAS), np.uint8)
+        """The food-direction bit that blocks each action (0: nothing blocks it)."""
+        self._move_bit[list(FOOD_ORDER)] = 1 << np.arange(len(FOOD_ORDER))
         self._near = ((np.abs(dr) <= 1) & (np.abs(dc) <= 1)) | ((dr == 0) & (np.abs(dc) <= 2)) | (
             (dc == 0) & (np.abs(dr) <= 2)
         )
@@ -208,16 +211,18 @@ class NativeLBFVecEnv:
         if actions.shape != self._action_shape:
             raise ValueError(f"actions of shape {actions.shape}; expected {self._action_shape}")
         s = self.state
-        target = self._move[s.pos, actions]
-        target = np.where((target[:, :, None] == s.food[:, None, :]).any(-1), s.pos, target)
+        food_dir = self._food_dir[s.pos[:, :, None], s.food[:, None, :]]
+        near = np.bitwise_or.reduce(food_dir, axis=-1)
+        """(B, N) the directions in which each player has a food next to it, as bits."""
+        target = np.where(near & self._move_bit[actions], s.pos, self._move[s.pos, actions])
         alone = (target[:, :, None] == target[:, None, :]).sum(-1) == 1
         rewards = np.zeros(self._action_shape, np.float32)
-        rows = np.flatnonzero((actions == LOAD).any(1))
-        if rows.size:
-            food_dir = self._food_dir[s.pos[rows, :, None], s.food[rows, None, :]]
-            loading = (actions[rows] == LOAD) & (food_dir.min(-1) < len(FOOD_ORDER))
-            if loading.any():
-                rewards[rows] = self._load(rows, loading, food_dir.argmin(-1))
+        loading = (actions == LOAD) & (near > 0)
+        if loading.any():
+            rows = np.flatnonzero(loading.any(1))
+            first = near[rows] & -near[rows].astype(np.int16)
+            chosen = (food_dir[rows] == first[:, :, None]).argmax(-1)
+            rewards[rows] = self._load(rows, loading[rows], chosen)
         s.pos = np.where(alone, target, s.pos)
         s.t += 1
         terminated = s.food_level[:, 0] == 0
