@@ -36,7 +36,11 @@ draws candidate cells until one fits, 1,000 draws for all foods together:
 here the number of draws a food takes is drawn from its geometric law, and
 foods past the 1,000th draw are not placed, as there. (A player that finds no
 cell in its 1,000 draws keeps its old cell in the package; that needs a grid
-filled to the last few cells and is not reproduced.)
+filled to the last few cells and is not reproduced.) A seeded `reset` forgets
+where the last episode left the players, so it depends on its seed alone.
+Placement is sequential by its definition, so `_spawn` loops over the players
+and the foods, each pass for every copy being reset at once; `step` has no
+loop.
 
 Randomness is counter-based (ppdac_core.rng): a copy's reset draws depend only
 on its key and how many episodes it has started, so stacked runs see exactly
@@ -127,7 +131,7 @@ class NativeLBFVecEnv:
         """(cells, actions) the cell an action aims at; off the grid (an invalid move) the player's own."""
         dr, dc = row[None, :] - row[:, None], col[None, :] - col[:, None]
         self._food_dir = np.zeros((cells, cells + 1), np.uint8)
-        """(player cell, food cell) bit 2**rank of the food's direction's rank in FOOD_ORDER; 0 if not next to it."""
+        """(player cell, food cell) 2**k if the food lies next to the player in direction FOOD_ORDER[k], else 0."""
         for rank, action in enumerate(FOOD_ORDER):
             self._food_dir[:, :cells][(dr == DELTAS[action, 0]) & (dc == DELTAS[action, 1])] = 1 << rank
         self._move_bit = np.zeros(len(DELTAS), np.uint8)
@@ -139,7 +143,6 @@ class NativeLBFVecEnv:
         """(cells, cells) the cells a food rules out for the next one (itself included)."""
         self._inner = (row >= 1) & (row <= size - 2) & (col >= 1) & (col <= size - 2)
         self._food_ids = np.arange(config.foods)
-        self._agent_ids = np.arange(config.players)
         sight = config.sight
         self._full_sight = sight == 0 or sight >= size - 1
         order = np.array([[i, *(j for j in range(config.players) if j != i)] for i in range(config.players)])
@@ -188,8 +191,7 @@ class NativeLBFVecEnv:
 
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Start every copy afresh. `seed` fixes all randomness that follows: one int for all copies,
-        or one seed per run for copies laid out run by run (num_envs / len(seed) each). A seeded
-        reset also forgets where the last episode left the players, so it depends on the seed alone."""
+        or one seed per run for copies laid out run by run (num_envs / len(seed) each)."""
         if seed is not None:
             seeds = np.atleast_1d(np.asarray(seed, dtype=np.uint64))
             if self.num_envs % len(seeds):
