@@ -6,12 +6,13 @@ differ from each other and from their defaults so that a swapped or dropped
 one shows. Values and gradients must agree.
 """
 
+import numpy as np
 import pytest
 import torch
 
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.ppdac import PPDAC
-from ppdac_core.config import Experiments, RunConfig
+from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.rollout import Rollout
 from reference import (
     assert_grads_close, clipped, critic_terms, grads, log_policy, members, random_rollout, stacked_grads,
@@ -153,7 +154,7 @@ def test_ppdac_loss_term_by_term_with_cooperation_rewards_from_the_estimators(ex
     actors, critics, coops = members(algo.actor, 4), members(algo.critic, 4), members(algo.coop_critic, 4)
     estimators = members(algo.estimators, 12, tanh=True)
     lam = [0.7, 0.7, 1.3, 1.3]
-    expected, coop_rewards, coop_losses, local_losses = torch.tensor(0.0), [], [], []
+    expected, coop_rewards, coop_losses, local_losses, entropies = torch.tensor(0.0), [], [], [], []
     for g in range(4):
         own = estimators[3 * g:3 * g + 3]  # member g's ensemble: estimators 3g, 3g + 1, 3g + 2
         with torch.no_grad():
@@ -171,6 +172,7 @@ def test_ppdac_loss_term_by_term_with_cooperation_rewards_from_the_estimators(ex
         coop_rewards.append(r_hat.mean().item())
         coop_losses.append(coop_errors.mean().item())
         local_losses.append(local_errors.mean().item())
+        entropies.append(entropy.mean().item())
     assert min(abs(r) for r in coop_rewards) > 0.1
 
     loss, metrics = algo.loss(rollout)
@@ -178,6 +180,7 @@ def test_ppdac_loss_term_by_term_with_cooperation_rewards_from_the_estimators(ex
     assert metrics["coop_reward"].tolist() == pytest.approx(coop_rewards, rel=1e-5)
     assert metrics["coop_value_loss"].tolist() == pytest.approx(coop_losses, rel=1e-5)
     assert metrics["value_loss"].tolist() == pytest.approx(local_losses, rel=1e-5)
+    assert metrics["entropy"].tolist() == pytest.approx(entropies, rel=1e-5)
     loss.backward()
     for net, plain in ((algo.actor, actors), (algo.critic, critics), (algo.coop_critic, coops)):
         assert_grads_close(stacked_grads(net), grads(expected, plain))
@@ -216,3 +219,25 @@ def test_bradley_terry_step_of_every_estimator_on_its_own_data(experiments: Expe
     assert_grads_close(stacked_grads(algo.estimators), want)
     moved = [[a - b for a, b in zip(n.params(), o.params())] for n, o in zip(members(algo.estimators, 12), estimators)]
     assert_grads_close(moved, [[-0.01 * g / (g.abs() + 1e-4) for g in parts] for parts in want])
+
+
+def test_ppdac_built_for_one_agent_is_refused(experiments: Experiments) -> None:
+    with pytest.raises(ConfigError, match="^ppdac needs at least 2 agents to rank for each other; coin2 has 1$"):
+        PPDAC([experiments.resolve("ppdac", "coin2", SMALL)], OBS, ACTIONS, 1)
+
+
+def test_actions_are_sampled_from_the_policy(experiments: Experiments) -> None:
+    algo = build([experiments.resolve("iac", "coin2", SMALL)])
+    algo.to("cpu")
+    assert algo.acting_actor is algo.actor  # on the CPU acting needs no copy of the actor
+    last = algo.actor.net[-1]
+    with torch.no_grad():  # logits (0, 1, 2) for agent 0 and (2, 0, -inf-ish) for agent 1, whatever the input
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([[[0.0, 1.0, 2.0]], [[2.0, 0.0, -30.0]]]))
+    n = 30_000
+    noise = np.random.default_rng(0).random((n, 2, ACTIONS))
+    actions = algo.act(np.zeros((n, 2, OBS), np.float32), noise)
+    for agent, logits in enumerate(([0.0, 1.0, 2.0], [2.0, 0.0, -30.0])):
+        p = np.exp(logits) / np.exp(logits).sum()  # softmax: (0.090, 0.245, 0.665) and (0.881, 0.119, 0)
+        freq = np.bincount(actions[:, agent], minlength=ACTIONS) / n
+        assert np.abs(freq - p).max() < 4 * np.sqrt(0.25 / n), (agent, freq, p)
