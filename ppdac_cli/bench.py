@@ -7,9 +7,10 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import ConfigOption, DeviceOption, console, user_errors
+from ppdac_cli.common import ConfigOption, DeviceOption, check_count, console, user_errors
 from ppdac_core.bench import bench as run_bench
-from ppdac_core.config import ConfigError, load_experiments
+from ppdac_core.config import MOST_PROCESSES, load_experiments
+from ppdac_core.resources import check_memory
 from ppdac_core.trainer import resolve_device
 
 
@@ -28,11 +29,10 @@ def bench(
     """Measure env steps/s of training (paper configuration, no evaluation), CPU s per 1,000 steps,
     peak memory, time to first step, and the bare env's steps/s."""
     with user_errors():
-        load_experiments(config).resolve(algo, env)
+        for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):
+            check_count(name, value, MOST_PROCESSES)
+        check_memory([load_experiments(config).resolve(algo, env, {"steps": steps})] * runs, processes)
         resolve_device(device)
-        for name, value in (("runs", runs), ("steps", steps), ("repeats", repeats), ("threads", threads), ("processes", processes)):
-            if value <= 0:
-                raise ConfigError(f"--{name} {value}; allowed: an integer >= 1")
     result = run_bench(algo, env, runs, steps, repeats, threads, processes, device)
     if json_:
         typer.echo(result.to_json())

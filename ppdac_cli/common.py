@@ -2,18 +2,26 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import errno
+import functools
+import os
+import tempfile
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional, TypeVar
 
 import typer
 from rich.console import Console
 from rich.markup import escape
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import SQLAlchemyError
 
 from ppdac_core.config import ConfigError
 from ppdac_core.report import ReportError
-from ppdac_core.storage import DEFAULT_URL, DatabaseError
+from ppdac_core.storage import (
+    DEFAULT_URL, Database, DatabaseError, Meta, Run, Sweep, busy_timeout_s, display_url, first_line,
+)
 from ppdac_core.trainer import CheckpointError
 
 console = Console()
@@ -28,6 +36,10 @@ DEFAULT_DB = DEFAULT_URL
 DeviceOption = Annotated[
     str, typer.Option("--device", help="Where the learner runs: cpu, cuda or cuda:N (envs and acting stay on the CPU).")
 ]
+def check_count(option: str, value: int, most: int) -> None:
+    """A count given on the command line (seeds, workers, threads): an integer from 1 to `most`."""
+    if not 1 <= value <= most:
+        raise ConfigError(f"--{option} {value}; allowed: an integer from 1 to {most}")
 
 
 def fail(message: str) -> typer.Exit:
@@ -43,3 +55,71 @@ def user_errors() -> Iterator[None]:
         yield
     except (ConfigError, DatabaseError, CheckpointError, ReportError) as err:
         raise fail(str(err)) from None
+
+
+def database_failure(err: SQLAlchemyError, db: str | None) -> str:
+    """One line for an error the database raised mid-command (a lock held too long, a read-only or damaged file)."""
+    where = f"database {display_url(db)!r}" if db else "the database"
+    reason = first_line(err)
+    if "database is locked" in reason:
+        return (
+            f"{where} is locked: another process held its write lock for more than {busy_timeout_s():g} s; "
+            "try again when it is done (PPDAC_DB_TIMEOUT sets how many seconds to wait)"
+        )
+    if "readonly database" in reason:
+        return f"{where} is read-only here; allowed: a database this user can write"
+    return f"{where} cannot be used: {reason}"
+
+
+Command = TypeVar("Command", bound=Callable[..., Any])
+
+
+def guarded(command: Command) -> Command:
+    """`command` with any user-facing or database error that escapes it turned into one line (exit status 2)."""
+
+    @functools.wraps(command)
+    def guarded_command(*args: Any, **kwargs: Any) -> Any:
+        try:
+            with user_errors():
+                return command(*args, **kwargs)
+        except SQLAlchemyError as err:
+            raise fail(database_failure(err, kwargs.get("db"))) from None
+
+    return guarded_command  # type: ignore[return-value]
+
+
+def check_writable(database: Database) -> None:
+    """Fail before training if the database cannot take a write: a read-only file, a write lock held too long,
+    a damaged table.
+
+    The probe reads the tables training appends to, rewrites one row unchanged
+    and rolls back, so it leaves nothing behind.
+    """
+    with database.engine.connect() as conn:
+        for table in (Run, Sweep):
+            conn.execute(select(func.max(table.id)))
+        conn.execute(update(Meta).where(Meta.key == "schema_version").values(value=Meta.value))
+        conn.rollback()
+
+
+def check_folder_writable(path: Path, what: str) -> None:
+    """Fail now if `path` cannot become a folder this user writes in, so training fails before it starts, not at
+    its first evaluation. Nothing is created: the probe file goes in the nearest folder that exists, and is removed.
+    """
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        if not existing.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        raise fail(f"{what} {path}: cannot write there ({err.strerror}); allowed: a folder this user can write") from None
+
+
+def check_can_record(database: Database) -> None:
+    """Everything a training command writes, checked before the first run row: the database and its folders."""
+    check_writable(database)
+    check_folder_writable(database.checkpoint_dir, "checkpoint folder")
+    check_folder_writable(database.policy_dir, "policy folder")

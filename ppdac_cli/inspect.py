@@ -10,7 +10,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
 from ppdac_core.config import load_experiments
-from ppdac_core.storage import Database, is_stale
+from ppdac_core.storage import Database, display_url, is_stale
 
 
 def runs(
@@ -21,7 +21,7 @@ def runs(
     """List the recorded runs."""
     with user_errors():
         rows = Database(db).runs(algo=algo, env=env)
-    table = Table(title=f"runs in {db}")
+    table = Table(title=f"runs in {display_url(db)}")
     for column in ("id", "algo", "env", "seed", "status", "steps", "steps/s", "last return", "started"):
         table.add_column(column, justify="right" if column in ("id", "seed", "steps", "steps/s", "last return") else "left")
     for run in rows:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from ppdac_cli import bench, inspect, plot, privacy, reproduce, run, sweep
+from ppdac_cli.common import guarded
 
 app = typer.Typer(
     help="Privacy-preserving decentralized actor-critic: train, sweep, plot and account for privacy.",
@@ -12,18 +13,23 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-app.command("run")(run.run)
-app.command("resume")(run.resume)
-app.command("runs")(inspect.runs)
-app.command("show")(inspect.show)
-app.command("envs")(inspect.envs)
-app.command("sweep")(sweep.sweep)
-app.command("sweeps")(sweep.sweeps)
-app.command("plot")(plot.plot)
-app.command("export")(plot.export)
-app.command("privacy-eps")(privacy.privacy_eps)
-app.command("bench")(bench.bench)
-app.command("reproduce")(reproduce.reproduce)
+COMMANDS = {
+    "run": run.run,
+    "resume": run.resume,
+    "runs": inspect.runs,
+    "show": inspect.show,
+    "envs": inspect.envs,
+    "sweep": sweep.sweep,
+    "sweeps": sweep.sweeps,
+    "plot": plot.plot,
+    "export": plot.export,
+    "privacy-eps": privacy.privacy_eps,
+    "bench": bench.bench,
+    "reproduce": reproduce.reproduce,
+}
+"""Each command by its name; every one is guarded, so an error that escapes it is one line, never a traceback."""
+for name, command in COMMANDS.items():
+    app.command(name)(guarded(command))
 
 
 def main() -> None:

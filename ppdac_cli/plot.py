@@ -8,6 +8,8 @@ interrupted and not-yet-evaluated runs are left out with a note.
 
 from __future__ import annotations
 
+import hashlib
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,8 +17,9 @@ from typing import Annotated, Optional
 
 import typer
 from sqlalchemy import select
+from sqlalchemy.exc import ArgumentError
 
-from ppdac_cli.common import DEFAULT_DB, DbOption, console, err_console, fail, user_errors
+from ppdac_cli.common import DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, user_errors
 from ppdac_core.config import ALGO_CONFIGS
 from ppdac_core.report import (
     Group,
@@ -29,7 +32,7 @@ from ppdac_core.report import (
     write_curves_csv,
     write_summary_csv,
 )
-from ppdac_core.storage import Database, Run, Sweep, is_stale
+from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale, sqlite_file
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
 DEFAULT_FORMATS = ("png", "svg")
@@ -64,28 +67,69 @@ def plot(
     if format_ is not None and format_ not in FORMATS:
         raise fail(f"--format {format_!r}; allowed: {', '.join(FORMATS)}")
     formats = FORMATS[format_] if format_ else DEFAULT_FORMATS
+    check_output_folder(out)
     if sweep is not None or run:
         selections = [select_runs(db, env, algo, run, sweep)]
     else:
         selections = [select_runs(db, env, algo, None, None, required=False)]
         selections += [select_runs(db, env, algo, None, i, required=False) for i in _sweep_ids(db)]
         if not any(s.groups for s in selections):
-            raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}")
+            raise fail(f"nothing to plot: no finished or running runs with evaluations match in {display_url(db)}")
     written: list[tuple[Path, str]] = []
     for selection in selections:
-        written += draw(selection, out, formats)
+        written += draw(selection, out, formats, db)
     _print_written(written)
 
 
-def draw(selection: Selection, out: Path, formats: Sequence[str]) -> list[tuple[Path, str]]:
-    """Write one selection's figures (and CSV); returns (path, description) per file."""
+def check_output_folder(out: Path) -> None:
+    """`--out` must be a folder this user can write (created if missing), checked before any work."""
+    if out.exists() and not out.is_dir():
+        raise fail(f"--out {out} is a file; allowed: a folder (created if missing)")
+    check_folder_writable(out, "--out")
+
+
+def database_files(db: str) -> set[Path]:
+    """The files of an SQLite database (with its WAL, shared-memory and journal files), which nothing may overwrite."""
+    try:
+        path = sqlite_file(db)
+    except ArgumentError:
+        return set()
+    if path is None:
+        return set()
+    path = path.resolve()
+    return {path, *(path.with_name(path.name + suffix) for suffix in ("-wal", "-shm", "-journal"))}
+
+
+def safe_name(name: str) -> str:
+    """`name` (from the database) as one file name inside the output folder: no separators, no leading dot.
+
+    A name that had to change gets a digest of the original, so two names never share a file.
+    """
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".")[:100]
+    if safe == name:
+        return name
+    return f"{safe or 'unnamed'}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+
+
+def output_stem(out: Path, name: str, db: str) -> Path:
+    """Where the files named `name` go in `out`; none of them may be the database's."""
+    stem = out / safe_name(name)
+    protected = database_files(db)
+    for suffix in (".png", ".svg", ".csv", "-summary.csv"):
+        if stem.with_name(stem.name + suffix).resolve() in protected:
+            raise fail(f"--out {out}: {stem.name}{suffix} is the database {display_url(db)}; allowed: another folder")
+    return stem
+
+
+def draw(selection: Selection, out: Path, formats: Sequence[str], db: str) -> list[tuple[Path, str]]:
+    """Write one selection's figures (and CSV) into `out`; returns (path, description) per file."""
     images = [f for f in formats if f != "csv"]
     written: list[tuple[Path, str]] = []
     if not selection.groups:
         return written
     if selection.sweep is not None:
         s = selection.sweep
-        stem = out / f"sweep-{s.id}-{s.param}"
+        stem = output_stem(out, f"sweep-{s.id}-{s.param}", db)
         curves = [curve(g) for g in selection.groups]
         summaries = [summarize(g) for g in selection.groups]
         what = f"sweep {s.id}: {s.algo} on {s.env}, {len(curves)} values of {symbol(s.param)}"
@@ -99,12 +143,13 @@ def draw(selection: Selection, out: Path, formats: Sequence[str]) -> list[tuple[
     for env_name in dict.fromkeys(g.env for g in selection.groups):
         curves = [curve(g) for g in selection.groups if g.env == env_name]
         what = f"{env_name}: {len(curves)} curves, {sum(c.n_seeds for c in curves)} runs"
+        stem = output_stem(out, env_name, db)
         if images:
-            written += [(p, what) for p in render_curves(curves, env_name, out / env_name, images)]
+            written += [(p, what) for p in render_curves(curves, env_name, stem, images)]
         if "csv" in formats:
-            written.append((write_curves_csv(curves, out / f"{env_name}.csv"), what))
+            written.append((write_curves_csv(curves, stem.with_name(f"{stem.name}.csv")), what))
             summaries = [summarize(c.group) for c in curves]
-            written.append((write_summary_csv(summaries, out / f"{env_name}-summary.csv"), what))
+            written.append((write_summary_csv(summaries, stem.with_name(f"{stem.name}-summary.csv")), what))
     return written
 
 
@@ -121,16 +166,30 @@ def export(
     run: RunOption = None,
     sweep: SweepOption = None,
     out: Annotated[Path, typer.Option("--out", help="CSV file to write.")] = Path("results/plots/curves.csv"),
+    force: Annotated[bool, typer.Option("--force", help="Overwrite existing files (never the database).")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Write the curves' numbers as CSV; with --sweep also its summary, to <out>-summary.csv."""
+    summary = out.with_name(f"{out.stem}-summary.csv")
+    for path in (out, summary) if sweep is not None else (out,):
+        check_output_file(path, force, db)
     selection = select_runs(db, env, algo, run, sweep)
     curves = [curve(g) for g in selection.groups]
     written = [(write_curves_csv(curves, out), f"{len(curves)} curves")]
     if selection.sweep is not None:
-        summary = out.with_name(f"{out.stem}-summary.csv")
         written.append((write_summary_csv([summarize(g) for g in selection.groups], summary), "sweep summary"))
     _print_written(written)
+
+
+def check_output_file(path: Path, force: bool, db: str) -> None:
+    """A file export may write: not a folder, not the database, not an existing file unless `force`; its folder writable."""
+    if path.is_dir():
+        raise fail(f"--out {path} is a folder; allowed: a file name (CSV)")
+    if path.resolve() in database_files(db):
+        raise fail(f"--out {path} is the database {display_url(db)}; allowed: any other file")
+    if path.exists() and not force:
+        raise fail(f"--out {path} exists; allowed: a new file, or --force to overwrite it")
+    check_folder_writable(path.parent, "--out folder")
 
 
 def select_runs(
@@ -161,7 +220,7 @@ def select_runs(
     if sweep_id is not None:
         if sweep_id not in sweeps:
             known = f"sweeps {', '.join(map(str, sweeps))}" if sweeps else "no sweeps yet"
-            raise fail(f"no sweep {sweep_id} in {db}; this database has {known}")
+            raise fail(f"no sweep {sweep_id} in {display_url(db)}; this database has {known}")
         sweep = sweeps[sweep_id]
         runs = [r for r in runs if r.sweep_id == sweep_id]
     elif not run_ids:
@@ -169,7 +228,7 @@ def select_runs(
     if env is not None:
         known_envs = sorted({r.env for r in every})
         if env not in known_envs:
-            raise fail(f"no runs on environment {env!r} in {db}; environments with runs: {', '.join(known_envs) or 'none'}")
+            raise fail(f"no runs on environment {env!r} in {display_url(db)}; environments with runs: {', '.join(known_envs) or 'none'}")
         runs = [r for r in runs if r.env == env]
     if algos:
         runs = [r for r in runs if r.algo in algos]
@@ -178,7 +237,7 @@ def select_runs(
         return Selection([], sweep)
     if not usable:
         hint = "".join(f"; {note}" for note in notes)
-        raise fail(f"nothing to plot: no finished or running runs with evaluations match in {db}{hint}")
+        raise fail(f"nothing to plot: no finished or running runs with evaluations match in {display_url(db)}{hint}")
     left_out = [r for r in runs if r not in usable]
     if left_out:
         why = ", ".join(f"{r.id} ({_why_left_out(r)})" for r in left_out)

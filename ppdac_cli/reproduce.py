@@ -9,12 +9,25 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, fail, user_errors
-from ppdac_cli.plot import Selection, draw, select_runs
+from ppdac_cli.common import (
+    DEFAULT_DB,
+    ConfigOption,
+    DbOption,
+    DeviceOption,
+    check_can_record,
+    check_count,
+    console,
+    fail,
+    user_errors,
+)
+from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.sweep import Backend, execute_plan
-from ppdac_core.config import ConfigError, RunConfig, load_experiments
+from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, RunConfig, load_experiments
 from ppdac_core.report import LAST_EVALUATIONS, Summary, group_runs, summarize
-from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure, figure_runs, plan_figure
+from ppdac_core.reproduce import (
+    FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, plan_figure,
+)
+from ppdac_core.resources import check_memory
 from ppdac_core.storage import Database
 from ppdac_core.trainer import resolve_device
 
@@ -39,9 +52,10 @@ def reproduce(
     with user_errors():
         experiments = load_experiments(config)
         fig = figure(name)
-        for option, value in (("seeds", seeds), ("workers", workers), ("steps", steps or 1)):
-            if value <= 0:
-                raise ConfigError(f"--{option} {value}; allowed: an integer >= 1")
+        check_count("seeds", seeds, MOST_SEEDS)
+        check_count("workers", workers, MOST_PROCESSES)
+        if steps is not None and steps <= 0:
+            raise ConfigError(f"--steps {steps}; allowed: an integer >= 1")
         if budget is None:
             paper = budget_steps(experiments, fig, "paper")
             fits = fig.sweep is not None or estimate_hours(figure_runs(experiments, fig, paper, seeds)) <= FIT_HOURS
@@ -51,7 +65,12 @@ def reproduce(
         else:
             budget = "custom"
         resolve_device(device)
+        check_memory(figure_configs(experiments, fig, steps, seeds), workers)
+        folder = out / fig.name if fig.sweep is None else out
+        check_output_folder(folder)
         database = Database(db)
+    check_can_record(database)
+    with user_errors():
         plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers)
     left = [RunConfig.from_json(text) for job in plan.jobs for text in job.configs]
     console.print(
@@ -76,7 +95,7 @@ def reproduce(
             if r.config in wanted and r.status == "finished":
                 first_finished.setdefault(r.config, r)
         selection = Selection(group_runs(first_finished.values()), None)
-    for path, what in draw(selection, out / fig.name if plan.sweep_id is None else out, ("png", "svg", "csv")):
+    for path, what in draw(selection, folder, ("png", "svg", "csv"), db):
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
     console.print(summary_table([summarize(g) for g in selection.groups], fig.name))
 

@@ -9,10 +9,20 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, err_console, user_errors
+from ppdac_cli.common import (
+    DEFAULT_DB,
+    ConfigOption,
+    DbOption,
+    DeviceOption,
+    check_can_record,
+    console,
+    err_console,
+    user_errors,
+)
 from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
+from ppdac_core.resources import check_memory
 from ppdac_core.signals import stop_on_signals
-from ppdac_core.storage import Database, is_stale
+from ppdac_core.storage import Database, display_url, is_stale
 from ppdac_core.trainer import Interrupted, TrainResult, resolve_device, train_group
 from ppdac_core.trainer import Progress as TrainProgress
 
@@ -45,10 +55,12 @@ def run(
         overrides |= {key: value for key, value in (flags | ppdac_flags).items() if value is not None}
         run_config = load_experiments(config).resolve(algo, env, overrides)
         resolve_device(device)
+        check_memory([run_config])
         database = Database(db)
+    check_can_record(database)
     console.print(
         f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/], seed {run_config.train.seed}, "
-        f"{run_config.train.steps:,} steps -> {db}"
+        f"{run_config.train.steps:,} steps -> {display_url(db)}"
     )
     show_results(train_with_progress([run_config], database, db, device=device))
 
@@ -115,7 +127,7 @@ def train_with_progress(
             first = stopped.run_ids[0]
             console.print(
                 f"[yellow]interrupted[/]: run {first} is marked interrupted; continue it with "
-                f"`ppdac resume {first} --db {db}`"
+                f"`ppdac resume {first} --db {display_url(db)}`"
             )
             raise typer.Exit(stop.exit_code) from None
 

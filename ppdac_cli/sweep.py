@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import threading
 from collections.abc import Callable, Sequence
@@ -14,12 +15,23 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextC
 from rich.table import Table
 from sqlalchemy import select
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, DeviceOption, console, fail, user_errors
-from ppdac_core.config import SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
+from ppdac_cli.common import (
+    DEFAULT_DB,
+    ConfigOption,
+    DbOption,
+    DeviceOption,
+    check_can_record,
+    check_count,
+    console,
+    fail,
+    user_errors,
+)
+from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
 from ppdac_core.signals import StopRequest, stop_on_signals
-from ppdac_core.storage import Database, Run, Sweep
+from ppdac_core.storage import Database, Run, Sweep, display_url
 from ppdac_core.trainer import resolve_device
-from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_progress
+from ppdac_core.resources import check_memory
+from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs, sweep_progress
 
 
 class Backend(str, Enum):
@@ -28,10 +40,18 @@ class Backend(str, Enum):
 
 
 def parse_values(text: str) -> tuple[float, ...]:
+    """`--values` as numbers: at least one, each finite and given once (a sweep of none, or of NaN, means nothing)."""
+    allowed = "allowed: distinct finite numbers separated by commas, e.g. 0,0.5,1"
     try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
+        values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise ConfigError(f"--values {text!r}: expected numbers separated by commas, e.g. 0,0.5,1") from None
+        raise ConfigError(f"--values {text!r}; {allowed}") from None
+    if not values:
+        raise ConfigError(f"--values {text!r} gives no value; {allowed}")
+    bad = [v for v in values if not math.isfinite(v)] + [v for i, v in enumerate(values) if v in values[:i]]
+    if bad:
+        raise ConfigError(f"--values {text!r}: {bad[0]:g} is {'repeated' if math.isfinite(bad[0]) else 'not finite'}; {allowed}")
+    return values
 
 
 def sweep(
@@ -55,18 +75,20 @@ def sweep(
         if param not in SWEEP_PARAMS:
             raise ConfigError(f"unknown sweep {param!r}; allowed: {', '.join(SWEEP_PARAMS)}")
         base = experiments.sweeps.get(param) or SweepConfig(param=param, values=(1.0,))
-        changes = {"values": parse_values(values) if values else None, "seeds": seeds, "env": env,
+        changes = {"values": parse_values(values) if values is not None else None, "seeds": seeds, "env": env,
                    "steps": steps, "eval_every": eval_every}
         spec = dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
-        for name in ("seeds", "steps", "eval_every"):
+        for name in ("steps", "eval_every"):
             if getattr(spec, name) <= 0:
                 raise ConfigError(f"--{name.replace('_', '-')} {getattr(spec, name)}; allowed: an integer >= 1")
-        if workers <= 0:
-            raise ConfigError(f"--workers {workers}; allowed: an integer >= 1")
+        check_count("seeds", spec.seeds, MOST_SEEDS)
+        check_count("workers", workers, MOST_PROCESSES)
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         resolve_device(device)
+        check_memory([config for _, config in sweep_configs(experiments, spec)], workers)
         database = Database(db)
+        check_can_record(database)
         plan = plan_sweep(experiments, database, spec, workers, stack)
     console.print(
         f"sweep {plan.sweep_id}: {param} = {list(spec.values)} on {spec.env}, {spec.seeds} seeds, "
@@ -162,7 +184,7 @@ def sweeps(db: DbOption = DEFAULT_DB) -> None:
         with database.session() as session:
             rows = session.scalars(select(Sweep).order_by(Sweep.id)).all()
             progress = {row.id: sweep_progress(database, row.id) for row in rows}
-    table = Table(title=f"sweeps in {db}")
+    table = Table(title=f"sweeps in {display_url(db)}")
     for column in ("id", "param", "env", "values", "seeds", "steps", "finished", "failed/interrupted", "created"):
         table.add_column(column)
     for row in rows:

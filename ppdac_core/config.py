@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import tomllib
 import types
 import typing
@@ -24,6 +25,14 @@ from ppdac_core import lbf_layout
 
 ALGORITHMS = ("iac", "seac", "ppdac")
 EFFECTS = ("coin", "bomb", "star", "nothing")
+INT64 = (-(2**63), 2**63 - 1)
+"""The integers a database column stores (SQLite's INTEGER and BIGINT elsewhere); no config integer goes beyond."""
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+"""Preset names: they become file names (figures, CSVs), so no separators, no leading dot."""
+MOST_SEEDS = 1000
+"""Seeds per value of a sweep or curve of a figure: each is a run, resolved before the first write."""
+MOST_PROCESSES = 1024
+"""Workers, processes or threads one command starts: beyond any machine, and a pool must be able to hold them."""
 BombRule = Literal["block", "penalty"]
 """How a bomb cell treats an agent moving into it (SPEC 1.1, issue 12)."""
 LBFBackend = Literal["native", "lbforaging"]
@@ -322,10 +331,13 @@ def _convert(value: Any, annotation: Any, key: str, where: str) -> Any:
             return value
         raise ConfigError(f"{where}: {key} = {value!r}; allowed: true or false")
     if annotation is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
+        number = value
         if isinstance(value, float) and value.is_integer():
-            return int(value)
+            number = int(value)
+        if isinstance(number, int) and not isinstance(number, bool):
+            if INT64[0] <= number <= INT64[1]:
+                return number
+            raise ConfigError(f"{where}: {key} = {_short(value)}; allowed: an integer from -2**63 to 2**63 - 1")
         raise ConfigError(f"{where}: {key} = {_short(value)}; allowed: an integer")
     if annotation is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
@@ -424,11 +436,13 @@ class SweepConfig:
 
     param: str
     """The name the user gives (lambda, trajectory-length, rho, zeta)."""
-    values: tuple[float, ...] = field(metadata=check(lambda v: len(v) > 0, "a non-empty list of numbers"))
+    values: tuple[float, ...] = field(
+        metadata=check(lambda v: len(v) > 0 and len(set(v)) == len(v), "a non-empty list of distinct numbers")
+    )
     """The values to try."""
     env: str = "coin2"
     """Environment preset."""
-    seeds: int = field(default=3, metadata=check(positive, "an integer >= 1"))
+    seeds: int = field(default=3, metadata=check(lambda s: 1 <= s <= MOST_SEEDS, f"an integer from 1 to {MOST_SEEDS}"))
     """Seeds per value (1, 2, ... seeds)."""
     eval_every: int = field(default=1000, metadata=check(positive, "an integer >= 1"))
     """Steps between evaluations."""
@@ -479,6 +493,11 @@ class Experiments:
             train=build(TrainConfig, train, where),
             params=build(ALGO_CONFIGS[algo], params, where),
         )
+        if algo == "ppdac" and config.env.agents < 2:
+            raise ConfigError(
+                f"{where}: ppdac on {env} with {config.env.agents} agent; allowed: an environment with >= 2 agents "
+                "(each agent ranks the others' trajectories)"
+            )
         if algo == "ppdac":
             _check_protocol_can_run(config, where)
         return config
@@ -557,9 +576,13 @@ def load_experiments(path: Path | None = None) -> Experiments:
     path = path or default_experiments_path()
     where = str(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as err:
         raise ConfigError(f"{where}: cannot read ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{where}: byte {err.object[err.start]:#04x} at offset {err.start} is not UTF-8; allowed: UTF-8 text (TOML)"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{where}: not valid TOML ({err})") from None
     allowed_top = {"train", "algos", "envs", "sweeps"}
@@ -599,6 +622,11 @@ def _sweep(name: str, table: Mapping[str, Any], envs: Mapping[str, EnvPreset], w
 
 def _preset(name: str, table: Mapping[str, Any], train: TrainConfig, where: str) -> EnvPreset:
     prefix = f"envs.{name}."
+    if not NAME_PATTERN.fullmatch(name):
+        raise ConfigError(
+            f"{where}: [envs.{_short(name)}]: bad preset name; allowed: up to 64 letters, digits, '_', '.' or '-', "
+            "starting with a letter or digit"
+        )
     table = dict(table)
     kind = table.pop("kind", None)
     if not isinstance(kind, str) or kind not in ENV_KINDS:

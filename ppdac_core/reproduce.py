@@ -16,7 +16,8 @@ import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from ppdac_core.config import ConfigError, Experiments, RunConfig
+
+from ppdac_core.config import ConfigError, Experiments, RunConfig, SweepConfig
 from ppdac_core.storage import Database
 from ppdac_core.sweep import Plan, plan_runs, plan_sweep, run_cost, sweep_configs
 
@@ -88,8 +89,20 @@ def plan_figure(
 ) -> tuple[Plan, list[RunConfig]]:
     """The jobs still to run for `fig` (resuming its checkpointed runs), and all of its runs' configurations."""
     if fig.sweep is not None:
-        sweep = dataclasses.replace(experiments.sweeps[fig.sweep], steps=steps, seeds=seeds)
-        plan = plan_sweep(experiments, db, sweep, workers)
-        return plan, [config for _, config in sweep_configs(experiments, sweep)]
+        sweep = figure_sweep(experiments, fig, steps, seeds)
+        return plan_sweep(experiments, db, sweep, workers), figure_configs(experiments, fig, steps, seeds)
     configs = figure_runs(experiments, fig, steps, seeds)
     return plan_runs(db, [(0.0, c) for c in configs], None, workers), configs
+
+
+def figure_sweep(experiments: Experiments, fig: Figure, steps: int, seeds: int) -> SweepConfig:
+    """The ablation behind a Figure-4 panel at `steps` steps and `seeds` seeds."""
+    assert fig.sweep is not None, f"{fig.name} is a comparison, not a sweep"
+    return dataclasses.replace(experiments.sweeps[fig.sweep], steps=steps, seeds=seeds)
+
+
+def figure_configs(experiments: Experiments, fig: Figure, steps: int, seeds: int) -> list[RunConfig]:
+    """Every run of `fig`, resolved (and so checked) before anything is written; seeds vary fastest."""
+    if fig.sweep is None:
+        return figure_runs(experiments, fig, steps, seeds)
+    return [config for _, config in sweep_configs(experiments, figure_sweep(experiments, fig, steps, seeds))]

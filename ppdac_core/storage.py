@@ -9,6 +9,7 @@ timeout, so several processes can write one file at once.
 from __future__ import annotations
 
 import os
+import re
 import socket
 import uuid
 from collections.abc import Sequence
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 from sqlalchemy import (
     JSON,
@@ -39,6 +41,7 @@ from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship, selectinload
 
 from ppdac_core import __version__
+from ppdac_core.config import INT64
 
 DEFAULT_URL = "sqlite:///results/ppdac.db"
 SCHEMA_VERSION = 3
@@ -58,6 +61,8 @@ MIGRATIONS: dict[int, tuple[str, ...]] = {
 """SQL that takes a database from version k to k + 1."""
 STALE_AFTER_S = 300
 """A running run with no heartbeat for this long is taken to be dead (killed, machine off)."""
+MAX_ID = INT64[1]
+"""The largest row id a database holds; a larger one names no row."""
 RUN_STATUSES = ("running", "finished", "failed", "interrupted")
 
 
@@ -224,9 +229,25 @@ class EvalResult:
     agent_returns: list[float]
 
 
+BUSY_TIMEOUT_S = 30.0
+"""How long a write waits for another process's write lock before it fails; $PPDAC_DB_TIMEOUT (seconds) overrides it."""
+
+
+def busy_timeout_s() -> float:
+    """The wait for a held write lock, from $PPDAC_DB_TIMEOUT if set."""
+    raw = os.environ.get("PPDAC_DB_TIMEOUT", "")
+    try:
+        seconds = float(raw) if raw else BUSY_TIMEOUT_S
+    except ValueError:
+        seconds = -1.0
+    if not 0 <= seconds <= 86_400:
+        raise DatabaseError(f"PPDAC_DB_TIMEOUT={raw!r}; allowed: seconds from 0 to 86400")
+    return seconds
+
+
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA busy_timeout = 30000")
+    cursor.execute(f"PRAGMA busy_timeout = {round(busy_timeout_s() * 1000)}")
     cursor.execute("PRAGMA foreign_keys = ON")
     cursor.close()
 
@@ -240,14 +261,14 @@ class Database:
         try:
             self._migrate()
         except SQLAlchemyError as err:
-            raise DatabaseError(f"database {url!r} cannot be used: {_first_line(err)}") from None
+            raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
 
     def _migrate(self) -> None:
         """Refuse a newer schema; bring an older one forward; create what is missing."""
         tables = set(inspect(self.engine).get_table_names())
         if tables and not tables & {"runs", "meta"}:
             raise DatabaseError(
-                f"database {self.url!r} holds other tables ({', '.join(sorted(tables)[:5])}) and is not "
+                f"database {display_url(self.url)!r} holds other tables ({', '.join(sorted(tables)[:5])}) and is not "
                 f"a ppdac database; ppdac adds nothing to it: give a new or a ppdac database"
             )
         version = SCHEMA_VERSION if "runs" not in tables else 1
@@ -257,7 +278,7 @@ class Database:
             version = int(row[0]) if row else version
         if version > SCHEMA_VERSION:
             raise DatabaseError(
-                f"database {self.url!r} has schema version {version}, written by a newer ppdac; "
+                f"database {display_url(self.url)!r} has schema version {version}, written by a newer ppdac; "
                 f"this ppdac {__version__} reads versions up to {SCHEMA_VERSION}"
             )
         with self.engine.begin() as conn:
@@ -415,20 +436,31 @@ class Database:
     def run(self, run_id: int) -> Run:
         """A run with its evaluations loaded; a one-line DatabaseError if there is none."""
         with self.session() as session:
-            run = session.get(Run, run_id, options=[selectinload(Run.evaluations), selectinload(Run.privacy)])
+            run = None
+            if 0 < run_id <= MAX_ID:
+                run = session.get(Run, run_id, options=[selectinload(Run.evaluations), selectinload(Run.privacy)])
             if run is None:
                 last = session.scalars(select(Run.id).order_by(Run.id.desc()).limit(1)).first()
                 known = f"runs 1 to {last}" if last else "no runs yet"
-                raise DatabaseError(f"no run {run_id} in {self.url}; this database has {known}")
+                raise DatabaseError(f"no run {run_id} in {display_url(self.url)}; this database has {known}")
             return run
 
 
 def checkpoint_dir_for(url: str) -> Path:
     """Checkpoints live beside an SQLite file, else under results/checkpoints."""
+    path = sqlite_file(url)
+    return path.parent / "checkpoints" if path is not None else Path("results/checkpoints")
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file of an SQLite URL (`sqlite:///file:PATH?mode=ro&uri=true` included), None for memory or a server."""
     parsed = make_url(url)
-    if parsed.get_backend_name() == "sqlite" and parsed.database and parsed.database != ":memory:":
-        return Path(parsed.database).parent / "checkpoints"
-    return Path("results/checkpoints")
+    name = parsed.database
+    if parsed.get_backend_name() != "sqlite" or not name or name == ":memory:":
+        return None
+    if parsed.query.get("uri") == "true" and name.startswith("file:"):
+        name = urlparse(name).path
+    return Path(name) if name and name != ":memory:" else None
 
 
 def _finite(value: float) -> float | None:
@@ -436,26 +468,39 @@ def _finite(value: float) -> float | None:
     return None if value == float("inf") else value
 
 
+def display_url(url: str) -> str:
+    """`url` as printed anywhere: its password masked, also where SQLAlchemy cannot parse it."""
+    try:
+        parsed = make_url(url)
+        return url if parsed.password is None else parsed.render_as_string(hide_password=True)
+    except ArgumentError:
+        return re.sub(r"(://[^/@]*?:)[^/@]*@", r"\1***@", url)
+
+
 def _engine(url: str) -> Engine:
+    shown = display_url(url)
     try:
         parsed = make_url(url)
     except ArgumentError:
-        raise DatabaseError(f"--db {url!r} is not a database URL; e.g. sqlite:///results/ppdac.db") from None
+        raise DatabaseError(f"--db {shown!r} is not a database URL; e.g. sqlite:///results/ppdac.db") from None
     try:
         if parsed.get_backend_name() == "sqlite":
-            if parsed.database and parsed.database != ":memory:":
-                path = Path(parsed.database)
+            path = sqlite_file(url)
+            if path is not None:
                 try:
                     path.parent.mkdir(parents=True, exist_ok=True)
                 except OSError as err:
-                    raise DatabaseError(f"--db {url!r}: cannot create {path.parent} ({err.strerror})") from None
-            engine = create_engine(parsed, connect_args={"timeout": 30})
+                    raise DatabaseError(f"--db {shown!r}: cannot create {path.parent} ({err.strerror})") from None
+            engine = create_engine(parsed, connect_args={"timeout": busy_timeout_s()})
             event.listen(engine, "connect", _sqlite_pragmas)
             return engine
         return create_engine(parsed, pool_pre_ping=True)
     except (NoSuchModuleError, ImportError) as err:
-        raise DatabaseError(f"--db {url!r}: no driver for it ({_first_line(err)})") from None
+        raise DatabaseError(f"--db {shown!r}: no driver for it ({first_line(err)})") from None
+    except ArgumentError as err:
+        raise DatabaseError(f"--db {shown!r}: {first_line(err)}") from None
 
 
-def _first_line(err: BaseException) -> str:
+def first_line(err: BaseException) -> str:
+    """The first line of an error's message (SQLAlchemy appends SQL and a link below it)."""
     return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
