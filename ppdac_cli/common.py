@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import errno
 import functools
+import json
 import os
 import tempfile
+import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -84,8 +86,21 @@ def guarded(command: Command) -> Command:
                 return command(*args, **kwargs)
         except SQLAlchemyError as err:
             raise fail(database_failure(err, kwargs.get("db"))) from None
+        except ValueError as err:
+            if not stored_value_error(err):
+                raise
+            where = f"database {display_url(kwargs['db'])!r}" if kwargs.get("db") else "the database"
+            raise fail(f"{where} holds a value that cannot be read ({first_line(err)}); it is damaged") from None
 
     return guarded_command  # type: ignore[return-value]
+
+
+def stored_value_error(err: ValueError) -> bool:
+    """Whether `err` came from decoding a stored value: JSON text (a run's config), or a column SQLAlchemy converts
+    (a date, a JSON list) in a damaged row. Any other ValueError is a bug and keeps its traceback."""
+    return isinstance(err, json.JSONDecodeError) or any(
+        f"{os.sep}sqlalchemy{os.sep}" in frame.filename for frame in traceback.extract_tb(err.__traceback__)
+    )
 
 
 def check_writable(database: Database) -> None:

@@ -185,11 +185,33 @@ def test_damaged_database_is_one_line(kind: str, command: list[str], copy: Path)
     assert copy.read_bytes() == before
 
 
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "update sweeps set \"values\" = 'not json'",
+        "update runs set started_at = 'yesterday'",
+        "update runs set config = '{'",
+    ],
+)
+@pytest.mark.parametrize("command", [["sweeps"], ["runs"], ["show", "1"], ["plot"]])
+def test_damaged_values_in_rows_are_one_line(damage: str, command: list[str], copy: Path) -> None:
+    with sqlite3.connect(copy) as raw:
+        raw.execute(damage)
+    result = invoke(*command, *(["--out", str(copy.parent / "plots")] if command == ["plot"] else []), "--db", url(copy))
+    if result.exit_code == 0:  # this command never reads the damaged column
+        return
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith(f"error: database '{url(copy)}' holds a value that cannot be read"), line
+
+
 def test_plot_out_naming_a_file_is_refused(copy: Path) -> None:
     target = copy.parent / "figure.png"
     target.write_text("keep me")
     refused(invoke("plot", "--out", str(target), "--db", url(copy)), f"--out {target} is a file")
-    assert target.read_text() == "keep me"
+    reproduce = ["reproduce", "fig3a", "--steps", "1200", "--seeds", "1", "--workers", "1", "--out", str(target)]
+    refused(invoke(*reproduce, "--db", url(copy)), f"--out {target / 'fig3a'}: cannot write there")
+    assert target.read_text() == "keep me" and rows(copy) == 2
 
 
 def test_export_out_naming_a_folder_is_refused(copy: Path) -> None:
