@@ -296,8 +296,12 @@ class RunConfig:
         named it `params.local_critic_coef`; that value is the run's `value_coef`.
         LBF runs stored before `backend` existed ran on the lbforaging package.
         """
-        data = json.loads(text)
         where = "stored run config"
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"{where}: not JSON ({err})") from None
+        _check_stored(data, where)
         env_cls = ENV_KINDS[data["env_kind"]]
         params = dict(data["params"])
         train = dict(data["train"])
@@ -313,6 +317,24 @@ class RunConfig:
             train=build(TrainConfig, train, where),
             params=build(ALGO_CONFIGS[data["algo"]], params, where),
         )
+
+
+STORED_KEYS = ("algo", "env_name", "env_kind", "env", "train", "params")
+"""The keys of a stored run configuration (`RunConfig.to_json`)."""
+
+
+def _check_stored(data: Any, where: str) -> None:
+    """The outline of a configuration read back from a database, checked before it is used: its keys, names that
+    must be known, and an environment name that will be a file name (TensorBoard logs, figures)."""
+    if not isinstance(data, dict) or not set(STORED_KEYS) <= set(data):
+        raise ConfigError(f"{where}: not a run configuration; allowed: a JSON object with {', '.join(STORED_KEYS)}")
+    for key, known in (("algo", ALGO_CONFIGS), ("env_kind", ENV_KINDS)):
+        if not isinstance(data[key], str) or data[key] not in known:
+            raise ConfigError(f"{where}: {key} = {_short(data[key])}; allowed: {', '.join(known)}")
+    if not isinstance(data["env_name"], str) or not NAME_PATTERN.fullmatch(data["env_name"]):
+        raise ConfigError(f"{where}: env_name = {_short(data['env_name'])}; allowed: a preset name (a file name)")
+    for key in ("env", "train", "params"):
+        _table(data[key], key, where)
 
 
 def _env_table(table: Mapping[str, Any]) -> dict[str, Any]:

@@ -8,6 +8,8 @@ database that would lead a file outside its folder; URLs with passwords.
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import sqlite3
 import subprocess
@@ -22,6 +24,7 @@ from sqlalchemy.engine import URL
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
+from ppdac_core.config import ConfigError, RunConfig, load_experiments
 from tests.conftest import REPO
 
 runner = CliRunner()
@@ -202,7 +205,7 @@ def test_damaged_values_in_rows_are_one_line(damage: str, command: list[str], co
         return
     assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
     (line,) = result.stderr.strip().splitlines()
-    assert line.startswith(f"error: database '{url(copy)}' holds a value that cannot be read"), line
+    assert line.startswith((f"error: database '{url(copy)}' holds a value that cannot be read", "error: stored run config")), line
 
 
 def test_plot_out_naming_a_file_is_refused(copy: Path) -> None:
@@ -349,6 +352,21 @@ def test_preset_names_that_are_not_file_names_are_refused(name: str, tmp_path: P
     toml = tmp_path / "x.toml"
     toml.write_text((REPO / "experiments.toml").read_text().replace("[envs.coin2]", f'[envs."{name}"]', 1))
     refused(invoke("envs", "--config", str(toml)), "bad preset name", "allowed")
+
+
+@pytest.mark.parametrize(
+    ("change", "expected"),
+    [
+        ({"env_name": "../../escape"}, "env_name = '../../escape'; allowed: a preset name"),
+        ({"algo": "dqn"}, "algo = 'dqn'; allowed: iac, seac, ppdac"),
+        ({"train": None}, "not a run configuration"),
+    ],
+)
+def test_stored_configs_are_checked_when_read_back(change: dict, expected: str) -> None:
+    stored = json.loads(load_experiments(REPO / "experiments.toml").resolve("iac", "coin2").to_json())
+    stored = {k: v for k, v in (stored | change).items() if v is not None}
+    with pytest.raises(ConfigError, match=re.escape(expected)):
+        RunConfig.from_json(json.dumps(stored))
 
 
 def test_names_from_the_database_cannot_lead_outside_the_output_folder(copy: Path) -> None:
