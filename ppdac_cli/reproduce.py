@@ -28,6 +28,7 @@ from ppdac_core.reproduce import (
     FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, plan_figure,
 )
 from ppdac_core.resources import check_memory
+from ppdac_core.stats import Estimator
 from ppdac_core.storage import Database
 from ppdac_core.trainer import resolve_device
 
@@ -101,13 +102,14 @@ def reproduce(
 
 
 def summary_table(summaries: list[Summary], title: str) -> Table:
-    """Each curve's final score: the mean over seeds of each seed's last evaluations, with its 95% interval."""
-    table = Table(title=f"{title}: mean of each seed's last {LAST_EVALUATIONS} evaluations, 95% Student-t interval")
-    for column in ("curve", "seeds", "mean", "95% interval", "per seed"):
+    """Each curve's final score: the statistic over seeds of each seed's last evaluations, with its 95% interval."""
+    est = summaries[0].estimator if summaries else Estimator()
+    table = Table(title=f"{title}: {est.name} of each seed's last {LAST_EVALUATIONS} evaluations, {est.band}")
+    for column in ("curve", "seeds", est.name, "95% interval", "per seed"):
         table.add_column(column, justify="left" if column == "curve" else "right")
     for s in summaries:
         table.add_row(
-            s.group.label, str(len(s.per_seed)), f"{s.mean:.2f}", f"{s.mean - s.half:.2f} to {s.mean + s.half:.2f}",
+            s.group.label, str(len(s.per_seed)), f"{s.center:.2f}", f"{s.low:.2f} to {s.high:.2f}",
             " ".join(f"{v:.2f}" for v in s.per_seed),
         )
     return table

@@ -1,7 +1,9 @@
 """Learning curves and sweep summaries from recorded runs, as figures and CSV (SPEC 4).
 
-Settings have few seeds (three), so every interval is Student-t with the sample
-standard deviation: 1.96·σ/√n would be about 2.7 times too narrow at n = 3.
+Settings have few seeds (three), so the paper's interval is Student-t with the
+sample standard deviation: 1.96·σ/√n would be about 2.7 times too narrow at
+n = 3. An Estimator (ppdac_core.stats) picks another statistic over seeds
+(median, IQM) or a bootstrap interval; t_interval and t_quantile live there too.
 All but the `render_*` functions are pure; they read Run objects as
 `Database.runs()` loads them (with their evaluations).
 """
@@ -18,19 +20,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ppdac_core.stats import Estimator
+from ppdac_core.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
 from ppdac_core.storage import Run
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-T_975 = (
-    12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
-    2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
-    2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423,
-)
-"""0.975 quantiles of Student's t for 1 to 30 degrees of freedom."""
-Z_975 = 1.959963984540054
 LAST_EVALUATIONS = 20
 """Appendix B scores a setting by the mean of each seed's last 20 evaluations."""
 
@@ -40,33 +37,6 @@ OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "
 """Colour-blind-safe palette (Okabe & Ito), yellow last: it is faint on white."""
 CURVE_COLUMNS = ("group", "algo", "env", "step", "n_seeds", "mean", "ci_low", "ci_high")
 SUMMARY_COLUMNS = ("group", "algo", "env", "param", "value", "n_seeds", "last_evaluations", "mean", "ci_low", "ci_high")
-
-
-def t_quantile(df: int) -> float:
-    """Two-sided 95% quantile of Student's t; beyond the table a Cornish-Fisher expansion (error < 1e-5)."""
-    if df < 1:
-        raise ValueError(f"degrees of freedom = {df}; allowed: an integer >= 1")
-    if df <= len(T_975):
-        return T_975[df - 1]
-    z = Z_975
-    return (
-        z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
-        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
-    )
-
-
-def t_interval(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and half-width of the 95% Student-t interval.
-
-    One value gives a nan half-width: a single seed says nothing about the
-    spread, and a zero-width band would claim certainty.
-    """
-    if len(values) == 0:
-        raise ValueError("t_interval needs at least one value")
-    mean = float(np.mean(values))
-    if len(values) == 1:
-        return mean, math.nan
-    return mean, t_quantile(len(values) - 1) * float(np.std(values, ddof=1)) / math.sqrt(len(values))
 
 
 class ReportError(ValueError):
@@ -204,47 +174,79 @@ def _sortable(value: Any) -> tuple[int, float, str]:
 
 @dataclass(frozen=True)
 class Curve:
-    """A group's mean return over seeds at every step all its seeds evaluated, with 95% t half-widths."""
+    """A group's statistic over seeds at every step all its seeds evaluated, with its 95% bounds."""
 
     group: Group
     steps: list[int]
-    mean: list[float]
-    half: list[float]
+    center: list[float]
+    """The statistic over seeds (the paper's mean by default) at each step."""
+    low: list[float]
+    high: list[float]
+    seeds: tuple[tuple[float, ...], ...] = ()
+    """Each seed's return at those steps, in seed order, for `--seeds-lines`."""
+    estimator: Estimator = Estimator()
 
     @property
     def n_seeds(self) -> int:
         return len(self.group.runs)
 
 
-def curve(group: Group) -> Curve:
-    """Average a group's runs at the evaluation steps they all share (a running run shortens the curve)."""
+def curve(group: Group, estimator: Estimator = Estimator()) -> Curve:
+    """The statistic over a group's runs at the evaluation steps they all share (a running run shortens the curve)."""
     returns = [{ev.step: ev.mean_return for ev in run.evaluations} for run in group.runs]
     steps = sorted(set.intersection(*(set(r) for r in returns)))
-    stats = [t_interval([r[step] for r in returns]) for step in steps]
-    return Curve(group, steps, [m for m, _ in stats], [h for _, h in stats])
+    values = np.array([[r[step] for step in steps] for r in returns], dtype=float).reshape(len(returns), len(steps))
+    center, low, high = estimator(values) if steps else (np.zeros(0),) * 3
+    return Curve(group, steps, center.tolist(), low.tolist(), high.tolist(), tuple(map(tuple, values.tolist())), estimator)
+
+
+METRICS = ("final", "auc")
+"""final: the mean of a seed's last 20 evaluations (Appendix B); auc: its average return over training."""
+
+
+def seed_scores(group: Group, metric: str = "final", last: int = LAST_EVALUATIONS) -> tuple[float, ...]:
+    """One score per seed, in seed order: `final` averages its last `last` evaluations, `auc` the whole curve.
+
+    `auc` is the area under the curve (trapezoids over steps) divided by the
+    steps it spans, so it stays in return units; one evaluation is its own score.
+    """
+    if metric not in METRICS:
+        raise ReportError(f"--metric {metric!r}; allowed: {', '.join(METRICS)}")
+    scores = []
+    for run in group.runs:
+        evaluations = sorted(run.evaluations, key=lambda ev: ev.step)
+        returns = np.array([ev.mean_return for ev in evaluations], dtype=float)
+        steps = np.array([ev.step for ev in evaluations], dtype=float)
+        if metric == "final":
+            scores.append(float(np.mean(returns[-last:])))
+        elif len(steps) == 1:
+            scores.append(float(returns[0]))
+        else:
+            area = np.sum((returns[1:] + returns[:-1]) / 2 * np.diff(steps))
+            scores.append(float(area / (steps[-1] - steps[0])))
+    return tuple(scores)
 
 
 @dataclass(frozen=True)
 class Summary:
-    """A group's final performance: over seeds, the mean of each seed's last evaluations."""
+    """A group's final performance: over seeds, the statistic of each seed's mean of its last evaluations."""
 
     group: Group
-    mean: float
-    half: float
+    center: float
+    low: float
+    high: float
     last: int
     """Most evaluations averaged per seed (fewer when a run has fewer)."""
     per_seed: tuple[float, ...]
     """Each seed's own score, in seed order (the group's run order)."""
+    estimator: Estimator = Estimator()
 
 
-def summarize(group: Group, last: int = LAST_EVALUATIONS) -> Summary:
-    """Appendix B's score: each seed's mean of its last `last` evaluations, then a t interval over seeds."""
-    per_seed = []
-    for run in group.runs:
-        tail = sorted(run.evaluations, key=lambda ev: ev.step)[-last:]
-        per_seed.append(float(np.mean([ev.mean_return for ev in tail])))
-    mean, half = t_interval(per_seed)
-    return Summary(group, mean, half, min(last, max(len(run.evaluations) for run in group.runs)), tuple(per_seed))
+def summarize(group: Group, last: int = LAST_EVALUATIONS, estimator: Estimator = Estimator()) -> Summary:
+    """Appendix B's score: each seed's mean of its last `last` evaluations, then the statistic over seeds."""
+    per_seed = seed_scores(group, "final", last)
+    center, low, high = (float(v[0]) for v in estimator(np.array(per_seed)[:, None]))
+    return Summary(group, center, low, high, min(last, max(len(run.evaluations) for run in group.runs)), per_seed, estimator)
 
 
 def _write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[object]]) -> Path:
@@ -256,57 +258,79 @@ def _write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[object
     return path
 
 
+def _estimator(items: Sequence[Curve] | Sequence[Summary]) -> Estimator:
+    """The one estimator of a table's rows (its column is named after the statistic)."""
+    estimators = {item.estimator for item in items}
+    if len(estimators) > 1:
+        raise ValueError(f"rows computed with {len(estimators)} different statistics; allowed: one per table")
+    return estimators.pop() if estimators else Estimator()
+
+
 def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
-    """One row per curve and step: the mean over seeds and its 95% interval."""
-    return _write_csv(path, CURVE_COLUMNS, (
-        [c.group.label, c.group.algo, c.group.env, step, c.n_seeds, mean, mean - half, mean + half]
+    """One row per curve and step: the statistic over seeds (a column named after it) and its 95% interval."""
+    est = _estimator(curves)
+    return _write_csv(path, (*CURVE_COLUMNS[:5], est.stat, "ci_low", "ci_high", "interval"), (
+        [c.group.label, c.group.algo, c.group.env, step, c.n_seeds, center, low, high, est.interval]
         for c in curves
-        for step, mean, half in zip(c.steps, c.mean, c.half)
+        for step, center, low, high in zip(c.steps, c.center, c.low, c.high)
     ))
 
 
 def write_summary_csv(summaries: Sequence[Summary], path: Path) -> Path:
     """One row per curve (a swept value, or an algorithm): the last-evaluations score over seeds and its 95% interval."""
-    return _write_csv(path, SUMMARY_COLUMNS, (
+    est = _estimator(summaries)
+    return _write_csv(path, (*SUMMARY_COLUMNS[:7], est.stat, "ci_low", "ci_high", "interval"), (
         [s.group.label, s.group.algo, s.group.env, s.group.param or "", "" if s.group.value is None else s.group.value,
-         len(s.group.runs), s.last, s.mean, s.mean - s.half, s.mean + s.half]
+         len(s.group.runs), s.last, s.center, s.low, s.high, est.interval]
         for s in summaries
     ))
 
 
-def render_curves(curves: Sequence[Curve], env: str, stem: Path, formats: Iterable[str] = ("png", "svg")) -> list[Path]:
+def render_curves(
+    curves: Sequence[Curve], env: str, stem: Path, formats: Iterable[str] = ("png", "svg"), seed_lines: bool = False,
+) -> list[Path]:
     """Draw one environment's learning curves with shaded 95% bands; returns the files written."""
     fig = _figure((8.0, 4.5))
     ax = fig.add_subplot()
-    _draw_curves(ax, curves)
-    ax.set_title(f"{env}: mean over seeds, shaded 95% t-interval")
+    _draw_curves(ax, curves, seed_lines)
+    est = _estimator(curves)
+    ax.set_title(f"{env}: {est.name} over seeds, shaded {est.band}")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 
 
 def render_sweep(
     curves: Sequence[Curve], summaries: Sequence[Summary], param: str, title: str, stem: Path,
-    formats: Iterable[str] = ("png", "svg"),
+    formats: Iterable[str] = ("png", "svg"), seed_lines: bool = False,
 ) -> list[Path]:
     """Draw a sweep over `param`: each value's final score with its 95% interval, next to each value's curves."""
     fig = _figure((12.0, 4.5))
     score, curves_ax = fig.subplots(1, 2, width_ratios=[1, 1.7])
     colours = _colours(len(summaries))
     for x, (s, colour) in enumerate(zip(summaries, colours)):
-        yerr = None if math.isnan(s.half) else s.half
-        score.errorbar([x], [s.mean], yerr=yerr, fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
+        score.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
+        if seed_lines:
+            score.scatter([x] * len(s.per_seed), s.per_seed, color=colour, s=12, alpha=0.5, linewidths=0)
     score.set_xticks(range(len(summaries)), ["" if s.group.value is None else f"{s.group.value:g}" for s in summaries])
     score.set_xlim(-0.5, len(summaries) - 0.5)
     score.set_xlabel(param if symbol(param) == param else f"{symbol(param)} ({param})")
     last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
-    score.set_ylabel(f"mean of last {last} evaluations")
-    score.set_title("final return, 95% t-interval")
+    est = _estimator(summaries)
+    score.set_ylabel(f"{est.name} of each seed's last {last} evaluations")
+    score.set_title(f"final return, {est.band}")
     score.grid(alpha=0.3)
-    _draw_curves(curves_ax, curves)
-    curves_ax.set_title("learning curves, shaded 95% t-interval")
+    _draw_curves(curves_ax, curves, seed_lines)
+    curves_ax.set_title(f"learning curves, shaded {_estimator(curves).band}")
     fig.suptitle(title)
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
+
+
+def _yerr(s: Summary) -> list[list[float]] | None:
+    """Asymmetric error bars for matplotlib; none where the interval is unknown (one seed)."""
+    if math.isnan(s.low):
+        return None
+    return [[s.center - s.low], [s.high - s.center]]
 
 
 def _figure(size: tuple[float, float]) -> Figure:
@@ -323,15 +347,18 @@ def _colours(n: int) -> list[str]:
     return [OKABE_ITO[i % len(OKABE_ITO)] for i in range(n)]
 
 
-def _draw_curves(ax: Axes, curves: Sequence[Curve]) -> None:
+def _draw_curves(ax: Axes, curves: Sequence[Curve], seed_lines: bool = False) -> None:
     from matplotlib.ticker import EngFormatter
 
     for c, colour in zip(curves, _colours(len(curves))):
-        steps, mean, half = np.asarray(c.steps), np.asarray(c.mean), np.asarray(c.half)
+        steps = np.asarray(c.steps)
+        if seed_lines:
+            for seed in c.seeds:
+                ax.plot(steps, seed, color=colour, linewidth=0.6, alpha=0.45)
         seeds = "1 seed, no band" if c.n_seeds == 1 else f"{c.n_seeds} seeds"
-        ax.plot(steps, mean, color=colour, linewidth=1.8, marker="o" if len(steps) == 1 else None,
+        ax.plot(steps, c.center, color=colour, linewidth=1.8, marker="o" if len(steps) == 1 else None,
                 label=f"{c.group.label}, {seeds}")
-        ax.fill_between(steps, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
+        ax.fill_between(steps, c.low, c.high, color=colour, alpha=0.2, linewidth=0)
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.set_xlabel("environment steps")
     ax.set_ylabel("average total return")

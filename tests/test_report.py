@@ -109,9 +109,10 @@ def test_curve_keeps_the_steps_every_seed_evaluated() -> None:
     ))
     c = curve(group)
     assert c.steps == [100, 200] and c.n_seeds == 3
-    assert c.mean == [3.0, 4.0]
-    assert c.half[0] == pytest.approx(4.3027 * math.sqrt(7) / math.sqrt(3))
-    assert c.half[1] == pytest.approx(4.3027 * 2 / math.sqrt(3))  # values 2, 4, 6: sample std 2
+    assert c.center == [3.0, 4.0]
+    assert c.high[0] - c.center[0] == pytest.approx(4.3027 * math.sqrt(7) / math.sqrt(3))
+    assert c.center[1] - c.low[1] == pytest.approx(4.3027 * 2 / math.sqrt(3))  # values 2, 4, 6: sample std 2
+    assert c.seeds == ((1.0, 2.0), (2.0, 4.0), (6.0, 6.0))
 
 
 def test_summary_is_mean_of_each_seeds_last_20_evaluations() -> None:
@@ -122,8 +123,8 @@ def test_summary_is_mean_of_each_seeds_last_20_evaluations() -> None:
     per_seed = [14.5, 10.0, 3.0]
     mean = sum(per_seed) / 3
     std = math.sqrt(sum((v - mean) ** 2 for v in per_seed) / 2)
-    assert summary.mean == pytest.approx(mean)
-    assert summary.half == pytest.approx(4.3027 * std / math.sqrt(3))
+    assert summary.center == pytest.approx(mean)
+    assert summary.high - summary.center == pytest.approx(4.3027 * std / math.sqrt(3))
     assert summary.last == 20
 
 
@@ -140,7 +141,7 @@ def test_per_seed_scores_are_in_seed_order_whatever_order_the_runs_came_in() -> 
 
 def test_summary_uses_the_last_evaluations_by_step_not_by_insertion_order() -> None:
     run = make_run("iac", {step: 0.0 if step < 5 else 1.0 for step in reversed(range(25))})
-    assert summarize(Group("iac", "coin2", None, None, (run,)), last=20).mean == 1.0
+    assert summarize(Group("iac", "coin2", None, None, (run,)), last=20).center == 1.0
 
 
 def test_csv_rows_hold_label_step_seeds_and_interval(tmp_path: Path) -> None:
@@ -148,7 +149,7 @@ def test_csv_rows_hold_label_step_seeds_and_interval(tmp_path: Path) -> None:
     path = write_curves_csv([curve(group)], tmp_path / "out" / "curves.csv")
     with path.open(encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["group", "algo", "env", "step", "n_seeds", "mean", "ci_low", "ci_high"]
+    assert list(rows[0]) == ["group", "algo", "env", "step", "n_seeds", "mean", "ci_low", "ci_high", "interval"]
     assert [(r["group"], r["algo"], r["env"], r["step"], r["n_seeds"]) for r in rows] == [
         ("PPDAC (ζ=0.2)", "ppdac", "coin2", "10", "2"), ("PPDAC (ζ=0.2)", "ppdac", "coin2", "20", "2"),
     ]

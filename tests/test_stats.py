@@ -1,0 +1,145 @@
+"""Statistics over seeds against values worked out by hand or by scipy directly, on small fixed data."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sp
+
+from ppdac_core.report import Group, ReportError, curve, seed_scores, summarize
+from ppdac_core.stats import (
+    BOOTSTRAP_SEED,
+    RESAMPLES,
+    Estimator,
+    compare,
+    iqm,
+    probability_of_improvement,
+    profile,
+    t_interval,
+)
+from tests.test_report import make_run
+
+
+def scipy_bounds(samples: tuple, statistic, method: str = "percentile") -> tuple[float, float]:
+    """What scipy's bootstrap gives with the settings ppdac uses, called directly."""
+    ci = sp.bootstrap(samples, statistic, confidence_level=0.95, n_resamples=RESAMPLES, method=method,
+                      rng=np.random.default_rng(BOOTSTRAP_SEED)).confidence_interval
+    return float(ci.low), float(ci.high)
+
+
+def column(values: list[float]) -> np.ndarray:
+    return np.array(values, dtype=float)[:, None]
+
+
+def test_iqm_cuts_a_quarter_at_each_end() -> None:
+    assert iqm(np.array([1.0, 2.0, 3.0, 4.0])) == 2.5  # middle two: 2, 3
+    assert iqm(np.array([1.0, 2, 3, 4, 5, 6, 7, 100])) == 4.5  # the outlier seed is cut: mean of 3, 4, 5, 6
+    assert iqm(np.array([0.0, 30.0, 30.0])) == 20.0  # three seeds: int(0.75) = 0 cut, the mean
+    assert iqm(np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [50.0, 8.0]])).tolist() == [2.5, 0.0]
+
+
+def test_median_with_ties_and_the_mean_t_interval() -> None:
+    center, low, high = Estimator("median", "bootstrap")(column([1.0, 1.0, 2.0]))
+    assert center[0] == 1.0
+    center, low, high = Estimator()(column([1.0, 2.0, 6.0]))
+    mean, half = t_interval([1.0, 2.0, 6.0])
+    assert (center[0], low[0], high[0]) == pytest.approx((mean, mean - half, mean + half))
+    assert high[0] - center[0] == pytest.approx(4.3027 * math.sqrt(7) / math.sqrt(3))
+
+
+@pytest.mark.parametrize("stat, method", [("mean", "bootstrap"), ("iqm", "bootstrap"), ("median", "bootstrap"), ("iqm", "bca")])
+def test_bootstrap_bounds_are_scipys(stat: str, method: str) -> None:
+    seeds = [0.0, 14.0, 15.5, 15.0, 16.0, 30.0, 14.5, 15.0]  # one seed in a zero-reward basin, one outlier above
+    statistic = {"mean": np.mean, "median": np.median, "iqm": iqm}[stat]
+    center, low, high = Estimator(stat, method)(column(seeds))
+    assert center[0] == pytest.approx(float(statistic(np.array(seeds))))
+    expected = scipy_bounds((np.array(seeds),), statistic, {"bootstrap": "percentile", "bca": "BCa"}[method])
+    assert (low[0], high[0]) == pytest.approx(expected)
+    assert low[0] <= center[0] <= high[0]
+
+
+def test_each_column_is_its_own_sample() -> None:
+    values = np.array([[0.0, 5.0], [30.0, 5.0], [31.0, 6.0]])
+    center, low, high = Estimator("iqm", "bootstrap")(values)
+    for j in range(2):
+        assert (low[j], high[j]) == pytest.approx(scipy_bounds((values[:, j],), iqm))
+
+
+@pytest.mark.parametrize("estimator", [Estimator(), Estimator("iqm", "bootstrap"), Estimator("median", "bca")])
+def test_one_seed_has_no_interval_and_equal_seeds_one_of_no_width(estimator: Estimator) -> None:
+    center, low, high = estimator(column([7.0]))
+    assert center[0] == 7.0 and math.isnan(low[0]) and math.isnan(high[0])
+    center, low, high = estimator(column([4.0, 4.0, 4.0]))
+    assert (center[0], low[0], high[0]) == (4.0, 4.0, 4.0)
+
+
+def test_bad_choices_are_refused_with_what_is_allowed() -> None:
+    with pytest.raises(ValueError, match="--interval t with --stat iqm: the Student-t interval is the mean's; allowed: bootstrap, bca"):
+        Estimator("iqm", "t")
+    with pytest.raises(ValueError, match="--stat 'mode'; allowed: mean, median, iqm"):
+        Estimator("mode")
+    with pytest.raises(ValueError, match="--interval 'wild'; allowed: t, bootstrap, bca"):
+        Estimator("mean", "wild")
+    assert Estimator.choose("iqm") == Estimator("iqm", "bootstrap") and Estimator.choose() == Estimator("mean", "t")
+
+
+def test_probability_of_improvement_counts_ties_half() -> None:
+    # Pairs (a, b): (1,0) (2,0) (3,0) (3,2) win, (2,2) ties, the other four lose: (4 + 0.5) / 9.
+    assert probability_of_improvement(np.array([1.0, 2.0, 3.0]), np.array([0.0, 2.0, 5.0])) == pytest.approx(0.5)
+    assert probability_of_improvement(np.array([3.0, 4.0]), np.array([1.0, 2.0, 2.0])) == 1.0
+    assert probability_of_improvement(np.array([2.0, 2.0]), np.array([2.0])) == 0.5
+
+
+def test_compare_gives_each_side_the_difference_and_p_improvement_as_scipy_does() -> None:
+    a, b = [30.0, 31.0, 0.0, 29.0], [15.0, 16.0, 14.0]
+    result = compare(a, b, Estimator("iqm", "bootstrap"))
+    assert result.a[0] == pytest.approx(29.5) and result.b[0] == pytest.approx(15.0)
+    assert result.difference[0] == pytest.approx(14.5)
+    assert result.difference[1:] == pytest.approx(scipy_bounds(
+        (np.array(a), np.array(b)), lambda x, y, axis: iqm(x, axis) - iqm(y, axis)))
+    assert result.improvement[0] == pytest.approx(9 / 12)  # the seed at 0 loses to all three of B
+    assert result.improvement[1:] == pytest.approx(scipy_bounds((np.array(a), np.array(b)), probability_of_improvement))
+
+
+def test_compare_with_t_uses_welchs_interval_for_the_difference() -> None:
+    a, b = [30.0, 31.0, 0.0], [15.0, 16.0, 14.0]
+    result = compare(a, b, Estimator())
+    ci = sp.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert result.difference == pytest.approx((np.mean(a) - 15.0, ci.low, ci.high))
+    assert result.a[1:] == pytest.approx((np.mean(a) - t_interval(a)[1], np.mean(a) + t_interval(a)[1]))
+
+
+def test_compare_with_one_seed_or_all_equal_seeds() -> None:
+    one = compare([5.0], [1.0, 2.0], Estimator("iqm", "bootstrap"))
+    assert one.improvement[0] == 1.0 and math.isnan(one.improvement[1]) and math.isnan(one.difference[2])
+    same = compare([3.0, 3.0], [3.0, 3.0, 3.0], Estimator("iqm", "bootstrap"))
+    assert same.difference == (0.0, 0.0, 0.0) and same.improvement == (0.5, 0.5, 0.5)
+    with pytest.raises(ValueError, match="at least one score on each side"):
+        compare([], [1.0], Estimator())
+
+
+def test_profile_is_the_fraction_above_each_threshold_with_scipys_band() -> None:
+    scores = [0.0, 10.0, 10.0, 20.0]
+    fraction, low, high = profile(scores, [-1.0, 5.0, 10.0, 25.0])
+    assert fraction.tolist() == [1.0, 0.75, 0.25, 0.0]  # a score at the threshold is not above it
+    assert (low[0], high[0], low[3], high[3]) == (1.0, 1.0, 0.0, 0.0)
+    assert (low[1], high[1]) == pytest.approx(scipy_bounds((np.array([0.0, 1.0, 1.0, 1.0]),), np.mean))
+
+
+def test_auc_is_the_average_return_over_the_steps_and_final_the_last_evaluations() -> None:
+    # Trapezoids over steps 0, 10, 20 with returns 0, 10, 10: area 50 + 100 = 150 over 20 steps.
+    group = Group("iac", "coin2", None, None, (make_run("iac", {0: 0.0, 10: 10.0, 20: 10.0}), make_run("iac", {5: 4.0})))
+    assert seed_scores(group, "auc") == (7.5, 4.0)
+    assert seed_scores(group, "final", last=2) == (10.0, 4.0)
+    with pytest.raises(ReportError, match="--metric 'best'; allowed: final, auc"):
+        seed_scores(group, "best")
+
+
+def test_summary_and_curve_take_the_estimator() -> None:
+    runs = tuple(make_run("ppdac", {0: v, 1: v}) for v in (0.0, 30.0, 31.0, 29.0))
+    group = Group("ppdac", "coin2", None, None, runs)
+    summary = summarize(group, estimator=Estimator("iqm", "bootstrap"))
+    assert summary.center == pytest.approx(29.5) and summary.estimator.stat == "iqm"
+    assert (summary.low, summary.high) == pytest.approx(scipy_bounds((np.array([0.0, 30.0, 31.0, 29.0]),), iqm))
+    c = curve(group, Estimator("median", "bootstrap"))
+    assert c.center == [29.5, 29.5] and c.low[0] == c.low[1]
