@@ -58,8 +58,8 @@ def test_server_collect_gives_each_agent_the_mean_of_the_others() -> None:
 
 
 def test_ppdac_refuses_a_single_agent(experiments: Experiments) -> None:
-    with pytest.raises(ConfigError, match="at least 2 agents"):
-        Trainer([experiments.resolve("ppdac", "coin1_selfish")])
+    with pytest.raises(ConfigError, match="allowed: an environment with >= 2 agents"):
+        experiments.resolve("ppdac", "coin1_selfish")  # refused before any run row exists
 
 
 def run_updates(config: RunConfig, updates: int) -> Trainer:
