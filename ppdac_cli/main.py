@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from ppdac_cli import bench, inspect, plot, privacy, reproduce, run, sweep
+from ppdac_cli import bench, compare, inspect, plot, privacy, reproduce, run, sweep
 from ppdac_cli.common import guarded
 
 app = typer.Typer(
@@ -26,6 +26,7 @@ COMMANDS = {
     "privacy-eps": privacy.privacy_eps,
     "bench": bench.bench,
     "reproduce": reproduce.reproduce,
+    "compare": compare.compare,
 }
 """Each command by its name; every one is guarded, so an error that escapes it is one line, never a traceback."""
 for name, command in COMMANDS.items():

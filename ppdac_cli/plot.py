@@ -21,17 +21,21 @@ from sqlalchemy.exc import ArgumentError
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, user_errors
 from ppdac_core.config import ALGO_CONFIGS
+from ppdac_cli.statistics import IntervalOption, SeedLinesOption, StatOption, estimator
 from ppdac_core.report import (
     Group,
+    Summary,
     curve,
     group_runs,
     render_curves,
+    render_profile,
     render_sweep,
     summarize,
     symbol,
     write_curves_csv,
     write_summary_csv,
 )
+from ppdac_core.stats import Estimator
 from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale, sqlite_file
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
@@ -62,10 +66,17 @@ def plot(
         Optional[str], typer.Option("--format", help="png, svg, csv or all (default: png and svg).")
     ] = None,
     db: DbOption = DEFAULT_DB,
+    stat: StatOption = "mean",
+    interval: IntervalOption = None,
+    seeds_lines: SeedLinesOption = False,
+    profile: Annotated[
+        bool, typer.Option("--profile", help="Also draw each figure's performance profile (runs above each score).")
+    ] = False,
 ) -> None:
-    """Draw learning curves (mean over seeds, 95% t-interval): one figure per environment, or a sweep's figure."""
+    """Draw learning curves with 95% bands (the paper's mean ± t by default): one figure per environment, or a sweep's."""
     if format_ is not None and format_ not in FORMATS:
         raise fail(f"--format {format_!r}; allowed: {', '.join(FORMATS)}")
+    est = estimator(stat, interval)
     formats = FORMATS[format_] if format_ else DEFAULT_FORMATS
     check_output_folder(out)
     if sweep is not None or run:
@@ -77,7 +88,7 @@ def plot(
             raise fail(f"nothing to plot: no finished or running runs with evaluations match in {display_url(db)}")
     written: list[tuple[Path, str]] = []
     for selection in selections:
-        written += draw(selection, out, formats, db)
+        written += draw(selection, out, formats, db, est, seeds_lines, profile)
     _print_written(written)
 
 
@@ -121,8 +132,11 @@ def output_stem(out: Path, name: str, db: str) -> Path:
     return stem
 
 
-def draw(selection: Selection, out: Path, formats: Sequence[str], db: str) -> list[tuple[Path, str]]:
-    """Write one selection's figures (and CSV) into `out`; returns (path, description) per file."""
+def draw(
+    selection: Selection, out: Path, formats: Sequence[str], db: str, est: Estimator = Estimator(),
+    seed_lines: bool = False, profile: bool = False,
+) -> list[tuple[Path, str]]:
+    """Write one selection's figures (and CSV, and a performance profile if asked) into `out`; (path, what) per file."""
     images = [f for f in formats if f != "csv"]
     written: list[tuple[Path, str]] = []
     if not selection.groups:
@@ -130,27 +144,39 @@ def draw(selection: Selection, out: Path, formats: Sequence[str], db: str) -> li
     if selection.sweep is not None:
         s = selection.sweep
         stem = output_stem(out, f"sweep-{s.id}-{s.param}", db)
-        curves = [curve(g) for g in selection.groups]
-        summaries = [summarize(g) for g in selection.groups]
+        curves = [curve(g, est) for g in selection.groups]
+        summaries = [summarize(g, estimator=est) for g in selection.groups]
         what = f"sweep {s.id}: {s.algo} on {s.env}, {len(curves)} values of {symbol(s.param)}"
+        title = f"{s.env}: {s.algo.upper()} sweep over {symbol(s.param)} ({s.param})"
         if images:
-            title = f"{s.env}: {s.algo.upper()} sweep over {symbol(s.param)} ({s.param})"
-            written += [(p, what) for p in render_sweep(curves, summaries, s.param, title, stem, images)]
+            written += [(p, what) for p in render_sweep(curves, summaries, s.param, title, stem, images, seed_lines)]
+        if images and profile:
+            written += draw_profile(summaries, title, out, stem, db, images, what)
         if "csv" in formats:
             written.append((write_curves_csv(curves, stem.with_name(f"{stem.name}.csv")), what))
             written.append((write_summary_csv(summaries, stem.with_name(f"{stem.name}-summary.csv")), what))
         return written
     for env_name in dict.fromkeys(g.env for g in selection.groups):
-        curves = [curve(g) for g in selection.groups if g.env == env_name]
+        curves = [curve(g, est) for g in selection.groups if g.env == env_name]
+        summaries = [summarize(c.group, estimator=est) for c in curves]
         what = f"{env_name}: {len(curves)} curves, {sum(c.n_seeds for c in curves)} runs"
         stem = output_stem(out, env_name, db)
         if images:
-            written += [(p, what) for p in render_curves(curves, env_name, stem, images)]
+            written += [(p, what) for p in render_curves(curves, env_name, stem, images, seed_lines)]
+        if images and profile:
+            written += draw_profile(summaries, env_name, out, stem, db, images, what)
         if "csv" in formats:
             written.append((write_curves_csv(curves, stem.with_name(f"{stem.name}.csv")), what))
-            summaries = [summarize(c.group) for c in curves]
             written.append((write_summary_csv(summaries, stem.with_name(f"{stem.name}-summary.csv")), what))
     return written
+
+
+def draw_profile(
+    summaries: Sequence[Summary], title: str, out: Path, stem: Path, db: str, images: Sequence[str], what: str
+) -> list[tuple[Path, str]]:
+    """The performance profile of a figure's curves, beside the figure (its name ends in -profile)."""
+    profile_stem = output_stem(out, f"{stem.name}-profile", db)
+    return [(p, f"{what}, profile") for p in render_profile(summaries, title, profile_stem, images)]
 
 
 def _sweep_ids(db: str) -> list[int]:
@@ -168,16 +194,19 @@ def export(
     out: Annotated[Path, typer.Option("--out", help="CSV file to write.")] = Path("results/plots/curves.csv"),
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing files (never the database).")] = False,
     db: DbOption = DEFAULT_DB,
+    stat: StatOption = "mean",
+    interval: IntervalOption = None,
 ) -> None:
     """Write the curves' numbers as CSV; with --sweep also its summary, to <out>-summary.csv."""
+    est = estimator(stat, interval)
     summary = out.with_name(f"{out.stem}-summary.csv")
     for path in (out, summary) if sweep is not None else (out,):
         check_output_file(path, force, db)
     selection = select_runs(db, env, algo, run, sweep)
-    curves = [curve(g) for g in selection.groups]
+    curves = [curve(g, est) for g in selection.groups]
     written = [(write_curves_csv(curves, out), f"{len(curves)} curves")]
     if selection.sweep is not None:
-        written.append((write_summary_csv([summarize(g) for g in selection.groups], summary), "sweep summary"))
+        written.append((write_summary_csv([summarize(g, estimator=est) for g in selection.groups], summary), "sweep summary"))
     _print_written(written)
 
 

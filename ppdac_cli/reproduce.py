@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.table import Table
 
 from ppdac_cli.common import (
     DEFAULT_DB,
@@ -21,14 +20,14 @@ from ppdac_cli.common import (
     user_errors,
 )
 from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
+from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_cli.sweep import Backend, execute_plan
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, RunConfig, load_experiments
-from ppdac_core.report import LAST_EVALUATIONS, Summary, group_runs, summarize
+from ppdac_core.report import group_runs, summarize
 from ppdac_core.reproduce import (
     FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, plan_figure,
 )
 from ppdac_core.resources import check_memory
-from ppdac_core.stats import Estimator
 from ppdac_core.storage import Database
 from ppdac_core.trainer import resolve_device
 
@@ -48,8 +47,11 @@ def reproduce(
     device: DeviceOption = "cpu",
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
+    stat: StatOption = "mean",
+    interval: IntervalOption = None,
 ) -> None:
     """Run the runs of one paper figure (resumable: finished runs are kept) and render the figure."""
+    est = estimator(stat, interval)
     with user_errors():
         experiments = load_experiments(config)
         fig = figure(name)
@@ -96,20 +98,6 @@ def reproduce(
             if r.config in wanted and r.status == "finished":
                 first_finished.setdefault(r.config, r)
         selection = Selection(group_runs(first_finished.values()), None)
-    for path, what in draw(selection, folder, ("png", "svg", "csv"), db):
+    for path, what in draw(selection, folder, ("png", "svg", "csv"), db, est):
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
-    console.print(summary_table([summarize(g) for g in selection.groups], fig.name))
-
-
-def summary_table(summaries: list[Summary], title: str) -> Table:
-    """Each curve's final score: the statistic over seeds of each seed's last evaluations, with its 95% interval."""
-    est = summaries[0].estimator if summaries else Estimator()
-    table = Table(title=f"{title}: {est.name} of each seed's last {LAST_EVALUATIONS} evaluations, {est.band}")
-    for column in ("curve", "seeds", est.name, "95% interval", "per seed"):
-        table.add_column(column, justify="left" if column == "curve" else "right")
-    for s in summaries:
-        table.add_row(
-            s.group.label, str(len(s.per_seed)), f"{s.center:.2f}", f"{s.low:.2f} to {s.high:.2f}",
-            " ".join(f"{v:.2f}" for v in s.per_seed),
-        )
-    return table
+    console.print(summary_table([summarize(g, estimator=est) for g in selection.groups], fig.name))

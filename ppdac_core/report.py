@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ppdac_core.stats import Estimator
+from ppdac_core.stats import CURVE_RESAMPLES, Estimator, profile
 from ppdac_core.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
 from ppdac_core.storage import Run
 
@@ -196,7 +196,7 @@ def curve(group: Group, estimator: Estimator = Estimator()) -> Curve:
     returns = [{ev.step: ev.mean_return for ev in run.evaluations} for run in group.runs]
     steps = sorted(set.intersection(*(set(r) for r in returns)))
     values = np.array([[r[step] for step in steps] for r in returns], dtype=float).reshape(len(returns), len(steps))
-    center, low, high = estimator(values) if steps else (np.zeros(0),) * 3
+    center, low, high = estimator(values, CURVE_RESAMPLES) if steps else (np.zeros(0),) * 3
     return Curve(group, steps, center.tolist(), low.tolist(), high.tolist(), tuple(map(tuple, values.tolist())), estimator)
 
 
@@ -322,6 +322,37 @@ def render_sweep(
     _draw_curves(curves_ax, curves, seed_lines)
     curves_ax.set_title(f"learning curves, shaded {_estimator(curves).band}")
     fig.suptitle(title)
+    fig.legend(loc="outside right upper", frameon=False)
+    return _save(fig, stem, formats)
+
+
+PROFILE_POINTS = 301
+"""Thresholds a performance profile is drawn at: fine enough that its steps look like steps."""
+
+
+def render_profile(
+    summaries: Sequence[Summary], title: str, stem: Path, formats: Iterable[str] = ("png", "svg")
+) -> list[Path]:
+    """Draw each curve's performance profile: the fraction of its seeds whose final score exceeds each threshold.
+
+    Unlike a mean it shows the whole distribution of seeds: a seed stuck at
+    zero is a step at zero, not a wide band (Agarwal et al. 2021).
+    """
+    scores = [v for s in summaries for v in s.per_seed]
+    pad = 0.05 * (max(scores) - min(scores)) or 1.0
+    thresholds = np.linspace(min(scores) - pad, max(scores) + pad, PROFILE_POINTS)
+    fig = _figure((8.0, 4.5))
+    ax = fig.add_subplot()
+    for s, colour in zip(summaries, _colours(len(summaries))):
+        fraction, low, high = profile(s.per_seed, thresholds)
+        ax.plot(thresholds, fraction, color=colour, linewidth=1.8, label=f"{s.group.label}, {len(s.per_seed)} seeds")
+        ax.fill_between(thresholds, low, high, color=colour, alpha=0.12, linewidth=0)
+    last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
+    ax.set_xlabel(f"score τ (mean of a seed's last {last} evaluations)")
+    ax.set_ylabel("fraction of runs with score > τ")
+    ax.set_ylim(-0.03, 1.03)
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{title}: performance profile, shaded 95% percentile bootstrap")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 

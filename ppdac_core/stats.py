@@ -34,7 +34,9 @@ T_975 = (
 Z_975 = 1.959963984540054
 CONFIDENCE = 0.95
 RESAMPLES = 10_000
-"""Bootstrap resamples: percentile bounds move by well under 1% of the spread between reruns with other seeds."""
+"""Bootstrap resamples for a number in a table: its bounds move by well under 1% of the spread with another seed."""
+CURVE_RESAMPLES = 2_000
+"""Bootstrap resamples at each step of a curve: a band drawn at a thousand steps needs less, and costs 5 times less."""
 BOOTSTRAP_SEED = 0
 """Fixed, so that a table or figure drawn twice from the same runs is the same."""
 
@@ -117,7 +119,7 @@ class Estimator:
         """How the interval is named in titles: "95% t-interval"."""
         return f"{CONFIDENCE:.0%} {INTERVAL_NAMES[self.interval]}"
 
-    def __call__(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, values: np.ndarray, resamples: int = RESAMPLES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Statistic, lower and upper bound of each column of a (seeds, points) array.
 
         One seed has nan bounds (nothing is known of the spread); a column
@@ -137,17 +139,18 @@ class Estimator:
         same = np.all(values == values[:1], axis=0)
         low[same], high[same] = center[same], center[same]
         if not same.all():
-            low[~same], high[~same] = bootstrap((values[:, ~same],), STATISTICS[self.stat], self.interval)
+            low[~same], high[~same] = bootstrap((values[:, ~same],), STATISTICS[self.stat], self.interval, resamples)
         return center, low, high
 
 
 def bootstrap(
-    samples: tuple[np.ndarray, ...], statistic: Callable[..., np.ndarray], interval: str = "bootstrap"
+    samples: tuple[np.ndarray, ...], statistic: Callable[..., np.ndarray], interval: str = "bootstrap",
+    resamples: int = RESAMPLES,
 ) -> tuple[np.ndarray, np.ndarray]:
     """95% bounds of `statistic` by scipy's bootstrap, each sample resampled on its own down axis 0."""
     result = _scipy_stats().bootstrap(
         samples, statistic, axis=0, vectorized=True, paired=False, confidence_level=CONFIDENCE,
-        n_resamples=RESAMPLES, method=SCIPY_METHODS[interval], rng=np.random.default_rng(BOOTSTRAP_SEED),
+        n_resamples=resamples, method=SCIPY_METHODS[interval], rng=np.random.default_rng(BOOTSTRAP_SEED),
     )
     return np.asarray(result.confidence_interval.low), np.asarray(result.confidence_interval.high)
 

@@ -1,0 +1,44 @@
+"""The statistic options that `plot`, `export`, `compare`, `reproduce` and `sweep` share, and the summary table."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from ppdac_cli.common import fail
+from ppdac_core.report import LAST_EVALUATIONS, Summary
+from ppdac_core.stats import INTERVALS, STATS, Estimator
+
+StatOption = Annotated[
+    str, typer.Option("--stat", help=f"Statistic over seeds: {', '.join(STATS)} (the paper's: mean).")
+]
+IntervalOption = Annotated[
+    Optional[str], typer.Option(
+        "--interval", help=f"95% interval: {', '.join(INTERVALS)} (default: t for the mean, else bootstrap)."
+    ),
+]
+SeedLinesOption = Annotated[bool, typer.Option("--seeds-lines", help="Draw each seed thinly under the aggregate.")]
+
+
+def estimator(stat: str, interval: str | None) -> Estimator:
+    """The options as an Estimator; a choice that does not exist, or does not fit the statistic, is a one-line error."""
+    try:
+        return Estimator.choose(stat, interval)
+    except ValueError as err:
+        raise fail(str(err)) from None
+
+
+def summary_table(summaries: list[Summary], title: str) -> Table:
+    """Each curve's final score: the statistic over seeds of each seed's last evaluations, with its 95% interval."""
+    est = summaries[0].estimator if summaries else Estimator()
+    table = Table(title=f"{title}: {est.name} of each seed's last {LAST_EVALUATIONS} evaluations, {est.band}")
+    for column in ("curve", "seeds", est.name, "95% interval", "per seed"):
+        table.add_column(column, justify="left" if column == "curve" else "right")
+    for s in summaries:
+        table.add_row(
+            s.group.label, str(len(s.per_seed)), f"{s.center:.2f}", f"{s.low:.2f} to {s.high:.2f}",
+            " ".join(f"{v:.2f}" for v in s.per_seed),
+        )
+    return table

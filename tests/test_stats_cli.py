@@ -1,0 +1,111 @@
+"""`plot --stat/--interval/--seeds-lines/--profile`, `export --stat` and `compare` on hand-made runs in a real SQLite file."""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ppdac_cli.main import app
+from ppdac_core.stats import Estimator, compare, iqm
+from ppdac_core.storage import Database, Evaluation, Run
+
+runner = CliRunner()
+FINAL = {"ppdac": (30.0, 31.0, 0.0, 29.0), "iac": (15.0, 16.0, 14.0)}
+"""Each seed's flat return: PPDAC has one seed in a zero-reward basin."""
+
+
+def invoke(*args: str):  # type: ignore[no-untyped-def]
+    return runner.invoke(app, list(args))
+
+
+@pytest.fixture(scope="module")
+def url(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Four PPDAC seeds (ζ = 0.4) and three IAC seeds on coin2, each flat at its value over 25 evaluations."""
+    url = f"sqlite:///{tmp_path_factory.mktemp('stats') / 'ppdac.db'}"
+    db = Database(url)
+    with db.session() as session:
+        for algo, values in FINAL.items():
+            for seed, value in enumerate(values, 1):
+                params = {"zeta": 0.4, "lam": 1.0} if algo == "ppdac" else {}
+                config = {"algo": algo, "env_name": "coin2", "params": params, "train": {"seed": seed, "lr": 1e-4}}
+                session.add(Run(
+                    algo=algo, env="coin2", seed=seed, config=json.dumps(config), status="finished", total_steps=2500,
+                    steps_done=2500, evaluations=[
+                        Evaluation(step=100 * (i + 1), episodes=5, mean_return=value + (i % 2), std_return=0.0,
+                                   agent_returns=[value / 2, value / 2], wall_time=1.0)
+                        for i in range(25)
+                    ],
+                ))
+        session.commit()
+    return url
+
+
+def test_plot_iqm_with_seed_lines_and_profile(url: str, tmp_path: Path) -> None:
+    result = invoke("plot", "--db", url, "--out", str(tmp_path), "--stat", "iqm", "--seeds-lines", "--profile",
+                    "--format", "all")
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "coin2-profile.png", "coin2-profile.svg", "coin2-summary.csv", "coin2.csv", "coin2.png", "coin2.svg",
+    ]
+    with (tmp_path / "coin2-summary.csv").open(encoding="utf-8") as f:
+        rows = {r["algo"]: r for r in csv.DictReader(f)}
+    assert rows["ppdac"]["interval"] == "bootstrap"
+    # Each seed's last 20 evaluations alternate value and value + 1, starting at + 1: mean value + 0.5.
+    scores = np.array(FINAL["ppdac"]) + 0.5
+    center, low, high = Estimator("iqm", "bootstrap")(scores[:, None])
+    assert float(rows["ppdac"]["iqm"]) == pytest.approx(iqm(scores)) == pytest.approx(center[0])
+    assert (float(rows["ppdac"]["ci_low"]), float(rows["ppdac"]["ci_high"])) == pytest.approx((low[0], high[0]))
+    assert (tmp_path / "coin2-profile.png").stat().st_size > 20_000
+
+
+def test_export_median_and_refusals(url: str, tmp_path: Path) -> None:
+    out = tmp_path / "c.csv"
+    result = invoke("export", "--db", url, "--out", str(out), "--stat", "median", "--interval", "bca")
+    assert result.exit_code == 0, result.output
+    with out.open(encoding="utf-8") as f:
+        header = next(csv.reader(f))
+    assert header[5:] == ["median", "ci_low", "ci_high", "interval"]
+    for args, message in (
+        (("--stat", "iqm", "--interval", "t"), "--interval t with --stat iqm: the Student-t interval is the mean's; allowed: bootstrap, bca"),
+        (("--stat", "max"), "--stat 'max'; allowed: mean, median, iqm"),
+    ):
+        refused = invoke("plot", "--db", url, "--out", str(tmp_path / "refused"), *args)
+        assert refused.exit_code == 2 and message in refused.output.replace("\n", " ")
+        assert not (tmp_path / "refused").exists()
+
+
+def test_compare_prints_both_sides_the_difference_and_p_improvement(url: str) -> None:
+    result = invoke("compare", "algo=ppdac", "algo=iac", "--db", url, "--stat", "iqm")
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.output.split())
+    expected = compare(np.array(FINAL["ppdac"]) + 0.5, np.array(FINAL["iac"]) + 0.5, Estimator("iqm", "bootstrap"))
+    assert "PPDAC (ζ=0.4)" in text and "IAC" in text
+    assert f"difference A − B: {expected.difference[0]:.2f}, 95% interval {expected.difference[1]:.2f} to" in text
+    assert f"P(A > B): {expected.improvement[0]:.2f}, 95% interval {expected.improvement[1]:.2f} to 1.00" in text
+    assert expected.improvement[0] == pytest.approx(9 / 12)
+
+
+def test_compare_by_setting_run_ids_and_auc(url: str) -> None:
+    # Run 4 is PPDAC's seed 4 (29), runs 5 and 6 IAC's seeds 1 and 2 (15, 16): pooled as one side.
+    by_setting = invoke("compare", "zeta=0.4", "run=4+5+6", "--db", url, "--metric", "auc")
+    assert by_setting.exit_code == 0, by_setting.output
+    text = " ".join(by_setting.output.split())
+    assert "runs 4+5+6" in text and "each seed's average return over training" in text
+    assert "29.50 15.50 16.50" in text  # flat returns alternating v + 1, v: the average over training is v + 0.5
+
+
+@pytest.mark.parametrize("a, b, message", [
+    ("algo=ppdac", "zeta=0.9", "B 'zeta=0.9' matches no curve"),
+    ("algo=ppdac", "zet=0.4", "B 'zet=0.4': no setting 'zet'; allowed: algo, env, sweep, run or a setting: lam, lr, zeta"),
+    ("algo=ppdac", "iac", "B 'iac': 'iac' is not key=value"),
+    ("env=coin2", "algo=iac", "A 'env=coin2' matches 2 curves"),
+    ("run=1+x", "algo=iac", "A 'run=1+x': run='1+x'; allowed: run ids joined by +"),
+])
+def test_compare_refuses_sides_that_name_no_single_curve(url: str, a: str, b: str, message: str) -> None:
+    result = invoke("compare", a, b, "--db", url)
+    assert result.exit_code == 2
+    assert message in " ".join(result.output.split())
+    assert "Traceback" not in result.output
