@@ -144,11 +144,13 @@ MAX_INT64 = 2**63 - 1
 
 
 def as_int(raw: Any) -> Any:
+    """An integer a database column can hold (int64), from an int or a whole float; else BAD."""
+    value = BAD
     if type(raw) is int:
-        return raw
-    if type(raw) is float and math.isfinite(raw) and raw == math.floor(raw):
-        return int(raw)
-    return BAD
+        value = raw
+    elif type(raw) is float and math.isfinite(raw) and raw == math.floor(raw):
+        value = int(raw)
+    return value if value is BAD or -MAX_INT64 - 1 <= value <= MAX_INT64 else BAD
 
 
 def as_float(raw: Any) -> Any:
@@ -832,6 +834,8 @@ def assignment_sets(draw: Callable) -> tuple[str, list[str], Case]:
 
 def ppdac_refusal(train: Any, params: Any, agents: int) -> str | None:
     """The oracle's own statement of the rules by which PPDAC refuses settings valid key by key."""
+    if agents < 2:
+        return ">= 2 agents"
     copies, m, needed = train.num_envs, params.trajectory_length, 2 * params.pairs_per_update
     if max(params.server_capacity // copies, m) // m * copies < needed:
         return "would never rank"
