@@ -26,6 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs.coin import CoinGatheringVecEnv
+from envs.draw import draw_state
 from ppdac_core.config import CoinEnvConfig, ConfigError, load_experiments
 
 GYM_ID = "ppdac/CoinGathering-v0"
@@ -55,6 +56,21 @@ except ImportError:  # pragma: no cover - the optional extra is missing
             pass
 
 
+RENDER_MODES = ["rgb_array"]
+
+
+def render_mode_of(mode: str | None) -> str | None:
+    if mode is not None and mode not in RENDER_MODES:
+        raise ConfigError(f"render_mode {mode!r}; allowed: None or {', '.join(map(repr, RENDER_MODES))}")
+    return mode
+
+
+def picture(vec: CoinGatheringVecEnv, config: CoinEnvConfig, returns: np.ndarray) -> np.ndarray:
+    """The one copy's rooms as an RGB array, with each agent's return in this episode so far."""
+    state = {name: np.asarray(value[0]) for name, value in vars(vec.state).items()}
+    return draw_state(config, state, returns.tolist(), f"coin gathering · step {int(vec.state.t[0])}")
+
+
 def coin_config(preset: str | None = "coin2", config: CoinEnvConfig | None = None) -> CoinEnvConfig:
     """`config` if given, else the coin preset `preset` of experiments.toml."""
     if config is not None:
@@ -78,9 +94,12 @@ class CoinParallelEnv(_ParallelBase):
     next `reset()` starts a fresh episode anyway).
     """
 
-    metadata = {"name": "ppdac_coin_gathering_v0", "render_modes": [], "is_parallelizable": True}
+    metadata = {"name": "ppdac_coin_gathering_v0", "render_modes": RENDER_MODES, "is_parallelizable": True,
+                "render_fps": 5}
 
-    def __init__(self, preset: str | None = "coin2", config: CoinEnvConfig | None = None) -> None:
+    def __init__(
+        self, preset: str | None = "coin2", config: CoinEnvConfig | None = None, render_mode: str | None = None
+    ) -> None:
         self.config = coin_config(preset, config)
         self.vec = CoinGatheringVecEnv(self.config, 1)
         self.possible_agents = [f"agent_{i}" for i in range(self.vec.num_agents)]
@@ -92,7 +111,8 @@ class CoinParallelEnv(_ParallelBase):
         self._action_space = spaces.Discrete(self.vec.num_actions)
         self.observation_spaces = dict.fromkeys(self.possible_agents, self._observation_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, self._action_space)
-        self.render_mode = None
+        self.render_mode = render_mode_of(render_mode)
+        self.returns = np.zeros(self.vec.num_agents)
 
     def observation_space(self, agent: str) -> spaces.Box:
         """The same object on every call, as PettingZoo requires (spaces are shared by all agents)."""
@@ -106,6 +126,7 @@ class CoinParallelEnv(_ParallelBase):
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         obs, _ = self.vec.reset(seed=seed)
         self.agents = list(self.possible_agents)
+        self.returns = np.zeros(self.vec.num_agents)
         return self._split(obs[0]), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
@@ -118,6 +139,7 @@ class CoinParallelEnv(_ParallelBase):
             raise KeyError(f"no action for {', '.join(missing)}")
         joint = np.array([[int(actions[a]) for a in self.possible_agents]], np.int64)
         obs, rewards, terminated, truncated, infos = self.vec.step(joint)
+        self.returns += rewards[0]
         if "final_obs" in infos:
             obs = infos["final_obs"]
         agents = self.agents
@@ -136,8 +158,9 @@ class CoinParallelEnv(_ParallelBase):
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         return {a: obs[i].copy() for i, a in enumerate(self.possible_agents)}
 
-    def render(self) -> None:
-        return None
+    def render(self) -> np.ndarray | None:
+        """With render_mode="rgb_array", the rooms and returns so far as an RGB array; else nothing."""
+        return picture(self.vec, self.config, self.returns) if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:
         pass
@@ -158,22 +181,32 @@ class CoinGatheringEnv(gymnasium.Env):
     seeded alongside but not drawn from).
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 5}
 
-    def __init__(self, preset: str | None = "coin2", config: CoinEnvConfig | None = None) -> None:
+    def __init__(
+        self, preset: str | None = "coin2", config: CoinEnvConfig | None = None, render_mode: str | None = None
+    ) -> None:
         self.config = coin_config(preset, config)
         self.vec = CoinGatheringVecEnv(self.config, 1)
         self.observation_space = self.vec.single_observation_space
         self.action_space = self.vec.single_action_space
+        self.render_mode = render_mode_of(render_mode)
+        self.returns = np.zeros(self.vec.num_agents)
+
+    def render(self) -> np.ndarray | None:
+        """With render_mode="rgb_array", the rooms and returns so far as an RGB array; else nothing."""
+        return picture(self.vec, self.config, self.returns) if self.render_mode == "rgb_array" else None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         obs, _ = self.vec.reset(seed=seed)  # seed=None continues the current streams
+        self.returns = np.zeros(self.vec.num_agents)
         return obs[0], {}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         joint = np.asarray(action, np.int64).reshape(1, self.vec.num_agents)
         obs, rewards, terminated, truncated, infos = self.vec.step(joint)
+        self.returns += rewards[0]
         if "final_obs" in infos:  # the vec env already restarted; show the episode's end
             obs = infos["final_obs"]
         return (

@@ -24,6 +24,7 @@ from ppdac_core.report import ReportError
 from ppdac_core.storage import (
     DEFAULT_URL, Database, DatabaseError, Meta, Run, Sweep, busy_timeout_s, display_url, first_line,
 )
+from ppdac_core.tensorboard import require_tensorboard
 from ppdac_core.trainer import CheckpointError
 
 console = Console()
@@ -38,6 +39,20 @@ DEFAULT_DB = DEFAULT_URL
 DeviceOption = Annotated[
     str, typer.Option("--device", help="Where the learner runs: cpu, cuda or cuda:N (envs and acting stay on the CPU).")
 ]
+TensorBoardOption = Annotated[
+    Optional[Path],
+    typer.Option("--tensorboard", help="Log every evaluation live for TensorBoard here (default: [tensorboard] dir)."),
+]
+
+
+def tensorboard_dir(option: Path | None, configured: str) -> Path | None:
+    """The folder to log to: the option, else experiments.toml's; None for no logs. Checks the package is there."""
+    folder = option or (Path(configured) if configured else None)
+    if folder is not None:
+        require_tensorboard()
+    return folder
+
+
 def check_count(option: str, value: int, most: int) -> None:
     """A count given on the command line (seeds, workers, threads): an integer from 1 to `most`."""
     if not 1 <= value <= most:

@@ -3,51 +3,149 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated, Optional
+from collections.abc import Sequence
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
-from ppdac_core.config import load_experiments
-from ppdac_core.storage import Database, display_url, is_stale
+from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
+from ppdac_core.report import setting_name, settings, symbol, varying_keys
+from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale
+
+
+STATUSES = ("running", "stale", "finished", "failed", "interrupted")
+IGNORED_SETTINGS = ("algo", "env_name", "env_kind")
+"""Settings `runs` never lists as differing: they have columns of their own."""
 
 
 def runs(
     algo: Annotated[Optional[str], typer.Option(help="Only this algorithm.")] = None,
     env: Annotated[Optional[str], typer.Option(help="Only this environment.")] = None,
+    status: Annotated[Optional[str], typer.Option(help=f"Only runs in this state: {', '.join(STATUSES)}.")] = None,
+    sweep: Annotated[Optional[int], typer.Option(help="Only the runs of this sweep.")] = None,
+    json_: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """List the recorded runs."""
+    """List the recorded runs, with the settings in which they differ."""
     with user_errors():
-        rows = Database(db).runs(algo=algo, env=env)
-    table = Table(title=f"runs in {display_url(db)}")
-    for column in ("id", "algo", "env", "seed", "status", "steps", "steps/s", "last return", "started"):
-        table.add_column(column, justify="right" if column in ("id", "seed", "steps", "steps/s", "last return") else "left")
+        every = Database(db).runs()
+        rows = filter_runs(every, algo, env, status, sweep)
+    differs = differences(rows)
+    if json_:
+        print(json.dumps([run_record(run, differs[run.id]) for run in rows], indent=2))
+        return
+    table = Table(title=f"runs in {display_url(db)}", title_justify="left")
+    for column, justify in (("id", "right"), ("algo", "left"), ("env", "left"), ("seed", "right"),
+                            ("status", "left"), ("steps", "right"), ("return", "right"), ("sweep", "right")):
+        table.add_column(column, justify=justify, no_wrap=True)  # type: ignore[arg-type]
+    table.add_column("differs", overflow="fold")
     for run in rows:
         last = run.evaluations[-1].mean_return if run.evaluations else None
         table.add_row(
-            str(run.id), run.algo, run.env, str(run.seed), "stale" if is_stale(run) else run.status,
-            f"{run.steps_done:,}/{run.total_steps:,}",
-            f"{run.steps_per_second:,.0f}" if run.steps_per_second else "",
-            f"{last:.3f}" if last is not None else "",
-            run.started_at.strftime("%Y-%m-%d %H:%M"),
+            str(run.id), run.algo, run.env, str(run.seed), state(run), f"{_short(run.steps_done)}/{_short(run.total_steps)}",
+            f"{last:.2f}" if last is not None else "", str(run.sweep_id or ""),
+            " ".join(f"{symbol(k)}={_value(v)}" for k, v in differs[run.id]),
         )
     console.print(table)
 
 
+def state(run: Run) -> str:
+    """A run's status as the user needs it: `stale` when it says running but its process is gone."""
+    return "stale" if is_stale(run) else run.status
+
+
+def filter_runs(
+    every: Sequence[Run], algo: str | None, env: str | None, status: str | None, sweep: int | None
+) -> list[Run]:
+    """The runs the filters select; a value that matches nothing there is can is a ConfigError naming what is."""
+    checks = (
+        ("--algo", algo, sorted(ALGO_CONFIGS)),
+        ("--env", env, sorted({r.env for r in every})),
+        ("--status", status, list(STATUSES)),
+        ("--sweep", sweep, sorted({r.sweep_id for r in every if r.sweep_id is not None})),
+    )
+    for flag, value, allowed in checks:
+        if value is not None and value not in allowed:
+            shown = ", ".join(map(str, allowed)) or "none in this database"
+            raise ConfigError(f"{flag} {value!r}; allowed: {shown}")
+    return [
+        r for r in every
+        if (algo is None or r.algo == algo) and (env is None or r.env == env)
+        and (status is None or state(r) == status) and (sweep is None or r.sweep_id == sweep)
+    ]
+
+
+def differences(rows: Sequence[Run]) -> dict[int, list[tuple[str, Any]]]:
+    """Each run's values of the settings (seed aside) that differ between the listed runs of its algorithm."""
+    flats = {run.id: {k: v for k, v in settings(run).items() if k not in IGNORED_SETTINGS} for run in rows}
+    out: dict[int, list[tuple[str, Any]]] = {}
+    for algo in {run.algo for run in rows}:
+        ids = [run.id for run in rows if run.algo == algo]
+        keys = varying_keys([flats[i] for i in ids], ())
+        out |= {i: [(setting_name(k, keys), flats[i].get(k, "—")) for k in keys] for i in ids}
+    return out
+
+
+def run_record(run: Run, differs: Sequence[tuple[str, Any]]) -> dict[str, Any]:
+    """A run as plain JSON values."""
+    return {
+        "id": run.id, "algo": run.algo, "env": run.env, "seed": run.seed, "status": state(run),
+        "steps_done": run.steps_done, "total_steps": run.total_steps, "sweep": run.sweep_id,
+        "sweep_value": run.sweep_value, "last_return": run.evaluations[-1].mean_return if run.evaluations else None,
+        "steps_per_second": run.steps_per_second, "error": run.error, "differs": dict(differs),
+        "started_at": run.started_at.isoformat(), "finished_at": run.finished_at.isoformat() if run.finished_at else None,
+    }
+
+
+def _short(n: int) -> str:
+    """1,500 as 1.5k, 10,000,000 as 10M: steps fit an 80-column terminal."""
+    for size, suffix in ((10**9, "G"), (10**6, "M"), (10**3, "k")):
+        if n >= size:
+            return f"{n / size:.3g}{suffix}"
+    return str(n)
+
+
+def _value(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def show(
     run_id: Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")],
+    json_: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables.")] = False,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Print one run's configuration and evaluations."""
+    """Print one run: its configuration, evaluations, latest diagnostics, privacy account and re-evaluations."""
     with user_errors():
         run = Database(db).run(run_id)
-    console.print(f"[bold]run {run.id}[/]: {run.algo} on {run.env}, seed {run.seed}, {run.status}")
+    if json_:
+        record = run_record(run, ())
+        record |= {
+            "config": json.loads(run.config),
+            "evaluations": [{"step": e.step, "episodes": e.episodes, "mean_return": e.mean_return,
+                             "std_return": e.std_return, "agent_returns": e.agent_returns,
+                             "diagnostics": e.diagnostics} for e in run.evaluations],
+            "privacy": [{"agent": p.agent, "zeta": p.zeta, "epsilon": p.epsilon, "rankings": p.rankings,
+                         "most_ranked": p.most_ranked, "composed_epsilon": p.composed_epsilon,
+                         "histogram": p.histogram} for p in run.privacy],
+            "policy_evaluations": [{"source": e.source, "policy_steps": e.policy_steps, "episodes": e.episodes,
+                                    "seed": e.seed, "mean_return": e.mean_return, "half_width": e.half_width}
+                                   for e in run.policy_evaluations],
+        }
+        del record["differs"]
+        print(json.dumps(record, indent=2))
+        return
+    console.print(f"[bold]run {run.id}[/]: {run.algo} on {run.env}, seed {run.seed}, {state(run)}, "
+                  f"{run.steps_done:,}/{run.total_steps:,} steps", highlight=False)
     if run.error:
         console.print(f"[red]error:[/] {run.error}", highlight=False)
-    console.print_json(json.dumps(json.loads(run.config)))
-    table = Table(title="evaluations")
+    flat = settings(run)
+    for section in ("params", "train", "env"):
+        items = [(k.split(".", 1)[1], v) for k, v in flat.items() if k.startswith(section + ".")]
+        if items:
+            console.print(f"[bold]{section}[/]: " + ", ".join(f"{k}={_value(v)}" for k, v in items), highlight=False)
+    table = Table(title="evaluations", title_justify="left")
     for column in ("step", "episodes", "mean return", "std", "per agent"):
         table.add_column(column, justify="right")
     for ev in run.evaluations:
@@ -56,6 +154,19 @@ def show(
             " ".join(f"{r:.2f}" for r in ev.agent_returns),
         )
     console.print(table)
+    if run.evaluations and run.evaluations[-1].diagnostics:
+        diagnostics = run.evaluations[-1].diagnostics
+        console.print("[bold]diagnostics[/] (since the evaluation before the last): "
+                      + ", ".join(f"{k}={v:.4g}" for k, v in diagnostics.items()), highlight=False)
+    for p in run.privacy:
+        eps = "∞" if p.epsilon is None else f"{p.epsilon:.3f}"
+        composed = "∞" if p.composed_epsilon is None else f"{p.composed_epsilon:.2f}"
+        console.print(f"[bold]privacy[/] agent {p.agent}: ζ={p.zeta:g}, ε={eps} per ranking, {p.rankings:,} rankings, "
+                      f"most-ranked trajectory {p.most_ranked}x (composed ε {composed})", highlight=False)
+    for e in run.policy_evaluations:
+        half = "" if e.half_width is None else f" ± {e.half_width:.3f}"
+        console.print(f"[bold]re-evaluated[/] {e.source}: {e.mean_return:.3f}{half} over {e.episodes:,} episodes "
+                      f"(seed {e.seed})", highlight=False)
 
 
 def envs(config: ConfigOption = None) -> None:
@@ -74,3 +185,49 @@ def envs(config: ConfigOption = None) -> None:
         )
         table.add_row(name, e.kind, str(e.agents), setting, f"{preset.budget:,}", f"{preset.eval_every:,}")
     console.print(table)
+
+
+def delete(
+    run_ids: Annotated[Optional[list[int]], typer.Argument(metavar="RUN...", help="Run ids to delete.")] = None,
+    sweep: Annotated[Optional[int], typer.Option(help="Delete this sweep and all its runs.")] = None,
+    yes: Annotated[bool, typer.Option("--yes", help="Do not ask for confirmation.")] = False,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Delete runs (or a sweep) with their evaluations, privacy accounts, checkpoints and stored policies."""
+    with user_errors():
+        if bool(run_ids) == (sweep is not None):
+            raise ConfigError("give run ids or --sweep N (one of them)")
+        database = Database(db)
+        every = database.runs(evaluations=False)
+        known = {r.id: r for r in every}
+        if sweep is not None:
+            if sweep not in {r.sweep_id for r in every} and not _sweep_exists(database, sweep):
+                raise ConfigError(f"no sweep {sweep} in {display_url(db)}")
+            run_ids = [r.id for r in every if r.sweep_id == sweep]
+        chosen = list(dict.fromkeys(run_ids or []))
+        for run_id in chosen:
+            if run_id not in known:
+                database.run(run_id)  # the one-line "no run N" error
+            run = known[run_id]
+            if run.status == "running" and not is_stale(run):
+                raise ConfigError(f"run {run_id} is running (process {run.pid} on {run.host}); stop it first")
+            partners = [r.id for r in every if r.checkpoint and r.checkpoint == run.checkpoint and r.id not in chosen]
+            if partners:
+                raise ConfigError(f"run {run_id} was trained stacked with runs {', '.join(map(str, partners))} and "
+                                  f"shares their checkpoint; delete them together")
+    what = f"sweep {sweep} and its {len(chosen)} run(s)" if sweep is not None else f"run(s) {', '.join(map(str, chosen))}"
+    if not yes and not typer.confirm(f"Delete {what}, with their evaluations, checkpoints and policies, "
+                                     f"from {display_url(db)}?", default=False):
+        console.print("nothing deleted")
+        raise typer.Exit(1)
+    with user_errors():
+        files = database.delete_runs(chosen, sweep)
+    removed = [path for path in files if path.exists()]
+    for path in removed:
+        path.unlink(missing_ok=True)
+    console.print(f"deleted {what} and {len(removed)} file(s)")
+
+
+def _sweep_exists(database: Database, sweep_id: int) -> bool:
+    with database.session() as session:
+        return session.get(Sweep, sweep_id) is not None

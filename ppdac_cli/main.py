@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
-from ppdac_cli import bench, compare, inspect, plot, privacy, reproduce, run, sweep
+from ppdac_core import __version__
+
+from ppdac_cli import bench, compare, evaluate, inspect, plot, privacy, reproduce, run, sweep
 from ppdac_cli.common import guarded
 
 app = typer.Typer(
@@ -27,10 +31,28 @@ COMMANDS = {
     "bench": bench.bench,
     "reproduce": reproduce.reproduce,
     "compare": compare.compare,
+    "delete": inspect.delete,
+    "eval": evaluate.eval_,
+    "render": evaluate.render,
 }
 """Each command by its name; every one is guarded, so an error that escapes it is one line, never a traceback."""
 for name, command in COMMANDS.items():
     app.command(name)(guarded(command))
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"ppdac {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print ppdac's version and exit.")
+    ] = False,
+) -> None:
+    """Privacy-preserving decentralized actor-critic: train, sweep, plot and account for privacy."""
 
 
 def main() -> None:

@@ -37,6 +37,7 @@ from ppdac_core.report import (
 )
 from ppdac_core.stats import Estimator
 from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale, sqlite_file
+from ppdac_core.tensorboard import export_runs, require_tensorboard
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
 DEFAULT_FORMATS = ("png", "svg")
@@ -193,12 +194,23 @@ def export(
     sweep: SweepOption = None,
     out: Annotated[Path, typer.Option("--out", help="CSV file to write.")] = Path("results/plots/curves.csv"),
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing files (never the database).")] = False,
+    tensorboard: Annotated[
+        Optional[Path], typer.Option("--tensorboard", help="Instead of CSV: TensorBoard logs of the selected runs here.")
+    ] = None,
     db: DbOption = DEFAULT_DB,
     stat: StatOption = "mean",
     interval: IntervalOption = None,
 ) -> None:
     """Write the curves' numbers as CSV; with --sweep also its summary, to <out>-summary.csv."""
     est = estimator(stat, interval)
+    if tensorboard is not None:
+        with user_errors():
+            require_tensorboard()
+        selection = select_runs(db, env, algo, run, sweep)
+        runs = [r for g in selection.groups for r in g.runs]
+        export_runs(runs, tensorboard)
+        console.print(f"wrote TensorBoard logs of {len(runs)} runs under {tensorboard}", soft_wrap=True, highlight=False)
+        return
     summary = out.with_name(f"{out.stem}-summary.csv")
     for path in (out, summary) if sweep is not None else (out,):
         check_output_file(path, force, db)

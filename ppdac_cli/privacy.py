@@ -14,9 +14,12 @@ import typer
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail, user_errors
+from ppdac_core.accounting import DEFAULT_DELTA, NEIGHBOURING, basic_epsilon, pld_epsilon, rdp_epsilon
 from ppdac_core.privacy import composed_epsilon, epsilon, truthful_probability
 from ppdac_core.storage import Database, Run
 
+MOST_TIMES = 100_000
+"""More answers than any run gives one trajectory; the accountants take seconds at this count."""
 NO_ACCOUNT = {
     "iac": "shares nothing between agents: no privacy cost",
     "seac": "shares raw experience between agents: no privacy guarantee",
@@ -32,21 +35,41 @@ def privacy_eps(
     zeta: Annotated[
         Optional[list[float]], typer.Option("--zeta", help="Randomized-response probability ζ in [0, 1] (repeatable).")
     ] = None,
+    times: Annotated[Optional[int], typer.Option("--times", help="Answers about one trajectory, to compose.")] = None,
+    delta: Annotated[float, typer.Option("--delta", help="δ of the tight ε(δ) (PLD and RDP accountants).")] = DEFAULT_DELTA,
     run_id: Annotated[Optional[int], typer.Option("--run", help="A recorded run whose privacy account to print.")] = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Print the ε-local differential privacy of one ranking answer for ζ, or a run's per-agent account."""
+    """Print the ε of ranking answers for ζ (one, or --times K composed), or a run's per-agent account."""
     if not zeta and run_id is None:
         raise fail("give --zeta Z (repeatable) or --run RUN")
     for z in zeta or []:
         if not 0.0 <= z <= 1.0:
             raise fail(f"--zeta {z:g}; allowed: a number in [0, 1]")
-    if zeta:
+    if times is not None and not 1 <= times <= MOST_TIMES:
+        raise fail(f"--times {times}; allowed: an integer from 1 to {MOST_TIMES:,}")
+    if not 0.0 < delta < 1.0:
+        raise fail(f"--delta {delta:g}; allowed: a number in (0, 1)")
+    if zeta and times is not None:
+        _print_composed(zeta, times, delta)
+    elif zeta:
         _print_zetas(zeta)
     if run_id is not None:
         with user_errors():
             run = Database(db).run(run_id)
-        _print_run(run)
+        _print_run(run, delta)
+
+
+def _print_composed(zetas: list[float], times: int, delta: float) -> None:
+    table = Table(title=f"{times:,} answers about one trajectory: ε spent, three ways (δ = {delta:g})")
+    for column in ("ζ", "ε per answer", f"basic: {times}·ε", "tight PLD ε(δ)", "RDP ε(δ)"):
+        table.add_column(column, justify="right")
+    for z in zetas:
+        table.add_row(f"{z:g}", eps_text(epsilon(z)), eps_text(basic_epsilon(z, times)),
+                      eps_text(pld_epsilon(z, times, delta)), eps_text(rdp_epsilon(z, times, delta)))
+    console.print(table)
+    console.print(f"neighbouring datasets: {NEIGHBOURING} (dp-accounting REPLACE_ONE); where ε per answer is large "
+                  f"the tight figure equals the basic one", highlight=False, soft_wrap=True)
 
 
 def eps_text(value: float | None) -> str:
@@ -75,7 +98,7 @@ def _print_zetas(zetas: list[float]) -> None:
     console.print(table)
 
 
-def _print_run(run: Run) -> None:
+def _print_run(run: Run, delta: float) -> None:
     name = f"run {run.id} ({run.algo.upper()} on {run.env})"
     if run.algo in NO_ACCOUNT:
         console.print(f"{name} {NO_ACCOUNT[run.algo]}", highlight=False, soft_wrap=True)
@@ -86,27 +109,31 @@ def _print_run(run: Run) -> None:
         console.print(f"{name}{configured}: no privacy account recorded yet (it has no evaluation)", highlight=False, soft_wrap=True)
         return
     table = Table(title=f"{name}: privacy per agent")
-    for column in ("agent", "ζ", "ε per ranking", "rankings answered", "most rankings of one trajectory", "its composed ε (k·ε)"):
+    for column in ("agent", "ζ", "ε per ranking", "rankings answered", "most rankings of one trajectory",
+                   "its basic ε (k·ε)", f"its tight ε(δ = {delta:g})"):
         table.add_column(column, justify="right")
     for account in run.privacy:
         table.add_row(
             str(account.agent), f"{account.zeta:g}", eps_text(account.epsilon), f"{account.rankings:,}",
             f"{account.most_ranked:,}", eps_text(account.composed_epsilon),
+            eps_text(pld_epsilon(account.zeta, account.most_ranked, delta)),
         )
     console.print(table)
-    _print_histogram(run)
+    _print_histogram(run, delta)
+    console.print(f"neighbouring datasets: {NEIGHBOURING}", highlight=False, soft_wrap=True)
     console.print(ASSUMPTION, highlight=False, soft_wrap=True)
 
 
-def _print_histogram(run: Run) -> None:
+def _print_histogram(run: Run, delta: float) -> None:
     """How many trajectories were ranked how often, with each count's composed ε (every agent answered alike)."""
     account = run.privacy[0]
     if account.histogram is None:
         console.print("how often each trajectory was ranked: not recorded (run from before the histogram)", highlight=False)
         return
     table = Table(title="trajectories by times ranked (the same for every agent)")
-    for column in ("times ranked k", "trajectories", "composed ε (k·ε)"):
+    for column in ("times ranked k", "trajectories", "basic ε (k·ε)", f"tight ε(δ = {delta:g})"):
         table.add_column(column, justify="right")
     for times, count in sorted(account.histogram.items(), key=lambda item: int(item[0])):
-        table.add_row(times, f"{count:,}", eps_text(composed_epsilon(account.zeta, int(times))))
+        table.add_row(times, f"{count:,}", eps_text(composed_epsilon(account.zeta, int(times))),
+                      eps_text(pld_epsilon(account.zeta, int(times), delta)))
     console.print(table)

@@ -13,10 +13,12 @@ from ppdac_cli.common import (
     ConfigOption,
     DbOption,
     DeviceOption,
+    TensorBoardOption,
     check_can_record,
     check_count,
     console,
     fail,
+    tensorboard_dir,
     user_errors,
 )
 from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
@@ -45,6 +47,7 @@ def reproduce(
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = os.cpu_count() or 1,
     out: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("results/plots"),
     device: DeviceOption = "cpu",
+    tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
     stat: StatOption = "mean",
@@ -68,6 +71,7 @@ def reproduce(
         else:
             budget = "custom"
         resolve_device(device)
+        logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_memory(figure_configs(experiments, fig, steps, seeds), workers)
         folder = out / fig.name if fig.sweep is None else out
         check_output_folder(folder)
@@ -86,7 +90,7 @@ def reproduce(
             plan, database, db, workers, Backend.local, None,
             lambda: [r for r in database.runs(env=fig.env, evaluations=False) if r.config in wanted and r.status == "running"],
             lambda run: f"{run.algo} seed {run.seed} run {run.id}",
-            device,
+            device, logs,
         )
         if failed:
             raise fail(f"{fig.name}: {failed}; run the same command again to resume")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -14,9 +15,11 @@ from ppdac_cli.common import (
     ConfigOption,
     DbOption,
     DeviceOption,
+    TensorBoardOption,
     check_can_record,
     console,
     err_console,
+    tensorboard_dir,
     user_errors,
 )
 from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
@@ -41,6 +44,7 @@ def run(
         Optional[list[str]], typer.Option("--set", help="Override any value: key=value (e.g. lr=3e-4, env.width=3).")
     ] = None,
     device: DeviceOption = "cpu",
+    tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
 ) -> None:
@@ -53,7 +57,9 @@ def run(
             if value is not None and algo != "ppdac":
                 raise ConfigError(f"--{key.replace('_', '-')} applies to --algo ppdac only, not {algo!r}")
         overrides |= {key: value for key, value in (flags | ppdac_flags).items() if value is not None}
-        run_config = load_experiments(config).resolve(algo, env, overrides)
+        experiments = load_experiments(config)
+        run_config = experiments.resolve(algo, env, overrides)
+        logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         resolve_device(device)
         check_memory([run_config])
         database = Database(db)
@@ -62,16 +68,18 @@ def run(
         f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/], seed {run_config.train.seed}, "
         f"{run_config.train.steps:,} steps -> {display_url(db)}"
     )
-    show_results(train_with_progress([run_config], database, db, device=device))
+    show_results(train_with_progress([run_config], database, db, device=device, tensorboard=logs))
 
 
 def resume(
     run_id: Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")],
     device: DeviceOption = "cpu",
+    tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Continue an interrupted, failed or stale run from its last checkpoint, exactly as if it had not stopped."""
     with user_errors():
+        logs = tensorboard_dir(tensorboard, "")
         resolve_device(device)
         database = Database(db)
         run = database.run(run_id)
@@ -92,7 +100,7 @@ def resume(
         configs = [RunConfig.from_json(r.config) for r in group]
     names = ", ".join(str(r.id) for r in group)
     console.print(f"resuming run(s) {names} from {path} at step {run.steps_done:,}")
-    show_results(train_with_progress(configs, database, db, [r.id for r in group], device))
+    show_results(train_with_progress(configs, database, db, [r.id for r in group], device, logs))
 
 
 def train_with_progress(
@@ -101,6 +109,7 @@ def train_with_progress(
     db: str,
     resume: list[int] | None = None,
     device: str = "cpu",
+    tensorboard: Path | None = None,
 ) -> list[TrainResult]:
     """Train (or resume) with a progress bar; Ctrl-C or SIGTERM checkpoints and exits non-zero."""
     bar = Progress(
@@ -121,7 +130,8 @@ def train_with_progress(
             bar.update(task, completed=p.steps, speed=p.steps_per_second, latest=latest)
 
         try:
-            return train_group(configs, database, report, checkpoints=True, stop=stop, resume=resume, device=device)
+            return train_group(configs, database, report, checkpoints=True, stop=stop, resume=resume, device=device,
+                               tensorboard=tensorboard)
         except Interrupted as stopped:
             bar.stop()
             first = stopped.run_ids[0]

@@ -6,6 +6,7 @@ import dataclasses
 import math
 import os
 import threading
+from pathlib import Path
 from collections.abc import Callable, Sequence
 from enum import Enum
 from typing import Annotated, Optional
@@ -20,10 +21,12 @@ from ppdac_cli.common import (
     ConfigOption,
     DbOption,
     DeviceOption,
+    TensorBoardOption,
     check_can_record,
     check_count,
     console,
     fail,
+    tensorboard_dir,
     user_errors,
 )
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
@@ -66,6 +69,7 @@ def sweep(
     backend: Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")] = Backend.local,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (with --backend ray; default: a local Ray).")] = None,
     device: DeviceOption = "cpu",
+    tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
 ) -> None:
@@ -86,6 +90,7 @@ def sweep(
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         resolve_device(device)
+        logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_memory([config for _, config in sweep_configs(experiments, spec)], workers)
         database = Database(db)
         check_can_record(database)
@@ -100,7 +105,7 @@ def sweep(
         plan, database, db, workers, backend, address,
         lambda: sweep_progress(database, plan.sweep_id),
         lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}",
-        device,
+        device, logs,
     )
     if failed:
         raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
@@ -126,6 +131,7 @@ def execute_plan(
     runs: Callable[[], Sequence[Run]],
     label: Callable[[Run], str],
     device: str = "cpu",
+    tensorboard: Path | None = None,
 ) -> str | None:
     """Run a plan's jobs in the background with a progress bar per run (read from the database).
 
@@ -134,6 +140,7 @@ def execute_plan(
     unfinished: list[str] = []
     errors: list[BaseException] = []
     stop = StopRequest()
+    logs = str(tensorboard) if tensorboard is not None else None
 
     def on_done(job: Job, statuses: list[str]) -> None:
         unfinished.extend(s for s in statuses if s != "finished")
@@ -141,9 +148,9 @@ def execute_plan(
     def execute() -> None:
         try:
             if backend is Backend.ray:
-                run_ray(plan, db, address, on_done, device)
+                run_ray(plan, db, address, on_done, device, logs)
             else:
-                run_local(plan, db, workers, on_done, device, stop)
+                run_local(plan, db, workers, on_done, device, stop, logs)
         except BaseException as err:  # reported by the main thread below
             errors.append(err)
 

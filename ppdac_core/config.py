@@ -477,6 +477,14 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class TensorBoardConfig:
+    """Live TensorBoard logs of every run, on by default when `dir` is set (`--tensorboard DIR` overrides)."""
+
+    dir: str = ""
+    """Folder of the logs, one TensorBoard run per ppdac run; empty: off."""
+
+
+@dataclass(frozen=True)
 class Experiments:
     """The contents of experiments.toml: defaults, algorithms and environment presets."""
 
@@ -485,6 +493,7 @@ class Experiments:
     algos: Mapping[str, AlgoConfig]
     envs: Mapping[str, EnvPreset]
     sweeps: Mapping[str, SweepConfig] = field(default_factory=dict)
+    tensorboard: TensorBoardConfig = TensorBoardConfig()
 
     def resolve(
         self, algo: str, env: str, overrides: Mapping[str, Any] = types.MappingProxyType({})
@@ -544,7 +553,13 @@ def _check_protocol_can_run(config: RunConfig, where: str) -> None:
             f"{p.pairs_per_update} needs {needed}; allowed: server_capacity >= "
             f"{copies * m * math.ceil(needed / copies)}, or pairs_per_update <= {held // 2}"
         )
-    per_copy = math.ceil(train.steps / train.batch_steps) * train.n_steps
+    last_update = math.ceil(train.steps / train.batch_steps) * train.batch_steps
+    if last_update < train.warmup_steps:
+        raise ConfigError(
+            f"{where}: ppdac would never rank: steps = {train.steps} ends before the first update at warmup_steps = "
+            f"{train.warmup_steps}; allowed: steps >= warmup_steps"
+        )
+    per_copy = last_update // copies
     collected = per_copy // m * copies
     if collected < needed:
         raise ConfigError(
@@ -607,7 +622,7 @@ def load_experiments(path: Path | None = None) -> Experiments:
         ) from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{where}: not valid TOML ({err})") from None
-    allowed_top = {"train", "algos", "envs", "sweeps"}
+    allowed_top = {"train", "algos", "envs", "sweeps", "tensorboard"}
     for key in data:
         if key not in allowed_top:
             raise ConfigError(f"{where}: unknown table [{key}]; allowed: {', '.join(sorted(allowed_top))}")
@@ -630,7 +645,8 @@ def load_experiments(path: Path | None = None) -> Experiments:
         name: _sweep(name, _table(table, f"sweeps.{name}", where), envs, where)
         for name, table in tables["sweeps"].items()
     }
-    return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=sweeps)
+    tensorboard = build(TensorBoardConfig, tables["tensorboard"], where, "tensorboard.")
+    return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=sweeps, tensorboard=tensorboard)
 
 
 def _sweep(name: str, table: Mapping[str, Any], envs: Mapping[str, EnvPreset], where: str) -> SweepConfig:

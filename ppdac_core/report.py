@@ -127,10 +127,10 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
     groups = []
     for env, algo in dict.fromkeys((k[0], k[1]) for k in members):
         keys = [k for k in members if k[:2] == (env, algo)]
-        varying = _varying([flats[k] for k in keys], ALWAYS_NAMED.get(algo, ()))
+        varying = varying_keys([flats[k] for k in keys], ALWAYS_NAMED.get(algo, ()))
         for k in keys:
             group = tuple(sorted(members[k], key=lambda r: r.seed))
-            differs = tuple((_name(name, varying), flats[k].get(name, "—")) for name in varying)
+            differs = tuple((setting_name(name, varying), flats[k].get(name, "—")) for name in varying)
             first = group[0]
             if first.sweep_id in sweep_params and first.sweep_value is not None:
                 param, value = sweep_params[first.sweep_id], float(first.sweep_value)
@@ -147,7 +147,7 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
     return sorted(groups, key=sort_key)
 
 
-def _varying(flats: Sequence[Mapping[str, Any]], always: Sequence[str]) -> list[str]:
+def varying_keys(flats: Sequence[Mapping[str, Any]], always: Sequence[str]) -> list[str]:
     """The keys whose values are not the same in every one of `flats` (and `always`), params first, then train, env."""
     keys = {key for flat in flats for key in flat}
     varying = [key for key in keys if len({json.dumps(f.get(key), default=str) for f in flats}) > 1 or key in always]
@@ -159,7 +159,7 @@ def _varying(flats: Sequence[Mapping[str, Any]], always: Sequence[str]) -> list[
     return sorted(varying, key=rank)
 
 
-def _name(key: str, varying: Sequence[str]) -> str:
+def setting_name(key: str, varying: Sequence[str]) -> str:
     """A key's last part (`zeta`), or all of it where that part alone would be ambiguous."""
     last = key.rsplit(".", 1)[-1]
     return last if sum(1 for k in varying if k.rsplit(".", 1)[-1] == last) == 1 else key

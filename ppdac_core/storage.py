@@ -177,6 +177,9 @@ class Run(Base):
     privacy: Mapped[list[PrivacyAccount]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="PrivacyAccount.agent"
     )
+    policy_evaluations: Mapped[list[PolicyEvaluation]] = relationship(
+        back_populates="run", cascade="all, delete-orphan", order_by="PolicyEvaluation.id"
+    )
 
 
 class Evaluation(Base):
@@ -217,6 +220,28 @@ class PrivacyAccount(Base):
     histogram: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     """How often trajectories were ranked: times ranked (as a string) -> number of trajectories."""
     run: Mapped[Run] = relationship(back_populates="privacy")
+
+
+class PolicyEvaluation(Base):
+    """A stored policy re-evaluated after training (`ppdac eval`): kept apart from the training curve."""
+
+    __tablename__ = "policy_evaluations"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    source: Mapped[str] = mapped_column(String(64))
+    """Which weights: the final policy, or a checkpoint's."""
+    policy_steps: Mapped[int] = mapped_column(Integer)
+    """Training steps behind the weights evaluated."""
+    episodes: Mapped[int] = mapped_column(Integer)
+    seed: Mapped[int] = mapped_column(Integer)
+    mean_return: Mapped[float] = mapped_column(Float)
+    """Total return (summed over agents), averaged over episodes."""
+    half_width: Mapped[float | None] = mapped_column(Float)
+    """Half-width of its 95% Student-t interval; NULL for one episode."""
+    agent_returns: Mapped[list[float]] = mapped_column(JSON)
+    agent_half_widths: Mapped[list[float]] = mapped_column(JSON)
+    run: Mapped[Run] = relationship(back_populates="policy_evaluations")
 
 
 @dataclass(frozen=True)
@@ -345,6 +370,29 @@ class Database:
             session.get_one(Run, run_id).policy = name
             session.commit()
 
+    def delete_runs(self, run_ids: Sequence[int], sweep_id: int | None = None) -> list[Path]:
+        """Remove runs with everything recorded of them (and the sweep, if given) in one transaction.
+
+        Returns their checkpoint and policy files, for the caller to remove once the rows are gone.
+        """
+        with self.session() as session:
+            runs = session.scalars(select(Run).where(Run.id.in_(run_ids))).all()
+            files = [path for run in runs for path in (self.checkpoint_path(run),
+                     self.policy_dir / Path(run.policy).name if run.policy else None) if path is not None]
+            for run in runs:
+                session.delete(run)
+            if sweep_id is not None:
+                session.execute(delete(Sweep).where(Sweep.id == sweep_id))
+            session.commit()
+        return list(dict.fromkeys(files))
+
+    def add_policy_evaluation(self, row: PolicyEvaluation) -> int:
+        """Record a re-evaluation of a stored policy; returns its id."""
+        with self.session() as session:
+            session.add(row)
+            session.commit()
+            return row.id
+
     def reopen(self, run_ids: Sequence[int], step: int) -> None:
         """Mark runs running again from `step` in this process, dropping any evaluation recorded after it."""
         with self.session() as session:
@@ -426,7 +474,7 @@ class Database:
         with self.session() as session:
             query = select(Run).order_by(Run.id)
             if evaluations:
-                query = query.options(selectinload(Run.evaluations))
+                query = query.options(selectinload(Run.evaluations), selectinload(Run.privacy))
             if algo is not None:
                 query = query.where(Run.algo == algo)
             if env is not None:
@@ -438,7 +486,9 @@ class Database:
         with self.session() as session:
             run = None
             if 0 < run_id <= MAX_ID:
-                run = session.get(Run, run_id, options=[selectinload(Run.evaluations), selectinload(Run.privacy)])
+                run = session.get(Run, run_id, options=[
+                    selectinload(Run.evaluations), selectinload(Run.privacy), selectinload(Run.policy_evaluations),
+                ])
             if run is None:
                 last = session.scalars(select(Run.id).order_by(Run.id.desc()).limit(1)).first()
                 known = f"runs 1 to {last}" if last else "no runs yet"

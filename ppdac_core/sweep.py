@@ -19,6 +19,7 @@ import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
+from pathlib import Path
 
 from sqlalchemy import select
 
@@ -209,7 +210,9 @@ def _exit_when_idle() -> None:
         os._exit(0)
 
 
-def run_job(job: Job, db_url: str, sweep_id: int | None, device: str = "cpu") -> list[str]:
+def run_job(
+    job: Job, db_url: str, sweep_id: int | None, device: str = "cpu", tensorboard: str | None = None
+) -> list[str]:
     """Train (or resume) one job's stacked group into the database at `db_url`, with checkpoints.
 
     Returns the runs' statuses. A group whose checkpoint turns out unusable is
@@ -218,17 +221,18 @@ def run_job(job: Job, db_url: str, sweep_id: int | None, device: str = "cpu") ->
     configs = [RunConfig.from_json(text) for text in job.configs]
     sweep = (sweep_id, job.values) if sweep_id is not None else None
     db = Database(db_url)
+    options = {"sweep": sweep, "checkpoints": True, "stop": WORKER_STOP, "device": device,
+               "tensorboard": Path(tensorboard) if tensorboard else None}
     with WORKER_BUSY:
         if WORKER_STOP():
             return ["interrupted"] * len(configs)
         try:
             try:
-                results = train_group(configs, db, sweep=sweep, checkpoints=True, stop=WORKER_STOP,
-                                      resume=job.resume or None, device=device)
+                results = train_group(configs, db, resume=job.resume or None, **options)
             except CheckpointError:
                 if not job.resume:
                     raise
-                results = train_group(configs, db, sweep=sweep, checkpoints=True, stop=WORKER_STOP, device=device)
+                results = train_group(configs, db, **options)
         except Interrupted:
             return ["interrupted"] * len(configs)
         return [r.status for r in results]
@@ -241,6 +245,7 @@ def run_local(
     on_done: Callable[[Job, list[str]], None],
     device: str = "cpu",
     stop: Callable[[], bool] | None = None,
+    tensorboard: str | None = None,
 ) -> None:
     """Run the plan's jobs in `workers` fresh processes; when `stop()` turns true, stop them cleanly.
 
@@ -251,7 +256,7 @@ def run_local(
     """
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker)
-    futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device): job for job in plan.jobs}
+    futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
     pending = set(futures)
 
     def stop_workers() -> None:
@@ -277,7 +282,12 @@ def run_local(
 
 
 def run_ray(
-    plan: Plan, db_url: str, address: str | None, on_done: Callable[[Job, list[str]], None], device: str = "cpu"
+    plan: Plan,
+    db_url: str,
+    address: str | None,
+    on_done: Callable[[Job, list[str]], None],
+    device: str = "cpu",
+    tensorboard: str | None = None,
 ) -> None:
     """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance).
 
@@ -289,7 +299,7 @@ def run_ray(
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
     try:
         remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0)(run_job)
-        pending = {remote.remote(job, db_url, plan.sweep_id, device): job for job in plan.jobs}
+        pending = {remote.remote(job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:

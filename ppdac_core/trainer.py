@@ -36,6 +36,7 @@ from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.rollout import Rollout, RolloutBuffer
 from ppdac_core.storage import Database, EvalResult, Run
+from ppdac_core.tensorboard import TensorBoardLog, run_name
 
 PER_RUN_PARAMS = ("lam", "rho", "zeta")
 """Algorithm values that may differ between the runs of one stacked group."""
@@ -276,9 +277,7 @@ class Trainer:
 
     def act(self, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int) -> np.ndarray:
         """Every run's actions (R*B, N) for observations (R*B, N, D), with counter-based noise."""
-        counters = np.full(len(keys), counter, np.uint64)
-        noise = rng.uniform(keys, counters, site=0, shape=(layout.agents, self.env.num_actions))
-        return layout.to_env(self.algo.act(layout.to_members(obs), layout.to_members(noise)))
+        return act(self.algo, layout, obs, keys, counter, self.env.num_actions)
 
     def collect(self) -> None:
         """Fill the rollout buffer with n_steps steps of every copy of every run."""
@@ -305,17 +304,7 @@ class Trainer:
         seeds = [eval_seed(seed, self.evals_done) for seed in self.seeds]
         self.evals_done += 1
         layout, env = self.eval_layout, self.eval_env
-        keys = rng.stream_keys(seeds, layout.copies, ACTION_NOISE)
-        obs, _ = env.reset(seed=seeds)
-        totals = np.zeros((env.num_envs, env.num_agents))
-        running = np.ones(env.num_envs, bool)
-        t = 0
-        while running.any():
-            obs, rewards, terminated, truncated, _ = env.step(self.act(layout, obs, keys, t))
-            totals += rewards * running[:, None]
-            running &= ~(terminated | truncated)
-            t += 1
-        per_run = totals.reshape(layout.runs, layout.copies, env.num_agents)
+        per_run = play_episodes(self.algo, env, layout, seeds).reshape(layout.runs, layout.copies, env.num_agents)
         return [
             EvalResult(
                 episodes=layout.copies,
@@ -325,6 +314,41 @@ class Trainer:
             )
             for run in per_run
         ]
+
+
+def act(algo: ActorCritic, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int, actions: int) -> np.ndarray:
+    """Every run's sampled actions (R*B, N) for observations (R*B, N, D), from counter-based noise."""
+    counters = np.full(len(keys), counter, np.uint64)
+    noise = rng.uniform(keys, counters, site=0, shape=(layout.agents, actions))
+    return layout.to_env(algo.act(layout.to_members(obs), layout.to_members(noise)))
+
+
+def play_episodes(
+    algo: ActorCritic,
+    env: VecEnv,
+    layout: RunLayout,
+    seeds: Sequence[int],
+    before_step: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+) -> np.ndarray:
+    """One episode in every copy of `env`, each run's copies seeded by its seed: per-agent totals (R*B, N).
+
+    `before_step(t, running, totals)` sees the environment before each step
+    (for drawing episodes); a copy's episode ends at its first termination or
+    truncation.
+    """
+    keys = rng.stream_keys(seeds, layout.copies, ACTION_NOISE)
+    obs, _ = env.reset(seed=list(seeds))
+    totals = np.zeros((env.num_envs, env.num_agents))
+    running = np.ones(env.num_envs, bool)
+    t = 0
+    while running.any():
+        if before_step is not None:
+            before_step(t, running, totals)
+        obs, rewards, terminated, truncated, _ = env.step(act(algo, layout, obs, keys, t, env.num_actions))
+        totals += rewards * running[:, None]
+        running &= ~(terminated | truncated)
+        t += 1
+    return totals
 
 
 def _per_run(metrics: dict[str, torch.Tensor], runs: int) -> list[dict[str, float]]:
@@ -344,6 +368,7 @@ def train_group(
     stop: Callable[[], bool] | None = None,
     resume: Sequence[int] | None = None,
     device: torch.device | str = "cpu",
+    tensorboard: Path | None = None,
 ) -> list[TrainResult]:
     """Train a group of runs to their step budget, recording each in `db`.
 
@@ -354,7 +379,8 @@ def train_group(
     of a checkpointed group to continue exactly where its checkpoint left off;
     a checkpoint that is unreadable or not this group's is a CheckpointError
     and changes nothing. The learner runs on `device`; environments and acting
-    stay on the CPU. Every run that finishes keeps its final policy.
+    stay on the CPU. Every run that finishes keeps its final policy. With
+    `tensorboard`, every evaluation is also logged live under that folder.
 
     A run whose loss turns NaN or infinite is marked failed at that step and
     recorded no further; the others go on (their members never mix). Ctrl-C or
@@ -389,6 +415,12 @@ def train_group(
         db.reopen(run_ids, trainer.steps)
     elif path is not None:
         db.set_checkpoint(run_ids, path.name)
+    log = None
+    if tensorboard is not None:
+        log = TensorBoardLog(tensorboard, [
+            run_name(i, c, (sweep[0], sweep[1][r]) if sweep else _stored_sweep(db, i))
+            for r, (i, c) in enumerate(zip(run_ids, configs))
+        ])
     identity = {"format": CHECKPOINT_FORMAT, "db_id": db.db_id, "run_ids": run_ids, "configs": _stored_configs(db, run_ids)}
 
     def checkpoint() -> None:
@@ -427,6 +459,8 @@ def train_group(
                         time.perf_counter() - start, accounts[r],
                     )
                     result.evaluations.append((trainer.steps, evaluations[r]))
+                    if log is not None:
+                        log.log(r, trainer.steps, evaluations[r], diagnostics[r], accounts[r])
                 if update < updates - 1:
                     checkpoint()
             for result in results:
@@ -459,6 +493,9 @@ def train_group(
     except Exception as err:
         _close(results, "failed", f"{type(err).__name__}: {err}", db, start)
         raise
+    finally:
+        if log is not None:
+            log.close()
     _close(results, "finished", None, db, start)
     if path is not None:
         path.unlink(missing_ok=True)
@@ -484,6 +521,15 @@ def _resume_state(trainer: Trainer, db: Database, run_ids: list[int], configs: S
             f"checkpoint {path} does not fit runs {run_ids}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
         ) from None
     return state
+
+
+def _stored_sweep(db: Database, run_id: int) -> tuple[int, float] | None:
+    """A resumed run's sweep and swept value, for its TensorBoard name."""
+    with db.session() as session:
+        run = session.get(Run, run_id)
+        if run is None or run.sweep_id is None or run.sweep_value is None:
+            return None
+        return run.sweep_id, run.sweep_value
 
 
 def _stored_configs(db: Database, run_ids: Sequence[int]) -> list[str]:

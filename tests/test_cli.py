@@ -22,7 +22,7 @@ def test_run_then_runs_and_show(db_url: str) -> None:
     listing = invoke("runs", "--db", db_url)
     assert listing.exit_code == 0 and "coin2" in listing.output and "finished" in listing.output
     shown = invoke("show", "1", "--db", db_url)
-    assert shown.exit_code == 0 and "2,000" in shown.output and '"seed": 1' in shown.output
+    assert shown.exit_code == 0 and "2,000" in shown.output and "seed 1" in shown.output and "lr=0.0001" in shown.output
 
 
 def test_set_overrides_are_recorded(db_url: str) -> None:

@@ -53,8 +53,8 @@ def test_configs_are_frozen() -> None:
 
 def test_overrides_reach_train_algo_and_env() -> None:
     experiments = load_experiments(REPO / "experiments.toml")
-    run = experiments.resolve("ppdac", "coin2", {"steps": 800, "zeta": 0.4, "env.width": 3, "train.lr": 0.01})
-    assert (run.train.steps, run.params.zeta, run.env.width, run.train.lr) == (800, 0.4, 3, 0.01)
+    run = experiments.resolve("ppdac", "coin2", {"steps": 1200, "zeta": 0.4, "env.width": 3, "train.lr": 0.01})
+    assert (run.train.steps, run.params.zeta, run.env.width, run.train.lr) == (1200, 0.4, 3, 0.01)
 
 
 def test_json_round_trip_recreates_the_config() -> None:

@@ -189,7 +189,8 @@ def test_plot_refuses_a_seed_counted_twice(experiments: Experiments, db_url: str
     (["--trajectory-length", "100000"], "the server holds 4 trajectories, and pairs_per_update = 32 needs 64"),
     (["--set", "server_capacity=5"], "allowed: server_capacity >= 640, or pairs_per_update <= 2"),
     (["--set", "pairs_per_update=100000"], "pairs_per_update <= 500"),
-    (["--steps", "600"], "steps = 600 gives each of 4 copies 150 steps, 60 trajectories of 10"),
+    (["--steps", "600", "--set", "warmup_steps=100"], "steps = 600 gives each of 4 copies 150 steps, 60 trajectories"),
+    (["--steps", "900"], "steps = 900 ends before the first update at warmup_steps = 1000"),
 ])
 def test_ppdac_that_could_never_rank_is_refused_before_anything_is_written(
     flags: list[str], expected: str, db_url: str

@@ -839,7 +839,10 @@ def ppdac_refusal(train: Any, params: Any, agents: int) -> str | None:
     copies, m, needed = train.num_envs, params.trajectory_length, 2 * params.pairs_per_update
     if max(params.server_capacity // copies, m) // m * copies < needed:
         return "would never rank"
-    if math.ceil(train.steps / (copies * train.n_steps)) * train.n_steps // m * copies < needed:
+    updates = math.ceil(train.steps / (copies * train.n_steps))
+    if updates * copies * train.n_steps < train.warmup_steps:
+        return "would never rank"
+    if updates * train.n_steps // m * copies < needed:
         return "would never rank"
     return None
 

@@ -16,10 +16,10 @@ runner = CliRunner()
 
 
 def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path) -> None:
-    args = ["reproduce", "fig3a", "--steps", "700", "--seeds", "1", "--workers", "2", "--out", str(tmp_path), "--db", db_url]
+    args = ["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--workers", "2", "--out", str(tmp_path), "--db", db_url]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
-    assert "6 runs on coin2 at 700 steps each" in " ".join(first.output.split())
+    assert "6 runs on coin2 at 1,100 steps each" in " ".join(first.output.split())
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
         rows = raw.execute("select algo, status from runs order by id").fetchall()
     assert sorted(a for a, _ in rows) == ["iac", "ppdac", "ppdac", "ppdac", "ppdac", "seac"]

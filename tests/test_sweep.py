@@ -13,7 +13,7 @@ from ppdac_core.reproduce import FIGURES, figure_runs
 from ppdac_core.sweep import pack, plan_sweep, run_local
 
 runner = CliRunner()
-TINY = {"steps": 900, "eval_every": 300}
+TINY = {"steps": 1200, "eval_every": 400}
 
 
 def tiny_sweep(param: str = "lambda", values: tuple[float, ...] = (0.0, 1.0), seeds: int = 2) -> SweepConfig:
@@ -59,7 +59,7 @@ def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiment
 
 
 def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: str) -> None:
-    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "900", "--eval-every", "300", "--workers", "1", "--db", db_url]
+    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "1200", "--eval-every", "400", "--workers", "1", "--db", db_url]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     assert "0/4 runs already finished" in " ".join(first.output.split())
@@ -94,7 +94,7 @@ def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: 
 
 def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path: Path) -> None:
     pytest.importorskip("ray")
-    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "800", "--eval-every", "400", "--backend", "ray", "--db", db_url]
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "500", "--backend", "ray", "--db", db_url]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert len(evaluations(db_url)) == 4

@@ -40,7 +40,7 @@ def test_a_sweep_with_another_configuration_reuses_no_run(db_url: str, tmp_path:
 
 def test_many_small_sweeps_in_a_row_never_hang(db_url: str) -> None:
     for seeds in range(1, 5):  # a worker forked from the polling parent used to deadlock about 1 in 9
-        args = ["sweep", "rho", "--values", "0,1", "--seeds", str(seeds), "--steps", "700", "--eval-every", "700",
+        args = ["sweep", "rho", "--values", "0,1", "--seeds", str(seeds), "--steps", "1000", "--eval-every", "1000",
                 "--workers", "2", "--db", db_url]
         result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output

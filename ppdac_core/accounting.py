@@ -1,0 +1,94 @@
+"""Composition of PPDAC's randomized response through Google's dp-accounting (SPEC 3).
+
+One ranking answer is 3-ary randomized response with noise parameter ζ
+(dp-accounting's `RandomizedResponseDpEvent(ζ, 3)`), ε = ln((3 − 2ζ)/ζ). A
+trajectory ranked k times has answered k such queries about the same private
+data; basic composition charges k·ε, the privacy-loss-distribution (PLD)
+accountant the tight ε(δ), and the Rényi (RDP) accountant a bound between.
+
+The neighbouring relation is REPLACE_ONE: two private datasets of one agent are
+neighbours when its data on one trajectory (observations, actions, rewards of
+those m steps) is changed. Composition is over the rankings of that trajectory
+only, since distinct trajectories are distinct steps.
+
+dp-accounting 0.6.0's `compose(event, count=k)` returned the single-answer ε;
+everything here composes by the PLD's own self-composition (checked against a
+loop of k compositions in the tests).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+from ppdac_core.privacy import epsilon
+
+NEIGHBOURING = "replace one: an agent's data on one trajectory changed"
+DEFAULT_DELTA = 1e-6
+BUCKETS = 3
+"""The answers 0, 0.5 and 1."""
+
+
+def _check(zeta: float, times: int, delta: float) -> None:
+    if not 0.0 <= zeta <= 1.0:
+        raise ValueError(f"zeta = {zeta}; allowed: a number in [0, 1]")
+    if times < 0:
+        raise ValueError(f"times = {times}; allowed: an integer >= 0")
+    if not 0.0 < delta < 1.0:
+        raise ValueError(f"delta = {delta}; allowed: a number in (0, 1)")
+
+
+def basic_epsilon(zeta: float, times: int) -> float:
+    """k·ε: what `times` answers cost by basic sequential composition (∞ at ζ = 0)."""
+    return 0.0 if times == 0 else times * epsilon(zeta)
+
+
+@functools.lru_cache(maxsize=4096)
+def pld_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
+    """The tight ε(δ) of `times` answers, from the privacy-loss distribution of randomized response."""
+    _check(zeta, times, delta)
+    if times == 0 or zeta == 1.0:
+        return 0.0
+    if zeta == 0.0:
+        return math.inf
+    from dp_accounting.pld import privacy_loss_distribution
+
+    pld = privacy_loss_distribution.from_randomized_response(zeta, BUCKETS)
+    return float(pld.self_compose(times).get_epsilon_for_delta(delta)) if times > 1 else float(
+        pld.get_epsilon_for_delta(delta)
+    )
+
+
+@functools.lru_cache(maxsize=4096)
+def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
+    """ε(δ) of `times` answers by the Rényi accountant (a looser bound, for comparison)."""
+    _check(zeta, times, delta)
+    if times == 0 or zeta == 1.0:
+        return 0.0
+    if zeta == 0.0:
+        return math.inf
+    import dp_accounting
+    from dp_accounting import rdp
+
+    accountant = rdp.RdpAccountant(neighboring_relation=dp_accounting.NeighboringRelation.REPLACE_ONE)
+    accountant.compose(dp_accounting.SelfComposedDpEvent(
+        dp_accounting.RandomizedResponseDpEvent(noise_parameter=zeta, num_buckets=BUCKETS), times
+    ))
+    return float(accountant.get_epsilon(delta))
+
+
+def most_answers_within(zeta: float, budget: float, delta: float = DEFAULT_DELTA) -> int | float:
+    """The most answers about one trajectory whose tight ε(δ) stays within `budget` (∞ where every count does)."""
+    if zeta == 1.0:
+        return math.inf
+    if zeta == 0.0:
+        return 0
+    low, high = 0, 1
+    while pld_epsilon(zeta, high, delta) <= budget:
+        low, high = high, high * 2
+        if high > 2**20:
+            return math.inf
+    while high - low > 1:
+        middle = (low + high) // 2
+        low, high = (middle, high) if pld_epsilon(zeta, middle, delta) <= budget else (low, middle)
+    return low
