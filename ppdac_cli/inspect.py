@@ -128,7 +128,8 @@ def show(
                              "diagnostics": e.diagnostics} for e in run.evaluations],
             "privacy": [{"agent": p.agent, "zeta": p.zeta, "epsilon": p.epsilon, "rankings": p.rankings,
                          "most_ranked": p.most_ranked, "composed_epsilon": p.composed_epsilon,
-                         "histogram": p.histogram} for p in run.privacy],
+                         "delta": p.delta, "tight_epsilon": p.tight_epsilon, "histogram": p.histogram}
+                        for p in run.privacy],
             "policy_evaluations": [{"source": e.source, "policy_steps": e.policy_steps, "episodes": e.episodes,
                                     "seed": e.seed, "mean_return": e.mean_return, "half_width": e.half_width}
                                    for e in run.policy_evaluations],

@@ -28,6 +28,7 @@ COMMANDS = {
     "plot": plot.plot,
     "export": plot.export,
     "privacy-eps": privacy.privacy_eps,
+    "privacy-audit": privacy.privacy_audit,
     "bench": bench.bench,
     "reproduce": reproduce.reproduce,
     "compare": compare.compare,

@@ -13,8 +13,9 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
 from ppdac_core.accounting import DEFAULT_DELTA, NEIGHBOURING, basic_epsilon, pld_epsilon, rdp_epsilon
+from ppdac_core.config import load_experiments
 from ppdac_core.privacy import composed_epsilon, epsilon, truthful_probability
 from ppdac_core.storage import Database, Run
 
@@ -137,3 +138,35 @@ def _print_histogram(run: Run, delta: float) -> None:
         table.add_row(times, f"{count:,}", eps_text(composed_epsilon(account.zeta, int(times))),
                       eps_text(pld_epsilon(account.zeta, int(times), delta)))
     console.print(table)
+
+
+def privacy_audit(
+    zeta: Annotated[float, typer.Option("--zeta", help="Randomized-response probability ζ in [0, 1].")],
+    samples: Annotated[int, typer.Option(help="Answers collected under each of the two datasets.")] = 20_000,
+    confidence: Annotated[float, typer.Option(help="Confidence of the lower bound on ε.")] = 0.95,
+    config: ConfigOption = None,
+) -> None:
+    """Audit the answering path from outside: a lower confidence bound on its real ε; exit 1 if above the claim."""
+    from ppdac_core.audit import audit
+
+    if not 0.0 <= zeta <= 1.0:
+        raise fail(f"--zeta {zeta:g}; allowed: a number in [0, 1]")
+    if not 100 <= samples <= 10_000_000:
+        raise fail(f"--samples {samples}; allowed: an integer from 100 to 10,000,000")
+    if not 0.5 <= confidence < 1.0:
+        raise fail(f"--confidence {confidence:g}; allowed: a number in [0.5, 1)")
+    with user_errors():
+        result = audit(load_experiments(config), zeta, samples, confidence)
+    table = Table(title=f"ζ = {zeta:g}: answers of agent 0 to one query, {samples:,} under each dataset")
+    for column in ("answer", "D (truthful 0)", "D' (truthful 1)"):
+        table.add_column(column, justify="right")
+    for answer, (first, second) in result.counts.items():
+        table.add_row(answer, f"{first:,}", f"{second:,}")
+    console.print(table)
+    verdict = "VIOLATED: the mechanism leaks more than it claims" if result.violated else "consistent with the claim"
+    console.print(
+        f"ε lower bound ({confidence:.0%} confidence, Clopper–Pearson): {result.lower_bound:.4f}; "
+        f"claimed ε = {eps_text(result.claimed)}: {verdict}", highlight=False, soft_wrap=True,
+    )
+    if result.violated:
+        raise typer.Exit(1)

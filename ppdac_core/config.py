@@ -258,6 +258,8 @@ class PPDACConfig:
     """Reward estimators per agent."""
     coop_critic_coef: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
     """Weight of the cooperation critic loss."""
+    delta: float = field(default=1e-6, metadata=check(lambda d: 0 < d < 1, "a number in (0, 1)"))
+    """δ of the tight ε(δ) the run records for its most-ranked trajectory (privacy accounting only)."""
 
 
 AlgoConfig = Union[IACConfig, SEACConfig, PPDACConfig]

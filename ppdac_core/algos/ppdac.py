@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ppdac_core.accounting import pld_epsilon
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
 from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
@@ -231,6 +232,7 @@ class PPDAC(ActorCritic):
 
         `histogram` maps times ranked (as text, a JSON key) to how many trajectories
         were ranked that often; every agent of a run answered the same queries.
+        `tight_epsilon` is the most-ranked trajectory's ε(δ) by the PLD accountant.
         """
         accounts = []
         for params, server in zip(self.params, self.servers):
@@ -242,6 +244,8 @@ class PPDAC(ActorCritic):
                 "most_ranked": most,
                 "composed_epsilon": composed_epsilon(params.zeta, most),
                 "histogram": {str(k): int(n) for k, n in enumerate(server.histogram()) if n},
+                "delta": params.delta,
+                "tight_epsilon": pld_epsilon(params.zeta, most, params.delta),
             }
             accounts.append([{"agent": i, **row} for i in range(self.num_agents)])
         return accounts

@@ -1,0 +1,96 @@
+"""Privacy accounting through dp-accounting, runs' recorded ε(δ), and the black-box audit of the answering path."""
+
+import math
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from ppdac_cli.main import app
+from ppdac_core import algos
+from ppdac_core.accounting import basic_epsilon, most_answers_within, pld_epsilon, rdp_epsilon
+from ppdac_core.audit import audit, clopper_pearson
+from ppdac_core.config import Experiments
+from ppdac_core.privacy import epsilon
+from ppdac_core.storage import Database
+from ppdac_core.trainer import train_group
+
+runner = CliRunner()
+dp_accounting = pytest.importorskip("dp_accounting")
+
+
+@pytest.mark.parametrize("zeta", [0.05, 0.2, 0.4, 0.8, 0.95])
+def test_one_answer_costs_the_closed_form(zeta: float) -> None:
+    assert pld_epsilon(zeta, 1) == pytest.approx(math.log((3 - 2 * zeta) / zeta), abs=1e-3)
+    assert pld_epsilon(zeta, 1) == pytest.approx(epsilon(zeta), abs=1e-3)  # epsilon() is checked against OpenDP
+
+
+def test_composition_matches_dp_accounting_composing_in_a_loop() -> None:
+    accountant = dp_accounting.pld.PLDAccountant(neighboring_relation=dp_accounting.NeighboringRelation.REPLACE_ONE)
+    event = dp_accounting.RandomizedResponseDpEvent(noise_parameter=0.8, num_buckets=3)
+    for _ in range(12):
+        accountant.compose(event)
+    assert pld_epsilon(0.8, 12) == pytest.approx(accountant.get_epsilon(1e-6), rel=1e-6)
+
+
+@pytest.mark.parametrize(("zeta", "times", "tight"), [(0.8, 100, 31.737), (0.95, 25, 2.619), (0.4, 25, 42.618)])
+def test_tight_figures_and_where_they_gain_nothing(zeta: float, times: int, tight: float) -> None:
+    assert pld_epsilon(zeta, times) == pytest.approx(tight, abs=2e-3)
+    # the PLD is discretised pessimistically (by ~1e-3 here), so it may sit a hair above RDP where both are tight
+    assert pld_epsilon(zeta, times) <= rdp_epsilon(zeta, times) + 1e-2
+    assert rdp_epsilon(zeta, times) <= basic_epsilon(zeta, times) + 1e-6
+
+
+def test_edges_of_the_accountants() -> None:
+    assert pld_epsilon(0.0, 3) == math.inf and pld_epsilon(1.0, 3) == 0.0 and pld_epsilon(0.4, 0) == 0.0
+    assert pld_epsilon(0.8, 20, 1e-3) < pld_epsilon(0.8, 20, 1e-9)  # a smaller δ costs more ε
+    with pytest.raises(ValueError, match="delta = 1.5"):
+        pld_epsilon(0.4, 2, 1.5)
+
+
+@pytest.mark.parametrize(("zeta", "budget"), [(0.8, 10.0), (0.4, 5.0), (0.95, 1.0)])
+def test_most_answers_within_a_budget_is_the_boundary(zeta: float, budget: float) -> None:
+    k = most_answers_within(zeta, budget)
+    assert pld_epsilon(zeta, k) <= budget < pld_epsilon(zeta, k + 1)
+
+
+def test_runs_record_the_tight_epsilon_of_their_most_ranked_trajectory(experiments: Experiments, db_url: str) -> None:
+    config = experiments.resolve("ppdac", "coin2", {"steps": 3000, "eval_every": 3000, "eval_episodes": 4,
+                                                    "zeta": 0.8, "delta": 1e-5})
+    (result,) = train_group([config], Database(db_url))
+    account = Database(db_url).run(result.run_id).privacy[0]
+    assert account.most_ranked > 3 and account.delta == 1e-5
+    assert account.tight_epsilon == pytest.approx(pld_epsilon(0.8, account.most_ranked, 1e-5))
+    assert account.tight_epsilon < account.composed_epsilon == pytest.approx(account.most_ranked * epsilon(0.8))
+
+
+def test_privacy_eps_composes_three_ways_and_refuses_bad_counts() -> None:
+    result = runner.invoke(app, ["privacy-eps", "--zeta", "0.8", "--times", "100"])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 0 and "55.96" in text and "31.74" in text and "REPLACE_ONE" in text
+    for args, expected in ((["--times", "0"], "--times 0; allowed"), (["--times", "3", "--delta", "0"], "--delta 0")):
+        bad = runner.invoke(app, ["privacy-eps", "--zeta", "0.4", *args])
+        assert bad.exit_code == 2 and expected in bad.output
+
+
+def test_clopper_pearson_against_known_values() -> None:
+    low, high = clopper_pearson(5, 10, 0.025)  # the textbook two-sided 95% interval for 5 of 10
+    assert (low, high) == (pytest.approx(0.1871, abs=1e-4), pytest.approx(0.8129, abs=1e-4))
+    assert clopper_pearson(0, 10, 0.05)[0] == 0.0 and clopper_pearson(10, 10, 0.05)[1] == 1.0
+
+
+def test_the_audit_passes_the_real_mechanism(experiments: Experiments) -> None:
+    result = audit(experiments, 0.4, 20_000, 0.95)
+    assert not result.violated and 1.5 < result.lower_bound <= result.claimed
+    assert result.counts["0"][0] > 14_000 and result.counts["1"][1] > 14_000  # truthful answers dominate
+
+
+def test_the_audit_catches_a_mechanism_that_lies_half_as_often(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = algos.ppdac.randomized_response
+
+    def broken(answers: torch.Tensor, zeta: float, generator: torch.Generator) -> torch.Tensor:
+        return real(answers, zeta / 2, generator)
+
+    monkeypatch.setattr(algos.ppdac, "randomized_response", broken)
+    result = runner.invoke(app, ["privacy-audit", "--zeta", "0.4", "--samples", "20000"])
+    assert result.exit_code == 1 and "VIOLATED" in result.output
