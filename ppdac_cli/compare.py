@@ -19,7 +19,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail
 from ppdac_cli.plot import EnvOption, select_runs
-from ppdac_cli.statistics import IntervalOption, StatOption, estimator
+from ppdac_cli.statistics import IntervalOption, StatOption, estimator, span
 from ppdac_core.report import LAST_EVALUATIONS, METRICS, Group, seed_scores, settings
 from ppdac_core.stats import Comparison, Estimator, compare as compare_scores
 
@@ -125,8 +125,8 @@ def compare(
     result = compare_scores(scores[0], scores[1], est)
     console.print(comparison_table(sides, scores, result, est, metric))
     d, p = result.difference, result.improvement
-    console.print(f"difference A − B: {d[0]:.2f}, 95% interval {_span(d)} ({_difference_method(est)})", highlight=False)
-    console.print(f"P(A > B): {p[0]:.2f}, 95% interval {_span(p)} (percentile bootstrap; ties count half)", highlight=False)
+    console.print(f"difference A − B: {d[0]:.2f}, 95% interval {span(*d[1:])} ({_difference_method(est)})", highlight=False)
+    console.print(f"P(A > B): {p[0]:.2f}, 95% interval {span(*p[1:])} (percentile bootstrap; ties count half)", highlight=False)
 
 
 def comparison_table(
@@ -138,12 +138,8 @@ def comparison_table(
     for column in ("side", "curve", "seeds", est.name, "95% interval", "per seed"):
         table.add_column(column, justify="left" if column in ("side", "curve") else "right")
     for name, side, values, stat in zip("AB", sides, scores, (result.a, result.b)):
-        table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", _span(stat), " ".join(f"{v:.2f}" for v in values))
+        table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", span(*stat[1:]), " ".join(f"{v:.2f}" for v in values))
     return table
-
-
-def _span(bounds: Sequence[float]) -> str:
-    return "unknown (one seed)" if math.isnan(bounds[1]) else f"{bounds[1]:.2f} to {bounds[2]:.2f}"
 
 
 def _difference_method(est: Estimator) -> str:

@@ -21,6 +21,7 @@ from sqlalchemy.exc import ArgumentError
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, user_errors
 from ppdac_core.config import ALGO_CONFIGS
+from ppdac_core.grid import GRID, stored_points
 from ppdac_cli.statistics import IntervalOption, SeedLinesOption, StatOption, estimator
 from ppdac_core.report import (
     Group,
@@ -28,6 +29,7 @@ from ppdac_core.report import (
     curve,
     group_runs,
     render_curves,
+    render_grid,
     render_profile,
     render_sweep,
     summarize,
@@ -149,7 +151,19 @@ def draw(
         summaries = [summarize(g, estimator=est) for g in selection.groups]
         what = f"sweep {s.id}: {s.algo} on {s.env}, {len(curves)} values of {symbol(s.param)}"
         title = f"{s.env}: {s.algo.upper()} sweep over {symbol(s.param)} ({s.param})"
-        if images:
+        if s.param == GRID:
+            axes = s.axes or []
+            what = f"sweep {s.id}: {s.algo} on {s.env}, a grid of {len(curves)} points"
+            title = f"{s.env}: {s.algo.upper()} grid over {' × '.join(symbol(key) for key, _ in axes)}"
+        if images and s.param == GRID:
+            points = stored_points(axes)
+            at = [points[int(g.value or 0)] for g in selection.groups]
+            written += [(p, what) for p in render_curves(curves, s.env, stem, images, seed_lines)]
+            for key, _ in axes:
+                axis_stem = output_stem(out, f"{stem.name}-{key}", db)
+                figures = render_grid(summaries, at, key, title, axis_stem, images, seed_lines)
+                written += [(p, f"{what}, over {key}") for p in figures]
+        elif images:
             written += [(p, what) for p in render_sweep(curves, summaries, s.param, title, stem, images, seed_lines)]
         if images and profile:
             written += draw_profile(summaries, title, out, stem, db, images, what)

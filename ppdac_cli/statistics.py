@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Optional
 
 import typer
@@ -30,6 +31,11 @@ def estimator(stat: str, interval: str | None) -> Estimator:
         raise fail(str(err)) from None
 
 
+def span(low: float, high: float) -> str:
+    """An interval as text; one seed has none."""
+    return "unknown (one seed)" if math.isnan(low) else f"{low:.2f} to {high:.2f}"
+
+
 def summary_table(summaries: list[Summary], title: str) -> Table:
     """Each curve's final score: the statistic over seeds of each seed's last evaluations, with its 95% interval."""
     est = summaries[0].estimator if summaries else Estimator()
@@ -38,7 +44,7 @@ def summary_table(summaries: list[Summary], title: str) -> Table:
         table.add_column(column, justify="left" if column == "curve" else "right")
     for s in summaries:
         table.add_row(
-            s.group.label, str(len(s.per_seed)), f"{s.center:.2f}", f"{s.low:.2f} to {s.high:.2f}",
+            s.group.label, str(len(s.per_seed)), f"{s.center:.2f}", span(s.low, s.high),
             " ".join(f"{v:.2f}" for v in s.per_seed),
         )
     return table

@@ -29,7 +29,13 @@ from ppdac_cli.common import (
     tensorboard_dir,
     user_errors,
 )
-from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, SWEEP_PARAMS, ConfigError, SweepConfig, load_experiments
+from ppdac_cli.plot import select_runs
+from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
+from ppdac_core.config import (
+    MOST_PROCESSES, MOST_SEEDS, SWEEP_PARAMS, ConfigError, Experiments, SweepConfig, load_experiments,
+)
+from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label
+from ppdac_core.report import summarize
 from ppdac_core.signals import StopRequest, stop_on_signals
 from ppdac_core.storage import Database, Run, Sweep, display_url
 from ppdac_core.trainer import resolve_device
@@ -58,7 +64,7 @@ def parse_values(text: str) -> tuple[float, ...]:
 
 
 def sweep(
-    param: Annotated[str, typer.Argument(help=f"The value to sweep: {', '.join(SWEEP_PARAMS)}.")],
+    param: Annotated[str, typer.Argument(help=f"The value to sweep: {', '.join(SWEEP_PARAMS)}; or {GRID}, with --param.")],
     values: Annotated[Optional[str], typer.Option(help="Comma-separated values (default: experiments.toml).")] = None,
     seeds: Annotated[Optional[int], typer.Option(help="Seeds per value.")] = None,
     env: Annotated[Optional[str], typer.Option(help="Environment preset.")] = None,
@@ -72,44 +78,73 @@ def sweep(
     tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
     config: ConfigOption = None,
+    grid_params: Annotated[Optional[list[str]], typer.Option(
+        "--param", help=f"With {GRID}: an axis, key=v1,v2,... (repeatable): any training, algorithm or environment value.",
+    )] = None,
+    stat: StatOption = "mean",
+    interval: IntervalOption = None,
 ) -> None:
-    """Run (or resume) a hyperparameter sweep of PPDAC: every value x seed, recorded in the database."""
+    """Run (or resume) a sweep of PPDAC: every value x seed, or with `grid` every combination of the --param values x seed."""
+    est = estimator(stat, interval)
     with user_errors():
         experiments = load_experiments(config)
-        if param not in SWEEP_PARAMS:
-            raise ConfigError(f"unknown sweep {param!r}; allowed: {', '.join(SWEEP_PARAMS)}")
-        base = experiments.sweeps.get(param) or SweepConfig(param=param, values=(1.0,))
-        changes = {"values": parse_values(values) if values is not None else None, "seeds": seeds, "env": env,
-                   "steps": steps, "eval_every": eval_every}
-        spec = dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
-        for name in ("steps", "eval_every"):
-            if getattr(spec, name) <= 0:
-                raise ConfigError(f"--{name.replace('_', '-')} {getattr(spec, name)}; allowed: an integer >= 1")
+        spec = sweep_spec(experiments, param, values, grid_params, seeds, env, steps, eval_every)
         check_count("seeds", spec.seeds, MOST_SEEDS)
         check_count("workers", workers, MOST_PROCESSES)
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         resolve_device(device)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
-        check_memory([config for _, config in sweep_configs(experiments, spec)], workers)
+        grid = isinstance(spec, GridConfig)
+        wanted = grid_configs(experiments, spec) if grid else sweep_configs(experiments, spec)
+        check_memory([config for _, config in wanted], workers)
         database = Database(db)
         check_can_record(database)
-        plan = plan_sweep(experiments, database, spec, workers, stack)
+        plan = plan_grid(experiments, database, spec, workers, stack) if grid else plan_sweep(experiments, database, spec, workers, stack)
+    if isinstance(spec, GridConfig):
+        axes = [[key, list(values)] for key, values in spec.axes]
+        what = f"grid {' × '.join(f'{key} = {values}' for key, values in axes)} ({len(spec.points)} points)"
+        label: Callable[[Run], str] = lambda run: f"{point_label(axes, int(run.sweep_value or 0))} seed {run.seed}"
+    else:
+        what = f"{param} = {list(spec.values)}"
+        label = lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}"
     console.print(
-        f"sweep {plan.sweep_id}: {param} = {list(spec.values)} on {spec.env}, {spec.seeds} seeds, "
-        f"{spec.steps:,} steps each; {describe_plan(plan)} on {backend.value}"
+        f"sweep {plan.sweep_id}: {what} on {spec.env}, {spec.seeds} seeds, "
+        f"{wanted[0][1].train.steps:,} steps each; {describe_plan(plan)} on {backend.value}"
     )
-    if not plan.jobs:
-        return
-    failed = execute_plan(
-        plan, database, db, workers, backend, address,
-        lambda: sweep_progress(database, plan.sweep_id),
-        lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}",
-        device, logs,
-    )
-    if failed:
-        raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
+    if plan.jobs:
+        failed = execute_plan(
+            plan, database, db, workers, backend, address, lambda: sweep_progress(database, plan.sweep_id), label,
+            device, logs,
+        )
+        if failed:
+            raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
+    selection = select_runs(db, None, None, None, plan.sweep_id, required=False)
+    if selection.groups:
+        console.print(summary_table([summarize(g, estimator=est) for g in selection.groups], f"sweep {plan.sweep_id}"))
     console.print(f"sweep {plan.sweep_id} complete: `ppdac plot --sweep {plan.sweep_id}` draws it")
+
+
+def sweep_spec(
+    experiments: Experiments, param: str, values: str | None, grid_params: Sequence[str] | None,
+    seeds: int | None, env: str | None, steps: int | None, eval_every: int | None,
+) -> SweepConfig | GridConfig:
+    """The sweep the options ask for: a named one (experiments.toml's, with the options' changes) or a grid."""
+    for name, value in (("steps", steps), ("eval_every", eval_every)):
+        if value is not None and value <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} {value}; allowed: an integer >= 1")
+    if param == GRID:
+        if values is not None:
+            raise ConfigError(f"--values is for a named sweep; allowed with {GRID}: --param key=v1,v2,...")
+        return GridConfig(parse_axes(grid_params or []), env or "coin2", 3 if seeds is None else seeds, steps, eval_every)
+    if param not in SWEEP_PARAMS:
+        raise ConfigError(f"unknown sweep {param!r}; allowed: {', '.join(SWEEP_PARAMS)}, {GRID}")
+    if grid_params:
+        raise ConfigError(f"--param is for `ppdac sweep {GRID}`; allowed with {param}: --values v1,v2,...")
+    base = experiments.sweeps.get(param) or SweepConfig(param=param, values=(1.0,))
+    changes = {"values": parse_values(values) if values is not None else None, "seeds": seeds, "env": env,
+               "steps": steps, "eval_every": eval_every}
+    return dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
 
 
 def describe_plan(plan: Plan) -> str:
@@ -200,7 +235,14 @@ def sweeps(db: DbOption = DEFAULT_DB) -> None:
         stopped = sum(1 for r in runs if r.status in ("failed", "interrupted") and (r.sweep_value, r.seed) not in finished)
         total = len(row.values) * len(row.seeds)
         table.add_row(
-            str(row.id), row.param, row.env, ", ".join(f"{v:g}" for v in row.values), str(len(row.seeds)),
+            str(row.id), row.param, row.env, _values_text(row), str(len(row.seeds)),
             f"{row.steps:,}", f"{len(finished)}/{total}", str(stopped), row.created_at.strftime("%Y-%m-%d %H:%M"),
         )
     console.print(table)
+
+
+def _values_text(row: Sweep) -> str:
+    """A sweep's values, or a grid's axes (`lam: 0, 1 × zeta: 0, 0.4`)."""
+    if row.axes:
+        return " × ".join(f"{key}: {', '.join(map(str, values))}" for key, values in row.axes)
+    return ", ".join(f"{v:g}" for v in row.values)

@@ -294,7 +294,7 @@ def render_curves(
     ax = fig.add_subplot()
     _draw_curves(ax, curves, seed_lines)
     est = _estimator(curves)
-    ax.set_title(f"{env}: {est.name} over seeds, shaded {est.band}")
+    ax.set_title(f"{env}: {est.name} over seeds, {est.band}")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 
@@ -322,6 +322,42 @@ def render_sweep(
     _draw_curves(curves_ax, curves, seed_lines)
     curves_ax.set_title(f"learning curves, shaded {_estimator(curves).band}")
     fig.suptitle(title)
+    fig.legend(loc="outside right upper", frameon=False)
+    return _save(fig, stem, formats)
+
+
+def render_grid(
+    summaries: Sequence[Summary], points: Sequence[Mapping[str, Any]], key: str, title: str, stem: Path,
+    formats: Iterable[str] = ("png", "svg"), seed_lines: bool = False,
+) -> list[Path]:
+    """Draw a grid's final scores against one of its parameters, `key`: one line per combination of the others.
+
+    `points[i]` is the grid point (parameter → value) of `summaries[i]`.
+    """
+    values = list(dict.fromkeys(point[key] for point in points))
+    series: dict[str, list[tuple[int, Summary]]] = {}
+    for s, point in zip(summaries, points):
+        rest = ", ".join(f"{symbol(k)}={_show(v)}" for k, v in point.items() if k != key)
+        series.setdefault(rest or ALGO_NAMES.get(s.group.algo, s.group.algo), []).append((values.index(point[key]), s))
+    fig = _figure((8.0, 4.5))
+    ax = fig.add_subplot()
+    spread = min(0.3, 0.08 * (len(series) - 1))
+    for n, ((name, items), colour) in enumerate(zip(series.items(), _colours(len(series)))):
+        offset = spread * (n / (len(series) - 1) - 0.5) if len(series) > 1 else 0.0
+        xs = [x + offset for x, _ in items]
+        ax.plot(xs, [s.center for _, s in items], color=colour, linewidth=1.0, alpha=0.6, label=name)
+        for x, (_, s) in zip(xs, items):
+            ax.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=4, markersize=6, elinewidth=1.6)
+            if seed_lines:
+                ax.scatter([x] * len(s.per_seed), s.per_seed, color=colour, s=10, alpha=0.5, linewidths=0)
+    ax.set_xticks(range(len(values)), [_show(v) for v in values])
+    ax.set_xlim(-0.5, len(values) - 0.5)
+    ax.set_xlabel(key if symbol(key) == key else f"{symbol(key)} ({key})")
+    est = _estimator(summaries)
+    last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
+    ax.set_ylabel(f"{est.name} of each seed's last {last} evaluations")
+    ax.set_title(f"{title}: final return over {symbol(key)}, {est.band}")
+    ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 

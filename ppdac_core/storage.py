@@ -56,8 +56,7 @@ MIGRATIONS: dict[int, tuple[str, ...]] = {
         "ALTER TABLE runs ADD COLUMN policy VARCHAR(512)",
         "ALTER TABLE sweeps ADD COLUMN fingerprint VARCHAR(64)",
         "ALTER TABLE privacy_accounts ADD COLUMN histogram JSON",
-        "ALTER TABLE privacy_accounts ADD COLUMN delta FLOAT",
-        "ALTER TABLE privacy_accounts ADD COLUMN tight_epsilon FLOAT",
+        "ALTER TABLE sweeps ADD COLUMN axes JSON",
     ),
 }
 """SQL that takes a database from version k to k + 1."""
@@ -120,7 +119,7 @@ class Meta(Base):
 
 
 class Sweep(Base):
-    """An ablation: one hyperparameter over several values, each with several seeds."""
+    """An ablation: one hyperparameter over several values (or a grid over several), each with several seeds."""
 
     __tablename__ = "sweeps"
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -135,6 +134,8 @@ class Sweep(Base):
     steps: Mapped[int] = mapped_column(Integer)
     fingerprint: Mapped[str | None] = mapped_column(String(64))
     """Digest of everything the sweep's runs share (the full configuration but seed and swept value)."""
+    axes: Mapped[list[list[Any]] | None] = mapped_column(JSON)
+    """A grid's axes, [[key, [values...]], ...], whose Cartesian product its points are; NULL for a one-parameter sweep."""
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id")
 
@@ -221,9 +222,6 @@ class PrivacyAccount(Base):
     """ε of the most-ranked trajectory by basic composition; NULL means ∞."""
     histogram: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     """How often trajectories were ranked: times ranked (as a string) -> number of trajectories."""
-    delta: Mapped[float | None] = mapped_column(Float)
-    tight_epsilon: Mapped[float | None] = mapped_column(Float)
-    """ε(δ) of the most-ranked trajectory by the PLD accountant (dp-accounting); NULL means ∞."""
     run: Mapped[Run] = relationship(back_populates="privacy")
 
 

@@ -80,22 +80,25 @@ def fingerprint(config: RunConfig, key: str) -> str:
 
 def find_or_create_sweep(db: Database, sweep: SweepConfig, digest: str, algo: str = "ppdac") -> int:
     """The id of the sweep with exactly these settings and shared configuration, created if there is none yet."""
-    seeds = list(range(1, sweep.seeds + 1))
+    return find_or_create(db, Sweep(
+        param=sweep.param, key=sweep.key, algo=algo, env=sweep.env, values=list(sweep.values),
+        seeds=list(range(1, sweep.seeds + 1)), steps=sweep.steps, fingerprint=digest,
+    ))
+
+
+def find_or_create(db: Database, wanted: Sweep) -> int:
+    """The id of the recorded sweep (or grid) with `wanted`'s settings, values, seeds and axes; else `wanted`'s, added now."""
     with db.session() as session:
         query = select(Sweep).where(
-            Sweep.param == sweep.param, Sweep.algo == algo, Sweep.env == sweep.env, Sweep.steps == sweep.steps,
-            Sweep.fingerprint == digest,
+            Sweep.param == wanted.param, Sweep.algo == wanted.algo, Sweep.env == wanted.env,
+            Sweep.steps == wanted.steps, Sweep.fingerprint == wanted.fingerprint,
         )
         for row in session.scalars(query):
-            if list(row.values) == list(sweep.values) and list(row.seeds) == seeds:
+            if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
                 return row.id
-        row = Sweep(
-            param=sweep.param, key=sweep.key, algo=algo, env=sweep.env, values=list(sweep.values),
-            seeds=seeds, steps=sweep.steps, fingerprint=digest,
-        )
-        session.add(row)
+        session.add(wanted)
         session.commit()
-        return row.id
+        return wanted.id
 
 
 def plan_sweep(
