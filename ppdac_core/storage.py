@@ -56,6 +56,8 @@ MIGRATIONS: dict[int, tuple[str, ...]] = {
         "ALTER TABLE runs ADD COLUMN policy VARCHAR(512)",
         "ALTER TABLE sweeps ADD COLUMN fingerprint VARCHAR(64)",
         "ALTER TABLE privacy_accounts ADD COLUMN histogram JSON",
+        "ALTER TABLE privacy_accounts ADD COLUMN delta FLOAT",
+        "ALTER TABLE privacy_accounts ADD COLUMN tight_epsilon FLOAT",
         "ALTER TABLE sweeps ADD COLUMN axes JSON",
     ),
 }
@@ -222,6 +224,9 @@ class PrivacyAccount(Base):
     """ε of the most-ranked trajectory by basic composition; NULL means ∞."""
     histogram: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     """How often trajectories were ranked: times ranked (as a string) -> number of trajectories."""
+    delta: Mapped[float | None] = mapped_column(Float)
+    tight_epsilon: Mapped[float | None] = mapped_column(Float)
+    """ε(δ) of the most-ranked trajectory by the PLD accountant (dp-accounting); NULL means ∞."""
     run: Mapped[Run] = relationship(back_populates="privacy")
 
 

@@ -140,15 +140,15 @@ def test_an_older_schema_is_migrated_forward(db_url: str) -> None:
     path = db_url.removeprefix("sqlite:///")
     with sqlite3.connect(path) as raw:  # turn it into a version-1 database
         for table, column in (("runs", "checkpoint"), ("runs", "member"), ("runs", "host"), ("runs", "pid"),
-                              ("runs", "policy"), ("sweeps", "fingerprint"), ("sweeps", "axes"),
-                              ("privacy_accounts", "histogram")):
+                              ("runs", "policy"), ("sweeps", "fingerprint"), ("sweeps", "axes"), ("privacy_accounts", "histogram"), ("privacy_accounts", "delta"),
+                              ("privacy_accounts", "tight_epsilon")):
             raw.execute(f"alter table {table} drop column {column}")
         raw.execute("update meta set value = '1' where key = 'schema_version'")
     Database(db_url)
     with sqlite3.connect(path) as raw:
         columns = {row[1] for row in raw.execute("pragma table_info(runs)")}
         assert {"checkpoint", "member", "host", "pid", "policy"} <= columns
-        assert {row[1] for row in raw.execute("pragma table_info(privacy_accounts)")} >= {"histogram"}
+        assert {row[1] for row in raw.execute("pragma table_info(privacy_accounts)")} >= {"histogram", "tight_epsilon"}
         assert {row[1] for row in raw.execute("pragma table_info(sweeps)")} >= {"fingerprint", "axes"}
         assert raw.execute("select value from meta where key = 'schema_version'").fetchone() == (str(SCHEMA_VERSION),)
 
