@@ -108,9 +108,9 @@ def select_side(db: str, text: str, which: str, env: str | None) -> Side:
 def compare(
     a: Annotated[str, typer.Argument(metavar="A", help="One side's filters, e.g. algo=ppdac,zeta=0.4 or run=3+4+5.")],
     b: Annotated[str, typer.Argument(metavar="B", help="The other side's filters.")],
-    metric: Annotated[
-        str, typer.Option("--metric", help=f"Each seed's score: final (mean of its last {LAST_EVALUATIONS} evaluations) or auc (average over training).")
-    ] = "final",
+    metric: Annotated[str, typer.Option("--metric", help=(
+        f"Each seed's score: final (mean of its last {LAST_EVALUATIONS} evaluations) or auc (average over training)."
+    ))] = "final",
     env: EnvOption = None,
     stat: StatOption = "mean",
     interval: IntervalOption = None,
@@ -133,12 +133,15 @@ def comparison_table(
     sides: Sequence[Side], scores: Sequence[tuple[float, ...]], result: Comparison, est: Estimator, metric: str
 ) -> Table:
     """Each side's curve, seeds, statistic with its interval, and per-seed scores."""
-    what = f"mean of each seed's last {LAST_EVALUATIONS} evaluations" if metric == "final" else "each seed's average return over training"
+    what = "each seed's average return over training"
+    if metric == "final":
+        what = f"the mean of each seed's last {LAST_EVALUATIONS} evaluations"
     table = Table(title=f"{est.name} over seeds of {what}, {est.band}")
     for column in ("side", "curve", "seeds", est.name, "95% interval", "per seed"):
         table.add_column(column, justify="left" if column in ("side", "curve") else "right")
     for name, side, values, stat in zip("AB", sides, scores, (result.a, result.b)):
-        table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", span(*stat[1:]), " ".join(f"{v:.2f}" for v in values))
+        per_seed = " ".join(f"{v:.2f}" for v in values)
+        table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", span(*stat[1:]), per_seed)
     return table
 
 

@@ -95,12 +95,14 @@ def sweep(
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         resolve_device(device)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
-        grid = isinstance(spec, GridConfig)
-        wanted = grid_configs(experiments, spec) if grid else sweep_configs(experiments, spec)
+        wanted = grid_configs(experiments, spec) if isinstance(spec, GridConfig) else sweep_configs(experiments, spec)
         check_memory([config for _, config in wanted], workers)
         database = Database(db)
         check_can_record(database)
-        plan = plan_grid(experiments, database, spec, workers, stack) if grid else plan_sweep(experiments, database, spec, workers, stack)
+        if isinstance(spec, GridConfig):
+            plan = plan_grid(experiments, database, spec, workers, stack)
+        else:
+            plan = plan_sweep(experiments, database, spec, workers, stack)
     if isinstance(spec, GridConfig):
         axes = [[key, list(values)] for key, values in spec.axes]
         what = f"grid {' × '.join(f'{key} = {values}' for key, values in axes)} ({len(spec.points)} points)"
