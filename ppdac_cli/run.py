@@ -40,6 +40,9 @@ def run(
     lam: Annotated[Optional[float], typer.Option(help="PPDAC: cooperation factor λ.")] = None,
     rho: Annotated[Optional[float], typer.Option(help="PPDAC: similarity threshold ρ.")] = None,
     trajectory_length: Annotated[Optional[int], typer.Option(help="PPDAC: trajectory length m.")] = None,
+    max_epsilon: Annotated[
+        Optional[float], typer.Option(help="PPDAC: privacy budget ε(δ) per trajectory (0: none); the server retires what reaches it.")
+    ] = None,
     set_: Annotated[
         Optional[list[str]], typer.Option("--set", help="Override any value: key=value (e.g. lr=3e-4, env.width=3).")
     ] = None,
@@ -52,7 +55,8 @@ def run(
     with user_errors():
         overrides = dict(parse_assignment(item) for item in set_ or [])
         flags = {"seed": seed, "steps": steps, "eval_every": eval_every}
-        ppdac_flags = {"zeta": zeta, "lam": lam, "rho": rho, "trajectory_length": trajectory_length}
+        ppdac_flags = {"zeta": zeta, "lam": lam, "rho": rho, "trajectory_length": trajectory_length,
+                       "max_epsilon": max_epsilon}
         for key, value in ppdac_flags.items():
             if value is not None and algo != "ppdac":
                 raise ConfigError(f"--{key.replace('_', '-')} applies to --algo ppdac only, not {algo!r}")

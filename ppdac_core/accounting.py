@@ -79,7 +79,7 @@ def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
 
 def most_answers_within(zeta: float, budget: float, delta: float = DEFAULT_DELTA) -> int | float:
     """The most answers about one trajectory whose tight ε(δ) stays within `budget` (∞ where every count does)."""
-    if zeta == 1.0:
+    if zeta == 1.0 or budget == math.inf:
         return math.inf
     if zeta == 0.0:
         return 0

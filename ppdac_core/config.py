@@ -260,6 +260,8 @@ class PPDACConfig:
     """Weight of the cooperation critic loss."""
     delta: float = field(default=1e-6, metadata=check(lambda d: 0 < d < 1, "a number in (0, 1)"))
     """δ of the tight ε(δ) the run records for its most-ranked trajectory (privacy accounting only)."""
+    max_epsilon: float = field(default=0.0, metadata=check(non_negative, "a number >= 0 (0: no budget)"))
+    """Privacy budget per trajectory: ε(δ) a trajectory may spend before the server retires it; 0: none."""
 
 
 AlgoConfig = Union[IACConfig, SEACConfig, PPDACConfig]
@@ -536,6 +538,15 @@ class Experiments:
         return config
 
 
+def _answers_within_budget(p: PPDACConfig) -> float:
+    """How many rankings a trajectory may receive under the run's budget (the accountant is imported only then)."""
+    if p.max_epsilon == 0:
+        return math.inf
+    from ppdac_core.accounting import most_answers_within
+
+    return most_answers_within(p.zeta, p.max_epsilon, p.delta)
+
+
 def _check_protocol_can_run(config: RunConfig, where: str) -> None:
     """Refuse a PPDAC run whose trajectory server could never draw its pairs: it would train as IAC, silently.
 
@@ -546,6 +557,14 @@ def _check_protocol_can_run(config: RunConfig, where: str) -> None:
     train, p = config.train, config.params
     assert isinstance(p, PPDACConfig)
     copies, m, needed = train.num_envs, p.trajectory_length, 2 * p.pairs_per_update
+    if p.max_epsilon > 0 and _answers_within_budget(p) < 1:
+        from ppdac_core.accounting import pld_epsilon
+
+        allowed = "zeta > 0, or max_epsilon = 0 (no budget)" if p.zeta == 0 else (
+            f"max_epsilon >= {pld_epsilon(p.zeta, 1, p.delta):.4g}, the ε(δ) of one answer at zeta = {p.zeta:g}"
+        )
+        raise ConfigError(f"{where}: ppdac would never rank: max_epsilon = {p.max_epsilon:g} allows no answer; "
+                          f"allowed: {allowed}")
     window = max(p.server_capacity // copies, m)
     held = window // m * copies
     if held < needed:

@@ -11,6 +11,8 @@ the window included (counts it holds anyway, so it learns nothing new).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -18,8 +20,12 @@ import torch
 class TrajectoryServer:
     """Holds the ids of the last `capacity` steps and the rankings collected for them."""
 
-    def __init__(self, num_envs: int, capacity: int, trajectory_length: int, pairs: int, seed: int) -> None:
+    def __init__(
+        self, num_envs: int, capacity: int, trajectory_length: int, pairs: int, seed: int, cap: float = math.inf
+    ) -> None:
         self.num_envs = num_envs
+        self.cap = cap
+        """Most rankings one trajectory may receive (a privacy budget); a trajectory that reached it is never drawn."""
         self.length = trajectory_length
         self.pairs = pairs
         self.window = max(capacity // num_envs, trajectory_length)
@@ -52,12 +58,19 @@ class TrajectoryServer:
         return np.arange(first, self.steps // self.length)
 
     def draw_pairs(self) -> np.ndarray | None:
-        """Disjoint random pairs of trajectories as ids, shape (pairs, 2, m); None until enough exist."""
+        """Disjoint random pairs of trajectories as ids, shape (pairs, 2, m); None until enough exist.
+
+        Only trajectories ranked fewer than `cap` times are drawn: one that
+        reached its budget is retired, however recent.
+        """
         chunks = self._available()
-        total = len(chunks) * self.num_envs
-        if total < 2 * self.pairs:
+        candidates = np.arange(len(chunks) * self.num_envs)
+        if self.cap != math.inf:
+            counts = self.times_ranked[candidates % self.num_envs, chunks[candidates // self.num_envs] % self.slots]
+            candidates = candidates[counts < self.cap]
+        if len(candidates) < 2 * self.pairs:
             return None
-        picks = self.rng.choice(total, size=2 * self.pairs, replace=False)
+        picks = candidates[self.rng.choice(len(candidates), size=2 * self.pairs, replace=False)]
         env, chunk = picks % self.num_envs, chunks[picks // self.num_envs]
         np.add.at(self.times_ranked, (env, chunk % self.slots), 1)
         positions = (chunk[:, None] * self.length + np.arange(self.length)) % self.window
@@ -91,6 +104,13 @@ class TrajectoryServer:
         live = min(self.steps // self.length, self.slots)
         slots = (self.steps // self.length - 1 - np.arange(live)) % self.slots
         return _merged(self.retired, np.bincount(self.times_ranked[:, slots].ravel()))
+
+    @property
+    def retired_by_budget(self) -> int:
+        """Trajectories that reached the budget's most rankings and were never drawn again."""
+        if self.cap == math.inf:
+            return 0
+        return int(self.histogram()[int(self.cap):].sum())
 
     @property
     def most_ranked(self) -> int:

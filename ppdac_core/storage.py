@@ -58,6 +58,7 @@ MIGRATIONS: dict[int, tuple[str, ...]] = {
         "ALTER TABLE privacy_accounts ADD COLUMN histogram JSON",
         "ALTER TABLE privacy_accounts ADD COLUMN delta FLOAT",
         "ALTER TABLE privacy_accounts ADD COLUMN tight_epsilon FLOAT",
+        "ALTER TABLE privacy_accounts ADD COLUMN budget_retired INTEGER",
         "ALTER TABLE sweeps ADD COLUMN axes JSON",
     ),
 }
@@ -227,6 +228,8 @@ class PrivacyAccount(Base):
     delta: Mapped[float | None] = mapped_column(Float)
     tight_epsilon: Mapped[float | None] = mapped_column(Float)
     """ε(δ) of the most-ranked trajectory by the PLD accountant (dp-accounting); NULL means ∞."""
+    budget_retired: Mapped[int | None] = mapped_column(Integer)
+    """Trajectories the server retired because the next ranking would have taken them past max_epsilon."""
     run: Mapped[Run] = relationship(back_populates="privacy")
 
 

@@ -2,18 +2,22 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core import algos
 from ppdac_core.accounting import basic_epsilon, most_answers_within, pld_epsilon, rdp_epsilon
 from ppdac_core.audit import audit, clopper_pearson
-from ppdac_core.config import Experiments
+from ppdac_core.config import ConfigError, Experiments
 from ppdac_core.privacy import epsilon
+from ppdac_core.server import TrajectoryServer
 from ppdac_core.storage import Database
-from ppdac_core.trainer import train_group
+from ppdac_core.trainer import group_key, train_group
 
 runner = CliRunner()
 dp_accounting = pytest.importorskip("dp_accounting")
@@ -94,3 +98,55 @@ def test_the_audit_catches_a_mechanism_that_lies_half_as_often(monkeypatch: pyte
     monkeypatch.setattr(algos.ppdac, "randomized_response", broken)
     result = runner.invoke(app, ["privacy-audit", "--zeta", "0.4", "--samples", "20000"])
     assert result.exit_code == 1 and "VIOLATED" in result.output
+
+
+def drive(server, updates: int) -> list:  # type: ignore[no-untyped-def]
+    """Register rollouts of 25 steps x 4 copies and draw after each, as PPDAC does; the draws (or None)."""
+    draws = []
+    for u in range(updates):
+        server.register((np.arange(25)[:, None] + 25 * u) * 4 + np.arange(4))
+        draws.append(server.draw_pairs())
+    return draws
+
+
+def test_without_a_budget_the_server_draws_exactly_as_before() -> None:
+    plain, unlimited = TrajectoryServer(4, 400, 10, 8, seed=3), TrajectoryServer(4, 400, 10, 8, seed=3, cap=math.inf)
+    for a, b in zip(drive(plain, 12), drive(unlimited, 12)):
+        assert (a is None and b is None) or np.array_equal(a, b)
+
+
+def test_the_server_never_draws_a_trajectory_past_its_cap() -> None:
+    server = TrajectoryServer(4, 400, 10, 12, seed=3, cap=2)  # 24 drawn per update, 10 new trajectories x 2
+    draws = drive(server, 30)
+    assert server.histogram()[3:].sum() == 0 and server.retired_by_budget == server.histogram()[2]
+    assert draws[-1] is not None and any(d is None for d in draws[3:])  # out of fresh trajectories at times
+
+
+@settings(max_examples=25, deadline=None)
+@given(zeta=st.sampled_from([0.3, 0.5, 0.8, 0.95]), budget=st.floats(1.5, 30.0), pairs=st.integers(1, 16),
+       capacity=st.integers(200, 2000), updates=st.integers(5, 60))
+def test_no_trajectory_ever_spends_more_than_the_budget(
+    zeta: float, budget: float, pairs: int, capacity: int, updates: int
+) -> None:
+    cap = most_answers_within(zeta, budget)
+    server = TrajectoryServer(4, capacity, 10, pairs, seed=1, cap=cap)
+    drive(server, updates)
+    assert server.most_ranked <= cap and pld_epsilon(zeta, server.most_ranked) <= budget
+
+
+def test_a_budgeted_run_records_what_it_retired_and_stacks_with_no_other(
+    experiments: Experiments, db_url: str
+) -> None:
+    configs = [experiments.resolve("ppdac", "coin2", {"steps": 8000, "eval_every": 8000, "eval_episodes": 4,
+                                                      "zeta": 0.8, "max_epsilon": 2.0, "seed": s}) for s in (1, 2)]
+    assert group_key(configs[0]) != group_key(configs[1])
+    (result,) = train_group(configs[:1], Database(db_url))
+    account = Database(db_url).run(result.run_id).privacy[0]
+    cap = most_answers_within(0.8, 2.0)
+    assert max(int(k) for k in account.histogram) == account.most_ranked == cap
+    assert account.tight_epsilon <= 2.0 and account.budget_retired == account.histogram[str(cap)] > 0
+
+
+def test_a_budget_that_allows_no_answer_is_refused(experiments: Experiments) -> None:
+    with pytest.raises(ConfigError, match="max_epsilon = 1 allows no answer; allowed: max_epsilon >= 1.705"):
+        experiments.resolve("ppdac", "coin2", {"zeta": 0.4, "max_epsilon": 1.0})

@@ -140,8 +140,9 @@ def test_an_older_schema_is_migrated_forward(db_url: str) -> None:
     path = db_url.removeprefix("sqlite:///")
     with sqlite3.connect(path) as raw:  # turn it into a version-1 database
         for table, column in (("runs", "checkpoint"), ("runs", "member"), ("runs", "host"), ("runs", "pid"),
-                              ("runs", "policy"), ("sweeps", "fingerprint"), ("sweeps", "axes"), ("privacy_accounts", "histogram"), ("privacy_accounts", "delta"),
-                              ("privacy_accounts", "tight_epsilon")):
+                              ("runs", "policy"), ("sweeps", "fingerprint"), ("sweeps", "axes"),
+                              ("privacy_accounts", "histogram"), ("privacy_accounts", "delta"),
+                              ("privacy_accounts", "tight_epsilon"), ("privacy_accounts", "budget_retired")):
             raw.execute(f"alter table {table} drop column {column}")
         raw.execute("update meta set value = '1' where key = 'schema_version'")
     Database(db_url)

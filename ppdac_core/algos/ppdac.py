@@ -19,13 +19,14 @@ batch at update time (after the estimators' step), not when a step is stored.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from ppdac_core.accounting import pld_epsilon
+from ppdac_core.accounting import most_answers_within, pld_epsilon
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
 from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
@@ -95,7 +96,8 @@ class PPDAC(ActorCritic):
             server_seed, answer_seed = np.random.SeedSequence([config.train.seed, 1]).generate_state(2)
             self.servers.append(
                 TrajectoryServer(
-                    self.train.num_envs, p.server_capacity, p.trajectory_length, p.pairs_per_update, int(server_seed)
+                    self.train.num_envs, p.server_capacity, p.trajectory_length, p.pairs_per_update, int(server_seed),
+                    most_answers_within(p.zeta, p.max_epsilon, p.delta) if p.max_epsilon > 0 else math.inf,
                 )
             )
             self.answer_generators.append(torch.Generator().manual_seed(int(answer_seed)))
@@ -246,6 +248,7 @@ class PPDAC(ActorCritic):
                 "histogram": {str(k): int(n) for k, n in enumerate(server.histogram()) if n},
                 "delta": params.delta,
                 "tight_epsilon": pld_epsilon(params.zeta, most, params.delta),
+                "budget_retired": server.retired_by_budget,
             }
             accounts.append([{"agent": i, **row} for i in range(self.num_agents)])
         return accounts
