@@ -25,7 +25,7 @@ from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_cli.sweep import Backend, execute_plan
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, RunConfig, load_experiments
-from ppdac_core.report import group_runs, summarize
+from ppdac_core.report import group_runs, render_privacy_utility, summarize
 from ppdac_core.reproduce import (
     FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, plan_figure,
 )
@@ -102,6 +102,11 @@ def reproduce(
             if r.config in wanted and r.status == "finished":
                 first_finished.setdefault(r.config, r)
         selection = Selection(group_runs(first_finished.values()), None)
-    for path, what in draw(selection, folder, ("png", "svg", "csv"), db, est):
+    written = draw(selection, folder, ("png", "svg", "csv"), db, est)
+    summaries = [summarize(g, estimator=est) for g in selection.groups]
+    if fig.name == "privacy-utility":
+        stem = folder / "privacy-utility"
+        written += [(path, "final score against ε(δ) spent") for path in render_privacy_utility(summaries, stem)]
+    for path, what in written:
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
-    console.print(summary_table([summarize(g, estimator=est) for g in selection.groups], fig.name))
+    console.print(summary_table(summaries, fig.name))

@@ -400,6 +400,52 @@ def _yerr(s: Summary) -> list[list[float]] | None:
     return [[s.center - s.low], [s.high - s.center]]
 
 
+def privacy_spent(run: Run) -> float:
+    """The tight ε(δ) a run's most-ranked trajectory spent: ∞ without privacy (ζ = 0), nan if none is recorded."""
+    if not run.privacy:
+        return math.nan
+    account = run.privacy[0]
+    if account.tight_epsilon is not None:
+        return float(account.tight_epsilon)
+    return math.inf if account.zeta == 0 else math.nan
+
+
+def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: Iterable[str] = ("png", "svg")) -> list[Path]:
+    """Final score against the ε(δ) each curve's trajectories actually spent (log axis): the trade-off as a picture.
+
+    A point's x is the mean over seeds of the most-ranked trajectory's tight ε;
+    no privacy (ζ = 0, ε = ∞) sits at the axis's right end, marked ∞, and
+    answers that reveal nothing (ζ = 1, ε = 0) at its left end, marked 0.
+    """
+    spent = [[privacy_spent(run) for run in s.group.runs] for s in summaries]
+    finite = [e for row in spent for e in row if math.isfinite(e) and e > 0]
+    right, left = max(finite, default=1.0) * 3, min(finite, default=1.0) / 3
+    fig = _figure((7.0, 4.5))
+    ax = fig.add_subplot()
+    for s, row, colour in zip(summaries, spent, _colours(len(summaries))):
+        values = [e for e in row if not math.isnan(e)]
+        if not values:
+            continue
+        x = right if any(math.isinf(e) for e in values) else float(np.mean(values))
+        x = left if x == 0 else x
+        spread = None if x in (left, right) or len(values) < 2 else [[max(x - min(values), 0.0)], [max(max(values) - x, 0.0)]]
+        yerr = None if math.isnan(s.low) else [[s.center - s.low], [s.high - s.center]]
+        ax.errorbar([x], [s.center], xerr=spread, yerr=yerr, fmt="o", color=colour, capsize=4, label=s.group.label)
+    ax.set_xscale("log")
+    ticks = [t for t in ax.get_xticks() if left * 1.5 < t < right / 1.5]
+    ax.set_xticks([left, *ticks, right], ["0", *(f"{t:g}" for t in ticks), "∞"])
+    ax.set_xlim(left / 1.5, right * 1.5)
+    deltas = {p.delta for s in summaries for run in s.group.runs for p in run.privacy if p.delta is not None}
+    ax.set_xlabel(f"ε(δ = {', '.join(f'{d:g}' for d in sorted(deltas)) or '?'}) spent by the most-ranked trajectory "
+                  f"(log scale)")
+    ax.set_ylabel(f"final return (mean of last {LAST_EVALUATIONS} evaluations)")
+    ax.set_title(f"privacy against utility: {summaries[0].group.env if summaries else ''}, "
+                 f"{summaries[0].estimator.name if summaries else ''}, {summaries[0].estimator.band if summaries else ''}")
+    ax.grid(alpha=0.3)
+    fig.legend(loc="outside right upper", frameon=False)
+    return _save(fig, stem, formats)
+
+
 def _figure(size: tuple[float, float]) -> Figure:
     """A figure on the Agg canvas, without pyplot's global state (imported here: the CLI starts faster)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg

@@ -52,6 +52,7 @@ FIGURES = {
         Figure("fig4-lambda", "coin2", 200_000, sweep="lambda"),
         Figure("fig4-trajectory", "coin2", 200_000, sweep="trajectory-length"),
         Figure("fig4-rho", "coin2", 200_000, sweep="rho"),
+        Figure("privacy-utility", "coin2", 200_000, sweep="zeta"),
     )
 }
 

@@ -150,3 +150,25 @@ def test_a_budgeted_run_records_what_it_retired_and_stacks_with_no_other(
 def test_a_budget_that_allows_no_answer_is_refused(experiments: Experiments) -> None:
     with pytest.raises(ConfigError, match="max_epsilon = 1 allows no answer; allowed: max_epsilon >= 1.705"):
         experiments.resolve("ppdac", "coin2", {"zeta": 0.4, "max_epsilon": 1.0})
+
+
+def test_privacy_spent_reads_the_recorded_tight_epsilon() -> None:
+    from ppdac_core.report import privacy_spent
+    from ppdac_core.storage import PrivacyAccount, Run
+
+    def run(zeta: float, tight: float | None) -> Run:
+        return Run(privacy=[PrivacyAccount(agent=0, zeta=zeta, rankings=1, most_ranked=1, tight_epsilon=tight)])
+
+    assert privacy_spent(run(0.4, 12.5)) == 12.5 and privacy_spent(run(0.0, None)) == math.inf
+    assert math.isnan(privacy_spent(Run(privacy=[]))) and math.isnan(privacy_spent(run(0.4, None)))
+
+
+def test_reproduce_privacy_utility_draws_score_against_epsilon(db_url: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    args = ["reproduce", "privacy-utility", "--steps", "1100", "--seeds", "1", "--workers", "2",
+            "--out", str(tmp_path), "--db", db_url]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    png = tmp_path / "privacy-utility.png"
+    assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
+    spent = {round(a.zeta, 1): a.tight_epsilon for r in Database(db_url).runs() for a in r.privacy[:1]}
+    assert spent[0.0] is None and spent[1.0] == 0.0 and spent[0.8] < spent[0.4] < spent[0.2]
