@@ -25,6 +25,8 @@ from ppdac_core.privacy import epsilon
 
 NEIGHBOURING = "replace one: an agent's data on one trajectory changed"
 DEFAULT_DELTA = 1e-6
+ACCOUNTANTS = ("pld", "rdp", "basic")
+"""How a budget is charged: the tight privacy-loss distribution, Rényi DP, or basic composition."""
 BUCKETS = 3
 """The answers 0, 0.5 and 1."""
 
@@ -77,18 +79,29 @@ def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     return float(accountant.get_epsilon(delta))
 
 
-def most_answers_within(zeta: float, budget: float, delta: float = DEFAULT_DELTA) -> int | float:
-    """The most answers about one trajectory whose tight ε(δ) stays within `budget` (∞ where every count does)."""
+def spent(accountant: str, zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
+    """ε that `times` answers cost under `accountant`: "pld" (tight), "rdp" or "basic" (k·ε, no δ)."""
+    if accountant == "basic":
+        return basic_epsilon(zeta, times)
+    return (pld_epsilon if accountant == "pld" else rdp_epsilon)(zeta, times, delta)
+
+
+def most_answers_within(
+    zeta: float, budget: float, delta: float = DEFAULT_DELTA, accountant: str = "pld"
+) -> int | float:
+    """The most answers about one trajectory whose ε under `accountant` stays within `budget` (∞ where all do)."""
+    if accountant not in ACCOUNTANTS:
+        raise ValueError(f"accountant = {accountant!r}; allowed: {', '.join(ACCOUNTANTS)}")
     if zeta == 1.0 or budget == math.inf:
         return math.inf
     if zeta == 0.0:
         return 0
     low, high = 0, 1
-    while pld_epsilon(zeta, high, delta) <= budget:
+    while spent(accountant, zeta, high, delta) <= budget:
         low, high = high, high * 2
         if high > 2**20:
             return math.inf
     while high - low > 1:
         middle = (low + high) // 2
-        low, high = (middle, high) if pld_epsilon(zeta, middle, delta) <= budget else (low, middle)
+        low, high = (middle, high) if spent(accountant, zeta, middle, delta) <= budget else (low, middle)
     return low

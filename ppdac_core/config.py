@@ -262,6 +262,8 @@ class PPDACConfig:
     """δ of the tight ε(δ) the run records for its most-ranked trajectory (privacy accounting only)."""
     max_epsilon: float = field(default=0.0, metadata=check(non_negative, "a number >= 0 (0: no budget)"))
     """Privacy budget per trajectory: ε(δ) a trajectory may spend before the server retires it; 0: none."""
+    accountant: Literal["pld", "rdp", "basic"] = "pld"
+    """How the budget is charged: the tight PLD accountant, Rényi DP, or basic composition k·ε."""
 
 
 AlgoConfig = Union[IACConfig, SEACConfig, PPDACConfig]
@@ -544,7 +546,7 @@ def _answers_within_budget(p: PPDACConfig) -> float:
         return math.inf
     from ppdac_core.accounting import most_answers_within
 
-    return most_answers_within(p.zeta, p.max_epsilon, p.delta)
+    return most_answers_within(p.zeta, p.max_epsilon, p.delta, p.accountant)
 
 
 def _check_protocol_can_run(config: RunConfig, where: str) -> None:
@@ -558,10 +560,11 @@ def _check_protocol_can_run(config: RunConfig, where: str) -> None:
     assert isinstance(p, PPDACConfig)
     copies, m, needed = train.num_envs, p.trajectory_length, 2 * p.pairs_per_update
     if p.max_epsilon > 0 and _answers_within_budget(p) < 1:
-        from ppdac_core.accounting import pld_epsilon
+        from ppdac_core.accounting import spent
 
         allowed = "zeta > 0, or max_epsilon = 0 (no budget)" if p.zeta == 0 else (
-            f"max_epsilon >= {pld_epsilon(p.zeta, 1, p.delta):.4g}, the ε(δ) of one answer at zeta = {p.zeta:g}"
+            f"max_epsilon >= {spent(p.accountant, p.zeta, 1, p.delta):.4g}, the ε of one answer at zeta = {p.zeta:g} "
+            f"({p.accountant} accountant)"
         )
         raise ConfigError(f"{where}: ppdac would never rank: max_epsilon = {p.max_epsilon:g} allows no answer; "
                           f"allowed: {allowed}")

@@ -172,3 +172,11 @@ def test_reproduce_privacy_utility_draws_score_against_epsilon(db_url: str, tmp_
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
     spent = {round(a.zeta, 1): a.tight_epsilon for r in Database(db_url).runs() for a in r.privacy[:1]}
     assert spent[0.0] is None and spent[1.0] == 0.0 and spent[0.8] < spent[0.4] < spent[0.2]
+
+
+def test_the_budget_is_charged_by_the_chosen_accountant(experiments: Experiments) -> None:
+    assert most_answers_within(0.8, 10.0, accountant="basic") == 17  # 17 x 0.5596 = 9.51; 18 answers cost 10.07
+    assert most_answers_within(0.8, 10.0, accountant="pld") == 19  # the tight accountant allows more
+    assert most_answers_within(0.8, 10.0, accountant="pld") >= most_answers_within(0.8, 10.0, accountant="rdp") >= 17
+    with pytest.raises(ConfigError, match="accountant = 'exact'; allowed"):
+        experiments.resolve("ppdac", "coin2", {"accountant": "exact"})

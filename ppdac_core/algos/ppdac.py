@@ -97,7 +97,7 @@ class PPDAC(ActorCritic):
             self.servers.append(
                 TrajectoryServer(
                     self.train.num_envs, p.server_capacity, p.trajectory_length, p.pairs_per_update, int(server_seed),
-                    most_answers_within(p.zeta, p.max_epsilon, p.delta) if p.max_epsilon > 0 else math.inf,
+                    most_answers_within(p.zeta, p.max_epsilon, p.delta, p.accountant) if p.max_epsilon > 0 else math.inf,
                 )
             )
             self.answer_generators.append(torch.Generator().manual_seed(int(answer_seed)))
