@@ -19,7 +19,9 @@ import typer
 from sqlalchemy import select
 from sqlalchemy.exc import ArgumentError
 
-from ppdac_cli.common import DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, user_errors
+from ppdac_cli.common import (
+    DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, tensorboard_dir, user_errors,
+)
 from ppdac_core.config import ALGO_CONFIGS
 from ppdac_core.grid import GRID, stored_points
 from ppdac_cli.statistics import IntervalOption, SeedLinesOption, StatOption, estimator
@@ -39,7 +41,7 @@ from ppdac_core.report import (
 )
 from ppdac_core.stats import Estimator
 from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale, sqlite_file
-from ppdac_core.tensorboard import export_runs, require_tensorboard
+from ppdac_core.tensorboard import export_runs
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
 DEFAULT_FORMATS = ("png", "svg")
@@ -219,7 +221,7 @@ def export(
     est = estimator(stat, interval)
     if tensorboard is not None:
         with user_errors():
-            require_tensorboard()
+            tensorboard_dir(tensorboard, "")
         selection = select_runs(db, env, algo, run, sweep)
         runs = [r for g in selection.groups for r in g.runs]
         export_runs(runs, tensorboard)

@@ -223,3 +223,11 @@ def test_render_draws_the_native_lbf_field(experiments: Experiments, db_url: str
     with Image.open(out) as gif:
         frames = gif.n_frames
     assert 2 <= frames <= 26  # an episode of at most 25 steps and its end
+
+
+@pytest.mark.parametrize("command", [["run", "--algo", "iac", "--env", "coin2", "--steps", "500"], ["export"]])
+def test_an_unwritable_tensorboard_folder_is_one_line_before_anything_runs(command: list[str], db_url: str) -> None:
+    pytest.importorskip("tensorboard")
+    result = runner.invoke(app, [*command, "--tensorboard", "/proc/ppdac-tb", "--db", db_url])
+    assert result.exit_code == 2 and "--tensorboard '/proc/ppdac-tb': cannot write there" in result.output
+    assert "Traceback" not in result.output
