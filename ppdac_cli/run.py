@@ -102,6 +102,7 @@ def resume(
         group = [r for r in database.runs(evaluations=False) if r.checkpoint == run.checkpoint]
         group.sort(key=lambda r: r.member or 0)
         configs = [RunConfig.from_json(r.config) for r in group]
+    check_can_record(database)
     names = ", ".join(str(r.id) for r in group)
     console.print(f"resuming run(s) {names} from {path} at step {run.steps_done:,}")
     show_results(train_with_progress(configs, database, db, [r.id for r in group], device, logs))
