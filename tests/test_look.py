@@ -231,3 +231,22 @@ def test_an_unwritable_tensorboard_folder_is_one_line_before_anything_runs(comma
     result = runner.invoke(app, [*command, "--tensorboard", "/proc/ppdac-tb", "--db", db_url])
     assert result.exit_code == 2 and "--tensorboard '/proc/ppdac-tb': cannot write there" in result.output
     assert "Traceback" not in result.output
+
+
+def test_a_sweep_logs_each_run_under_its_sweep_and_value(db_url: str, tmp_path: Path) -> None:
+    pytest.importorskip("tensorboard")
+    logs = tmp_path / "tb"
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "1000",
+            "--workers", "1", "--tensorboard", str(logs), "--db", db_url]
+    assert runner.invoke(app, args).exit_code == 0
+    runs = sorted(str(p.relative_to(logs)) for p in logs.glob("*/*/*"))
+    assert runs == ["sweep-1/value-0/seed-1-run-1", "sweep-1/value-1/seed-1-run-2"]
+    assert len(scalars(logs / runs[1], "eval/mean_return")) == 1
+
+
+def test_render_writes_mp4_with_the_video_extra(trained: str, tmp_path: Path) -> None:
+    pytest.importorskip("imageio_ffmpeg")
+    out = tmp_path / "episode.mp4"
+    result = runner.invoke(app, ["render", "1", "--out", str(out), "--db", trained])
+    assert result.exit_code == 0, result.output
+    assert out.stat().st_size > 10_000 and out.read_bytes()[4:8] == b"ftyp"
