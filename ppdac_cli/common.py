@@ -50,14 +50,7 @@ def tensorboard_dir(option: Path | None, configured: str) -> Path | None:
     folder = option or (Path(configured) if configured else None)
     if folder is not None:
         require_tensorboard()
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            probe = folder / f".probe-{os.getpid()}"
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as err:
-            raise ConfigError(f"--tensorboard {str(folder)!r}: cannot write there ({err.strerror or err}); "
-                              f"allowed: a writable folder") from None
+        check_folder_writable(folder, "--tensorboard")
     return folder
 
 

@@ -31,13 +31,17 @@ BUCKETS = 3
 """The answers 0, 0.5 and 1."""
 
 
-def _check(zeta: float, times: int, delta: float) -> None:
+def _trivial(zeta: float, times: int, delta: float) -> float | None:
+    """The ε of the cases no accountant is needed for (no answer, pure noise, no noise); None otherwise."""
     if not 0.0 <= zeta <= 1.0:
         raise ValueError(f"zeta = {zeta}; allowed: a number in [0, 1]")
     if times < 0:
         raise ValueError(f"times = {times}; allowed: an integer >= 0")
     if not 0.0 < delta < 1.0:
         raise ValueError(f"delta = {delta}; allowed: a number in (0, 1)")
+    if times == 0 or zeta == 1.0:
+        return 0.0
+    return math.inf if zeta == 0.0 else None
 
 
 def basic_epsilon(zeta: float, times: int) -> float:
@@ -48,11 +52,9 @@ def basic_epsilon(zeta: float, times: int) -> float:
 @functools.lru_cache(maxsize=4096)
 def pld_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     """The tight ε(δ) of `times` answers, from the privacy-loss distribution of randomized response."""
-    _check(zeta, times, delta)
-    if times == 0 or zeta == 1.0:
-        return 0.0
-    if zeta == 0.0:
-        return math.inf
+    trivial = _trivial(zeta, times, delta)
+    if trivial is not None:
+        return trivial
     from dp_accounting.pld import privacy_loss_distribution
 
     pld = privacy_loss_distribution.from_randomized_response(zeta, BUCKETS)
@@ -64,11 +66,9 @@ def pld_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
 @functools.lru_cache(maxsize=4096)
 def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     """ε(δ) of `times` answers by the Rényi accountant (a looser bound, for comparison)."""
-    _check(zeta, times, delta)
-    if times == 0 or zeta == 1.0:
-        return 0.0
-    if zeta == 0.0:
-        return math.inf
+    trivial = _trivial(zeta, times, delta)
+    if trivial is not None:
+        return trivial
     import dp_accounting
     from dp_accounting import rdp
 

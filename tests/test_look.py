@@ -229,7 +229,7 @@ def test_render_draws_the_native_lbf_field(experiments: Experiments, db_url: str
 def test_an_unwritable_tensorboard_folder_is_one_line_before_anything_runs(command: list[str], db_url: str) -> None:
     pytest.importorskip("tensorboard")
     result = runner.invoke(app, [*command, "--tensorboard", "/proc/ppdac-tb", "--db", db_url])
-    assert result.exit_code == 2 and "--tensorboard '/proc/ppdac-tb': cannot write there" in result.output
+    assert result.exit_code == 2 and "--tensorboard /proc/ppdac-tb: cannot write there" in result.output
     assert "Traceback" not in result.output
 
 
