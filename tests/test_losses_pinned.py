@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from ppdac_core.algos import ALGORITHMS
+from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.rollout import Rollout
@@ -33,7 +34,8 @@ def tiny_rollout(members_: int) -> Rollout:
     return rollout
 
 
-def build(configs: list[RunConfig], agents: int = 2):  # type: ignore[no-untyped-def]
+def build(configs: list[RunConfig], agents: int = 2) -> ActorCritic:
+    """The algorithm of `configs`, with the same initial weights every time."""
     torch.manual_seed(0)
     return ALGORITHMS[configs[0].algo](configs, OBS, ACTIONS, agents)
 
