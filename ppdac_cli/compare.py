@@ -28,9 +28,8 @@ SELECTORS = ("algo", "env", "sweep", "run")
 
 @dataclass(frozen=True)
 class Side:
-    """One side of a comparison as the user wrote it, and the runs it names."""
+    """One side of a comparison: how its curve is called, and the runs it names."""
 
-    text: str
     label: str
     groups: tuple[Group, ...]
 
@@ -102,7 +101,7 @@ def select_side(db: str, text: str, which: str, env: str | None) -> Side:
         curves = "; ".join(g.label for g in groups)
         raise fail(f"{which} {text!r} matches {len(groups)} curves ({curves}); allowed: filters naming one, or run=ID+ID to pool runs")
     label = groups[0].label if len(groups) == 1 else f"runs {selectors['run']}"
-    return Side(text, label, groups)
+    return Side(label, groups)
 
 
 def compare(

@@ -310,7 +310,7 @@ def render_sweep(
     for x, (s, colour) in enumerate(zip(summaries, colours)):
         score.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
         if seed_lines:
-            score.scatter([x] * len(s.per_seed), s.per_seed, color=colour, s=12, alpha=0.5, linewidths=0)
+            _seed_points(score, x, s.per_seed, colour)
     score.set_xticks(range(len(summaries)), ["" if s.group.value is None else f"{s.group.value:g}" for s in summaries])
     score.set_xlim(-0.5, len(summaries) - 0.5)
     score.set_xlabel(param if symbol(param) == param else f"{symbol(param)} ({param})")
@@ -349,7 +349,7 @@ def render_grid(
         for x, (_, s) in zip(xs, items):
             ax.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=4, markersize=6, elinewidth=1.6)
             if seed_lines:
-                ax.scatter([x] * len(s.per_seed), s.per_seed, color=colour, s=10, alpha=0.5, linewidths=0)
+                _seed_points(ax, x, s.per_seed, colour)
     ax.set_xticks(range(len(values)), [_show(v) for v in values])
     ax.set_xlim(-0.5, len(values) - 0.5)
     ax.set_xlabel(key if symbol(key) == key else f"{symbol(key)} ({key})")
@@ -391,6 +391,11 @@ def render_profile(
     ax.set_title(f"{title}: performance profile, shaded 95% percentile bootstrap")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
+
+
+def _seed_points(ax: Axes, x: float, values: Sequence[float], colour: str) -> None:
+    """Each seed's score as an open circle just right of its aggregate, where the error bar does not hide it."""
+    ax.scatter([x + 0.1] * len(values), values, s=16, facecolors="none", edgecolors=colour, linewidths=1.0)
 
 
 def _yerr(s: Summary) -> list[list[float]] | None:

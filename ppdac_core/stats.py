@@ -116,7 +116,7 @@ class Estimator:
 
     @property
     def band(self) -> str:
-        """How the interval is named in titles: "95% t-interval"."""
+        """How the interval is named in titles: "95% Student-t interval"."""
         return f"{CONFIDENCE:.0%} {INTERVAL_NAMES[self.interval]}"
 
     def __call__(self, values: np.ndarray, resamples: int = RESAMPLES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -174,7 +174,7 @@ class Comparison:
     difference: tuple[float, float, float]
     """Statistic of A minus statistic of B, with a bootstrap interval (Welch's t-interval for the mean with t)."""
     improvement: tuple[float, float, float]
-    """P(A > B) with its percentile (or BCa) bootstrap interval."""
+    """P(A > B) with its percentile bootstrap interval (rliable's choice, whatever the sides' interval)."""
 
 
 def compare(a: Sequence[float], b: Sequence[float], estimator: Estimator) -> Comparison:
@@ -186,7 +186,6 @@ def compare(a: Sequence[float], b: Sequence[float], estimator: Estimator) -> Com
     stat = STATISTICS[estimator.stat]
     difference = float(stat(xa) - stat(xb))
     improvement = float(probability_of_improvement(xa, xb))
-    method = "bootstrap" if estimator.interval == "t" else estimator.interval
     if len(xa) < 2 or len(xb) < 2:
         diff_bounds = poi_bounds = (math.nan, math.nan)
     elif np.all(xa == xa[0]) and np.all(xb == xb[0]):
@@ -196,7 +195,10 @@ def compare(a: Sequence[float], b: Sequence[float], estimator: Estimator) -> Com
             ci = _scipy_stats().ttest_ind(xa, xb, equal_var=False).confidence_interval(CONFIDENCE)
             diff_bounds = (float(ci.low), float(ci.high))
         else:
-            diff_bounds = _bounds(bootstrap((xa, xb), lambda x, y, axis: stat(x, axis=axis) - stat(y, axis=axis), method))
+            def difference_of(x: np.ndarray, y: np.ndarray, axis: int) -> np.ndarray:
+                return stat(x, axis=axis) - stat(y, axis=axis)
+
+            diff_bounds = _bounds(bootstrap((xa, xb), difference_of, estimator.interval))
         poi_bounds = _bounds(bootstrap((xa, xb), probability_of_improvement, "bootstrap"))
     return Comparison(
         sides[0], sides[1], (difference, *diff_bounds), (improvement, *poi_bounds)  # type: ignore[arg-type]
