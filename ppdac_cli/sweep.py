@@ -34,7 +34,7 @@ from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_
 from ppdac_core.config import (
     MOST_PROCESSES, MOST_SEEDS, SWEEP_PARAMS, ConfigError, Experiments, SweepConfig, load_experiments,
 )
-from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label
+from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label, show
 from ppdac_core.report import summarize
 from ppdac_core.signals import StopRequest, stop_on_signals
 from ppdac_core.storage import Database, Run, Sweep, display_url
@@ -105,7 +105,8 @@ def sweep(
             plan = plan_sweep(experiments, database, spec, workers, stack)
     if isinstance(spec, GridConfig):
         axes = [[key, list(values)] for key, values in spec.axes]
-        what = f"grid {' × '.join(f'{key} = {values}' for key, values in axes)} ({len(spec.points)} points)"
+        shown = " × ".join(f"{key} = [{', '.join(map(show, values))}]" for key, values in axes)
+        what = f"grid {shown} ({len(spec.points)} points)"
         label: Callable[[Run], str] = lambda run: f"{point_label(axes, int(run.sweep_value or 0))} seed {run.seed}"
     else:
         what = f"{param} = {list(spec.values)}"
@@ -246,5 +247,5 @@ def sweeps(db: DbOption = DEFAULT_DB) -> None:
 def _values_text(row: Sweep) -> str:
     """A sweep's values, or a grid's axes (`lam: 0, 1 × zeta: 0, 0.4`)."""
     if row.axes:
-        return " × ".join(f"{key}: {', '.join(map(str, values))}" for key, values in row.axes)
+        return " × ".join(f"{key}: {', '.join(map(show, values))}" for key, values in row.axes)
     return ", ".join(f"{v:g}" for v in row.values)

@@ -55,6 +55,7 @@ def parse_axis(text: str) -> tuple[str, tuple[Any, ...]]:
 
     Each value is read as a TOML literal, as `--set` reads it, so numbers,
     booleans and bare words all work; the configuration checks them later.
+    Numbers are kept as floats, so `lam=0` and `lam=0.0` name the same grid.
     """
     allowed = "allowed: key=value,value,... such as lam=0,0.5,1 or env.width=5,7"
     name, sep, raw = text.partition("=")
@@ -66,13 +67,25 @@ def parse_axis(text: str) -> tuple[str, tuple[Any, ...]]:
     bare = key.rpartition(".")[2]
     if bare in NOT_AXES:
         raise ConfigError(f"--param {text!r}: {bare} is not a grid axis; allowed: {NOT_AXES[bare]} sets it for every run")
-    values = tuple(parse_assignment(f"{key}={item}")[1] for item in items)
+    values = tuple(_number(parse_assignment(f"{key}={item}")[1]) for item in items)
     for i, value in enumerate(values):
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"--param {text!r}: {items[i]} is not finite; {allowed}")
         if value in values[:i]:
             raise ConfigError(f"--param {text!r}: {items[i]} is repeated; allowed: distinct values")
     return key, values
+
+
+def _number(value: Any) -> Any:
+    """A number as a float (an integer field takes a whole float), anything else as it is."""
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+
+
+def show(value: Any) -> str:
+    """An axis value as the user would type it: 0.5, 5, true, penalty."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def parse_axes(texts: Sequence[str]) -> tuple[tuple[str, tuple[Any, ...]], ...]:
@@ -100,7 +113,7 @@ def grid_configs(experiments: Experiments, grid: GridConfig) -> list[tuple[float
                 message = str(err).removeprefix("command line: ")
                 if message.startswith("--set "):  # an unknown key, the same at every point
                     raise ConfigError(f"--param {message.removeprefix('--set ')}") from None
-                where = ", ".join(f"{k}={v}" for k, v in point.items())
+                where = ", ".join(f"{k}={show(v)}" for k, v in point.items())
                 raise ConfigError(f"--param at {where}: {message}") from None
             wanted.append((float(index), config))
     return wanted
@@ -139,4 +152,4 @@ def stored_points(axes: Sequence[Sequence[Any]]) -> list[dict[str, Any]]:
 
 def point_label(axes: Sequence[Sequence[Any]], index: int) -> str:
     """A grid point as `lam=0.5 zeta=0.4`, from a sweep row's axes and the point's index."""
-    return " ".join(f"{k}={v}" for k, v in stored_points(axes)[index].items())
+    return " ".join(f"{k}={show(v)}" for k, v in stored_points(axes)[index].items())

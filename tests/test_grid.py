@@ -24,6 +24,7 @@ def test_axes_read_toml_values_and_the_named_sweeps_names() -> None:
     points = grid("lam=0,1", "zeta=0,0.4").points
     assert points == [{"lam": 0, "zeta": 0}, {"lam": 0, "zeta": 0.4}, {"lam": 1, "zeta": 0}, {"lam": 1, "zeta": 0.4}]
     assert point_label([["lam", [0, 1]], ["zeta", [0, 0.4]]], 3) == "lam=1 zeta=0.4"
+    assert all(isinstance(v, float) for v in parse_axis("lam=0,1")[1])  # lam=0 and lam=0.0 are one grid
 
 
 @pytest.mark.parametrize("texts, message", [
@@ -44,7 +45,7 @@ def test_axes_that_cannot_be_a_grid_are_refused(texts: list[str], message: str) 
 def test_unknown_parameters_and_bad_values_are_refused_before_anything_is_written(experiments: Experiments) -> None:
     with pytest.raises(ConfigError, match="--param zet: unknown key for ppdac; allowed: .*zeta"):
         grid_configs(experiments, grid("zet=0,1"))
-    with pytest.raises(ConfigError, match=r"--param at lam=0, zeta=2: zeta = 2; allowed: a number in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"--param at lam=0, zeta=2: zeta = 2.0; allowed: a number in \[0, 1\]"):
         grid_configs(experiments, grid("lam=0,1", "zeta=0,2"))
 
 
@@ -67,7 +68,7 @@ def test_a_grid_resumes_where_it_stopped(experiments: Experiments, db_url: str) 
     for value, config in wanted[:3]:  # three of the four runs finished before the grid was stopped
         run_id = db.start_run("ppdac", "coin2", 1, config.to_json(), config.train.steps, first.sweep_id, value)
         db.finish_run(run_id, "finished", config.train.steps, 1.0)
-    again = plan_grid(experiments, db, spec, workers=1)
+    again = plan_grid(experiments, db, grid("lam=0.0,1.0", "env.width=5,7.0", seeds=1), workers=1)
     assert again.sweep_id == first.sweep_id and (again.total, again.done) == (4, 3)
     assert [text for job in again.jobs for text in job.configs] == [wanted[3][1].to_json()]
     assert [v for job in again.jobs for v in job.values] == [3.0]
