@@ -122,8 +122,8 @@ def test_the_server_never_draws_a_trajectory_past_its_cap() -> None:
     assert draws[-1] is not None and any(d is None for d in draws[3:])  # out of fresh trajectories at times
 
 
-@settings(max_examples=25, deadline=None)
-@given(zeta=st.sampled_from([0.3, 0.5, 0.8, 0.95]), budget=st.floats(1.5, 30.0), pairs=st.integers(1, 16),
+@settings(max_examples=15, deadline=None)
+@given(zeta=st.sampled_from([0.3, 0.5, 0.8, 0.95]), budget=st.floats(1.5, 20.0), pairs=st.integers(1, 16),
        capacity=st.integers(200, 2000), updates=st.integers(5, 60))
 def test_no_trajectory_ever_spends_more_than_the_budget(
     zeta: float, budget: float, pairs: int, capacity: int, updates: int

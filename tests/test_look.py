@@ -1,5 +1,6 @@
 """See what was learned: `ppdac eval`, `ppdac render` and TensorBoard logs, on real short runs."""
 
+import dataclasses
 import glob
 import sqlite3
 from pathlib import Path
@@ -83,16 +84,26 @@ def test_a_run_without_any_stored_policy_is_a_one_line_error(experiments: Experi
     assert result.exit_code == 2 and "has no stored policy" in result.output
 
 
-def test_render_writes_a_gif_of_whole_episodes(trained: str, tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def short(experiments: Experiments, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """A finished IAC coin2 run whose episodes last 8 steps, so drawing them is quick."""
+    url = f"sqlite:///{tmp_path_factory.mktemp('short') / 'ppdac.db'}"
+    config = experiments.resolve("iac", "coin2", {"steps": 500, "eval_every": 500, "eval_episodes": 4,
+                                                  "env.episode_length": 8})
+    train_group([config], Database(url))
+    return url
+
+
+def test_render_writes_a_gif_of_whole_episodes(short: str, tmp_path: Path) -> None:
     out = tmp_path / "episode.gif"
-    result = runner.invoke(app, ["render", "1", "--out", str(out), "--episodes", "2", "--db", trained])
+    result = runner.invoke(app, ["render", "1", "--out", str(out), "--episodes", "2", "--db", short])
     assert result.exit_code == 0, result.output
     with Image.open(out) as gif:
-        assert gif.n_frames == 2 * 101  # each episode's 100 steps and its end
+        assert gif.n_frames == 2 * 9  # each episode's 8 steps and its end
         assert gif.size[0] >= 300 and gif.size[1] >= 400
-    again = runner.invoke(app, ["render", "1", "--out", str(out), "--db", trained])
+    again = runner.invoke(app, ["render", "1", "--out", str(out), "--db", short])
     assert again.exit_code == 2 and "exists" in again.output
-    assert runner.invoke(app, ["render", "1", "--out", str(out), "--force", "--db", trained]).exit_code == 0
+    assert runner.invoke(app, ["render", "1", "--out", str(out), "--force", "--db", short]).exit_code == 0
 
 
 def scalars(folder: Path, tag: str) -> list[tuple[int, float]]:
@@ -187,7 +198,10 @@ def test_the_gymnasium_adapter_renders_rgb_frames_that_record_video_writes(tmp_p
 
     import envs.adapters  # noqa: F401  (registers the id)
 
-    env = gymnasium.make("ppdac/CoinGathering-v0", preset="coin2", render_mode="rgb_array")
+    from envs.adapters import coin_config
+
+    config = dataclasses.replace(coin_config("coin2"), episode_length=8)  # short episodes draw quickly
+    env = gymnasium.make("ppdac/CoinGathering-v0", config=config, render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
     assert frame.dtype.name == "uint8" and frame.ndim == 3 and frame.shape[2] == 3 and frame.std() > 10
@@ -199,7 +213,7 @@ def test_the_gymnasium_adapter_renders_rgb_frames_that_record_video_writes(tmp_p
         done = terminated or truncated
     video.close()
     (mp4,) = tmp_path.glob("*.mp4")
-    assert mp4.stat().st_size > 10_000
+    assert mp4.stat().st_size > 2_000
 
 
 def test_the_pettingzoo_adapter_renders_and_refuses_unknown_modes() -> None:
@@ -244,9 +258,9 @@ def test_a_sweep_logs_each_run_under_its_sweep_and_value(db_url: str, tmp_path: 
     assert len(scalars(logs / runs[1], "eval/mean_return")) == 1
 
 
-def test_render_writes_mp4_with_the_video_extra(trained: str, tmp_path: Path) -> None:
+def test_render_writes_mp4_with_the_video_extra(short: str, tmp_path: Path) -> None:
     pytest.importorskip("imageio_ffmpeg")
     out = tmp_path / "episode.mp4"
-    result = runner.invoke(app, ["render", "1", "--out", str(out), "--db", trained])
+    result = runner.invoke(app, ["render", "1", "--out", str(out), "--db", short])
     assert result.exit_code == 0, result.output
-    assert out.stat().st_size > 10_000 and out.read_bytes()[4:8] == b"ftyp"
+    assert out.stat().st_size > 2_000 and out.read_bytes()[4:8] == b"ftyp"

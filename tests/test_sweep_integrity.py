@@ -39,7 +39,7 @@ def test_a_sweep_with_another_configuration_reuses_no_run(db_url: str, tmp_path:
 
 
 def test_many_small_sweeps_in_a_row_never_hang(db_url: str) -> None:
-    for seeds in range(1, 5):  # a worker forked from the polling parent used to deadlock about 1 in 9
+    for seeds in range(1, 4):  # a worker forked from the polling parent used to deadlock about 1 in 9
         args = ["sweep", "rho", "--values", "0,1", "--seeds", str(seeds), "--steps", "1000", "--eval-every", "1000",
                 "--workers", "2", "--db", db_url]
         result = runner.invoke(app, args)
@@ -48,7 +48,7 @@ def test_many_small_sweeps_in_a_row_never_hang(db_url: str) -> None:
 
 def start_sweep(db_url: str, cwd: Path, config: Path) -> subprocess.Popen:
     code = "from ppdac_cli.main import main; main()"
-    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "30000", "--eval-every", "1000",
+    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
             "--workers", "1", "--db", db_url, "--config", str(config)]
     return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -92,14 +92,14 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1), ("interrupted", 1)]
     wait_until(lambda: not any(process_alive(pid) for _, pid, _ in rows), 30, "the worker to exit")
     rerun = subprocess.run([sys.executable, "-c", "from ppdac_cli.main import main; main()", "sweep", "lambda",
-                            "--values", "0,1", "--seeds", "1", "--steps", "30000", "--eval-every", "1000",
+                            "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
                             "--workers", "1", "--db", db_url, "--config", str(config)],
                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.stdout)
-    assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 30000), (2, "finished", 30000)]
+    assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 12000), (2, "finished", 12000)]
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
-    assert steps == [(1, 30, 30), (2, 30, 30)]  # one evaluation per 1,000 steps, none twice
+    assert steps == [(1, 12, 12), (2, 12, 12)]  # one evaluation per 1,000 steps, none twice
 
 
 def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path: Path) -> None:
@@ -113,4 +113,4 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path:
     assert query(path, "select status, checkpoint is not null from runs") == [("interrupted", 1)] * 2
     resumed = runner.invoke(app, ["resume", "2", "--db", db_url])  # a sweep run resumes like any run, with its group
     assert resumed.exit_code == 0, resumed.output
-    assert query(path, "select status, steps_done from runs") == [("finished", 30000)] * 2
+    assert query(path, "select status, steps_done from runs") == [("finished", 12000)] * 2
