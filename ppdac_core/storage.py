@@ -325,6 +325,7 @@ class Database:
             with self.engine.connect() as conn:
                 conn.exec_driver_sql("PRAGMA journal_mode = WAL")
         Base.metadata.create_all(self.engine)
+        self._add_missing_columns()
         with Session(self.engine) as session:
             session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
             if session.get(Meta, "db_id") is None:
@@ -332,6 +333,22 @@ class Database:
             session.commit()
             self.db_id = session.get_one(Meta, "db_id").value
         """This database's own identity: checkpoints and policies carry it, so no other database's are used."""
+
+    def _add_missing_columns(self) -> None:
+        """Add any nullable column the models have and the tables lack (a database from a pre-release of this
+        schema version); a missing column that may not be NULL is refused rather than guessed."""
+        inspector = inspect(self.engine)
+        with self.engine.begin() as conn:
+            for table in Base.metadata.sorted_tables:
+                present = {column["name"] for column in inspector.get_columns(table.name)}
+                for column in table.columns:
+                    if column.name in present:
+                        continue
+                    if not column.nullable:
+                        raise DatabaseError(f"database {display_url(self.url)!r}: table {table.name} lacks the "
+                                            f"required column {column.name}; it cannot be migrated")
+                    kind = column.type.compile(dialect=self.engine.dialect)
+                    conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
 
     @property
     def checkpoint_dir(self) -> Path:

@@ -240,3 +240,15 @@ def test_a_database_of_something_else_is_left_untouched(tmp_path: Path) -> None:
     result = runner.invoke(app, ["runs", "--db", f"sqlite:///{path}"])
     assert result.exit_code == 2 and "holds other tables (invoices) and is not a ppdac database" in result.output
     assert path.read_bytes() == before
+
+
+def test_a_database_from_a_pre_release_of_its_schema_gains_the_missing_columns(db_url: str) -> None:
+    Database(db_url)
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:  # same version number, an older column set
+        raw.execute("alter table privacy_accounts drop column tight_epsilon")
+        raw.execute("alter table sweeps drop column axes")
+    db = Database(db_url)
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        assert "tight_epsilon" in {row[1] for row in raw.execute("pragma table_info(privacy_accounts)")}
+        assert "axes" in {row[1] for row in raw.execute("pragma table_info(sweeps)")}
+    assert db.runs() == []
