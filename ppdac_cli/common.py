@@ -54,10 +54,10 @@ def tensorboard_dir(option: Path | None, configured: str) -> Path | None:
     return folder
 
 
-def check_count(option: str, value: int, most: int) -> None:
-    """A count given on the command line (seeds, workers, threads): an integer from 1 to `most`."""
-    if not 1 <= value <= most:
-        raise ConfigError(f"--{option} {value}; allowed: an integer from 1 to {most}")
+def check_count(option: str, value: int, most: int, least: int = 1) -> None:
+    """A count given on the command line (seeds, workers, threads): an integer from `least` (1) to `most`."""
+    if not least <= value <= most:
+        raise ConfigError(f"--{option} {value}; allowed: an integer from {least} to {most}")
 
 
 def fail(message: str) -> typer.Exit:

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, DbOption, DeviceOption, console, user_errors
+from ppdac_cli.common import DEFAULT_DB, DbOption, DeviceOption, check_count, console, user_errors
 from ppdac_core.config import ConfigError
 from ppdac_core.storage import Database
 from ppdac_core.trainer import resolve_device
@@ -17,11 +17,9 @@ from ppdac_core.trainer import resolve_device
 RunArgument = Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")]
 SeedOption = Annotated[int, typer.Option(help="Seed of the episodes (their starts and the action noise).")]
 MAX_EPISODES = 100_000
-
-
-def _positive(name: str, value: int, most: int) -> None:
-    if not 1 <= value <= most:
-        raise ConfigError(f"--{name} {value}; allowed: an integer from 1 to {most:,}")
+MAX_RENDERED = 20
+"""Episodes one animation may show (each is up to a hundred drawn frames)."""
+MAX_SEED = 2**63 - 1
 
 
 def eval_(
@@ -35,8 +33,8 @@ def eval_(
     from ppdac_core.policy import evaluate_policy
 
     with user_errors():
-        _positive("episodes", episodes, MAX_EPISODES)
-        _positive("seed", seed + 1, 2**63 - 1)
+        check_count("episodes", episodes, MAX_EPISODES)
+        check_count("seed", seed, MAX_SEED, least=0)
         resolve_device(device)
         database = Database(db)
         row = evaluate_policy(database, database.run(run_id), episodes, seed, device)
@@ -67,8 +65,8 @@ def render(
     from ppdac_core.render import FORMATS, record, write_animation
 
     with user_errors():
-        _positive("episodes", episodes, 20)
-        _positive("seed", seed + 1, 2**63 - 1)
+        check_count("episodes", episodes, MAX_RENDERED)
+        check_count("seed", seed, MAX_SEED, least=0)
         if out.suffix not in FORMATS:
             raise ConfigError(f"--out {str(out)!r}; allowed: a file ending in {' or '.join(FORMATS)}")
         if out.is_dir() or (out.exists() and not force):

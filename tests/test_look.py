@@ -67,7 +67,7 @@ def test_eval_of_an_interrupted_run_uses_its_checkpoint(trained: str) -> None:
 @pytest.mark.parametrize(("args", "expected"), [
     (["eval", "1", "--episodes", "0"], "--episodes 0; allowed: an integer from 1"),
     (["eval", "99"], "no run 99"),
-    (["eval", "1", "--seed", "-1"], "--seed"),
+    (["eval", "1", "--seed", "-1"], "--seed -1; allowed: an integer from 0"),
     (["render", "1", "--out", "x.png"], "allowed: a file ending in .gif or .mp4"),
     (["render", "1", "--out", "x.gif", "--episodes", "0"], "--episodes 0"),
 ])
