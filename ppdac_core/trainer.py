@@ -492,7 +492,7 @@ def train_group(
                 )
         for r, result in enumerate(results):
             if result.status == "running":
-                _save_policy(trainer, db, r, result.run_id)
+                _save_policy(trainer, db, r, result.run_id, identity["configs"][r])
     except (KeyboardInterrupt, Interrupted):
         _close(results, "interrupted", None, db, start)
         raise Interrupted(run_ids) from None
@@ -556,8 +556,12 @@ def _check_writable(folder: Path) -> None:
         raise CheckpointError(f"cannot write in {folder} ({err.strerror or err}); choose a --db in a writable folder") from None
 
 
-def _save_policy(trainer: Trainer, db: Database, r: int, run_id: int) -> None:
-    """Keep run r's final actor and critic (its members' slices), loadable with weights_only=True."""
+def _save_policy(trainer: Trainer, db: Database, r: int, run_id: int, config: str) -> None:
+    """Keep run r's final actor and critic (its members' slices), loadable with weights_only=True.
+
+    `config` is the run's configuration as the database holds it, which a policy is checked against when loaded
+    (a resumed run's re-serialised config can differ from it in keys added since).
+    """
     n = trainer.algo.num_agents
     members = slice(r * n, (r + 1) * n)
 
@@ -566,7 +570,7 @@ def _save_policy(trainer: Trainer, db: Database, r: int, run_id: int) -> None:
 
     name = f"{db.file_stem(run_id)}-policy.pt"
     save_checkpoint(db.policy_dir / name, {
-        "format": POLICY_FORMAT, "db_id": db.db_id, "run_id": run_id, "config": trainer.configs[r].to_json(),
+        "format": POLICY_FORMAT, "db_id": db.db_id, "run_id": run_id, "config": config,
         "steps": trainer.steps, "actor": part(trainer.algo.actor), "critic": part(trainer.algo.critic),
     })
     db.set_policy(run_id, name)

@@ -264,3 +264,22 @@ def test_render_writes_mp4_with_the_video_extra(short: str, tmp_path: Path) -> N
     result = runner.invoke(app, ["render", "1", "--out", str(out), "--db", short])
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 2_000 and out.read_bytes()[4:8] == b"ftyp"
+
+
+def test_a_run_resumed_from_an_older_config_text_keeps_a_policy_that_loads(experiments: Experiments, db_url: str) -> None:
+    db = Database(db_url)
+    config = experiments.resolve("iac", "coin2", {"steps": 1500, "eval_every": 500, "eval_episodes": 4})
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group([config], db, checkpoints=True, stop=lambda: next(updates) >= 7)
+    old_text = config.to_json().replace(', "warmup_steps": 1000', "")  # as stored before a key existed
+    assert old_text != config.to_json()
+    with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
+        raw.execute("update runs set config = ?", (old_text,))
+    state_path = db.checkpoint_path(db.run(1))
+    state = __import__("torch").load(state_path, weights_only=True)
+    state["configs"] = [old_text]
+    __import__("torch").save(state, state_path)
+    train_group([config], db, checkpoints=True, resume=[1])
+    policy = load_policy(db, db.run(1))  # checked against the stored text, not a re-serialisation
+    assert policy.source == "final policy" and policy.steps == 1500
