@@ -121,7 +121,8 @@ def plan_runs(
     rather than started again, so a killed sweep never leaves a second copy
     of a seed. Runs a live process is training are left to it.
     """
-    texts = {config.to_json() for _, config in wanted}
+    wanted_texts = [config.to_json() for _, config in wanted]
+    texts = set(wanted_texts)
     db.close_dead_runs()
     with db.session() as session:
         query = select(Run).where(Run.config.in_(texts))
@@ -143,10 +144,10 @@ def plan_runs(
                 resume=tuple(r.id for r in group),
             ))
             covered |= {r.config for r in group}
-    pending = [(value, config) for value, config in wanted if config.to_json() not in covered]
+    pending = [item for item, text in zip(wanted, wanted_texts) if text not in covered]
     jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
-    done = sum(1 for _, config in wanted if config.to_json() in finished)
-    elsewhere = sum(1 for _, config in wanted if config.to_json() in live)
+    done = sum(1 for text in wanted_texts if text in finished)
+    elsewhere = sum(1 for text in wanted_texts if text in live)
     return Plan(sweep_id=sweep_id, total=len(wanted), done=done, jobs=tuple(jobs), elsewhere=elsewhere)
 
 
