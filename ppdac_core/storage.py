@@ -45,24 +45,7 @@ from ppdac_core.config import INT64
 
 DEFAULT_URL = "sqlite:///results/ppdac.db"
 SCHEMA_VERSION = 3
-MIGRATIONS: dict[int, tuple[str, ...]] = {
-    1: (
-        "ALTER TABLE runs ADD COLUMN checkpoint VARCHAR(512)",
-        "ALTER TABLE runs ADD COLUMN member INTEGER",
-    ),
-    2: (
-        "ALTER TABLE runs ADD COLUMN host VARCHAR(255)",
-        "ALTER TABLE runs ADD COLUMN pid INTEGER",
-        "ALTER TABLE runs ADD COLUMN policy VARCHAR(512)",
-        "ALTER TABLE sweeps ADD COLUMN fingerprint VARCHAR(64)",
-        "ALTER TABLE privacy_accounts ADD COLUMN histogram JSON",
-        "ALTER TABLE privacy_accounts ADD COLUMN delta FLOAT",
-        "ALTER TABLE privacy_accounts ADD COLUMN tight_epsilon FLOAT",
-        "ALTER TABLE privacy_accounts ADD COLUMN budget_retired INTEGER",
-        "ALTER TABLE sweeps ADD COLUMN axes JSON",
-    ),
-}
-"""SQL that takes a database from version k to k + 1."""
+"""Every schema change so far adds nullable columns (and tables), which opening a database brings forward."""
 STALE_AFTER_S = 300
 """A running run with no heartbeat for this long is taken to be dead (killed, machine off)."""
 MAX_ID = INT64[1]
@@ -300,14 +283,14 @@ class Database:
             raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
 
     def _migrate(self) -> None:
-        """Refuse a newer schema; bring an older one forward; create what is missing."""
+        """Refuse a newer schema; bring an older one forward by creating the tables and columns it lacks."""
         tables = set(inspect(self.engine).get_table_names())
         if tables and not tables & {"runs", "meta"}:
             raise DatabaseError(
                 f"database {display_url(self.url)!r} holds other tables ({', '.join(sorted(tables)[:5])}) and is not "
                 f"a ppdac database; ppdac adds nothing to it: give a new or a ppdac database"
             )
-        version = SCHEMA_VERSION if "runs" not in tables else 1
+        version = 1
         if "meta" in tables:
             with self.engine.connect() as conn:
                 row = conn.execute(select(Meta.value).where(Meta.key == "schema_version")).first()
@@ -317,10 +300,6 @@ class Database:
                 f"database {display_url(self.url)!r} has schema version {version}, written by a newer ppdac; "
                 f"this ppdac {__version__} reads versions up to {SCHEMA_VERSION}"
             )
-        with self.engine.begin() as conn:
-            for step in range(version, SCHEMA_VERSION):
-                for statement in MIGRATIONS[step]:
-                    conn.execute(text(statement))
         if self.engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
             with self.engine.connect() as conn:
                 conn.exec_driver_sql("PRAGMA journal_mode = WAL")
@@ -335,8 +314,8 @@ class Database:
         """This database's own identity: checkpoints and policies carry it, so no other database's are used."""
 
     def _add_missing_columns(self) -> None:
-        """Add any nullable column the models have and the tables lack (a database from a pre-release of this
-        schema version); a missing column that may not be NULL is refused rather than guessed."""
+        """Add every nullable column the models have and the tables lack (an older schema, or a pre-release of
+        this one); a missing column that may not be NULL is refused rather than guessed."""
         inspector = inspect(self.engine)
         with self.engine.begin() as conn:
             for table in Base.metadata.sorted_tables:
