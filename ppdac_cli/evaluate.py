@@ -62,13 +62,12 @@ def render(
 ) -> None:
     """Draw episodes of a run's stored policy as an animation: rooms or field, step and returns so far."""
     from ppdac_core.policy import load_policy
-    from ppdac_core.render import FORMATS, record, write_animation
+    from ppdac_core.render import check_format, record, write_animation
 
     with user_errors():
         check_count("episodes", episodes, MAX_RENDERED)
         check_count("seed", seed, MAX_SEED, least=0)
-        if out.suffix not in FORMATS:
-            raise ConfigError(f"--out {str(out)!r}; allowed: a file ending in {' or '.join(FORMATS)}")
+        check_format(out)
         if out.is_dir() or (out.exists() and not force):
             raise ConfigError(f"--out {str(out)!r} exists; allowed: a new file, or --force to replace a file")
         database = Database(db)

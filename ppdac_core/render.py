@@ -11,6 +11,7 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
 import numpy as np
 
 from envs import VecEnv
@@ -32,10 +33,15 @@ class Frame:
     returns: np.ndarray
 
 
+def check_format(out: Path) -> None:
+    """Refuse an animation file name whose ending is not a format ppdac writes."""
+    if out.suffix not in FORMATS:
+        raise ConfigError(f"--out {str(out)!r}; allowed: a file ending in {' or '.join(FORMATS)}")
+
+
 def record(policy: StoredPolicy, episodes: int, seed: int) -> list[Frame]:
     """Play `episodes` episodes in parallel copies and keep every copy's frames, episode after episode."""
     frames: list[list[Frame]] = [[] for _ in range(episodes)]
-    last: list[Frame | None] = [None] * episodes
 
     def snapshot(env: VecEnv, t: int, running: np.ndarray, totals: np.ndarray) -> None:
         state = getattr(env, "state", None)
@@ -46,22 +52,18 @@ def record(policy: StoredPolicy, episodes: int, seed: int) -> list[Frame]:
             frame = Frame(int(k), t, {f.name: np.array(getattr(state, f.name)[k]) for f in dataclasses.fields(state)},
                           totals[k].copy())
             frames[k].append(frame)
-            last[k] = frame
 
     returns = play(policy, episodes, seed, before_step=snapshot)
     out: list[Frame] = []
     for k, episode in enumerate(frames):
-        out += episode
-        final = last[k]
-        if final is not None:  # the end, with the last step's reward counted
-            out.append(dataclasses.replace(final, t=final.t + 1, returns=returns[k]))
+        if episode:  # the episode, then its end with the last step's reward counted
+            out += [*episode, dataclasses.replace(episode[-1], t=episode[-1].t + 1, returns=returns[k])]
     return out
 
 
 def write_animation(frames: Sequence[Frame], policy: StoredPolicy, out: Path) -> Path:
     """Draw the frames and write them to `out` (.gif, or .mp4 with imageio-ffmpeg installed)."""
-    if out.suffix not in FORMATS:
-        raise ConfigError(f"--out {str(out)!r}; allowed: a file ending in {' or '.join(FORMATS)}")
+    check_format(out)
     writer = None
     if out.suffix == ".mp4":
         try:
