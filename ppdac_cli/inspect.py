@@ -202,7 +202,7 @@ def delete(
         every = database.runs(evaluations=False)
         known = {r.id: r for r in every}
         if sweep is not None:
-            if sweep not in {r.sweep_id for r in every} and not _sweep_exists(database, sweep):
+            if not _sweep_exists(database, sweep):
                 raise ConfigError(f"no sweep {sweep} in {display_url(db)}")
             run_ids = [r.id for r in every if r.sweep_id == sweep]
         chosen = list(dict.fromkeys(run_ids or []))
@@ -210,7 +210,7 @@ def delete(
             if run_id not in known:
                 database.run(run_id)  # the one-line "no run N" error
             run = known[run_id]
-            if run.status == "running" and not is_stale(run):
+            if state(run) == "running":
                 raise ConfigError(f"run {run_id} is running (process {run.pid} on {run.host}); stop it first")
             partners = [r.id for r in every if r.checkpoint and r.checkpoint == run.checkpoint and r.id not in chosen]
             if partners:
