@@ -4,6 +4,12 @@ A stacked layer holds weights of shape (G, in, out); input (G, batch, in) gives
 (G, batch, out) through one `torch.baddbmm`. Member g's output depends only on
 member g's parameters and inputs, so summing the members' losses gives every
 member exactly the gradient it would get alone.
+
+A `StackedMLP`'s forward and backward are written out (`_ReluChain`) rather
+than left to autograd's generic per-layer graph: that saves a pass over every
+activation per layer (the bias broadcast of baddbmm, relu's separate output)
+and computes the skinny last layer's weight gradient as (1 x S) @ (S x H)
+rather than (H x S) @ (S x 1).
 """
 
 from __future__ import annotations
@@ -32,6 +38,72 @@ class StackedLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+CHUNK_BYTES = 2**19
+"""On the CPU, members go through the layers a few at a time, each chunk's widest activation at most this size.
+
+A chunk's activations then stay in a core's L2 cache from one layer (and one
+elementwise pass) to the next; eight stacked PPDAC runs' estimators have 8 MB
+per layer, and passing over them in memory cost more than their products.
+"""
+
+
+class _ReluChain(torch.autograd.Function):
+    """y = L_k(relu(... relu(L_1(x)))) for stacked affine layers L_i(h) = h @ W_i + b_i.
+
+    Saves each layer's input (the previous layer's relu output, which is zero
+    exactly where relu's gradient is zero) and the weights; nothing else.
+    """
+
+    @staticmethod
+    def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
+        weights, biases = params[0::2], params[1::2]
+        outs = [x.new_empty(*x.shape[:2], w.shape[-1]) for w in weights]
+        for c in _chunks(x, weights):
+            h = x[c]
+            for i, (w, b, out) in enumerate(zip(weights, biases, outs)):
+                h = torch.bmm(h, w[c], out=out[c]).add_(b[c])
+                if i < len(weights) - 1:
+                    h.clamp_(min=0)
+        ctx.save_for_backward(x, *outs[:-1], *weights)
+        return outs[-1]
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        saved = ctx.saved_tensors
+        layers = len(saved) // 2
+        inputs, weights = saved[:layers], saved[layers:]
+        weight_grads = [torch.empty_like(w) for w in weights]
+        bias_grads = [w.new_empty(w.shape[0], 1, w.shape[-1]) for w in weights]
+        input_grad = torch.empty_like(inputs[0]) if ctx.needs_input_grad[0] else None
+        grad = grad.contiguous()
+        for c in _chunks(inputs[0], weights):
+            d = grad[c]
+            for i in reversed(range(layers)):
+                a = inputs[i][c]
+                if d.shape[-1] < a.shape[-1]:
+                    weight_grads[i][c] = torch.bmm(d.transpose(1, 2), a).transpose(1, 2)
+                else:
+                    torch.bmm(a.transpose(1, 2), d, out=weight_grads[i][c])
+                torch.sum(d, 1, keepdim=True, out=bias_grads[i][c])
+                if i > 0 or input_grad is not None:
+                    d = torch.bmm(d, weights[i][c].transpose(1, 2))
+                    if i > 0:
+                        d = torch.ops.aten.threshold_backward(d, a, 0)
+            if input_grad is not None:
+                input_grad[c] = d
+        return (input_grad, *(g for pair in zip(weight_grads, bias_grads) for g in pair))
+
+
+def _chunks(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> list[slice]:
+    """Slices of the member dimension to process together: all at once off the CPU, else CHUNK_BYTES each."""
+    members, samples = x.shape[:2]
+    if x.device.type != "cpu":
+        return [slice(0, members)]
+    widest = max(w.shape[-1] for w in weights)
+    step = max(1, CHUNK_BYTES // (samples * widest * x.element_size()))
+    return [slice(lo, lo + step) for lo in range(0, members, step)]
+
+
 class StackedMLP(nn.Module):
     """G MLPs with ReLU hidden layers; every layer orthogonal with gain sqrt 2 and zero bias (SPEC 2)."""
 
@@ -52,11 +124,14 @@ class StackedMLP(nn.Module):
         if out_activation is not None:
             layers.append(out_activation)
         self.net = nn.Sequential(*layers)
+        self.out_activation = out_activation
         self.members = members
+        self.linears = [layer for layer in layers if isinstance(layer, StackedLinear)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (G, batch, in) -> (G, batch, out)."""
-        return self.net(x)
+        """x: (G, batch, in) -> (G, batch, out); the same map as `self.net(x)`, faster."""
+        y = _ReluChain.apply(x, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
+        return y if self.out_activation is None else self.out_activation(y)
 
     def numpy_forward(self, x: np.ndarray) -> np.ndarray:
         """The same map in numpy on views of the parameters, for acting on the CPU.

@@ -65,3 +65,28 @@ def test_numpy_forward_matches_torch_and_follows_updates() -> None:
         for p in net.parameters():
             p.mul_(0.5)
     assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)
+
+
+def test_written_out_backward_equals_autograd_of_the_layers() -> None:
+    """The fast forward/backward is the plain layer stack's map and gradient, for a wide and a skinny output."""
+    torch.manual_seed(0)
+    for fan_out, activation in ((5, None), (1, nn.Tanh())):
+        net = StackedMLP(3, 4, (6, 7), fan_out, out_activation=activation).double()
+        x = torch.randn(3, 9, 4, dtype=torch.float64, requires_grad=True)
+        weights = torch.randn(3, 9, fan_out, dtype=torch.float64)
+        (net(x) * weights).sum().backward()
+        fast = [p.grad.clone() for p in net.parameters()] + [x.grad.clone()]
+        net.zero_grad()
+        x.grad = None
+        (net.net(x) * weights).sum().backward()
+        slow = [p.grad for p in net.parameters()] + [x.grad]
+        assert torch.allclose(net(x), net.net(x), atol=1e-12)
+        for a, b in zip(fast, slow):
+            assert torch.allclose(a, b, atol=1e-10)
+
+
+def test_written_out_backward_passes_gradcheck() -> None:
+    torch.manual_seed(1)
+    net = StackedMLP(2, 3, (4,), 2).double()
+    x = torch.randn(2, 5, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x_, *p: net(x_), (x, *net.parameters()))
