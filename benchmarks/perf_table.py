@@ -3,8 +3,9 @@
     python benchmarks/perf_table.py [--repeats 3] [--steps 20000]
 
 Prints a markdown table (and writes results/bench.json) with training env
-steps/s, CPU s per 1,000 steps, peak memory and time to first step, plus the
-bare environments' speed.
+steps/s, evaluation env steps/s (every run's 100 episodes at once), CPU s per
+1,000 steps, peak memory and time to first step, plus the bare environments'
+speed.
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ CASES = [  # algo, env, stacked runs, processes they are split over
     ("iac", "coin2", 15, 2),
     ("ppdac", "coin2", 15, 1),
     ("ppdac", "coin2", 15, 2),
+    ("ppdac", "coin3", 1, 1),
+    ("iac", "coin3", 1, 1),
+    ("ppdac", "coin10", 1, 1),
+    ("iac", "coin10", 1, 1),
     ("ppdac", "lbf2", 1, 1),
     ("iac", "lbf2", 1, 1),
     ("seac", "lbf2", 1, 1),
@@ -36,14 +41,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20_000)
     args = parser.parse_args()
     rows = []
-    print("| algo | env | runs | processes | env steps/s | CPU s / 1k steps | peak MB | first step s | bare env steps/s (4 / 1024 copies) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(
+        "| algo | env | runs | processes | env steps/s | eval env steps/s | CPU s / 1k steps | peak MB | first step s "
+        "| bare env steps/s (4 / 1024 copies) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for algo, env, runs, processes in CASES:
         steps = args.steps if runs == 1 else max(args.steps // 4, 5000)
         r = bench(algo, env, runs, steps, args.repeats, processes=processes)
         rows.append(asdict(r))
         print(
-            f"| {algo} | {env} | {runs} | {processes} | {r.steps_per_second:,.0f} | {r.cpu_s_per_1000:.3f} | "
+            f"| {algo} | {env} | {runs} | {processes} | {r.steps_per_second:,.0f} | {r.eval_steps_per_second:,.0f} | "
+            f"{r.cpu_s_per_1000:.3f} | "
             f"{r.peak_rss_mb:,.0f} | {r.first_step_s:.2f} | {r.bare_env_steps_per_second:,.0f} / "
             f"{r.bare_env_1024_steps_per_second:,.0f} |",
             flush=True,

@@ -26,8 +26,8 @@ def bench(
     json_: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
     config: ConfigOption = None,
 ) -> None:
-    """Measure env steps/s of training (paper configuration, no evaluation), CPU s per 1,000 steps,
-    peak memory, time to first step, and the bare env's steps/s."""
+    """Measure env steps/s of training (paper configuration, no evaluation) and of evaluation, CPU s per
+    1,000 steps, peak memory, time to first step, and the bare env's steps/s."""
     with user_errors():
         for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):
             check_count(name, value, MOST_PROCESSES)
@@ -42,6 +42,7 @@ def bench(
     table.add_column("value", justify="right")
     table.add_row("training env steps/s (all runs)", f"{result.steps_per_second:,.0f}")
     table.add_row("CPU s per 1,000 steps", f"{result.cpu_s_per_1000:.3f}")
+    table.add_row("evaluation env steps/s (all runs' episodes at once)", f"{result.eval_steps_per_second:,.0f}")
     table.add_row("peak memory (MB)", f"{result.peak_rss_mb:,.0f}")
     table.add_row("time to first step (s)", f"{result.first_step_s:.2f}")
     table.add_row("bare env steps/s (training copies)", f"{result.bare_env_steps_per_second:,.0f}")

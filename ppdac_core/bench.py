@@ -4,8 +4,9 @@ Each repeat trains in a fresh child process (`python -m ppdac_core.bench`), so
 start-up is measured as a user sees it: from launching the process to its first
 environment step. Training speed is counted from the first step to the last,
 with evaluation switched off, in the paper's configuration (4 copies, 25-step
-rollouts, the same update schedule). The bare environment is measured with
-random actions in this process.
+rollouts, the same update schedule). The evaluation path (every run's 100
+episodes played at once, as at each evaluation) is timed on its own after
+training. The bare environment is measured with random actions in this process.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ class TrainSample:
     """CPU seconds (user + system) per 1,000 environment steps, after start-up."""
     peak_rss_mb: float
     """Peak resident memory of the process."""
+    eval_steps_per_second: float
+    """Episode steps per second played by evaluations of all runs together (3 evaluations, after training)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,7 @@ class BenchResult:
     steps_per_second: float
     cpu_s_per_1000: float
     peak_rss_mb: float
+    eval_steps_per_second: float
     bare_env_steps_per_second: float
     """The bare vectorised env with `num_envs` copies (random actions)."""
     bare_env_1024_steps_per_second: float
@@ -82,7 +86,7 @@ def child(
 ) -> TrainSample:
     """Train `runs` stacked seeds for `steps` steps each without evaluation; measure it."""
     from ppdac_core.config import load_experiments
-    from ppdac_core.trainer import Trainer
+    from ppdac_core.trainer import Trainer, eval_seed, play_episodes
 
     experiments = load_experiments()
     configs = [
@@ -102,7 +106,19 @@ def child(
             trainer.algo.update(rollout)
     wall, cpu = time.perf_counter() - wall0, _cpu() - cpu0
     total = runs * trainer.steps
+    played = 0
+
+    def count(t: int, running: np.ndarray, totals: np.ndarray) -> None:
+        nonlocal played
+        played += int(running.sum())
+
+    eval0 = time.perf_counter()
+    for index in range(3):
+        seeds = [eval_seed(seed, index) for seed in trainer.seeds]
+        play_episodes(trainer.algo, trainer.eval_env, trainer.eval_layout, seeds, count)
+    eval_wall = time.perf_counter() - eval0
     return TrainSample(
+        eval_steps_per_second=played / eval_wall,
         first_step_s=first_step,
         steps_per_second=total / wall,
         cpu_s_per_1000=1000 * cpu / total,
@@ -155,6 +171,7 @@ def bench(
                 steps_per_second=sum(p.steps_per_second for p in parts),
                 cpu_s_per_1000=statistics.mean(p.cpu_s_per_1000 for p in parts),
                 peak_rss_mb=max(p.peak_rss_mb for p in parts),
+                eval_steps_per_second=sum(p.eval_steps_per_second for p in parts),
             )
         )
     from ppdac_core.config import load_experiments
@@ -168,6 +185,7 @@ def bench(
         algo=algo, env=env, runs=runs, processes=processes, threads=threads, device=device, steps=steps, repeats=repeats,
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
+        eval_steps_per_second=median("eval_steps_per_second"),
         bare_env_steps_per_second=bare_env_speed(env, copies, 5000),
         bare_env_1024_steps_per_second=bare_env_speed(env, 1024, 200),
         samples=[asdict(s) for s in samples],

@@ -1,5 +1,6 @@
 """The CLI through Typer's runner: real runs into a real SQLite file, one-line errors."""
 
+import json
 import sqlite3
 from pathlib import Path
 
@@ -63,3 +64,13 @@ def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: st
     if path.exists():
         with sqlite3.connect(path) as raw:
             assert raw.execute("select count(*) from runs").fetchone() == (0,)
+
+
+def test_bench_reports_training_and_evaluation_speed() -> None:
+    """One fresh process trains and evaluates; every figure the table shows is a measured, positive number."""
+    result = CliRunner().invoke(app, ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["steps"] == 1500 and len(report["samples"]) == 1
+    for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
+        assert report[key] > 0, key
