@@ -86,7 +86,7 @@ def child(
 ) -> TrainSample:
     """Train `runs` stacked seeds for `steps` steps each without evaluation; measure it."""
     from ppdac_core.config import load_experiments
-    from ppdac_core.trainer import Trainer, eval_seed, play_episodes
+    from ppdac_core.trainer import Trainer, act, action_noise, eval_seed, play_episodes
 
     experiments = load_experiments()
     configs = [
@@ -95,7 +95,8 @@ def child(
     ]
     trainer = Trainer(configs, threads, device)
     train = configs[0].train
-    trainer.env.step(trainer.act(trainer.layout, trainer.obs, trainer.noise_keys, 0))
+    noise = action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0]
+    trainer.env.step(act(trainer.algo, trainer.layout, trainer.obs, noise))
     first_step = time.time() - launched
     cpu0, wall0 = _cpu(), time.perf_counter()
     while trainer.steps < steps:

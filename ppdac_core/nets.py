@@ -15,7 +15,7 @@ rather than (H x S) @ (S x 1).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -146,17 +146,3 @@ class StackedMLP(nn.Module):
             if i < len(layers) - 1:
                 np.maximum(x, 0, out=x)
         return x
-
-
-def clip_grad_norm_per_member(params: Iterable[nn.Parameter], max_norm: float) -> torch.Tensor:
-    """Clip each member's gradient (leading dim G) to `max_norm`, as if each were its own network.
-
-    Returns the members' norms before clipping, shape (G,).
-    """
-    grads = [p.grad for p in params if p.grad is not None]
-    flat = torch.cat([g.flatten(1) for g in grads], 1)
-    norms = torch.linalg.vector_norm(flat, dim=1)
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))
-    return norms

@@ -1,42 +1,109 @@
-"""Adam, written out: the same update as `torch.optim.Adam` (no AMSGrad, no weight decay).
+"""Adam, written out: the same update as `torch.optim.Adam` (no AMSGrad, no weight decay), on flat buffers.
 
 Own code rather than torch.optim because constructing any torch optimiser
-imports torch._dynamo, which costs about a second of every run's start-up;
-the update itself is a handful of in-place tensor operations per parameter.
+imports torch._dynamo, which costs about a second of every run's start-up.
+Each network's parameters live as views of one (members, size) buffer and
+their gradients as views of another (`FlatParameters`), so zeroing, per-member
+clipping and the Adam update are a few operations per network, not a few per
+tensor: for a single run's small networks those per-call costs were most of
+the optimiser's time.
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Iterable
+import warnings
+from collections.abc import Sequence
 
 import torch
 
+warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
+"""Autograd warns once when it adds into a `.grad` that is not laid out like a lone tensor would be; the
+views of `FlatParameters` are such gradients on purpose."""
+
+
+class FlatParameters:
+    """One network's parameters (leading dimension: the member) as views of one (members, size) buffer.
+
+    Row g of `data` is member g's parameters, in parameter order; `grad` is laid
+    out the same way and every parameter's `.grad` is a view of it, so autograd
+    accumulates straight into it.
+    """
+
+    def __init__(self, network: torch.nn.Module) -> None:
+        self.network = network
+        self.bind()
+
+    def bind(self) -> None:
+        """Build the buffers from the parameters' current values, where they are (again after `Module.to`,
+        which may have replaced the parameter objects)."""
+        self.params = list(self.network.parameters())
+        members = self.params[0].shape[0]
+        self.data = torch.cat([p.detach().reshape(members, -1) for p in self.params], 1)
+        self.grad = torch.zeros_like(self.data)
+        self.grads = []
+        offset = 0
+        for p in self.params:
+            size = p.numel() // members
+            p.data = self.data[:, offset:offset + size].view(p.shape)
+            self.grads.append(self.grad[:, offset:offset + size].view(p.shape))
+            offset += size
+        self.zero_grad()
+
+    def __deepcopy__(self, memo: dict) -> FlatParameters:
+        """A copy over the copied network: copying the buffers and the parameters apart would part them."""
+        return FlatParameters(copy.deepcopy(self.network, memo))
+
+    def zero_grad(self) -> None:
+        """Zero the gradient buffer and point every `.grad` at its view (whatever set it elsewhere)."""
+        self.grad.zero_()
+        for p, g in zip(self.params, self.grads):
+            p.grad = g
+
+    def clip_per_member(self, max_norm: float) -> torch.Tensor:
+        """Scale each member's gradient to norm at most `max_norm`, as if each were its own network.
+
+        Returns the members' norms before clipping, shape (members,).
+        """
+        norms = torch.linalg.vector_norm(self.grad, dim=1)
+        self.grad.mul_((max_norm / (norms + 1e-6)).clamp(max=1.0)[:, None])
+        return norms
+
 
 class Adam:
-    """Adam (Kingma and Ba) with bias correction, eps added outside the square root as torch does."""
+    """Adam (Kingma and Ba) with bias correction, eps added outside the square root as torch does.
+
+    Each of `networks` is one flat buffer and is clipped on its own.
+    """
 
     def __init__(
         self,
-        params: Iterable[torch.nn.Parameter],
+        networks: Sequence[torch.nn.Module],
         lr: float,
         eps: float = 1e-8,
         betas: tuple[float, float] = (0.9, 0.999),
     ) -> None:
-        self.params = list(params)
+        self.groups = [FlatParameters(network) for network in networks]
         self.lr, self.eps, self.betas = lr, eps, betas
         self.steps = 0
-        self.exp_avg = [torch.zeros_like(p) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg = [torch.zeros_like(g.data) for g in self.groups]
+        self.exp_avg_sq = [torch.zeros_like(g.data) for g in self.groups]
 
     def to(self, device: torch.device) -> None:
-        """Move the moment estimates beside parameters that moved to `device`."""
+        """Move the moment estimates beside parameters that moved to `device`, and rebuild the flat buffers there."""
         self.exp_avg = [m.to(device) for m in self.exp_avg]
         self.exp_avg_sq = [v.to(device) for v in self.exp_avg_sq]
+        for group in self.groups:
+            group.bind()
 
     def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
+        for group in self.groups:
+            group.zero_grad()
+
+    def clip_per_member(self, max_norm: float) -> list[torch.Tensor]:
+        """Clip every network's gradient per member; each network's norms before clipping."""
+        return [group.clip_per_member(max_norm) for group in self.groups]
 
     @torch.no_grad()
     def step(self) -> None:
@@ -44,17 +111,19 @@ class Adam:
         self.steps += 1
         step_size = self.lr / (1 - beta1**self.steps)
         root_correction = math.sqrt(1 - beta2**self.steps)
-        for p, m, v in zip(self.params, self.exp_avg, self.exp_avg_sq):
-            if p.grad is None:
-                continue
-            m.lerp_(p.grad, 1 - beta1)
-            v.mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
-            p.addcdiv_(m, (v.sqrt() / root_correction).add_(self.eps), value=-step_size)
+        for group, m, v in zip(self.groups, self.exp_avg, self.exp_avg_sq):
+            m.lerp_(group.grad, 1 - beta1)
+            v.mul_(beta2).addcmul_(group.grad, group.grad, value=1 - beta2)
+            group.data.addcdiv_(m, (v.sqrt() / root_correction).add_(self.eps), value=-step_size)
 
     def state_dict(self) -> dict:
         return {"steps": self.steps, "exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq}
 
     def load_state_dict(self, state: dict) -> None:
+        saved = state["exp_avg"] + state["exp_avg_sq"]
+        mine = self.exp_avg + self.exp_avg_sq
+        if len(saved) != len(mine) or any(a.shape != b.shape for a, b in zip(mine, saved)):
+            raise ValueError("optimizer state of another layout")
         self.steps = state["steps"]
-        for mine, saved in zip(self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"]):
-            mine.copy_(saved)
+        for m, s in zip(mine, saved):
+            m.copy_(s)

@@ -32,7 +32,7 @@ from sqlalchemy import select
 from envs import VecEnv, make_vec_env
 from ppdac_core import rng
 from ppdac_core.algos import ALGORITHMS
-from ppdac_core.algos.base import ActorCritic, Metrics
+from ppdac_core.algos.base import ActorCritic, Metrics, gumbel
 from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.rollout import Rollout, RolloutBuffer
 from ppdac_core.storage import Database, EvalResult, Run
@@ -82,7 +82,7 @@ class Interrupted(Exception):
         self.run_ids = list(run_ids)
 
 
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
 """Version of the checkpoint layout; a checkpoint carries it with the identity of what it belongs to."""
 POLICY_FORMAT = 1
 
@@ -281,16 +281,14 @@ class Trainer:
         """The collected rollout, on the learner's device."""
         return self.buffer.rollout().to(self.algo.device)
 
-    def act(self, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int) -> np.ndarray:
-        """Every run's actions (R*B, N) for observations (R*B, N, D), with counter-based noise."""
-        return act(self.algo, layout, obs, keys, counter, self.env.num_actions)
-
     def collect(self) -> None:
         """Fill the rollout buffer with n_steps steps of every copy of every run."""
         buf, layout, copies = self.buffer, self.layout, self.layout.copies
-        for t in range(self.configs[0].train.n_steps):
+        steps = self.configs[0].train.n_steps
+        noise = action_noise(self.noise_keys, self.steps // copies, steps, (layout.agents, self.env.num_actions))
+        for t in range(steps):
             step_index = self.steps // copies + t
-            actions = self.act(layout, self.obs, self.noise_keys, step_index)
+            actions = act(self.algo, layout, self.obs, noise[t])
             buf.obs[t] = layout.to_members(self.obs)
             obs, rewards, terminated, truncated, infos = self.env.step(actions)
             buf.actions[t] = layout.to_members(actions)
@@ -322,11 +320,20 @@ class Trainer:
         ]
 
 
-def act(algo: ActorCritic, layout: RunLayout, obs: np.ndarray, keys: np.ndarray, counter: int, actions: int) -> np.ndarray:
-    """Every run's sampled actions (R*B, N) for observations (R*B, N, D), from counter-based noise."""
-    counters = np.full(len(keys), counter, np.uint64)
-    noise = rng.uniform(keys, counters, site=0, shape=(layout.agents, actions))
-    return layout.to_env(algo.act(layout.to_members(obs), layout.to_members(noise)))
+def action_noise(keys: np.ndarray, first: int, steps: int, shape: tuple[int, int]) -> np.ndarray:
+    """Gumbel noise (steps, len(keys), N, A) of steps first .. first + steps - 1, in one draw.
+
+    The same numbers as drawing each step's on its own: a draw depends only on
+    its stream's key and counter.
+    """
+    counters = np.repeat(np.arange(first, first + steps, dtype=np.uint64), len(keys))
+    uniform = rng.uniform(np.tile(keys, steps), counters, site=0, shape=shape)
+    return gumbel(uniform).reshape(steps, len(keys), *shape)
+
+
+def act(algo: ActorCritic, layout: RunLayout, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Every run's sampled actions (R*B, N) for observations (R*B, N, D) and Gumbel noise (R*B, N, A)."""
+    return layout.to_env(algo.act_gumbel(layout.to_members(obs), layout.to_members(noise)))
 
 
 def play_episodes(
@@ -350,7 +357,8 @@ def play_episodes(
     while running.any():
         if before_step is not None:
             before_step(t, running, totals)
-        obs, rewards, terminated, truncated, _ = env.step(act(algo, layout, obs, keys, t, env.num_actions))
+        noise = action_noise(keys, t, 1, (layout.agents, env.num_actions))[0]
+        obs, rewards, terminated, truncated, _ = env.step(act(algo, layout, obs, noise))
         totals += rewards * running[:, None]
         running &= ~(terminated | truncated)
         t += 1

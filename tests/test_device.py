@@ -14,7 +14,6 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import ConfigError, Experiments
-from ppdac_core.nets import clip_grad_norm_per_member
 from ppdac_core.trainer import Trainer, resolve_device
 
 
@@ -38,8 +37,7 @@ def test_a_whole_update_stays_on_the_learners_device(algo: str, experiments: Exp
     loss, metrics = algo_.loss(rollout.to(algo_.device))
     assert loss.device.type == "meta" and all(v.device.type == "meta" for v in metrics.values())
     loss.backward()
-    for net in algo_.networks:
-        clip_grad_norm_per_member(net.parameters(), 0.5)
+    algo_.optimizer.clip_per_member(0.5)
     algo_.optimizer.step()
     assert all(p.device.type == "meta" for p in algo_.actor.parameters())
 

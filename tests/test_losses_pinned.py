@@ -186,7 +186,7 @@ def test_ppdac_loss_term_by_term_with_cooperation_rewards_from_the_estimators(ex
     loss.backward()
     for net, plain in ((algo.actor, actors), (algo.critic, critics), (algo.coop_critic, coops)):
         assert_grads_close(stacked_grads(net), grads(expected, plain))
-    assert all(p.grad is None for p in algo.estimators.parameters()), "the actor-critic loss must not train r̂"
+    assert all(torch.count_nonzero(p.grad) == 0 for p in algo.estimators.parameters()), "the actor-critic loss must not train r̂"
 
 
 def test_bradley_terry_step_of_every_estimator_on_its_own_data(experiments: Experiments) -> None:

@@ -3,7 +3,8 @@
 import torch
 from torch import nn
 
-from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
+from ppdac_core.nets import StackedMLP
+from ppdac_core.optim import FlatParameters
 
 
 def test_stacked_mlp_matches_each_member_as_a_plain_mlp() -> None:
@@ -41,6 +42,7 @@ def test_init_is_orthogonal_with_gain_sqrt2_and_zero_bias() -> None:
 def test_clip_per_member_matches_clip_grad_norm_per_network() -> None:
     torch.manual_seed(0)
     net = StackedMLP(2, 3, (4,), 2)
+    flat = FlatParameters(net)
     (net(torch.randn(2, 6, 3)) ** 2 * torch.tensor([1.0, 100.0]).view(2, 1, 1)).sum().backward()
     expected = []
     for g in range(2):
@@ -49,7 +51,7 @@ def test_clip_per_member_matches_clip_grad_norm_per_network() -> None:
             c.grad = p.grad[g].clone()
         torch.nn.utils.clip_grad_norm_(copies, 0.5)
         expected.append([c.grad for c in copies])
-    norms = clip_grad_norm_per_member(net.parameters(), 0.5)
+    norms = flat.clip_per_member(0.5)
     assert norms.shape == (2,)
     for g in range(2):
         for p, e in zip(net.parameters(), expected[g]):

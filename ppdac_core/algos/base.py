@@ -20,12 +20,17 @@ import torch
 from torch import nn
 
 from ppdac_core.config import RunConfig
-from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
+from ppdac_core.nets import StackedMLP
 from ppdac_core.optim import Adam
 from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, time_major
 
 Metrics = dict[str, torch.Tensor]
 """Diagnostics of one update, each a (G,) tensor of per-member values."""
+
+
+def gumbel(uniform: np.ndarray) -> np.ndarray:
+    """Standard Gumbel draws from uniform ones: argmax(logits + gumbel) samples softmax(logits)."""
+    return -np.log(-np.log(np.maximum(uniform, 1e-20)))
 
 
 class ActorCritic:
@@ -44,8 +49,7 @@ class ActorCritic:
         self.actor = StackedMLP(self.members, obs_dim, train.hidden, num_actions)
         self.critic = StackedMLP(self.members, obs_dim, train.hidden, 1)
         self.networks: list[nn.Module] = [self.actor, self.critic, *self.extra_networks(obs_dim)]
-        params = [p for net in self.networks for p in net.parameters()]
-        self.optimizer = Adam(params, lr=train.lr, eps=train.adam_eps)
+        self.optimizer = Adam(self.networks, lr=train.lr, eps=train.adam_eps)
         self.device = torch.device("cpu")
         self.acting_actor = self.actor
         """The actor acting runs through: the actor itself on the CPU, a CPU copy synced after every update otherwise."""
@@ -82,8 +86,12 @@ class ActorCritic:
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         """Sample actions (B, G) from observations (B, G, D) with uniform noise (B, G, A), by Gumbel-max."""
+        return self.act_gumbel(obs, gumbel(noise))
+
+    def act_gumbel(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """`act` with the noise already turned Gumbel (a whole rollout's at once, by `gumbel`)."""
         logits = self.acting_actor.numpy_forward(obs.swapaxes(0, 1)).swapaxes(0, 1)
-        return (logits - np.log(-np.log(np.maximum(noise, 1e-20)))).argmax(-1)
+        return (logits + noise).argmax(-1)
 
     def observe(self, rollout: Rollout) -> None:
         """Called with every collected rollout, before any update (PPDAC keeps its private history)."""
@@ -93,8 +101,7 @@ class ActorCritic:
         loss, metrics = self.loss(rollout)
         self.optimizer.zero_grad()
         loss.backward()
-        for net in self.networks:
-            clip_grad_norm_per_member(net.parameters(), self.train.max_grad_norm)
+        self.optimizer.clip_per_member(self.train.max_grad_norm)
         self.optimizer.step()
         self.sync_acting()
         return metrics

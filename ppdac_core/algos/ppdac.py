@@ -29,7 +29,7 @@ from torch import nn
 from ppdac_core.accounting import most_answers_within, pld_epsilon
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
-from ppdac_core.nets import StackedMLP, clip_grad_norm_per_member
+from ppdac_core.nets import StackedMLP
 from ppdac_core.optim import Adam
 from ppdac_core.privacy import composed_epsilon, epsilon, randomized_response
 from ppdac_core.rollout import Rollout, member_major, time_major
@@ -89,7 +89,7 @@ class PPDAC(ActorCritic):
         self.estimators = StackedMLP(
             self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh()
         )
-        self.estimator_optimizer = Adam(self.estimators.parameters(), lr=self.train.lr, eps=self.train.adam_eps)
+        self.estimator_optimizer = Adam([self.estimators], lr=self.train.lr, eps=self.train.adam_eps)
         self.servers: list[TrajectoryServer] = []
         self.answer_generators: list[torch.Generator] = []
         for config, p in zip(configs, params):
@@ -159,7 +159,7 @@ class PPDAC(ActorCritic):
         losses = preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
         self.estimator_optimizer.zero_grad()
         losses.sum().backward()
-        clip_grad_norm_per_member(self.estimators.parameters(), self.train.max_grad_norm)
+        self.estimator_optimizer.clip_per_member(self.train.max_grad_norm)
         self.estimator_optimizer.step()
         return losses.detach().view(self.members, self.ensemble).mean(1)
 
