@@ -243,15 +243,17 @@ class CoinGatheringVecEnv:
     def _pull_levers(self, actions: np.ndarray, apply: Callable[[np.ndarray, np.ndarray, np.ndarray], None]) -> None:
         """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest.
 
-        Only the copies where agent i pulled are touched, and only they draw;
-        `apply(rows, effects, draws)` puts the effects into those copies' rooms.
+        Only the copies where agent i pulled are touched; every copy's draws of the
+        step are made in one call, each the same as if its copy drew alone (site i
+        for agent i). `apply(rows, effects, draws)` puts the effects into those copies' rooms.
         """
+        every = rng.uniform_sites(self.keys, self.counters, self.num_agents, (2 + self.num_agents,))
         for i in range(self.num_agents):
             rows = np.flatnonzero(actions[:, i] >= 4)
             if rows.size == 0:
                 continue
             k = actions[rows, i] - 4
-            draws = rng.uniform(self.keys[rows], self.counters[rows], site=i, shape=(2 + self.num_agents,))
+            draws = every[rows, i]
             own = (draws[:, :1] >= self._own_cdf[k]).sum(1)
             other = (draws[:, 1:2] >= self._other_cdf[k]).sum(1)
             apply(rows, np.where(self._agent_ids == i, own[:, None], other[:, None]), draws[:, 2:])

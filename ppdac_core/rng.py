@@ -54,6 +54,20 @@ def uniform(keys: np.ndarray, counters: np.ndarray, site: int, shape: tuple[int,
     inner = _INNER.get((site, size))
     if inner is None:
         inner = _INNER[site, size] = np.arange(size, dtype=np.uint64) * np.uint64(_K3) + _scalar(site * _K2)
+    return _draw(keys, counters, inner).reshape(len(keys), *shape)
+
+
+def uniform_sites(keys: np.ndarray, counters: np.ndarray, sites: int, shape: tuple[int, ...] = ()) -> np.ndarray:
+    """`uniform` at sites 0 .. sites - 1 in one call: (len(keys), sites, *shape), [:, s] being site s's draws."""
+    size = math.prod(shape)
+    inner = (
+        np.arange(size, dtype=np.uint64) * np.uint64(_K3) + np.arange(sites, dtype=np.uint64)[:, None] * np.uint64(_K2)
+    ).reshape(-1)
+    return _draw(keys, counters, inner).reshape(len(keys), sites, *shape)
+
+
+def _draw(keys: np.ndarray, counters: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """Uniform [0, 1) floats (len(keys), len(inner)) from the SplitMix64 output of key + counter·K1 + inner."""
     outer = keys + counters.astype(np.uint64) * np.uint64(_K1)
     bits = mix(outer[:, None] + inner)
-    return ((bits >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)).reshape(len(keys), *shape)
+    return (bits >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)

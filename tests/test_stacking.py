@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
+from ppdac_core import rng
+from ppdac_core.algos.base import gumbel
 from ppdac_core.config import ConfigError, Experiments
 from ppdac_core.storage import Database
-from ppdac_core.trainer import RunLayout, Trainer, train, train_group
+from ppdac_core.trainer import ACTION_NOISE, RunLayout, Trainer, action_noise, train, train_group
 
 VARIANTS = {
     "iac": [{}, {}, {}],
@@ -49,3 +51,22 @@ def test_layout_round_trip() -> None:
     flags = np.zeros(12, bool)
     flags[4 + 3] = True  # run 1, copy 3
     assert np.argwhere(layout.flags(flags)).tolist() == [[3, 2], [3, 3]]
+
+
+def test_a_rollouts_noise_drawn_at_once_is_each_steps_own() -> None:
+    """The rollout-wide draw gives step t exactly the noise step t would draw alone (counter first + t)."""
+    keys = rng.stream_keys([3, 9], 4, ACTION_NOISE)
+    noise = action_noise(keys, 17, 5, (2, 6))
+    assert noise.shape == (5, 8, 2, 6)
+    for t in range(5):
+        alone = rng.uniform(keys, np.full(len(keys), 17 + t, np.uint64), site=0, shape=(2, 6))
+        np.testing.assert_array_equal(noise[t], gumbel(alone))
+
+
+def test_draws_of_every_site_at_once_are_each_sites_own() -> None:
+    keys = rng.stream_keys([5], 3, 0)
+    counters = np.array([0, 7, 2**40], np.uint64)
+    every = rng.uniform_sites(keys, counters, 3, (4,))
+    assert every.shape == (3, 3, 4)
+    for site in range(3):
+        np.testing.assert_array_equal(every[:, site], rng.uniform(keys, counters, site=site, shape=(4,)))
