@@ -37,7 +37,12 @@ MOVES = np.array([[1, 0], [-1, 0], [0, -1], [0, 1]], dtype=np.int64)
 
 @dataclass
 class CoinState:
-    """The full state of B copies; tests build states by hand through it."""
+    """The full state of B copies; tests build states by hand through it.
+
+    `env.state` is the state as of now: edit it in place before a step and the
+    step starts from it; read it again after the step (through tables, a step
+    advances room indices and leaves an older `CoinState` behind).
+    """
 
     pos: np.ndarray
     """(B, N, 2) agent cell as (x, y)."""
@@ -117,11 +122,28 @@ class CoinGatheringVecEnv:
         self.keys = rng.stream_keys(np.random.SeedSequence().generate_state(1), num_envs, purpose=0)
         self.counters = np.zeros(num_envs, np.uint64)
         """Steps each copy has taken since it was seeded: the position of its random stream."""
-        self.state = CoinState.empty(num_envs, self.num_agents, self.width)
         if tables is None:
             cells = config.width * config.height
             tables = room_states(config) * 4 * cells <= TABLE_ENTRIES
         self._tables = room_tables(config) if tables else None
+        self._rooms: np.ndarray | None = None
+        """(B, N) every room's state index while the tables step them; None while `_state` holds the truth."""
+        self._t = np.zeros(num_envs, np.int64)
+        """Steps of each copy's episode beside `_rooms` (the `t` of `_state` otherwise)."""
+        self.state = CoinState.empty(num_envs, self.num_agents, self.width)
+
+    @property
+    def state(self) -> CoinState:
+        """Every copy's full state. Stepping through tables keeps only room indices; reading the state decodes
+        them, and the decoded state is then the truth (change it in place as you like) until the next step."""
+        if self._rooms is not None:
+            self._state = self._tables.decode(self._rooms, self._t)
+            self._rooms = None
+        return self._state
+
+    @state.setter
+    def state(self, value: CoinState) -> None:
+        self._state, self._rooms = value, None
 
     @functools.cached_property
     def single_observation_space(self) -> spaces.Box:
@@ -172,31 +194,40 @@ class CoinGatheringVecEnv:
         truncated (B,) and infos; copies that ended are already reset.
         """
         actions = np.asarray(actions, dtype=np.int64)
-        s = self.state
         pulled = (actions >= 4).any()
+        terminated = np.zeros(self.num_envs, bool)
+        infos: dict = {}
         if self._tables is None:
+            s = self.state
             rewards = self._move_and_collect(actions)
             if pulled:
                 self._pull_levers(actions, self._spawn)
+            s.t += 1
+            truncated = s.t >= self.config.episode_length
+            obs = self.observe()
         else:
             tables = self._tables
-            rooms = tables.encode(s)
+            if self._rooms is None:
+                self._rooms, self._t = tables.encode(self._state), self._state.t
+            rooms = self._rooms
             rewards = tables.move_reward[rooms, actions]
-            rooms = tables.move_next[rooms, actions]
+            rooms[...] = tables.move_next[rooms, actions]
             if pulled:
                 self._pull_levers(actions, lambda rows, effect, draws: tables.spawn(rooms, rows, effect, draws))
-            tables.decode_into(rooms, s)
-        s.t += 1
+            self._t += 1
+            truncated = self._t >= self.config.episode_length
+            obs = tables.obs[rooms]
         self.counters += np.uint64(1)
-        truncated = s.t >= self.config.episode_length
-        terminated = np.zeros(self.num_envs, bool)
-        infos: dict = {}
-        obs = self.observe() if self._tables is None else self._tables.obs[rooms]
         if truncated.any():
             infos["final_obs"] = obs.copy()
             infos["_final_obs"] = truncated.copy()
-            s.reset_where(truncated)
-            obs[truncated] = self.observe()[truncated]
+            if self._rooms is None:
+                self.state.reset_where(truncated)
+                obs[truncated] = self.observe()[truncated]
+            else:
+                self._rooms[truncated] = tables.start
+                self._t[truncated] = 0
+                obs[truncated] = tables.obs[self._rooms[truncated]]
         return obs, rewards, terminated, truncated, infos
 
     def observe(self) -> np.ndarray:
@@ -328,6 +359,8 @@ class RoomTables:
         self.shape = (cells, cells + 1, cells + 1, 2**width)
         """(agent cell, coin cell + 1 or 0, star cell + 1 or 0, bomb bits) of a state index."""
         self.powers = 2 ** np.arange(width)
+        self.start = int(self.encode(CoinState.empty(1, 1, width))[0, 0])
+        """The state every room starts an episode in (agent at (0, 0), nothing in the room)."""
         ids = np.arange(room_states(config))
         agent, coin, star, bombs = np.unravel_index(ids, self.shape)
         self.decoded = CoinState(
@@ -372,10 +405,10 @@ class RoomTables:
         star = np.where(s.star, s.star_pos[..., 1] * width + s.star_pos[..., 0] + 1, 0)
         return np.ravel_multi_index((agent, coin, star, s.bombs @ self.powers), self.shape)
 
-    def decode_into(self, rooms: np.ndarray, s: CoinState) -> None:
-        """Write the rooms' states (B, N) into `s` in place."""
-        for f in ("pos", "coin", "coin_pos", "star", "star_pos", "bombs"):
-            getattr(s, f)[...] = getattr(self.decoded, f)[rooms, 0]
+    def decode(self, rooms: np.ndarray, t: np.ndarray) -> CoinState:
+        """The full state of copies whose rooms are in states `rooms` (B, N), `t` (B,) steps into their episode."""
+        fields_ = {f: getattr(self.decoded, f)[rooms, 0] for f in ("pos", "coin", "coin_pos", "star", "star_pos", "bombs")}
+        return CoinState(**fields_, t=t)
 
     def spawn(self, rooms: np.ndarray, rows: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
         """`CoinGatheringVecEnv._spawn` on state indices: rooms (B, N) updated in place."""

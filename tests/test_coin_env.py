@@ -174,6 +174,7 @@ def test_step_returns_observation_of_new_state() -> None:
     s = env.state
     s.coin[0, 0], s.coin_pos[0, 0] = True, (2, 4)
     obs, rewards, terminated, truncated, infos = act(env, DOWN)
+    s = env.state
     assert obs.shape == (1, 1, 11) and obs.dtype == np.float32
     assert rewards.shape == (1, 1) and rewards.dtype == np.float32
     assert terminated.shape == truncated.shape == (1,)
@@ -247,11 +248,13 @@ def test_entering_a_coin_pays_one_and_removes_it() -> None:
     s.coin[0] = True
     s.coin_pos[0] = [(2, 2), (2, 4)]
     obs, rewards, *_ = act(env, RIGHT, RIGHT)
+    s = env.state
     np.testing.assert_array_equal(rewards, [[1.0, 0.0]])
     assert not s.coin[0, 0] and s.coin[0, 1]
     np.testing.assert_array_equal(obs[0, 0, 2:5], 0.0)
     # walking on over the empty cell pays nothing more
     _, rewards, *_ = act(env, LEFT, LEFT)
+    s = env.state
     np.testing.assert_array_equal(rewards, [[0.0, 0.0]])
 
 
@@ -261,12 +264,14 @@ def test_penalty_entering_a_bomb_costs_half_and_removes_only_that_bomb() -> None
     s.pos[0] = [(1, 1), (1, 1)]
     s.bombs[0] = [True, True, True, False]
     obs, rewards, *_ = act(env, DOWN, RIGHT)
+    s = env.state
     np.testing.assert_array_equal(rewards, [[-0.5, 0.0]])
     np.testing.assert_array_equal(s.bombs[0, 0], [True, False, True, False])
     np.testing.assert_array_equal(s.bombs[0, 1], [True, True, True, False])
     np.testing.assert_array_equal(obs[0, 0, 8:], [1, 0, 1, 0])
     # moving along the middle row onto the next bomb costs again
     _, rewards, *_ = act(env, RIGHT, LEFT)
+    s = env.state
     np.testing.assert_array_equal(rewards, [[-0.5, 0.0]])
     np.testing.assert_array_equal(s.bombs[0, 0], [True, False, False, False])
 
@@ -278,6 +283,7 @@ def test_entering_a_star_clears_that_rooms_bombs_and_pays_nothing() -> None:
     s.star[0], s.star_pos[0] = True, [(1, 0), (2, 0)]
     s.bombs[0] = True
     obs, rewards, *_ = act(env, RIGHT, RIGHT)
+    s = env.state
     np.testing.assert_array_equal(rewards, [[0.0, 0.0]])
     assert not s.star[0, 0] and not s.bombs[0, 0].any()
     # the other room keeps its star and its bombs
@@ -294,6 +300,7 @@ def test_items_in_other_rooms_at_the_entered_cell_are_not_collected() -> None:
     s.coin[0, 1], s.coin_pos[0, 1] = True, (1, 2)  # room 1's coin at the cell agent 0 enters
     s.bombs[0, 1, 1] = True
     _, rewards, *_ = act(env, DOWN, UP)
+    s = env.state
     np.testing.assert_array_equal(rewards, [[0.0, 0.0]])
     assert s.coin[0, 1] and s.bombs[0, 1, 1]
 
@@ -317,12 +324,14 @@ def test_moving_into_a_bomb_from_every_side(action: int, bombs: str, tables: boo
     s.bombs[0, 0, start[0]] = start[1] != 2  # an agent on the middle row stands on a free cell
     before = env.observe()
     obs, rewards, *_ = act(env, action, action)
+    s = env.state
     assert tuple(s.pos[0, 1]) == (1, 2) and rewards[0, 1] == 0.0
     if bombs == "block":
         assert tuple(s.pos[0, 0]) == start and rewards[0, 0] == 0.0
         np.testing.assert_array_equal(obs[0, 0], before[0, 0])
         for _ in range(5):  # bumping again changes nothing either
             _, rewards, *_ = act(env, action, UP)
+            s = env.state
             assert tuple(s.pos[0, 0]) == start and rewards[0, 0] == 0.0 and s.bombs[0, 0, 1]
     else:
         assert tuple(s.pos[0, 0]) == (1, 2) and rewards[0, 0] == -0.5
@@ -341,6 +350,7 @@ def test_block_a_star_clears_the_bombs_and_opens_the_way(tables: bool) -> None:
             (DOWN, (1, 2), 0.0), (DOWN, (1, 3), 0.0), (DOWN, (1, 4), 1.0)]
     for action, cell, reward in walk:
         _, rewards, *_ = act(env, action)
+        s = env.state
         assert (tuple(s.pos[0, 0]), rewards[0, 0]) == (cell, reward), action
         if cell == (1, 0):
             assert not s.star[0, 0] and not s.bombs[0, 0].any()
@@ -357,10 +367,12 @@ def test_block_a_sealed_coin2_room_stays_sealed_until_the_episode_ends() -> None
     for step in range(99):
         actions = np.stack([gen.integers(4, 6, 512), gen.integers(0, 6, 512)], -1)
         _, rewards, _, truncated, _ = env.step(actions)
+        s = env.state
         assert not truncated.any() and (rewards[:, 1] == 0).all()
         assert (s.pos[:, 1, 1] < 4).all() and s.bombs[:, 1].all()
     assert s.coin[:, 1].mean() > 0.9  # agent 0 did hand it coins, out of reach
     _, _, _, truncated, _ = env.step(actions)
+    s = env.state
     assert truncated.all() and not s.bombs.any() and not s.pos.any()
 
 
@@ -370,6 +382,7 @@ def test_block_a_sealed_coin2_room_stays_sealed_until_the_episode_ends() -> None
 def test_lever_own_effect_to_puller_and_other_effect_to_every_other_room() -> None:
     env = make_env(agents=3, width=3, height=7, levers=((P_COIN, P_BOMB),), num_envs=5)
     obs, rewards, *_ = act(env, UP, LEVER0, LEFT)  # agent 1 pulls; others stay put at (0, 0)
+    s = env.state
     s = env.state
     np.testing.assert_array_equal(rewards, 0.0)
     assert s.coin[:, 1].all() and not s.coin[:, [0, 2]].any()
@@ -384,8 +397,10 @@ def test_lever_with_star_effects() -> None:
     env = make_env(agents=3, width=3, height=7, levers=((P_STAR, P_NONE), (P_NONE, P_STAR)), num_envs=5)
     act(env, LEVER0, UP, UP)
     s = env.state
+    s = env.state
     assert s.star[:, 0].all() and not s.star[:, 1:].any()
     act(env, UP, UP, LEVER1)
+    s = env.state
     assert s.star[:, :2].all() and not s.star[:, 2].any()
     assert not s.coin.any() and not s.bombs.any()
 
@@ -405,6 +420,7 @@ def test_other_effect_is_one_shared_draw_for_all_other_rooms() -> None:
     env = make_env(agents=4, width=3, height=7, levers=((P_NONE, mixed),), num_envs=300, seed=5)
     act(env, LEVER0, UP, UP, UP)
     s = env.state
+    s = env.state
     kind = np.stack([s.coin[:, 1:], s.bombs[:, 1:].any(-1), s.star[:, 1:]], -1)  # (B, 3 rooms, 3 kinds)
     np.testing.assert_array_equal(kind.sum(-1), 1)  # exactly one effect per room
     assert (kind == kind[:, :1]).all()  # the same effect in every other room
@@ -416,8 +432,10 @@ def test_coin2_preset_levers() -> None:
     env.reset(seed=0)
     act(env, LEVER0, UP)  # lever 1: nothing here, a coin for the other
     s = env.state
+    s = env.state
     assert s.coin[:, 1].all() and not s.coin[:, 0].any() and not s.bombs.any()
     act(env, UP, LEVER1)  # lever 2: nothing here, a bomb for the other
+    s = env.state
     np.testing.assert_array_equal(s.bombs[:, 0].sum(-1), 1)
     assert not s.bombs[:, 1].any() and not s.coin[:, 0].any() and not s.star.any()
 
@@ -483,6 +501,7 @@ def test_bomb_spawns_only_in_middle_row() -> None:
     env.state.pos[:, 0] = (0, 0)
     obs, *_ = act(env, LEVER0)
     s = env.state
+    s = env.state
     np.testing.assert_array_equal(s.bombs[:, 0].sum(-1), 1)
     counts = s.bombs[:, 0].sum(0)
     assert (counts > 0).all()  # every middle-row cell is used by some copy
@@ -504,6 +523,7 @@ def test_coin_never_spawns_on_star_or_agent_cell() -> None:
     s.pos[:, 0] = (0, 3)
     s.star[:, 0], s.star_pos[:, 0] = True, (1, 0)
     act(env, LEVER0)
+    s = env.state
     assert spawned_cells(env, "coin", 0) == {(0, 0), (0, 1), (1, 1)}
 
 
@@ -514,6 +534,7 @@ def test_star_never_spawns_on_coin_or_agent_cell() -> None:
     s.pos[:, 0] = (0, 4)
     s.coin[:, 0], s.coin_pos[:, 0] = True, (0, 3)
     act(env, LEVER0)
+    s = env.state
     assert spawned_cells(env, "star", 0) == {(1, 3), (1, 4)}
     np.testing.assert_array_equal(s.coin_pos[:, 0], [(0, 3)] * 200)
 
@@ -523,6 +544,7 @@ def test_bomb_never_spawns_on_an_existing_bomb() -> None:
     s = env.state
     s.bombs[:, 0] = [True, False, True]
     act(env, LEVER0)
+    s = env.state
     np.testing.assert_array_equal(s.bombs[:, 0], True)
 
 
@@ -532,12 +554,14 @@ def test_nothing_spawns_when_no_empty_cell_is_left() -> None:
     s = env.state
     s.pos[0, 0] = (0, 1)  # on the only middle-row cell
     act(env, LEVER0)
+    s = env.state
     assert not s.bombs.any()
 
     env = make_env(width=1, height=3, levers=((P_STAR, P_NONE),))
     s = env.state
     s.pos[0, 0] = (0, 2)  # half 1: the only star cell is the agent's own
     act(env, LEVER0)
+    s = env.state
     assert not s.star.any()
 
     env = make_env(width=1, height=3, levers=((P_COIN, P_NONE),))
@@ -545,10 +569,12 @@ def test_nothing_spawns_when_no_empty_cell_is_left() -> None:
     s.pos[0, 0] = (0, 1)  # half 0: the only coin cell is (0, 2), here held by a star
     s.star[0, 0], s.star_pos[0, 0] = True, (0, 2)
     act(env, LEVER0)
+    s = env.state
     assert not s.coin.any()
     assert s.star[0, 0] and tuple(s.star_pos[0, 0]) == (0, 2)
     s.star[0, 0] = False  # once the cell is empty the coin spawns there
     act(env, LEVER0)
+    s = env.state
     assert s.coin[0, 0] and tuple(s.coin_pos[0, 0]) == (0, 2)
 
 
@@ -558,6 +584,7 @@ def test_full_middle_row_stops_bomb_spawns_but_not_other_rooms() -> None:
     s.bombs[:, 0] = True
     s.bombs[:, 1] = [True, False]
     act(env, LEVER0, UP, UP)
+    s = env.state
     np.testing.assert_array_equal(s.bombs[:, 0], True)
     np.testing.assert_array_equal(s.bombs[:, 1], True)
     np.testing.assert_array_equal(s.bombs[:, 2].sum(-1), 1)
@@ -572,6 +599,7 @@ def test_own_coin_spawn_does_nothing_when_room_already_has_a_coin() -> None:
     s.coin[:, 0], s.coin_pos[:, 0] = True, (2, 6)
     for _ in range(3):
         act(env, LEVER0)
+        s = env.state
     assert s.coin[:, 0].all()
     np.testing.assert_array_equal(s.coin_pos[:, 0], [(2, 6)] * 20)
 
@@ -583,6 +611,7 @@ def test_coin_spawn_skips_only_rooms_that_hold_a_coin(holder: int) -> None:
     s = env.state
     s.coin[:, holder], s.coin_pos[:, holder] = True, (1, 5)
     act(env, LEVER0, UP, UP, UP)
+    s = env.state
     assert s.coin.all()
     np.testing.assert_array_equal(s.coin_pos[:, holder], [(1, 5)] * 10)
 
@@ -592,6 +621,7 @@ def test_coin_spawn_reaches_later_rooms_when_puller_room_holds_a_coin() -> None:
     s = env.state
     s.coin[:, 0], s.coin_pos[:, 0] = True, (0, 6)
     act(env, LEVER0, UP, UP)
+    s = env.state
     assert s.coin.all()
     np.testing.assert_array_equal(s.coin_pos[:, 0], [(0, 6)] * 10)
 
@@ -602,6 +632,7 @@ def test_new_star_replaces_the_old_one() -> None:
     s.pos[:, :] = (0, 0)
     s.star[:, :], s.star_pos[:, :] = True, (1, 1)
     act(env, LEVER0, UP)
+    s = env.state
     assert s.star.all()  # still one star per room (a flag and one cell)
     allowed = {(x, y) for x in range(3) for y in range(3)} - {(0, 0)}
     for room in range(2):
@@ -620,6 +651,7 @@ def test_levers_act_after_all_agents_moved() -> None:
     s = env.state
     s.pos[:, 1] = (1, 3)
     act(env, LEVER0, DOWN)
+    s = env.state
     assert spawned_cells(env, "coin", 1) == {(x, y) for x in range(3) for y in (0, 1, 2)}
 
 
@@ -628,6 +660,7 @@ def test_spawn_avoids_the_cell_an_agent_moved_into_this_step() -> None:
     env = make_env(agents=3, width=1, height=3, levers=((P_NONE, P_BOMB),), num_envs=3)
     s = env.state
     _, rewards, *_ = act(env, LEVER0, DOWN, UP)
+    s = env.state
     np.testing.assert_array_equal(s.pos[:, 1], [(0, 1)] * 3)
     assert not s.bombs[:, 1].any()  # agent 1 now occupies the cell
     assert s.bombs[:, 2, 0].all()  # agent 2 stayed at (0, 0): its room got the bomb
@@ -639,9 +672,11 @@ def test_item_spawned_next_to_agent_is_not_collected_in_the_same_step() -> None:
     s = env.state
     s.pos[:, 1] = (0, 0)
     _, rewards, *_ = act(env, LEVER0, DOWN)  # agent 1 moves to (0, 1); the bomb can only go to (1, 1)
+    s = env.state
     np.testing.assert_array_equal(s.bombs[:, 1], [[False, True]] * 50)
     np.testing.assert_array_equal(rewards, 0.0)
     _, rewards, *_ = act(env, UP, RIGHT)
+    s = env.state
     np.testing.assert_array_equal(rewards[:, 1], -0.5)
 
 
@@ -682,6 +717,7 @@ def test_coin3_lever_effect_frequencies() -> None:
         actions[:, puller] = 4 + lever_of_copy
         env.step(actions)
         s = env.state
+        s = env.state
         kinds = np.stack([s.coin, s.bombs.any(-1), s.star], -1)  # (B, N, 3)
         assert (kinds.sum(-1) <= 1).all()
         effect = np.where(kinds.any(-1), kinds.argmax(-1), 3)  # (B, N) in 0..3
@@ -713,7 +749,9 @@ def test_spawn_cells_are_uniform_over_empty_cells() -> None:
     levers = ((P_COIN, P_NONE), (P_STAR, P_NONE))
     env = make_env(agents=1, width=5, height=12, levers=levers, num_envs=6000, seed=7)
     act(env, LEVER0)
+    s = env.state
     act(env, LEVER1)
+    s = env.state
     s = env.state
     for present, where, cells in (
         (s.coin[:, 0], s.coin_pos[:, 0], [(x, y) for y in range(7, 12) for x in range(5)]),
@@ -737,6 +775,7 @@ def test_truncation_after_100_steps_with_autoreset() -> None:
     env = make_env(agents=2, width=3, height=5, num_envs=2)
     for step in range(99):
         _, _, terminated, truncated, infos = act(env, DOWN, RIGHT)
+        s = env.state
         assert not terminated.any() and not truncated.any() and "final_obs" not in infos
         assert (env.state.t == step + 1).all()
     s = env.state
@@ -744,6 +783,7 @@ def test_truncation_after_100_steps_with_autoreset() -> None:
     s.coin[:, 1], s.coin_pos[:, 1] = True, (2, 1)
     s.bombs[:, 0, 1] = True
     obs, rewards, terminated, truncated, infos = act(env, RIGHT, DOWN)  # step 100: agent 1 collects
+    s = env.state
     np.testing.assert_array_equal(terminated, [False, False])
     np.testing.assert_array_equal(truncated, [True, True])
     np.testing.assert_array_equal(rewards, [[0.0, 1.0]] * 2)  # the last step's rewards still count
@@ -761,6 +801,7 @@ def test_truncation_after_100_steps_with_autoreset() -> None:
     np.testing.assert_array_equal(s.t, 0)
     # the new episode runs its own 100 steps
     _, _, _, truncated, infos = act(env, DOWN, DOWN)
+    s = env.state
     assert not truncated.any() and "final_obs" not in infos
 
 
@@ -771,6 +812,7 @@ def test_truncation_resets_only_the_copies_that_ended() -> None:
     s.pos[:, 0] = [(1, 1), (1, 1), (2, 2)]
     s.coin[:, 0], s.coin_pos[:, 0] = True, (0, 4)
     obs, _, terminated, truncated, infos = act(env, RIGHT)
+    s = env.state
     np.testing.assert_array_equal(truncated, [True, False, True])
     assert not terminated.any()
     np.testing.assert_array_equal(infos["_final_obs"], [True, False, True])
@@ -885,6 +927,7 @@ def test_lever_pulls_in_one_copy_leave_other_copies_alone() -> None:
     before = state_copy(env)
     actions = np.array([[LEVER0, UP], [UP, UP], [UP, LEVER0]])
     env.step(actions)
+    s = env.state
     s = env.state
     assert s.coin[0, 0] and s.bombs[0, 1].sum() == 1
     assert s.coin[2, 1] and s.bombs[2, 0].sum() == 1
@@ -1010,3 +1053,17 @@ def test_a_sealed_walker_earns_nothing_under_block_and_pays_its_way_out_under_pe
     assert ((penalty.bombs_entered[:, 1] >= 1) & (penalty.bombs_entered[:, 1] <= 2)).all()
     np.testing.assert_array_equal(penalty.totals, penalty.coins - 0.5 * penalty.bombs_entered)
     assert (penalty.coins[:, 1] >= 1).all()
+
+
+@pytest.mark.parametrize("tables", [True, False])
+def test_state_read_after_a_step_is_the_new_state_and_edits_before_a_step_count(tables: bool) -> None:
+    env = make_env(num_envs=2, tables=tables)
+    env.state.pos[1, 0] = (2, 1)
+    act2 = np.array([[RIGHT], [DOWN]])
+    env.step(act2)
+    np.testing.assert_array_equal(env.state.pos[:, 0], [(1, 0), (2, 2)])
+    env.state.coin[0, 0], env.state.coin_pos[0, 0] = True, (2, 0)
+    _, rewards, *_ = env.step(act2)
+    np.testing.assert_array_equal(rewards[:, 0], [1.0, 0.0])
+    np.testing.assert_array_equal(env.state.t, [2, 2])
+    assert not env.state.coin[0, 0]

@@ -27,6 +27,7 @@ def test_a_bomb_takes_the_last_free_middle_cell_and_none_spawns_without_one(tabl
     s.pos[0] = [(0, 1), (0, 0)]  # agent 0 stands on the middle row, agent 1 above it
     s.bombs[0] = [[False, True], [False, True]]  # room 0: no free middle cell; room 1: only (0, 1)
     env.step(np.array([[PULL, UP]]))  # agent 0 pulls; agent 1's move off the grid is a no-op
+    s = env.state
     assert s.bombs[0].tolist() == [[False, True], [True, True]]
 
 
@@ -37,6 +38,7 @@ def test_a_coin_takes_the_only_free_cell_and_none_spawns_on_a_star(tables: bool)
     s.pos[0] = [(0, 0), (0, 0)]  # both in half 0: a coin may go to row 2 only, the single cell (0, 2)
     s.star[0], s.star_pos[0] = [True, False], [(0, 2), (0, 0)]  # room 0's (0, 2) holds a star
     env.step(np.array([[PULL, UP]]))
+    s = env.state
     assert s.coin[0].tolist() == [False, True]
     assert tuple(s.coin_pos[0, 1]) == (0, 2)
 
@@ -53,6 +55,7 @@ def test_a_star_is_collected_only_on_its_own_cell(tables: bool) -> None:
     s.star[0], s.star_pos[0] = [True, True], [(2, 0), (2, 0)]  # x != y: a swapped coordinate would show
     s.bombs[0] = [[True, False, False], [True, False, False]]
     env.step(np.array([[RIGHT, RIGHT]]))  # agent 0 to (1, 0), beside the star; agent 1 onto it
+    s = env.state
     assert s.star[0].tolist() == [True, False]
     assert s.bombs[0].tolist() == [[True, False, False], [False, False, False]]  # the star cleared room 1
 
@@ -63,6 +66,7 @@ def test_spawning_a_coin_keeps_the_rooms_star(tables: bool) -> None:
     s = env.state
     s.star[0], s.star_pos[0] = [True, True], [(1, 0), (2, 0)]
     env.step(np.array([[PULL, UP]]))
+    s = env.state
     assert s.coin[0].tolist() == [True, True] and s.star[0].tolist() == [True, True]
     assert s.star_pos[0].tolist() == [[1, 0], [2, 0]]
 
