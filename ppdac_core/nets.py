@@ -127,6 +127,7 @@ class StackedMLP(nn.Module):
         self.out_activation = out_activation
         self.members = members
         self.linears = [layer for layer in layers if isinstance(layer, StackedLinear)]
+        self._numpy_views: tuple[int, list[tuple[np.ndarray, np.ndarray]]] | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (G, batch, in) -> (G, batch, out); the same map as `self.net(x)`, faster."""
@@ -138,11 +139,16 @@ class StackedMLP(nn.Module):
 
         Per environment step the batch is tiny and numpy's per-call cost is a
         fraction of torch's; the views share memory with the parameters, so they
-        always see the latest update. Not for an output activation or gradients.
+        always see the latest update. They are made once per parameter memory
+        (making them cost more than the products). Not for an output activation or gradients.
         """
-        layers = [m for m in self.net if isinstance(m, StackedLinear)]
-        for i, layer in enumerate(layers):
-            x = x @ layer.weight.detach().numpy() + layer.bias.detach().numpy()
-            if i < len(layers) - 1:
+        where = self.linears[0].weight.data_ptr()
+        if self._numpy_views is None or self._numpy_views[0] != where:
+            views = [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in self.linears]
+            self._numpy_views = (where, views)
+        views = self._numpy_views[1]
+        for i, (weight, bias) in enumerate(views):
+            x = x @ weight + bias
+            if i < len(views) - 1:
                 np.maximum(x, 0, out=x)
         return x

@@ -4,7 +4,7 @@ import torch
 from torch import nn
 
 from ppdac_core.nets import StackedMLP
-from ppdac_core.optim import FlatParameters
+from ppdac_core.optim import Adam, FlatParameters
 
 
 def test_stacked_mlp_matches_each_member_as_a_plain_mlp() -> None:
@@ -92,3 +92,16 @@ def test_written_out_backward_passes_gradcheck() -> None:
     net = StackedMLP(2, 3, (4,), 2).double()
     x = torch.randn(2, 5, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda x_, *p: net(x_), (x, *net.parameters()))
+
+
+def test_numpy_forward_follows_parameters_moved_into_flat_buffers_and_their_updates() -> None:
+    torch.manual_seed(0)
+    net = StackedMLP(2, 5, (8,), 3)
+    x = torch.randn(2, 4, 5)
+    net.numpy_forward(x.numpy())  # views of the parameters' first memory
+    opt = Adam([net], lr=0.1)  # moves every parameter into a flat buffer
+    assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)
+    opt.zero_grad()
+    net(x).pow(2).sum().backward()
+    opt.step()
+    assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)
