@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.stats import CURVE_RESAMPLES, Estimator, profile
 from ppdac_core.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
 from ppdac_core.storage import Run
@@ -76,8 +77,17 @@ def _show(value: Any) -> str:
 
 
 def settings(run: Run) -> dict[str, Any]:
-    """A run's whole configuration but its seed, as flat dotted keys (`params.zeta`, `env.width`)."""
+    """A run's whole configuration but its seed, as flat dotted keys (`params.zeta`, `env.width`).
+
+    Read through `RunConfig.from_json`, so a key added since the run was stored
+    shows the value the run had (a coin run stored before `bombs` shows
+    `bombs=penalty`); a configuration that no longer parses is shown as stored.
+    """
     flat: dict[str, Any] = {}
+    try:
+        text = RunConfig.from_json(run.config).to_json()
+    except ConfigError:
+        text = run.config
 
     def walk(value: Any, prefix: str) -> None:
         if isinstance(value, dict):
@@ -86,7 +96,7 @@ def settings(run: Run) -> dict[str, Any]:
         else:
             flat[prefix[:-1]] = json.dumps(value) if isinstance(value, list) else value
 
-    walk(json.loads(run.config), "")
+    walk(json.loads(text), "")
     flat.pop("train.seed", None)
     return flat
 
@@ -103,7 +113,9 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
     across curves; a seed that appears twice in one configuration is a
     ReportError (two attempts would count as two seeds). Each curve is labelled
     by the settings in which it differs from the other curves of its
-    algorithm on its environment. `sweep_params` maps sweep ids to their
+    algorithm on its environment, and by every environment setting in which
+    any curves of that environment differ (the game itself: an IAC curve of
+    another bomb rule than the PPDAC curves beside it says so). `sweep_params` maps sweep ids to their
     parameter, which names the value of those sweeps' curves.
     """
     sweep_params = sweep_params or {}
@@ -128,6 +140,8 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
     for env, algo in dict.fromkeys((k[0], k[1]) for k in members):
         keys = [k for k in members if k[:2] == (env, algo)]
         varying = varying_keys([flats[k] for k in keys], ALWAYS_NAMED.get(algo, ()))
+        game = varying_keys([flats[k] for k in members if k[0] == env], ())
+        varying += [name for name in game if name.startswith("env.") and name not in varying]
         for k in keys:
             group = tuple(sorted(members[k], key=lambda r: r.seed))
             differs = tuple((setting_name(name, varying), flats[k].get(name, "—")) for name in varying)

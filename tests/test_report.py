@@ -19,6 +19,7 @@ from ppdac_core.report import (
     write_curves_csv,
     write_summary_csv,
 )
+from ppdac_core.config import Experiments
 from ppdac_core.storage import Evaluation, Run
 
 
@@ -165,3 +166,18 @@ def test_csv_rows_hold_label_step_seeds_and_interval(tmp_path: Path) -> None:
         "PPDAC (ζ=0.2)", "zeta", 0.2, "2", "2"
     )
     assert float(row["mean"]) == pytest.approx(2.0)  # seed means 1.5 and 2.5
+
+
+def test_curves_of_two_games_of_one_env_say_which_game_each_is(experiments: Experiments) -> None:
+    """A penalty IAC run stored before the `bombs` key beside block PPDAC runs: every label names its rule."""
+    old = json.loads(experiments.resolve("iac", "coin2", {"seed": 1}).to_json())
+    del old["env"]["bombs"]
+    new = experiments.resolve("ppdac", "coin2", {"seed": 1}).to_json()
+    runs = [
+        Run(id=1, algo="iac", env="coin2", seed=1, config=json.dumps(old), status="finished",
+            evaluations=[Evaluation(step=1, mean_return=0.0)]),
+        Run(id=2, algo="ppdac", env="coin2", seed=1, config=new, status="finished",
+            evaluations=[Evaluation(step=1, mean_return=0.0)]),
+    ]
+    assert [g.label for g in group_runs(runs)] == ["PPDAC (ζ=0, bombs=block)", "IAC (bombs=penalty)"]
+    assert [g.label for g in group_runs(runs[1:])] == ["PPDAC (ζ=0)"]
