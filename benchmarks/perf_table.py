@@ -32,6 +32,10 @@ CASES = [  # algo, env, stacked runs, processes they are split over
     ("ppdac", "lbf2", 1, 1),
     ("iac", "lbf2", 1, 1),
     ("seac", "lbf2", 1, 1),
+    ("seac", "coin2", 15, 2),
+    ("iac", "lbf2", 15, 2),
+    ("ppdac", "lbf2", 15, 2),
+    ("seac", "lbf2", 15, 2),
 ]
 
 
