@@ -221,7 +221,7 @@ class CoinGatheringVecEnv:
         if truncated.any():
             infos["final_obs"] = obs.copy()
             infos["_final_obs"] = truncated.copy()
-            if self._rooms is None:
+            if self._tables is None:
                 self.state.reset_where(truncated)
                 obs[truncated] = self.observe()[truncated]
             else:

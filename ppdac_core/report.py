@@ -137,11 +137,14 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
             )
     order = list(ALGO_NAMES)
     groups = []
+    games = {
+        env: [name for name in varying_keys([flats[k] for k in members if k[0] == env], ()) if name.startswith("env.")]
+        for env in dict.fromkeys(k[0] for k in members)
+    }
     for env, algo in dict.fromkeys((k[0], k[1]) for k in members):
         keys = [k for k in members if k[:2] == (env, algo)]
         varying = varying_keys([flats[k] for k in keys], ALWAYS_NAMED.get(algo, ()))
-        game = varying_keys([flats[k] for k in members if k[0] == env], ())
-        varying += [name for name in game if name.startswith("env.") and name not in varying]
+        varying += [name for name in games[env] if name not in varying]
         for k in keys:
             group = tuple(sorted(members[k], key=lambda r: r.seed))
             differs = tuple((setting_name(name, varying), flats[k].get(name, "—")) for name in varying)

@@ -41,6 +41,7 @@ def stream_keys(seeds: np.ndarray | list[int], copies: int, purpose: int) -> np.
 
 
 _INNER: dict[tuple[int, int], np.ndarray] = {}
+_INNER_SITES: dict[tuple[int, int], np.ndarray] = {}
 
 
 def uniform(keys: np.ndarray, counters: np.ndarray, site: int, shape: tuple[int, ...] = ()) -> np.ndarray:
@@ -60,9 +61,11 @@ def uniform(keys: np.ndarray, counters: np.ndarray, site: int, shape: tuple[int,
 def uniform_sites(keys: np.ndarray, counters: np.ndarray, sites: int, shape: tuple[int, ...] = ()) -> np.ndarray:
     """`uniform` at sites 0 .. sites - 1 in one call: (len(keys), sites, *shape), [:, s] being site s's draws."""
     size = math.prod(shape)
-    inner = (
-        np.arange(size, dtype=np.uint64) * np.uint64(_K3) + np.arange(sites, dtype=np.uint64)[:, None] * np.uint64(_K2)
-    ).reshape(-1)
+    inner = _INNER_SITES.get((sites, size))
+    if inner is None:
+        inner = _INNER_SITES[sites, size] = (
+            np.arange(size, dtype=np.uint64) * np.uint64(_K3) + np.arange(sites, dtype=np.uint64)[:, None] * np.uint64(_K2)
+        ).reshape(-1)
     return _draw(keys, counters, inner).reshape(len(keys), sites, *shape)
 
 
