@@ -126,10 +126,6 @@ class CoinGatheringVecEnv:
             cells = config.width * config.height
             tables = room_states(config) * 4 * cells <= TABLE_ENTRIES
         self._tables = room_tables(config) if tables else None
-        self._rooms: np.ndarray | None = None
-        """(B, N) every room's state index while the tables step them; None while `_state` holds the truth."""
-        self._t = np.zeros(num_envs, np.int64)
-        """Steps of each copy's episode beside `_rooms` (the `t` of `_state` otherwise)."""
         self.state = CoinState.empty(num_envs, self.num_agents, self.width)
 
     @property
@@ -143,7 +139,10 @@ class CoinGatheringVecEnv:
 
     @state.setter
     def state(self, value: CoinState) -> None:
-        self._state, self._rooms = value, None
+        self._state = value
+        self._rooms: np.ndarray | None = None
+        """(B, N) every room's state index while the tables step them (with `_t`, each copy's steps into its
+        episode, both taken from `_state` at the first such step); None while `_state` holds the truth."""
 
     @functools.cached_property
     def single_observation_space(self) -> spaces.Box:
