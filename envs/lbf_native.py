@@ -141,18 +141,19 @@ class NativeLBFVecEnv:
             (dc == 0) & (np.abs(dr) <= 2)
         )
         """(cells, cells) the cells a food rules out for the next one (itself included)."""
-        self._inner = (row >= 1) & (row <= size - 2) & (col >= 1) & (col <= size - 2)
+        inner = (row >= 1) & (row <= size - 2) & (col >= 1) & (col <= size - 2)
+        self._outer = ~inner
+        """(cells,) the border cells, where no food is placed."""
+        self._inner_cells = int(inner.sum())
         self._food_ids = np.arange(config.foods)
         sight = config.sight
         self._full_sight = sight == 0 or sight >= size - 1
         order = np.array([[i, *(j for j in range(config.players) if j != i)] for i in range(config.players)])
         self._order = order
         """(N, N) the players in agent i's observation: itself, then the others in index order."""
-        foods3 = 3 * config.foods
-        player_index = foods3 + 3 * order[..., None] + np.arange(3)
-        food_index = np.broadcast_to(np.arange(foods3), (config.players, foods3))
-        self._obs_index = np.concatenate([food_index, player_index.reshape(config.players, -1)], 1)
-        """(N, obs_dim) where agent i's observation entries sit in one copy's flat (foods, players) triples."""
+        food_slots = np.broadcast_to(np.arange(config.foods), (config.players, config.foods))
+        self._slots = np.concatenate([food_slots, config.foods + order], 1)
+        """(N, F + N) the (foods, players) slots of one copy that agent i's observation lists, in order."""
         self._levels = max(self.max_food_level, PLAYER_LEVELS[1]) + 1
         levels = np.arange(self._levels)
         self._triple = np.stack(np.broadcast_arrays(self._row[:, None], self._col[:, None], levels), -1)
@@ -250,16 +251,16 @@ class NativeLBFVecEnv:
         loads = loading[:, :, None] & (chosen[:, :, None] == self._food_ids)
         team = (loads * level[:, :, None]).sum(1)
         eaten = (team >= food_level) & (team > 0)
-        my_team = np.take_along_axis(team, chosen, 1)
-        my_food = np.take_along_axis(food_level, chosen, 1)
-        share = (level * my_food) / np.maximum(my_team * s.spawned[rows, None], 1).astype(np.float64)
-        won = np.take_along_axis(eaten, chosen, 1)
+        at = np.arange(len(rows))[:, None]
+        normaliser = np.maximum(team[at, chosen] * s.spawned[rows, None], 1).astype(np.float64)
+        share = (level * food_level[at, chosen]) / normaliser
+        won = eaten[at, chosen]
         rewards = np.where(loading, np.where(won, share, 0.0 - self.config.penalty), 0.0).astype(np.float32)
         if eaten.any():
             food = np.where(eaten, self.cells, s.food[rows])
             order = np.argsort(food, axis=1, kind="stable")
-            s.food[rows] = np.take_along_axis(food, order, 1)
-            s.food_level[rows] = np.take_along_axis(np.where(eaten, 0, food_level), order, 1)
+            s.food[rows] = food[at, order]
+            s.food_level[rows] = np.where(eaten, 0, food_level)[at, order]
         return rewards
 
     def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
@@ -271,7 +272,7 @@ class NativeLBFVecEnv:
         if not self._full_sight:
             return self._observe_near(pos, level, food, food_level)
         codes = np.concatenate([food * self._levels + food_level, pos * self._levels + level], 1)
-        return self._triple[codes].reshape(len(pos), -1)[:, self._obs_index]
+        return self._triple[codes[:, self._slots]].reshape(len(pos), self.num_agents, -1)
 
     def _observe_near(self, pos: np.ndarray, level: np.ndarray, food: np.ndarray, food_level: np.ndarray) -> np.ndarray:
         """Observations under a limited sight: what lies in each agent's view, relative to its corner."""
@@ -314,25 +315,24 @@ class NativeLBFVecEnv:
                 taken[at, old[:, i + 1]] -= started
         low, high = PLAYER_LEVELS
         level = low + (draws[:, n : 2 * n] * (high - low + 1)).astype(np.int64)
-        top = np.sort(level, 1)[:, :3].sum(1)
-        bottom = top if self.config.coop else np.ones_like(top)
-        blocked = (taken > 0) | ~self._inner
-        food = np.full((count, f), cells, np.int64)
-        food_level = np.zeros((count, f), np.int64)
+        top = level.sum(1) if n <= 3 else np.sort(level, 1)[:, :3].sum(1)
+        bottom = top if self.config.coop else 1
+        blocked = (taken > 0) | self._outer
+        food = np.empty((count, f), np.int64)
+        food_level = np.empty((count, f), np.int64)
         attempts = np.zeros(count)
-        inner = self._inner.sum()
         for k in range(f):
             u_cell, u_level, u_tries = draws[:, 2 * n + 3 * k : 2 * n + 3 * k + 3].T
             cell, free = _pick(~blocked, u_cell)
-            attempts += _tries_until_fit(free / inner, u_tries)
+            attempts += _tries_until_fit(free / self._inner_cells, u_tries)
             placed = attempts <= MAX_ATTEMPTS
-            food[placed, k] = cell[placed]
-            food_level[placed, k] = bottom[placed] + (u_level[placed] * (top - bottom + 1)[placed]).astype(np.int64)
-            blocked[placed] |= self._near[cell[placed]]
+            food[:, k] = np.where(placed, cell, cells)
+            food_level[:, k] = np.where(placed, bottom + (u_level * (top - bottom + 1)).astype(np.int64), 0)
+            blocked |= self._near[cell] & placed[:, None]
         order = np.argsort(food, axis=1, kind="stable")
         s.pos[rows], s.level[rows] = pos, level
-        s.food[rows] = np.take_along_axis(food, order, 1)
-        s.food_level[rows] = np.take_along_axis(food_level, order, 1)
+        s.food[rows] = np.sort(food, 1)
+        s.food_level[rows] = food_level[at[:, None], order]
         s.spawned[rows] = food_level.sum(1)
         s.t[rows] = 0
         s.started[rows] = True
@@ -377,9 +377,9 @@ def _tries_until_fit(p: np.ndarray, u: np.ndarray) -> np.ndarray:
 
     Infinite where nothing fits (the package then spends all its attempts).
     """
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tries = np.floor(np.log1p(-u) / np.log1p(-p)) + 1
-    return np.where(p >= 1, 1.0, np.where(p > 0, tries, np.inf))
+    fits = (p > 0) & (p < 1)
+    tries = np.floor(np.log1p(-u) / np.log1p(-np.where(fits, p, 0.5))) + 1
+    return np.where(fits, tries, np.where(p >= 1, 1.0, np.inf))
 
 
 def _listed(items: np.ndarray, seen: np.ndarray) -> np.ndarray:
