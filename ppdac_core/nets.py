@@ -104,6 +104,17 @@ def _chunks(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> list[slice]:
     return [slice(lo, lo + step) for lo in range(0, members, step)]
 
 
+TORCH_BATCH = 32
+"""From this many samples per member up, `numpy_forward` multiplies with torch's bmm rather than numpy.
+
+numpy's stacked matmul goes member by member; for evaluation's 100 episodes
+of 15 stacked runs torch's batched product is 2.5 times faster, while for
+training's 4 copies numpy's lower per-call cost wins. The choice depends on
+the batch alone, never on how many members are stacked, so a run acts the
+same stacked or alone.
+"""
+
+
 class StackedMLP(nn.Module):
     """G MLPs with ReLU hidden layers; every layer orthogonal with gain sqrt 2 and zero bias (SPEC 2)."""
 
@@ -141,7 +152,10 @@ class StackedMLP(nn.Module):
         fraction of torch's; the views share memory with the parameters, so they
         always see the latest update. They are made once per parameter memory
         (making them cost more than the products). Not for an output activation or gradients.
+        Batches of TORCH_BATCH samples or more go through torch's bmm instead.
         """
+        if x.shape[1] >= TORCH_BATCH:
+            return self._torch_forward(torch.from_numpy(x)).numpy()
         where = self.linears[0].weight.data_ptr()
         if self._numpy_views is None or self._numpy_views[0] != where:
             views = [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in self.linears]
@@ -151,4 +165,12 @@ class StackedMLP(nn.Module):
             x = x @ weight + bias
             if i < len(views) - 1:
                 np.maximum(x, 0, out=x)
+        return x
+
+    @torch.no_grad()
+    def _torch_forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.linears):
+            x = torch.baddbmm(layer.bias, x, layer.weight)
+            if i < len(self.linears) - 1:
+                x.clamp_(min=0)
         return x

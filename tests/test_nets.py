@@ -1,9 +1,10 @@
 """Stacked networks behave exactly like independent ones."""
 
+import numpy as np
 import torch
 from torch import nn
 
-from ppdac_core.nets import StackedMLP
+from ppdac_core.nets import TORCH_BATCH, StackedMLP
 from ppdac_core.optim import Adam, FlatParameters
 
 
@@ -105,3 +106,18 @@ def test_numpy_forward_follows_parameters_moved_into_flat_buffers_and_their_upda
     net(x).pow(2).sum().backward()
     opt.step()
     assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)
+
+
+def test_numpy_forward_of_large_batches_matches_and_does_not_depend_on_the_stack() -> None:
+    """Evaluation-sized batches take the torch path: the same map, and each member's output is what it is alone."""
+    torch.manual_seed(0)
+    net = StackedMLP(4, 5, (8, 8), 3)
+    x = torch.randn(4, TORCH_BATCH, 5)
+    out = net.numpy_forward(x.numpy().swapaxes(0, 1).copy().swapaxes(0, 1))
+    assert torch.allclose(torch.from_numpy(out), net(x), atol=1e-6)
+    for g in range(4):
+        alone = StackedMLP(1, 5, (8, 8), 3)
+        with torch.no_grad():
+            for a, b in zip(alone.parameters(), net.parameters()):
+                a.copy_(b[g : g + 1])
+        assert np.array_equal(alone.numpy_forward(x[g : g + 1].numpy()), out[g : g + 1])
