@@ -1,7 +1,8 @@
-"""Adam, written out: the same update as `torch.optim.Adam` (no AMSGrad, no weight decay), on flat buffers.
+"""Adam on flat buffers: the update of `torch.optim.Adam` (no AMSGrad, no weight decay) through its fused kernel.
 
 Own code rather than torch.optim because constructing any torch optimiser
-imports torch._dynamo, which costs about a second of every run's start-up.
+imports torch._dynamo, which costs about a second of every run's start-up; the
+kernel itself (`torch._fused_adam_`) is an operator and imports nothing.
 Each network's parameters live as views of one (members, size) buffer and
 their gradients as views of another (`FlatParameters`), so zeroing, per-member
 clipping and the Adam update are a few operations per network, not a few per
@@ -12,7 +13,6 @@ the optimiser's time.
 from __future__ import annotations
 
 import copy
-import math
 import warnings
 from collections.abc import Sequence
 
@@ -107,14 +107,20 @@ class Adam:
 
     @torch.no_grad()
     def step(self) -> None:
-        beta1, beta2 = self.betas
+        """One Adam step of every network, through the kernel behind `torch.optim.Adam(fused=True)`.
+
+        One pass over each buffer instead of the six of the update written in
+        tensor operations (ten times faster on eight stacked runs' estimators);
+        it takes the bias-corrected step torch's Adam takes, to rounding.
+        """
         self.steps += 1
-        step_size = self.lr / (1 - beta1**self.steps)
-        root_correction = math.sqrt(1 - beta2**self.steps)
-        for group, m, v in zip(self.groups, self.exp_avg, self.exp_avg_sq):
-            m.lerp_(group.grad, 1 - beta1)
-            v.mul_(beta2).addcmul_(group.grad, group.grad, value=1 - beta2)
-            group.data.addcdiv_(m, (v.sqrt() / root_correction).add_(self.eps), value=-step_size)
+        beta1, beta2 = self.betas
+        count = torch.full((), float(self.steps), device=self.exp_avg[0].device)
+        torch._fused_adam_(
+            [g.data for g in self.groups], [g.grad for g in self.groups], self.exp_avg, self.exp_avg_sq, [],
+            [count] * len(self.groups), lr=self.lr, beta1=beta1, beta2=beta2, weight_decay=0.0, eps=self.eps,
+            amsgrad=False, maximize=False,
+        )
 
     def state_dict(self) -> dict:
         return {"steps": self.steps, "exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq}
