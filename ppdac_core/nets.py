@@ -141,8 +141,16 @@ class StackedMLP(nn.Module):
         self._numpy_views: tuple[int, list[tuple[np.ndarray, np.ndarray]]] | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (G, batch, in) -> (G, batch, out); the same map as `self.net(x)`, faster."""
-        y = _ReluChain.apply(x, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
+        """x: (G, batch, in) -> (G, batch, out); the same map as `self.net(x)`, faster.
+
+        Without gradients (bootstrap values, rankings, r̂) the layers are plain
+        baddbmm calls, which give the same numbers as the chain's bmm and add
+        without its per-call bookkeeping.
+        """
+        if torch.is_grad_enabled():
+            y = _ReluChain.apply(x, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
+        else:
+            y = self._torch_forward(x)
         return y if self.out_activation is None else self.out_activation(y)
 
     def numpy_forward(self, x: np.ndarray) -> np.ndarray:

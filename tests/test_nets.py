@@ -121,3 +121,13 @@ def test_numpy_forward_of_large_batches_matches_and_does_not_depend_on_the_stack
             for a, b in zip(alone.parameters(), net.parameters()):
                 a.copy_(b[g : g + 1])
         assert np.array_equal(alone.numpy_forward(x[g : g + 1].numpy()), out[g : g + 1])
+
+
+def test_forward_without_gradients_gives_the_chains_numbers() -> None:
+    """Bootstrap values and rankings (no_grad) see exactly what the training forward computes."""
+    torch.manual_seed(0)
+    net = StackedMLP(3, 5, (8, 8), 1, out_activation=nn.Tanh())
+    x = torch.randn(3, 40, 5)
+    with torch.no_grad():
+        plain = net(x)
+    assert torch.equal(plain, net(x).detach())
