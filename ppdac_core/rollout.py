@@ -8,6 +8,7 @@ as CleanRL does. Networks want member-major `(members, samples, ...)`;
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -96,11 +97,17 @@ def nstep_returns(
     bootstrap = (cut & ~terminated).view(*terminated.shape, *extra)
     a = rewards + gamma * bootstrap * next_values
     ends_before = torch.cumsum(stop, 0) - stop.long()
-    t = torch.arange(steps, device=rewards.device)
-    lag = (t[None, :] - t[:, None]).view(steps, steps, *([1] * (rewards.dim() - 1)))
+    discounts = _discounts(steps, gamma, rewards.dtype, rewards.device).view(steps, steps, *([1] * (rewards.dim() - 1)))
     same_segment = ends_before[None] == ends_before[:, None]
-    weights = torch.where((lag >= 0) & same_segment, gamma ** lag.clamp(min=0).to(rewards.dtype), 0.0)
-    return (weights * a[None]).sum(1)
+    return (torch.where(same_segment, discounts, 0.0) * a[None]).sum(1)
+
+
+@functools.lru_cache(maxsize=16)
+def _discounts(steps: int, gamma: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(T, T): γ^(k − t) at [t, k] for k ≥ t, else 0; the same for every update, so made once."""
+    t = torch.arange(steps, device=device)
+    lag = t[None, :] - t[:, None]
+    return torch.where(lag >= 0, gamma ** lag.clamp(min=0).to(dtype), 0.0)
 
 
 def normalise(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
