@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-from ppdac_core.config import load_experiments
+from ppdac_core.config import ConfigError, load_experiments
 from ppdac_core.reproduce import budget_steps, figure
 
 
@@ -41,9 +41,14 @@ def main() -> None:
     args = parser.parse_args()
     experiments = load_experiments()
     if args.kind == "sweep":
+        if args.name not in experiments.sweeps:
+            sys.exit(f"unknown sweep {args.name!r}; allowed: {', '.join(experiments.sweeps)}")
         configured = experiments.sweeps[args.name].steps
     else:
-        configured = budget_steps(experiments, figure(args.name), "paper")
+        try:
+            configured = budget_steps(experiments, figure(args.name), "paper")
+        except ConfigError as err:
+            sys.exit(str(err))
     scale = configured / args.steps
     seeds = ["--seeds", str(args.seeds)] if args.seeds else []
     with tempfile.TemporaryDirectory() as tmp:
