@@ -23,7 +23,7 @@ from pathlib import Path
 
 from sqlalchemy import select
 
-from ppdac_core.config import Experiments, RunConfig, SweepConfig
+from ppdac_core.config import Experiments, LBFEnvConfig, RunConfig, SweepConfig
 from ppdac_core.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
 from ppdac_core.storage import Database, Run, Sweep
 from ppdac_core.trainer import CheckpointError, Interrupted, group_key, train_group
@@ -151,17 +151,21 @@ def plan_runs(
     return Plan(sweep_id=sweep_id, total=len(wanted), done=done, jobs=tuple(jobs), elsewhere=elsewhere)
 
 
-SPEED = {("coin", "iac"): 30_000, ("coin", "seac"): 28_000, ("coin", "ppdac"): 24_000,
-         ("lbf", "iac"): 11_000, ("lbf", "seac"): 10_000, ("lbf", "ppdac"): 9_000}
-"""Env steps/s of a figure's runs over both cores of the development machine, evaluations included, as
-`ppdac reproduce fig3a` ran them (stacks of 3 to 6 runs; `ppdac bench` on 15 stacked runs is faster)."""
+SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 90_000, ("coin", "ppdac"): 48_000,
+         ("lbf", "iac"): 100_000, ("lbf", "seac"): 90_000, ("lbf", "ppdac"): 48_000,
+         ("lbforaging", "iac"): 22_000, ("lbforaging", "seac"): 20_000, ("lbforaging", "ppdac"): 18_000}
+"""Agent steps/s (env steps times agents: each agent is a member of every network) of a figure's runs over
+both cores of the development machine, evaluations included, as `ppdac reproduce` ran them in stacks of 3
+to 6 runs (fig3a on coin2, fig3b on coin3); "lbforaging" is LBF on the package backend."""
 BALANCE_SLACK = 1.25
 """A job may cost this much more than an even share of the work before it is split further."""
 
 
 def run_cost(config: RunConfig) -> float:
     """Rough seconds a run takes on the 2-core machine, from SPEED."""
-    return config.train.steps / SPEED[(config.env.kind, config.algo)]
+    env = config.env
+    kind = "lbforaging" if isinstance(env, LBFEnvConfig) and env.backend == "lbforaging" else env.kind
+    return config.train.steps * env.agents / SPEED[(kind, config.algo)]
 
 
 def job_cost(job: Job) -> float:

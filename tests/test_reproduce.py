@@ -66,3 +66,16 @@ def test_fig3_coin_figures_run_the_block_presets_and_their_penalty_variants(expe
         runs = figure_runs(experiments, FIGURES[name], budget_steps(experiments, FIGURES[name], "paper"), 3)
         assert {(r.env_name, r.env.bombs) for r in runs} == {(env, bombs)} and len(runs) == 18
         assert estimate_hours(runs) == pytest.approx(estimate_hours(figure_runs(experiments, FIGURES[name[:5]], 10**7, 3)))
+
+
+def test_estimates_scale_with_steps_agents_and_the_lbf_backend(experiments: Experiments) -> None:
+    """A run's cost is steps times agents (every agent is a member of every network); the package backend is slower."""
+    from ppdac_core.sweep import run_cost
+
+    coin2, coin3 = (experiments.resolve("ppdac", env, {"steps": 10**6}) for env in ("coin2", "coin3"))
+    assert run_cost(coin3) == pytest.approx(1.5 * run_cost(coin2))
+    assert run_cost(experiments.resolve("ppdac", "coin2", {"steps": 2 * 10**6})) == pytest.approx(2 * run_cost(coin2))
+    native = experiments.resolve("iac", "lbf2", {"steps": 10**6})
+    package = experiments.resolve("iac", "lbf2", {"steps": 10**6, "env.backend": "lbforaging"})
+    assert package.env.backend == "lbforaging" and run_cost(package) > 2 * run_cost(native)
+    assert run_cost(experiments.resolve("iac", "coin2", {"steps": 10**6})) < run_cost(coin2)
