@@ -9,6 +9,7 @@ the results are checked exactly. Rows: y grows downward, the middle row is
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 
 import numpy as np
@@ -1067,3 +1068,27 @@ def test_state_read_after_a_step_is_the_new_state_and_edits_before_a_step_count(
     np.testing.assert_array_equal(rewards[:, 0], [1.0, 0.0])
     np.testing.assert_array_equal(env.state.t, [2, 2])
     assert not env.state.coin[0, 0]
+
+
+GOLDEN_PLAY = {"coin2": "b7eb628831c8ddf8", "coin2_penalty": "a0f21316f5c817d3", "coin3": "646f8b36bc54d5c1"}
+"""sha256 prefixes of 300 steps' observations of 4 copies (runs seeded 11 and 12) under a seeded lever-heavy play."""
+
+
+@pytest.mark.parametrize(
+    ("name", "tables"), [("coin2", True), ("coin2", False), ("coin2_penalty", True), ("coin3", False)]
+)
+def test_seeded_play_gives_the_recorded_observations(name: str, tables: bool) -> None:
+    """Pins the random streams themselves: which draw each copy makes at each step (its counter), hence
+    where every lever's items land; a change there changes every seeded result while all rules still hold."""
+    env = CoinGatheringVecEnv(preset(name), 4, tables=tables)
+    env.reset(seed=[11, 12])
+    rng = np.random.default_rng(5)
+    digest = hashlib.sha256()
+    for _ in range(300):
+        actions = rng.integers(0, 4, (4, env.num_agents))
+        lever = rng.random(actions.shape) < 0.5
+        actions[lever] = 4 + rng.integers(0, env.num_actions - 4, lever.sum())
+        obs, *_ = env.step(actions)
+        digest.update(obs.tobytes())
+    assert digest.hexdigest()[:16] == GOLDEN_PLAY[name]
+    assert env.counters.tolist() == [300] * 4
