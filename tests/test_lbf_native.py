@@ -12,6 +12,7 @@ agree the native env must agree too, otherwise the state is skipped and counted.
 from __future__ import annotations
 
 import collections
+import hashlib
 import itertools
 from collections.abc import Callable, Iterator
 
@@ -364,3 +365,28 @@ def test_policies_earn_the_same_returns_on_both_backends(name: str) -> None:
         assert abs(native.mean() - package.mean()) <= tolerance, f"{name}, {label}: {native.mean():.4f} vs {package.mean():.4f}"
         if label == "seek food":
             assert native.mean() > 0.1  # the scripted policy does eat
+
+
+GOLDEN_PLAY = {
+    "lbf2": "ce9b4606e3e767e1", "lbf2_coop": "8b7d0ea842da601b", "lbf3_4": "6ba483601dfcea45",
+    "six_players": "8d0c0b107d7c953a", "sight2_penalty": "8c89bc724d09c3fc",
+}
+"""sha256 prefixes of a reset's and 300 steps' observations and rewards of 8 copies (runs seeded 21 and 22)."""
+
+
+@pytest.mark.parametrize("name", list(GOLDEN_PLAY))
+def test_seeded_play_gives_the_recorded_observations(name: str) -> None:
+    """Pins the reset streams (which draw each episode start uses): a change there keeps every rule and
+    the reset distribution intact, so only a recorded play shows that every seeded result changed."""
+    env = NativeLBFVecEnv(SETTINGS[name], 8)
+    obs, _ = env.reset(seed=[21, 22])
+    rng = np.random.default_rng(3)
+    digest = hashlib.sha256(obs.tobytes())
+    for _ in range(300):
+        actions = rng.integers(0, 6, (8, env.num_agents))
+        actions[rng.random(actions.shape) < 0.4] = LOAD
+        obs, rewards, *_ = env.step(actions)
+        digest.update(obs.tobytes())
+        digest.update(rewards.tobytes())
+    assert digest.hexdigest()[:16] == GOLDEN_PLAY[name]
+    assert env.counters.tolist() == [13] * 8  # the first reset and twelve 25-step episodes
