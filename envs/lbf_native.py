@@ -331,7 +331,7 @@ class NativeLBFVecEnv:
             blocked |= self._near[cell] & placed[:, None]
         order = np.argsort(food, axis=1, kind="stable")
         s.pos[rows], s.level[rows] = pos, level
-        s.food[rows] = np.sort(food, 1)
+        s.food[rows] = food[at[:, None], order]
         s.food_level[rows] = food_level[at[:, None], order]
         s.spawned[rows] = food_level.sum(1)
         s.t[rows] = 0

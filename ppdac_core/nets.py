@@ -178,7 +178,7 @@ class StackedMLP(nn.Module):
     @torch.no_grad()
     def _torch_forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.linears):
-            x = torch.baddbmm(layer.bias, x, layer.weight)
+            x = layer.forward(x)
             if i < len(self.linears) - 1:
                 x.clamp_(min=0)
         return x
