@@ -145,6 +145,9 @@ class NativeLBFVecEnv:
         self._outer = ~inner
         """(cells,) the border cells, where no food is placed."""
         self._inner_cells = int(inner.sum())
+        with np.errstate(divide="ignore"):
+            self._log_miss = np.log1p(-(np.arange(self._inner_cells + 1) / self._inner_cells))
+        """(inner cells + 1,) log(1 - p) of a food's candidate draw, p = free inner cells / inner cells."""
         self._food_ids = np.arange(config.foods)
         sight = config.sight
         self._full_sight = sight == 0 or sight >= size - 1
@@ -317,6 +320,7 @@ class NativeLBFVecEnv:
         level = low + (draws[:, n : 2 * n] * (high - low + 1)).astype(np.int64)
         top = level.sum(1) if n <= 3 else np.sort(level, 1)[:, :3].sum(1)
         bottom = top if self.config.coop else 1
+        span = top - bottom + 1
         blocked = (taken > 0) | self._outer
         food = np.empty((count, f), np.int64)
         food_level = np.empty((count, f), np.int64)
@@ -324,10 +328,10 @@ class NativeLBFVecEnv:
         for k in range(f):
             u_cell, u_level, u_tries = draws[:, 2 * n + 3 * k : 2 * n + 3 * k + 3].T
             cell, free = _pick(~blocked, u_cell)
-            attempts += _tries_until_fit(free / self._inner_cells, u_tries)
+            attempts += _tries_until_fit(self._log_miss[free], u_tries)
             placed = attempts <= MAX_ATTEMPTS
             food[:, k] = np.where(placed, cell, cells)
-            food_level[:, k] = np.where(placed, bottom + (u_level * (top - bottom + 1)).astype(np.int64), 0)
+            food_level[:, k] = np.where(placed, bottom + (u_level * span).astype(np.int64), 0)
             blocked |= self._near[cell] & placed[:, None]
         order = np.argsort(food, axis=1, kind="stable")
         s.pos[rows], s.level[rows] = pos, level
@@ -366,20 +370,21 @@ def memory_bytes(config: LBFEnvConfig, copies: int) -> int:
 
 def _pick(free: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A uniformly chosen free cell per row of `free` (R, cells), from draws `u` (R,); and how many were free."""
-    running = np.cumsum(free, axis=1, dtype=np.int16 if free.shape[1] < 2**15 else np.int64)
+    running = np.add.accumulate(free.view(np.int8), axis=1, dtype=np.int16 if free.shape[1] < 2**15 else np.int64)
     count = running[:, -1]
     chosen = (running > (u * count).astype(np.int64)[:, None]).argmax(1)
     return chosen, count
 
 
-def _tries_until_fit(p: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Draws until the first that fits, each fitting with probability `p`: geometric, by inversion of `u` in [0, 1).
+def _tries_until_fit(log_miss: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Draws until the first that fits, each missing with log-probability `log_miss`: geometric, by inversion of `u` in [0, 1).
 
-    Infinite where nothing fits (the package then spends all its attempts).
+    One where every draw fits (log_miss = -inf); infinite where none does
+    (log_miss = 0), as the package then spends all its attempts.
     """
-    fits = (p > 0) & (p < 1)
-    tries = np.floor(np.log1p(-u) / np.log1p(-np.where(fits, p, 0.5))) + 1
-    return np.where(fits, tries, np.where(p >= 1, 1.0, np.inf))
+    tries = np.full(len(u), np.inf)
+    np.divide(np.log1p(-u), log_miss, out=tries, where=log_miss < 0)
+    return np.floor(tries, out=tries) + 1
 
 
 def _listed(items: np.ndarray, seen: np.ndarray) -> np.ndarray:

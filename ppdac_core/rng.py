@@ -17,14 +17,15 @@ import numpy as np
 _M64 = (1 << 64) - 1
 _K1, _K2, _K3 = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
 _S30, _S27, _S31, _S11 = (np.uint64(s) for s in (30, 27, 31, 11))
+_U1, _U2, _U3 = np.uint64(_K1), np.uint64(_K2), np.uint64(_K3)
 
 
 def mix(x: np.ndarray) -> np.ndarray:
     """The SplitMix64 finaliser: a bijective, well-mixing map of uint64 arrays."""
     x = x ^ (x >> _S30)
-    x = x * np.uint64(_K2)
+    x = x * _U2
     x = x ^ (x >> _S27)
-    x = x * np.uint64(_K3)
+    x = x * _U3
     return x ^ (x >> _S31)
 
 
@@ -36,8 +37,8 @@ def _scalar(value: int) -> np.uint64:
 def stream_keys(seeds: np.ndarray | list[int], copies: int, purpose: int) -> np.ndarray:
     """Keys (len(seeds) * copies,) uint64: copy b of run r gets a key from (seeds[r], b, purpose)."""
     seeds = np.asarray(seeds, dtype=np.uint64)
-    base = mix(seeds * np.uint64(_K1) + _scalar(purpose * _K2))
-    return mix(base[:, None] + (np.arange(copies, dtype=np.uint64) + np.uint64(1)) * np.uint64(_K1)).reshape(-1)
+    base = mix(seeds * _U1 + _scalar(purpose * _K2))
+    return mix(base[:, None] + (np.arange(copies, dtype=np.uint64) + np.uint64(1)) * _U1).reshape(-1)
 
 
 _INNER: dict[tuple[int, int], np.ndarray] = {}
@@ -54,7 +55,7 @@ def uniform(keys: np.ndarray, counters: np.ndarray, site: int, shape: tuple[int,
     size = math.prod(shape)
     inner = _INNER.get((site, size))
     if inner is None:
-        inner = _INNER[site, size] = np.arange(size, dtype=np.uint64) * np.uint64(_K3) + _scalar(site * _K2)
+        inner = _INNER[site, size] = np.arange(size, dtype=np.uint64) * _U3 + _scalar(site * _K2)
     return _draw(keys, counters, inner).reshape(len(keys), *shape)
 
 
@@ -64,13 +65,13 @@ def uniform_sites(keys: np.ndarray, counters: np.ndarray, sites: int, shape: tup
     inner = _INNER_SITES.get((sites, size))
     if inner is None:
         inner = _INNER_SITES[sites, size] = (
-            np.arange(size, dtype=np.uint64) * np.uint64(_K3) + np.arange(sites, dtype=np.uint64)[:, None] * np.uint64(_K2)
+            np.arange(size, dtype=np.uint64) * _U3 + np.arange(sites, dtype=np.uint64)[:, None] * _U2
         ).reshape(-1)
     return _draw(keys, counters, inner).reshape(len(keys), sites, *shape)
 
 
 def _draw(keys: np.ndarray, counters: np.ndarray, inner: np.ndarray) -> np.ndarray:
     """Uniform [0, 1) floats (len(keys), len(inner)) from the SplitMix64 output of key + counter·K1 + inner."""
-    outer = keys + counters.astype(np.uint64) * np.uint64(_K1)
+    outer = keys + counters.astype(np.uint64, copy=False) * _U1
     bits = mix(outer[:, None] + inner)
     return (bits >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)

@@ -27,7 +27,7 @@ from lbforaging.foraging.environment import ForagingEnv, Player  # noqa: E402
 
 from envs import make_vec_env  # noqa: E402
 from envs.lbf import LBFVecEnv, foraging_kwargs  # noqa: E402
-from envs.lbf_native import LOAD, LBFState, NativeLBFVecEnv  # noqa: E402
+from envs.lbf_native import LOAD, LBFState, NativeLBFVecEnv, _tries_until_fit  # noqa: E402
 from ppdac_core.config import LBFEnvConfig, load_experiments  # noqa: E402
 
 PRESETS = ("lbf2", "lbf3", "lbf3_4", "lbf2_coop")
@@ -365,6 +365,28 @@ def test_policies_earn_the_same_returns_on_both_backends(name: str) -> None:
         assert abs(native.mean() - package.mean()) <= tolerance, f"{name}, {label}: {native.mean():.4f} vs {package.mean():.4f}"
         if label == "seek food":
             assert native.mean() > 0.1  # the scripted policy does eat
+
+
+def test_draws_until_a_food_fits_are_geometric_by_inversion() -> None:
+    """P(T = k) = (1 - p)^(k-1) p for p = 1/2: u in [0, .5) takes one draw, [.5, .75) two, and so on."""
+    u = np.array([0.0, 0.49, 0.5, 0.75, 0.9])
+    assert _tries_until_fit(np.full(5, np.log(0.5)), u).tolist() == [1, 1, 2, 3, 4]
+    assert _tries_until_fit(np.full(5, -np.inf), u).tolist() == [1] * 5  # every draw fits
+    assert _tries_until_fit(np.full(5, -0.0), u).tolist() == [np.inf] * 5  # none does
+
+
+def test_a_food_with_no_room_left_is_not_placed() -> None:
+    """On a 5x5 grid a first food in the middle rules out the whole 3x3 inner area: the second is not
+    placed (the package spends its 1,000 draws); from a corner of that area a second one can fit."""
+    with pytest.warns(UserWarning, match="fewer foods"):
+        config = LBFEnvConfig(size=5, players=2, foods=2)
+    env = NativeLBFVecEnv(config, 2000)
+    env.reset(seed=5)
+    placed = (env.state.food_level > 0).sum(1)
+    middle = (env.state.food == 12).any(1)
+    assert (placed >= 1).all() and (placed[middle] == 1).all() and middle.any()
+    assert (placed == 2).any()
+    assert (env.state.spawned == env.state.food_level.sum(1)).all()
 
 
 GOLDEN_PLAY = {
