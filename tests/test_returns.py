@@ -65,3 +65,12 @@ def test_member_major_round_trip() -> None:
     assert members.shape == (4, 6, 5)
     assert torch.equal(members[2, 3 * 1 + 1], x[1, 1, 2])
     assert torch.equal(time_major(members, 2, 3), x)
+
+
+def test_double_precision_rollouts_keep_double_precision_discounts() -> None:
+    """A float64 rollout gets γ^k in float64: with γ = 0.99, γ^2 in float32 differs from it by 2e-8."""
+    gamma = 0.99
+    rewards = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).view(3, 1, 1)
+    out = nstep_returns(rewards, torch.zeros_like(rewards), flags(2), flags(), gamma)
+    assert out.dtype == torch.float64
+    assert out.flatten().tolist() == [gamma**2, gamma, 1.0]
