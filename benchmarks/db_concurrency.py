@@ -16,7 +16,7 @@ import time
 from multiprocessing import get_context
 from pathlib import Path
 
-from ppdac_core.storage import Database, EvalResult
+from ppdac_core.storage import Database, EvalResult, EvaluationRow
 
 
 def writer(url: str, worker: int, seconds: float) -> int:
@@ -26,7 +26,7 @@ def writer(url: str, worker: int, seconds: float) -> int:
     while time.time() < deadline:
         run_id = db.start_run("iac", "coin2", worker, "{}", 1000)
         for step in range(1, 6):
-            db.add_evaluation(run_id, step * 100, EvalResult(1, float(step), 0.0, [float(step)]), {}, 0.0)
+            db.add_evaluations(step * 100, 0.0, [EvaluationRow(run_id, EvalResult(1, float(step), 0.0, [float(step)]), {})])
             written += 1
         db.finish_run(run_id, "finished", 500, 1.0)
     return written

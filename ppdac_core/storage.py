@@ -248,6 +248,16 @@ class EvalResult:
     agent_returns: list[float]
 
 
+@dataclass(frozen=True)
+class EvaluationRow:
+    """One run's share of a group's evaluation: what it measured, its training diagnostics and privacy account."""
+
+    run_id: int
+    result: EvalResult
+    diagnostics: dict[str, Any]
+    accounts: Sequence[dict[str, float]] = ()
+
+
 BUSY_TIMEOUT_S = 30.0
 """How long a write waits for another process's write lock before it fails; $PPDAC_DB_TIMEOUT (seconds) overrides it."""
 
@@ -436,29 +446,24 @@ class Database:
             session.commit()
             return run.id
 
-    def add_evaluation(
-        self,
-        run_id: int,
-        step: int,
-        result: EvalResult,
-        diagnostics: dict[str, Any],
-        wall_time: float,
-        accounts: Sequence[dict[str, float]] = (),
-    ) -> None:
-        """Commit one evaluation, the run's progress and its privacy account together."""
+    def add_evaluations(self, step: int, wall_time: float, rows: Sequence[EvaluationRow]) -> None:
+        """Commit the evaluations a group made at `step`, each run's progress and privacy account, in one
+        transaction: one commit per evaluation instead of one per run, and the group's runs never disagree."""
         with self.session() as session:
-            for row in accounts:
-                session.merge(PrivacyAccount(run_id=run_id, **{k: _finite(v) for k, v in row.items()}))
-            session.add(
-                Evaluation(
-                    run_id=run_id, step=step, episodes=result.episodes, mean_return=result.mean_return,
-                    std_return=result.std_return, agent_returns=result.agent_returns,
-                    diagnostics=diagnostics, wall_time=wall_time,
+            for row in rows:
+                for account in row.accounts:
+                    session.merge(PrivacyAccount(run_id=row.run_id, **{k: _finite(v) for k, v in account.items()}))
+                result = row.result
+                session.add(
+                    Evaluation(
+                        run_id=row.run_id, step=step, episodes=result.episodes, mean_return=result.mean_return,
+                        std_return=result.std_return, agent_returns=result.agent_returns,
+                        diagnostics=row.diagnostics, wall_time=wall_time,
+                    )
                 )
-            )
-            run = session.get_one(Run, run_id)
-            run.steps_done = step
-            run.heartbeat_at = utcnow()
+                run = session.get_one(Run, row.run_id)
+                run.steps_done = step
+                run.heartbeat_at = utcnow()
             session.commit()
 
     def finish_run(

@@ -35,7 +35,7 @@ from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics, gumbel
 from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.rollout import Rollout, RolloutBuffer
-from ppdac_core.storage import Database, EvalResult, Run
+from ppdac_core.storage import Database, EvalResult, EvaluationRow, Run
 from ppdac_core.tensorboard import TensorBoardLog, run_name
 
 PER_RUN_PARAMS = ("lam", "rho", "zeta")
@@ -371,6 +371,9 @@ def _per_run(metrics: dict[str, torch.Tensor], runs: int) -> list[dict[str, floa
 
 
 HEARTBEAT_EVERY_S = 30.0
+CHECKPOINT_EVERY_S = 60.0
+"""Least time between two checkpoints taken at evaluations: a sweep evaluating every 10 updates would
+otherwise spend a tenth of its time writing them; a run killed outright loses at most this much."""
 
 
 def train_group(
@@ -388,7 +391,8 @@ def train_group(
 
     `sweep` is (sweep id, each run's swept value) for runs of a sweep. With
     `checkpoints`, the group is checkpointed in the database's checkpoint folder
-    at every evaluation and when `stop()` turns true (checked after every
+    at its first evaluation, then at the first evaluation CHECKPOINT_EVERY_S
+    after the last checkpoint, and when `stop()` turns true (checked after every
     update), which ends training with `Interrupted`. `resume` gives the run ids
     of a checkpointed group to continue exactly where its checkpoint left off;
     a checkpoint that is unreadable or not this group's is a CheckpointError
@@ -437,12 +441,16 @@ def train_group(
         ])
     identity = {"format": CHECKPOINT_FORMAT, "db_id": db.db_id, "run_ids": run_ids, "configs": _stored_configs(db, run_ids)}
 
+    saved = -math.inf
+
     def checkpoint() -> None:
+        nonlocal saved
         if path is not None:
             save_checkpoint(path, identity | {
                 "trainer": trainer.state_dict(), "sums": sums, "count": count,
                 "wall_time": time.perf_counter() - start,
             })
+            saved = time.perf_counter()
 
     try:
         runs = len(configs)
@@ -465,17 +473,15 @@ def train_group(
                 diagnostics = _per_run({k: v / count for k, v in sums.items()}, runs) if count else [{}] * runs
                 accounts = trainer.algo.accounting()
                 sums, count = {}, 0
-                for r, result in enumerate(results):
-                    if result.status != "running":
-                        continue
-                    db.add_evaluation(
-                        result.run_id, trainer.steps, evaluations[r], diagnostics[r],
-                        time.perf_counter() - start, accounts[r],
-                    )
-                    result.evaluations.append((trainer.steps, evaluations[r]))
+                live = [r for r, result in enumerate(results) if result.status == "running"]
+                db.add_evaluations(trainer.steps, time.perf_counter() - start, [
+                    EvaluationRow(results[r].run_id, evaluations[r], diagnostics[r], accounts[r]) for r in live
+                ])
+                for r in live:
+                    results[r].evaluations.append((trainer.steps, evaluations[r]))
                     if log is not None:
                         log.log(r, trainer.steps, evaluations[r], diagnostics[r], accounts[r])
-                if update < updates - 1:
+                if update < updates - 1 and time.perf_counter() - saved >= CHECKPOINT_EVERY_S:
                     checkpoint()
             for result in results:
                 if result.status == "running":

@@ -200,3 +200,28 @@ def test_stop_between_evaluations_then_resume_matches_a_straight_run(
     other = f"sqlite:///{tmp_path / 'straight.db'}"
     run_id = train(config, Database(other)).run_id
     assert evaluations(str(tmp_path / "stopped.db"), 1) == evaluations(str(tmp_path / "straight.db"), run_id)
+
+
+@pytest.mark.parametrize(("every_s", "saved_at"), [(60.0, [500]), (0.0, [500, 1000, 1500])])
+def test_checkpoints_are_written_at_the_first_evaluation_then_once_a_minute(
+    every_s: float, saved_at: list[int], experiments: Experiments, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A checkpoint at every evaluation cost sweeps evaluating every 10 updates a tenth of their time; none is
+    written after the last evaluation (the run is finished, its policy kept)."""
+    import ppdac_core.trainer as trainer
+
+    steps: list[int] = []
+    real = trainer.save_checkpoint
+
+    def recording(path: Path, state: dict) -> None:
+        if "trainer" in state:  # the finished run's policy goes through here too
+            steps.append(state["trainer"]["steps"])
+        real(path, state)
+
+    monkeypatch.setattr(trainer, "save_checkpoint", recording)
+    monkeypatch.setattr(trainer, "CHECKPOINT_EVERY_S", every_s)
+    config = experiments.resolve("iac", "coin2", {"steps": 2000, "eval_every": 500, "eval_episodes": 2, "seed": 1})
+    db = Database(f"sqlite:///{tmp_path / 'x.db'}")
+    train_group([config], db, checkpoints=True)
+    assert steps == saved_at
+    assert [row[0] for row in evaluations(str(tmp_path / "x.db"), 1)] == [500, 1000, 1500, 2000]
