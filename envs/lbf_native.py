@@ -318,7 +318,7 @@ class NativeLBFVecEnv:
                 taken[at, old[:, i + 1]] -= started
         low, high = PLAYER_LEVELS
         level = low + (draws[:, n : 2 * n] * (high - low + 1)).astype(np.int64)
-        top = level.sum(1) if n <= 3 else np.sort(level, 1)[:, :3].sum(1)
+        top = np.sort(level)[:, :3].sum(1)
         bottom = top if self.config.coop else 1
         span = top - bottom + 1
         blocked = (taken > 0) | self._outer

@@ -412,3 +412,39 @@ def test_seeded_play_gives_the_recorded_observations(name: str) -> None:
         digest.update(rewards.tobytes())
     assert digest.hexdigest()[:16] == GOLDEN_PLAY[name]
     assert env.counters.tolist() == [13] * 8  # the first reset and twelve 25-step episodes
+
+
+def test_a_restored_env_goes_on_exactly_as_the_original() -> None:
+    """state_dict is a copy (the original moving on leaves it alone) that a fresh env continues from exactly."""
+    config = SETTINGS["lbf2_coop"]
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, 6, (100, 4, config.players))
+    env = NativeLBFVecEnv(config, 4)
+    env.reset(seed=[7, 8])
+    for a in actions[:40]:
+        env.step(a)
+    saved = env.state_dict()
+    original = [env.step(a)[:4] for a in actions[40:]]
+    restored = NativeLBFVecEnv(config, 4)
+    restored.load_state_dict(saved)
+    for mine, theirs in zip((restored.step(a)[:4] for a in actions[40:]), original):
+        for x, y in zip(mine, theirs):
+            np.testing.assert_array_equal(x, y)
+    assert restored.counters.tolist() == env.counters.tolist() and restored.counters.dtype == np.uint64
+
+
+def test_a_seed_list_must_divide_the_copies() -> None:
+    with pytest.raises(ValueError, match="3 seeds do not divide 4 copies"):
+        NativeLBFVecEnv(SETTINGS["lbf2"], 4).reset(seed=[1, 2, 3])
+
+
+def test_a_cell_two_later_players_ended_on_stays_taken_until_both_are_placed() -> None:
+    """Players may end an episode sharing a cell; a new start places player i off every later player's
+    old cell, so with players 1 and 2 on one cell, player 1 never starts there and player 2 may."""
+    config = LBFEnvConfig(size=5, players=3, foods=1)
+    env = NativeLBFVecEnv(config, 400)
+    env.reset(seed=1)
+    env.state.pos[:] = [0, 12, 12]
+    env._spawn(np.arange(400))
+    assert not (env.state.pos[:, :2] == 12).any()
+    assert (env.state.pos[:, 2] == 12).sum() > 5
