@@ -361,9 +361,10 @@ class NativeLBFVecEnv:
 
 
 def memory_bytes(config: LBFEnvConfig, copies: int) -> int:
-    """Peak bytes of `copies` copies: the cell tables, and per copy its state and a reset's (cells,) scratch rows."""
+    """Peak bytes of `copies` copies: the cell tables with the two (cells, cells) int64 offsets that build
+    them, and per copy its state and a reset's (cells,) scratch rows."""
     cells = config.size * config.size
-    tables = cells * (cells + 1) + cells * cells + cells * (len(DELTAS) + 4) * 8
+    tables = cells * (cells + 1) + cells * cells * (1 + 2 * 8) + cells * (len(DELTAS) + 4) * 8
     per_copy = 8 * (6 * cells + 4 * (config.players + config.foods) * (config.players + 2) + 8)
     return tables + copies * per_copy
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import hashlib
 import itertools
+import tracemalloc
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -27,7 +28,7 @@ from lbforaging.foraging.environment import ForagingEnv, Player  # noqa: E402
 
 from envs import make_vec_env  # noqa: E402
 from envs.lbf import LBFVecEnv, foraging_kwargs  # noqa: E402
-from envs.lbf_native import LOAD, LBFState, NativeLBFVecEnv, _tries_until_fit  # noqa: E402
+from envs.lbf_native import LOAD, LBFState, NativeLBFVecEnv, _tries_until_fit, memory_bytes  # noqa: E402
 from ppdac_core.config import LBFEnvConfig, load_experiments  # noqa: E402
 
 PRESETS = ("lbf2", "lbf3", "lbf3_4", "lbf2_coop")
@@ -448,3 +449,21 @@ def test_a_cell_two_later_players_ended_on_stays_taken_until_both_are_placed() -
     env._spawn(np.arange(400))
     assert not (env.state.pos[:, :2] == 12).any()
     assert (env.state.pos[:, 2] == 12).sum() > 5
+
+
+@pytest.mark.parametrize(("size", "players", "foods", "copies"), [(30, 4, 6, 512), (12, 2, 2, 1024), (20, 6, 4, 64)])
+def test_the_memory_estimate_is_within_a_factor_of_three_of_the_real_peak(size: int, players: int, foods: int, copies: int) -> None:
+    """ppdac refuses a setting before training by this estimate (ppdac_core/resources.py), so it must
+    follow the tables that grow with the grid and the state that grows with the copies."""
+    config = LBFEnvConfig(size=size, players=players, foods=foods)
+    rng = np.random.default_rng(0)
+    tracemalloc.start()
+    try:
+        env = NativeLBFVecEnv(config, copies)
+        env.reset(seed=1)
+        for _ in range(60):
+            env.step(rng.integers(0, 6, (copies, players)))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak / 3 <= memory_bytes(config, copies) <= 3 * peak
