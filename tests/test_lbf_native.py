@@ -467,3 +467,16 @@ def test_the_memory_estimate_is_within_a_factor_of_three_of_the_real_peak(size: 
     finally:
         tracemalloc.stop()
     assert peak / 3 <= memory_bytes(config, copies) <= 3 * peak
+
+
+def test_the_draw_limit_counts_every_food_s_draws_together(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The package draws at most MAX_ATTEMPTS candidate cells for all foods of a reset together. On a
+    30x30 grid nearly every first draw fits, so with a limit of 2 the first two foods are placed and
+    the third, which needs a third draw, is not."""
+    import envs.lbf_native as native
+
+    monkeypatch.setattr(native, "MAX_ATTEMPTS", 2)
+    env = NativeLBFVecEnv(LBFEnvConfig(size=30, players=2, foods=3), 1000)
+    env.reset(seed=4)
+    placed = (env.state.food_level > 0).sum(1)
+    assert (placed <= 2).all() and (placed == 2).mean() > 0.9
