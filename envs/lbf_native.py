@@ -371,7 +371,7 @@ def memory_bytes(config: LBFEnvConfig, copies: int) -> int:
 
 def _pick(free: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A uniformly chosen free cell per row of `free` (R, cells), from draws `u` (R,); and how many were free."""
-    running = np.add.accumulate(free.view(np.int8), axis=1, dtype=np.int16 if free.shape[1] < 2**15 else np.int64)
+    running = np.add.accumulate(free.view(np.int8), axis=1, dtype=np.int32)
     count = running[:, -1]
     chosen = (running > (u * count).astype(np.int64)[:, None]).argmax(1)
     return chosen, count
