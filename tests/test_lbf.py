@@ -255,10 +255,11 @@ def test_random_play_terminates_and_team_reward_is_at_most_one() -> None:
             np.testing.assert_allclose(cleared, 1.0, rtol=1e-5)
 
 
-def test_actions_of_the_wrong_shape_are_refused() -> None:
-    env = LBFVecEnv(LBF2, 2)
+@pytest.mark.parametrize("backend", ["lbforaging", "native"])
+def test_actions_of_the_wrong_shape_are_refused(backend: str) -> None:
+    env = make_vec_env(dataclasses.replace(LBF2, backend=backend), 2)
     env.reset(seed=0)
-    with pytest.raises(ValueError, match="expected"):
+    with pytest.raises(ValueError, match=r"actions of shape \(2, 3\); expected \(2, 2\)"):
         env.step(np.zeros((2, 3), np.int64))
 
 
