@@ -480,3 +480,23 @@ def test_the_draw_limit_counts_every_food_s_draws_together(monkeypatch: pytest.M
     env.reset(seed=4)
     placed = (env.state.food_level > 0).sum(1)
     assert (placed <= 2).all() and (placed == 2).mean() > 0.9
+
+
+@pytest.mark.parametrize("name", list(SETTINGS))
+def test_observation_bounds_are_the_package_s(name: str) -> None:
+    """The highest food level is the sum of the three highest player levels, also with six players."""
+    native = NativeLBFVecEnv(SETTINGS[name], 2).single_observation_space
+    package = LBFVecEnv(SETTINGS[name], 2).single_observation_space
+    np.testing.assert_array_equal(native.low, package.low)
+    np.testing.assert_array_equal(native.high, package.high)
+
+
+def test_a_sight_one_short_of_the_grid_sees_relative_to_its_corner() -> None:
+    """With sight = size - 2 a player in the far corner does not see the whole grid: its view starts at
+    (1, 1), so coordinates are relative to that and the player at (0, 0) is out of view."""
+    config = LBFEnvConfig(size=6, players=2, foods=1, sight=4)
+    s = LBFState(
+        pos=np.array([[35, 0]]), level=np.array([[2, 1]]), food=np.array([[14]]), food_level=np.array([[1]]),
+        spawned=np.array([1]), t=np.array([0]), started=np.array([True]),
+    )
+    compare("sight4_size6", config, s, np.zeros((1, 2), np.int64), package_env(config))
