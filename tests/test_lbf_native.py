@@ -500,3 +500,12 @@ def test_a_sight_one_short_of_the_grid_sees_relative_to_its_corner() -> None:
         spawned=np.array([1]), t=np.array([0]), started=np.array([True]),
     )
     compare("sight4_size6", config, s, np.zeros((1, 2), np.int64), package_env(config))
+
+
+def test_an_unseeded_env_plays_from_fresh_entropy() -> None:
+    """Without a seed each env draws its own keys (ppdac always seeds; a user of the env alone need not)."""
+    a, b = NativeLBFVecEnv(SETTINGS["lbf2"], 64), NativeLBFVecEnv(SETTINGS["lbf2"], 64)
+    a.reset()
+    b.reset()
+    a.step(np.zeros((64, 2), np.int64))
+    assert not np.array_equal(a.state.pos, b.state.pos) and a.counters.tolist() == [1] * 64
