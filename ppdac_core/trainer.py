@@ -372,8 +372,9 @@ def _per_run(metrics: dict[str, torch.Tensor], runs: int) -> list[dict[str, floa
 
 HEARTBEAT_EVERY_S = 30.0
 CHECKPOINT_EVERY_S = 60.0
-"""Least time between two checkpoints taken at evaluations: a sweep evaluating every 10 updates would
-otherwise spend a tenth of its time writing them; a run killed outright loses at most this much."""
+"""Least time between two checkpoints taken at evaluations: 8 stacked PPDAC coin2 runs evaluating every 10
+updates spent about 4% of their time writing one at each; a run killed outright loses this much work, plus
+at most one evaluation interval."""
 
 
 def train_group(

@@ -206,8 +206,8 @@ def test_stop_between_evaluations_then_resume_matches_a_straight_run(
 def test_checkpoints_are_written_at_the_first_evaluation_then_once_a_minute(
     every_s: float, saved_at: list[int], experiments: Experiments, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """A checkpoint at every evaluation cost sweeps evaluating every 10 updates a tenth of their time; none is
-    written after the last evaluation (the run is finished, its policy kept)."""
+    """A checkpoint at every evaluation cost sweeps evaluating every 10 updates about 4% of their time; none
+    is written after the last evaluation (the run is finished, its policy kept)."""
     import ppdac_core.trainer as trainer
 
     steps: list[int] = []
