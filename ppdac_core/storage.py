@@ -31,6 +31,7 @@ from sqlalchemy import (
     create_engine,
     delete,
     event,
+    insert,
     inspect,
     select,
     text,
@@ -448,22 +449,31 @@ class Database:
 
     def add_evaluations(self, step: int, wall_time: float, rows: Sequence[EvaluationRow]) -> None:
         """Commit the evaluations a group made at `step`, each run's progress and privacy account, in one
-        transaction: one commit per evaluation instead of one per run, and the group's runs never disagree."""
+        transaction: one commit per evaluation instead of one per run, and the group's runs never disagree.
+
+        Plain bulk statements, not the ORM's per-row merge and get: a sweep evaluating every 1,000 steps
+        writes 10^4 times per run, and the ORM's SELECTs before each write were most of each write's cost.
+        """
+        if not rows:
+            return
+        run_ids = [row.run_id for row in rows]
+        evaluations = [
+            {
+                "run_id": row.run_id, "step": step, "episodes": row.result.episodes,
+                "mean_return": row.result.mean_return, "std_return": row.result.std_return,
+                "agent_returns": row.result.agent_returns, "diagnostics": row.diagnostics, "wall_time": wall_time,
+            }
+            for row in rows
+        ]
+        accounts = [
+            {"run_id": row.run_id, **{k: _finite(v) for k, v in account.items()}} for row in rows for account in row.accounts
+        ]
         with self.session() as session:
-            for row in rows:
-                for account in row.accounts:
-                    session.merge(PrivacyAccount(run_id=row.run_id, **{k: _finite(v) for k, v in account.items()}))
-                result = row.result
-                session.add(
-                    Evaluation(
-                        run_id=row.run_id, step=step, episodes=result.episodes, mean_return=result.mean_return,
-                        std_return=result.std_return, agent_returns=result.agent_returns,
-                        diagnostics=row.diagnostics, wall_time=wall_time,
-                    )
-                )
-                run = session.get_one(Run, row.run_id)
-                run.steps_done = step
-                run.heartbeat_at = utcnow()
+            session.execute(insert(Evaluation), evaluations)
+            if accounts:
+                session.execute(delete(PrivacyAccount).where(PrivacyAccount.run_id.in_(run_ids)))
+                session.execute(insert(PrivacyAccount), accounts)
+            session.execute(update(Run).where(Run.id.in_(run_ids)).values(steps_done=step, heartbeat_at=utcnow()))
             session.commit()
 
     def finish_run(

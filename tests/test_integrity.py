@@ -11,12 +11,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from sqlalchemy.exc import IntegrityError
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import Database
-from ppdac_core.trainer import CheckpointError, Interrupted, train_group
+from ppdac_core.storage import Database, EvaluationRow
+from ppdac_core.trainer import CheckpointError, EvalResult, Interrupted, train_group
 
 runner = CliRunner()
 OVERRIDES = {"steps": 1500, "eval_every": 500, "eval_episodes": 4}
@@ -252,3 +253,26 @@ def test_a_database_from_a_pre_release_of_its_schema_gains_the_missing_columns(d
         assert "tight_epsilon" in {row[1] for row in raw.execute("pragma table_info(privacy_accounts)")}
         assert "axes" in {row[1] for row in raw.execute("pragma table_info(sweeps)")}
     assert db.runs() == []
+
+
+def test_a_group_evaluation_is_written_whole_or_not_at_all(tmp_path: Path) -> None:
+    db = Database(f"sqlite:///{tmp_path}/r.db")
+    ids = [db.start_run("ppdac", "coin2", seed, "{}", 1000) for seed in (1, 2)]
+    result = EvalResult(episodes=4, mean_return=1.5, std_return=0.5, agent_returns=[1.0, 0.5])
+
+    def account(rankings: int) -> list[dict]:
+        return [{"agent": a, "zeta": 0.0, "epsilon": float("inf"), "rankings": rankings, "most_ranked": 1,
+                 "composed_epsilon": float("inf"), "histogram": {"1": rankings}, "delta": 1e-6,
+                 "tight_epsilon": float("inf"), "budget_retired": 0} for a in range(2)]
+
+    for step, rankings in ((100, 3), (200, 7)):
+        db.add_evaluations(step, 1.0, [EvaluationRow(i, result, {"entropy": 1.0}, account(rankings)) for i in ids])
+    with pytest.raises(IntegrityError):
+        db.add_evaluations(300, 2.0, [EvaluationRow(i, result, {}, account(9)) for i in (ids[0], 999)])
+    for run_id in ids:
+        run = db.run(run_id)
+        assert [e.step for e in run.evaluations] == [100, 200]
+        assert run.steps_done == 200
+        assert sorted((p.agent, p.rankings, p.epsilon, p.histogram) for p in run.privacy) == [
+            (0, 7, None, {"1": 7}), (1, 7, None, {"1": 7})
+        ]
