@@ -6,9 +6,9 @@ import dataclasses
 import math
 import os
 import threading
-from pathlib import Path
 from collections.abc import Callable, Sequence
 from enum import Enum
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
