@@ -271,8 +271,11 @@ def test_a_group_evaluation_is_written_whole_or_not_at_all(tmp_path: Path) -> No
         db.add_evaluations(300, 2.0, [EvaluationRow(i, result, {}, account(9)) for i in (ids[0], 999)])
     for run_id in ids:
         run = db.run(run_id)
-        assert [e.step for e in run.evaluations] == [100, 200]
-        assert run.steps_done == 200
+        assert [(e.step, e.wall_time) for e in run.evaluations] == [(100, 1.0), (200, 1.0)]
+        last = run.evaluations[-1]
+        assert (last.episodes, last.mean_return, last.std_return) == (4, 1.5, 0.5)
+        assert (last.agent_returns, last.diagnostics) == ([1.0, 0.5], {"entropy": 1.0})
+        assert run.steps_done == 200 and run.status == "running"
         assert sorted((p.agent, p.rankings, p.epsilon, p.histogram) for p in run.privacy) == [
             (0, 7, None, {"1": 7}), (1, 7, None, {"1": 7})
         ]
