@@ -265,8 +265,11 @@ def test_a_group_evaluation_is_written_whole_or_not_at_all(tmp_path: Path) -> No
                  "composed_epsilon": float("inf"), "histogram": {"1": rankings}, "delta": 1e-6,
                  "tight_epsilon": float("inf"), "budget_retired": 0} for a in range(2)]
 
+    started = db.run(ids[0]).heartbeat_at
+    time.sleep(0.01)
     for step, rankings in ((100, 3), (200, 7)):
         db.add_evaluations(step, 1.0, [EvaluationRow(i, result, {"entropy": 1.0}, account(rankings)) for i in ids])
+    assert db.run(ids[1]).heartbeat_at > started
     with pytest.raises(IntegrityError):
         db.add_evaluations(300, 2.0, [EvaluationRow(i, result, {}, account(9)) for i in (ids[0], 999)])
     for run_id in ids:
