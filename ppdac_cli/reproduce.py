@@ -24,10 +24,10 @@ from ppdac_cli.common import (
 from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_cli.sweep import Backend, execute_plan
-from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, RunConfig, load_experiments
+from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, load_experiments
 from ppdac_core.report import group_runs, render_privacy_utility, summarize
 from ppdac_core.reproduce import (
-    FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, plan_figure,
+    FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, hours_left, plan_figure,
 )
 from ppdac_core.resources import check_memory
 from ppdac_core.storage import Database
@@ -79,10 +79,10 @@ def reproduce(
     check_can_record(database)
     with user_errors():
         plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers)
-    left = [RunConfig.from_json(text) for job in plan.jobs for text in job.configs]
+    resumed = f", {plan.resumed} to resume from checkpoints" if plan.resumed else ""
     console.print(
         f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget); "
-        f"{plan.done} finished already; expect about {estimate_hours(left):.1f} h on 2 cores"
+        f"{plan.done} finished already{resumed}; expect about {hours_left(plan):.1f} h on 2 cores"
     )
     wanted = {c.to_json() for c in configs}
     if plan.jobs:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from ppdac_core.config import ConfigError, Experiments, RunConfig, SweepConfig
 from ppdac_core.storage import Database
-from ppdac_core.sweep import Plan, plan_runs, plan_sweep, run_cost, sweep_configs
+from ppdac_core.sweep import Plan, job_cost, plan_runs, plan_sweep, run_cost, sweep_configs
 
 ZETAS = (0.0, 0.2, 0.4, 0.8)
 COMPARISON: tuple[tuple[str, Mapping[str, float]], ...] = (
@@ -81,8 +81,13 @@ def figure_runs(experiments: Experiments, fig: Figure, steps: int, seeds: int) -
 
 
 def estimate_hours(configs: list[RunConfig]) -> float:
-    """Rough wall time on the 2-core machine, from the sweep module's SPEED."""
+    """Rough wall time of these runs from scratch on the 2-core machine, from the sweep module's SPEED."""
     return sum(run_cost(c) for c in configs) / 3600
+
+
+def hours_left(plan: Plan) -> float:
+    """Rough wall time of a plan's jobs on the 2-core machine: resumed jobs only for the steps they have left."""
+    return sum(job_cost(job) for job in plan.jobs) / 3600
 
 
 def plan_figure(

@@ -39,6 +39,8 @@ class Job:
     """Each run's swept value."""
     resume: tuple[int, ...] = ()
     """Run ids of the checkpointed group this job continues; empty for new runs."""
+    steps_done: int = 0
+    """Steps per run the resumed group had recorded (its checkpoint is at most a minute behind); 0 for new runs."""
 
 
 @dataclass(frozen=True)
@@ -141,7 +143,7 @@ def plan_runs(
                 continue
             resumes.append(Job(
                 configs=tuple(r.config for r in group), values=tuple(r.sweep_value or 0.0 for r in group),
-                resume=tuple(r.id for r in group),
+                resume=tuple(r.id for r in group), steps_done=min(r.steps_done for r in group),
             ))
             covered |= {r.config for r in group}
     pending = [item for item, text in zip(wanted, wanted_texts) if text not in covered]
@@ -170,8 +172,9 @@ def run_cost(config: RunConfig) -> float:
 
 
 def job_cost(job: Job) -> float:
-    """Rough seconds a job takes (a resumed job is costed whole: its progress is not read here)."""
-    return sum(run_cost(RunConfig.from_json(text)) for text in job.configs)
+    """Rough seconds a job has left: a resumed job only the steps it has still to train."""
+    configs = [RunConfig.from_json(text) for text in job.configs]
+    return sum(run_cost(c) * max(0.0, 1 - job.steps_done / c.train.steps) for c in configs)
 
 
 def pack(pending: Sequence[tuple[float, RunConfig]], workers: int, stack: bool = True) -> tuple[Job, ...]:

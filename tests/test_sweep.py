@@ -9,8 +9,9 @@ from typer.testing import CliRunner
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments, RunConfig, SweepConfig
 from ppdac_core.storage import Database
-from ppdac_core.reproduce import FIGURES, figure_runs
-from ppdac_core.sweep import pack, plan_sweep, run_local
+from ppdac_core.reproduce import FIGURES, figure_runs, hours_left
+from ppdac_core.sweep import job_cost, pack, plan_runs, plan_sweep, run_cost, run_local
+from ppdac_core.trainer import Interrupted, train_group
 
 runner = CliRunner()
 TINY = {"steps": 1200, "eval_every": 400}
@@ -101,3 +102,18 @@ def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path:
     import ray
 
     assert not ray.is_initialized(), "the sweep leaves no Ray instance behind"
+
+
+def test_a_resumed_group_is_costed_for_the_steps_it_has_left(experiments: Experiments, db_url: str) -> None:
+    db = Database(db_url)
+    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 2000, "eval_every": 400}) for s in (1, 2)]
+    updates = iter(range(100))
+    with pytest.raises(Interrupted):
+        train_group(configs, db, checkpoints=True, stop=lambda: next(updates) == 11)  # after 12 updates of 100 steps
+    plan = plan_runs(db, [(0.0, c) for c in configs], None, workers=1)
+    [job] = plan.jobs
+    assert job.resume == (1, 2) and job.steps_done == 1200
+    assert job_cost(job) == pytest.approx(0.4 * sum(run_cost(c) for c in configs))
+    assert hours_left(plan) == pytest.approx(job_cost(job) / 3600)
+    fresh = plan_runs(Database(f"{db_url}-other"), [(0.0, c) for c in configs], None, workers=1)
+    assert hours_left(fresh) == pytest.approx(sum(run_cost(c) for c in configs) / 3600)
