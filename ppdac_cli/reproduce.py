@@ -23,7 +23,7 @@ from ppdac_cli.common import (
 )
 from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
-from ppdac_cli.sweep import Backend, execute_plan
+from ppdac_cli.sweep import Backend, describe_plan, execute_plan
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, load_experiments
 from ppdac_core.report import group_runs, render_privacy_utility, summarize
 from ppdac_core.reproduce import (
@@ -79,10 +79,9 @@ def reproduce(
     check_can_record(database)
     with user_errors():
         plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers)
-    resumed = f", {plan.resumed} to resume from checkpoints" if plan.resumed else ""
     console.print(
         f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget); "
-        f"{plan.done} finished already{resumed}; expect about {hours_left(plan):.1f} h on 2 cores"
+        f"{describe_plan(plan)}; expect about {hours_left(plan):.1f} h on 2 cores"
     )
     wanted = {c.to_json() for c in configs}
     if plan.jobs:
@@ -93,7 +92,7 @@ def reproduce(
             device, logs,
         )
         if failed:
-            raise fail(f"{fig.name}: {failed}; run the same command again to resume")
+            raise fail(f"{fig.name}: {failed}")
     if plan.sweep_id is not None:
         selection = select_runs(db, None, None, None, plan.sweep_id)
     else:

@@ -121,7 +121,7 @@ def sweep(
             device, logs,
         )
         if failed:
-            raise fail(f"sweep {plan.sweep_id}: {failed}; run the same command again to retry them")
+            raise fail(f"sweep {plan.sweep_id}: {failed}")
     selection = select_runs(db, None, None, None, plan.sweep_id, required=False)
     if selection.groups:
         console.print(summary_table([summarize(g, estimator=est) for g in selection.groups], f"sweep {plan.sweep_id}"))
@@ -173,15 +173,17 @@ def execute_plan(
 ) -> str | None:
     """Run a plan's jobs in the background with a progress bar per run (read from the database).
 
-    Returns None when every run finished, else a one-line account of what did not.
+    Returns None when every run finished here, else a one-line account of what did not and what to do.
     """
     unfinished: list[str] = []
+    taken: list[str] = []
     errors: list[BaseException] = []
     stop = StopRequest()
     logs = str(tensorboard) if tensorboard is not None else None
 
     def on_done(job: Job, statuses: list[str]) -> None:
-        unfinished.extend(s for s in statuses if s != "finished")
+        unfinished.extend(s for s in statuses if s not in ("finished", "taken"))
+        taken.extend(s for s in statuses if s == "taken")
 
     def execute() -> None:
         try:
@@ -218,7 +220,11 @@ def execute_plan(
     if errors:
         return f"stopped: {type(errors[0]).__name__}: {errors[0]}"
     if unfinished:
-        return f"{len(unfinished)} runs did not finish ({', '.join(sorted(set(unfinished)))})"
+        return (f"{len(unfinished)} runs did not finish ({', '.join(sorted(set(unfinished)))}); "
+                f"run the same command again to resume them")
+    if taken or plan.elsewhere:
+        return (f"{len(taken) + plan.elsewhere} runs are being trained by another process, which records them; "
+                f"run the same command again once it is done to see them all")
     return None
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import socket
+import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -56,6 +57,28 @@ RUN_STATUSES = ("running", "finished", "failed", "interrupted")
 
 class DatabaseError(RuntimeError):
     """The database cannot be used; the message is one line for the user."""
+
+
+class RunsTaken(DatabaseError):
+    """Runs this process was about to train that another live process is training, or that have finished."""
+
+    def __init__(self, configs: set[str], run_ids: Sequence[int]) -> None:
+        super().__init__(f"runs {', '.join(map(str, run_ids))} are already trained by another process or finished")
+        self.configs = configs
+        """The configurations (as JSON) that are taken."""
+
+
+@dataclass(frozen=True)
+class NewRun:
+    """A run to record as started: what `Database.start_runs` writes."""
+
+    algo: str
+    env: str
+    seed: int
+    config: str
+    total_steps: int
+    sweep_id: int | None = None
+    sweep_value: float | None = None
 
 
 def utcnow() -> datetime:
@@ -282,16 +305,24 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor.close()
 
 
+MIGRATE_ATTEMPTS = 3
+"""Tries at creating or updating the schema: processes that open one new database at once race to create it."""
+
+
 class Database:
     """A connection to the results database; creates the schema on first use."""
 
     def __init__(self, url: str = DEFAULT_URL) -> None:
         self.url = url
         self.engine = _engine(url)
-        try:
-            self._migrate()
-        except SQLAlchemyError as err:
-            raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
+        for attempt in range(MIGRATE_ATTEMPTS):
+            try:
+                self._migrate()
+                break
+            except SQLAlchemyError as err:  # e.g. "table meta already exists": another process made it just now
+                if attempt == MIGRATE_ATTEMPTS - 1:
+                    raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
+                time.sleep(0.1)
 
     def _migrate(self) -> None:
         """Refuse a newer schema; bring an older one forward by creating the tables and columns it lacks."""
@@ -412,8 +443,16 @@ class Database:
             return row.id
 
     def reopen(self, run_ids: Sequence[int], step: int) -> None:
-        """Mark runs running again from `step` in this process, dropping any evaluation recorded after it."""
+        """Mark runs running again from `step` in this process, dropping any evaluation recorded after it.
+
+        Refused with RunsTaken, changing nothing, if one of them has finished or is running in a live
+        process meanwhile (checked under the write lock, as in `start_runs`).
+        """
         with self.session() as session:
+            _lock(session)
+            taken = [r for r in session.scalars(select(Run).where(Run.id.in_(run_ids))) if _trained(r)]
+            if taken:
+                raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
             session.execute(delete(Evaluation).where(Evaluation.run_id.in_(run_ids), Evaluation.step > step))
             session.execute(
                 update(Run).where(Run.id.in_(run_ids)).values(
@@ -437,15 +476,34 @@ class Database:
         sweep_value: float | None = None,
     ) -> int:
         """Record a new run as running; returns its id."""
+        return self.start_runs([NewRun(algo, env, seed, config_json, total_steps, sweep_id, sweep_value)])[0]
+
+    def start_runs(self, runs: Sequence[NewRun], exclusive: bool = False) -> list[int]:
+        """Record new runs as running, in one transaction; returns their ids.
+
+        With `exclusive`, nothing is written if a run of one of these configurations (in the same sweep)
+        has finished or is running in a live process: RunsTaken says which. The check and the write hold
+        the database's write lock together, so two processes that planned the same runs never both start one.
+        """
         with self.session() as session:
-            run = Run(
-                algo=algo, env=env, seed=seed, config=config_json, total_steps=total_steps,
-                status="running", heartbeat_at=utcnow(), sweep_id=sweep_id, sweep_value=sweep_value,
-                host=HOST, pid=os.getpid(),
-            )
-            session.add(run)
+            if exclusive:
+                _lock(session)
+                wanted = {(r.config, r.sweep_id) for r in runs}
+                existing = session.scalars(select(Run).where(Run.config.in_({c for c, _ in wanted}))).all()
+                taken = [r for r in existing if (r.config, r.sweep_id) in wanted and _trained(r)]
+                if taken:
+                    raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
+            rows = [
+                Run(
+                    algo=r.algo, env=r.env, seed=r.seed, config=r.config, total_steps=r.total_steps,
+                    status="running", heartbeat_at=utcnow(), sweep_id=r.sweep_id, sweep_value=r.sweep_value,
+                    host=HOST, pid=os.getpid(),
+                )
+                for r in runs
+            ]
+            session.add_all(rows)
             session.commit()
-            return run.id
+            return [row.id for row in rows]
 
     def add_evaluations(self, step: int, wall_time: float, rows: Sequence[EvaluationRow]) -> None:
         """Commit the evaluations a group made at `step`, each run's progress and privacy account, in one
@@ -533,6 +591,20 @@ def sqlite_file(url: str) -> Path | None:
     if parsed.query.get("uri") == "true" and name.startswith("file:"):
         name = urlparse(name).path
     return Path(name) if name and name != ":memory:" else None
+
+
+def _lock(session: Session) -> None:
+    """Take the database's write lock at once, for a check and a write that no other process may come between.
+
+    A no-op update of the schema-version row: SQLite's first write of a transaction waits for the write
+    lock (the busy timeout) and then reads the newest data; a server's row lock serialises the same way.
+    """
+    session.execute(update(Meta).where(Meta.key == "schema_version").values(value=Meta.value))
+
+
+def _trained(run: Run) -> bool:
+    """Finished, or running in a process that is still alive: not to be started or resumed again."""
+    return run.status == "finished" or (run.status == "running" and not is_stale(run))
 
 
 def _finite(value: float) -> float | None:

@@ -25,8 +25,8 @@ from sqlalchemy import select
 
 from ppdac_core.config import Experiments, LBFEnvConfig, RunConfig, SweepConfig
 from ppdac_core.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.storage import Database, Run, Sweep
-from ppdac_core.trainer import CheckpointError, Interrupted, group_key, train_group
+from ppdac_core.storage import Database, Run, RunsTaken, Sweep
+from ppdac_core.trainer import CheckpointError, Interrupted, TrainResult, group_key, train_group
 
 
 @dataclass(frozen=True)
@@ -227,27 +227,42 @@ def run_job(
 ) -> list[str]:
     """Train (or resume) one job's stacked group into the database at `db_url`, with checkpoints.
 
-    Returns the runs' statuses. A group whose checkpoint turns out unusable is
-    started again as new runs (the old attempt stays as it was).
+    Returns the runs' statuses, "taken" for a run that another process
+    started (or finished) after this job was planned: it is left to that
+    process, and the rest of the group trains without it. A group whose
+    checkpoint turns out unusable is started again as new runs (the old
+    attempt stays as it was).
     """
-    configs = [RunConfig.from_json(text) for text in job.configs]
-    sweep = (sweep_id, job.values) if sweep_id is not None else None
     db = Database(db_url)
-    options = {"sweep": sweep, "checkpoints": True, "stop": WORKER_STOP, "device": device,
-               "tensorboard": Path(tensorboard) if tensorboard else None}
+    options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
+               "tensorboard": Path(tensorboard) if tensorboard else None, "exclusive": True}
+
+    def train(keep: list[int], resume: tuple[int, ...] | None = None) -> list[TrainResult]:
+        sweep = (sweep_id, [job.values[i] for i in keep]) if sweep_id is not None else None
+        return train_group([RunConfig.from_json(job.configs[i]) for i in keep], db, sweep=sweep, resume=resume, **options)
+
+    keep = list(range(len(job.configs)))
     with WORKER_BUSY:
         if WORKER_STOP():
-            return ["interrupted"] * len(configs)
+            return ["interrupted"] * len(keep)
         try:
-            try:
-                results = train_group(configs, db, resume=job.resume or None, **options)
-            except CheckpointError:
-                if not job.resume:
-                    raise
-                results = train_group(configs, db, **options)
+            results = None
+            if job.resume:
+                try:
+                    results = train(keep, job.resume)
+                except CheckpointError:
+                    pass
+            while results is None and keep:
+                try:
+                    results = train(keep)
+                except RunsTaken as taken:
+                    keep = [i for i in keep if job.configs[i] not in taken.configs]
+        except RunsTaken:
+            return ["taken"] * len(job.configs)
         except Interrupted:
-            return ["interrupted"] * len(configs)
-        return [r.status for r in results]
+            return ["interrupted"] * len(job.configs)
+        statuses = dict(zip(keep, (r.status for r in results or [])))
+        return [statuses.get(i, "taken") for i in range(len(job.configs))]
 
 
 def run_local(

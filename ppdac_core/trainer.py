@@ -35,7 +35,7 @@ from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics, gumbel
 from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.rollout import Rollout, RolloutBuffer
-from ppdac_core.storage import Database, EvalResult, EvaluationRow, Run
+from ppdac_core.storage import Database, EvalResult, EvaluationRow, NewRun, Run
 from ppdac_core.tensorboard import TensorBoardLog, run_name
 
 PER_RUN_PARAMS = ("lam", "rho", "zeta")
@@ -387,6 +387,7 @@ def train_group(
     resume: Sequence[int] | None = None,
     device: torch.device | str = "cpu",
     tensorboard: Path | None = None,
+    exclusive: bool = False,
 ) -> list[TrainResult]:
     """Train a group of runs to their step budget, recording each in `db`.
 
@@ -400,6 +401,9 @@ def train_group(
     and changes nothing. The learner runs on `device`; environments and acting
     stay on the CPU. Every run that finishes keeps its final policy. With
     `tensorboard`, every evaluation is also logged live under that folder.
+    With `exclusive` (the jobs of a plan), runs that another process trains or
+    has finished are not started again: RunsTaken, and nothing is written.
+    Resuming is always exclusive.
 
     A run whose loss turns NaN or infinite is marked failed at that step and
     recorded no further; the others go on (their members never mix). Ctrl-C or
@@ -416,13 +420,13 @@ def train_group(
         if checkpoints:
             _check_writable(db.checkpoint_dir)
         _check_writable(db.policy_dir)
-        run_ids = [
-            db.start_run(
+        run_ids = db.start_runs([
+            NewRun(
                 c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
                 sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None,
             )
             for r, c in enumerate(configs)
-        ]
+        ], exclusive=exclusive)
     path = db.checkpoint_dir / f"{db.file_stem(run_ids[0])}.pt" if checkpoints or resume is not None else None
     results = [TrainResult(run_id=i, status="running", steps=trainer.steps, wall_time=0.0) for i in run_ids]
     start = time.perf_counter()

@@ -38,7 +38,7 @@ def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path)
     table = " ".join(first.output.split())
     assert "last 20 evaluations" in table and all(row["group"] in table for row in summary)
     again = runner.invoke(app, args)
-    assert again.exit_code == 0 and "6 finished already" in " ".join(again.output.split())
+    assert again.exit_code == 0 and "6/6 runs already finished, 0 to resume, 0 to start" in " ".join(again.output.split())
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
         assert raw.execute("select count(*) from runs").fetchone() == (6,)
 

@@ -1,5 +1,7 @@
 """Sweeps that are identified by their whole configuration, never hang, and leave no orphans or extra seeds."""
 
+import json
+import os
 import signal
 import sqlite3
 import subprocess
@@ -7,10 +9,14 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+from sqlalchemy import update
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
-from ppdac_core.storage import process_alive
+from ppdac_core.config import Experiments
+from ppdac_core.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, process_alive
+from ppdac_core.sweep import pack, run_job
 from tests.conftest import REPO
 
 runner = CliRunner()
@@ -114,3 +120,74 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path:
     resumed = runner.invoke(app, ["resume", "2", "--db", db_url])  # a sweep run resumes like any run, with its group
     assert resumed.exit_code == 0, resumed.output
     assert query(path, "select status, steps_done from runs") == [("finished", 12000)] * 2
+
+
+def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finished_runs(db_url: str) -> None:
+    db = Database(db_url)
+    a, b = (NewRun("iac", "coin2", 1, json.dumps({"run": name}), 100) for name in "ab")
+    [first] = db.start_runs([a])  # running, in this live process
+    with pytest.raises(RunsTaken) as taken:
+        db.start_runs([a, b], exclusive=True)
+    assert taken.value.configs == {a.config} and f"runs {first} " in str(taken.value)
+    assert [r.id for r in db.runs(evaluations=False)] == [first]  # b was not written either
+    db.finish_run(first, "interrupted", 50, 1.0)
+    [second, _] = db.start_runs([a, b], exclusive=True)  # an interrupted attempt takes nothing
+    with db.session() as session:
+        session.execute(update(Run).where(Run.id == second).values(pid=2**22 + 12345))  # its process is gone
+        session.commit()
+    [third] = db.start_runs([a], exclusive=True)
+    db.finish_run(third, "finished", 100, 1.0)
+    with pytest.raises(RunsTaken):
+        db.start_runs([a], exclusive=True)
+    assert len(db.start_runs([a])) == 1  # not exclusive: `ppdac run` may repeat a run on purpose
+
+
+def test_resuming_runs_that_a_live_process_trains_is_refused_and_changes_nothing(db_url: str) -> None:
+    db = Database(db_url)
+    [run_id] = db.start_runs([NewRun("iac", "coin2", 1, "{}", 100)])
+    with pytest.raises(RunsTaken):
+        db.reopen([run_id], 40)
+    assert db.run(run_id).pid == os.getpid() and db.run(run_id).steps_done == 0
+    db.finish_run(run_id, "interrupted", 50, 1.0)
+    db.reopen([run_id], 40)
+    assert db.run(run_id).status == "running"
+
+
+def test_a_job_trains_around_a_run_another_process_started_after_planning(experiments: Experiments, db_url: str) -> None:
+    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 600, "eval_every": 300}) for s in (1, 2)]
+    [job] = pack([(0.0, c) for c in configs], workers=1)
+    db = Database(db_url)
+    [other] = db.start_runs([NewRun("iac", "coin2", 2, configs[1].to_json(), 600)])
+    assert run_job(job, db_url, None) == ["finished", "taken"]
+    rows = [(r.id, r.seed, r.status) for r in db.runs(evaluations=False)]
+    assert rows == [(other, 2, "running"), (other + 1, 1, "finished")]
+
+
+def test_the_same_figure_reproduced_twice_at_once_trains_each_run_once(tmp_path: Path) -> None:
+    db_url = f"sqlite:///{tmp_path}/r.db"
+    config = small_evaluations(tmp_path)
+    code = "from ppdac_cli.main import main; main()"
+    processes = [
+        subprocess.Popen([sys.executable, "-c", code, "reproduce", "fig3a", "--steps", "1100", "--seeds", "1",
+                          "--workers", "2", "--db", db_url, "--out", str(tmp_path / f"plots{i}"), "--config", str(config)],
+                         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for i in range(2)
+    ]
+    outputs = [p.communicate(timeout=240)[0] for p in processes]
+    for process, output in zip(processes, outputs):
+        assert process.returncode == 0 or "being trained by another process" in flat(output), output
+    path = db_url.removeprefix("sqlite:///")
+    assert query(path, "select count(*), count(distinct config) from runs") == [(6, 6)]
+    assert query(path, "select distinct status from runs") == [("finished",)]
+
+
+def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
+    code = ("import sys, time; from ppdac_core.storage import Database; "
+            "time.sleep(max(0, float(sys.argv[2]) - time.time())); Database(sys.argv[1])")
+    for attempt in range(2):  # all six wait for one moment after starting, then open the file together
+        url, start = f"sqlite:///{tmp_path}/new{attempt}.db", time.time() + 5
+        processes = [subprocess.Popen([sys.executable, "-c", code, url, str(start)], stderr=subprocess.PIPE, text=True)
+                     for _ in range(6)]
+        errors = [p.communicate(timeout=60)[1] for p in processes]
+        assert [p.returncode for p in processes] == [0] * 6, errors
+    assert query(f"{tmp_path}/new0.db", "select value from meta where key = 'schema_version'") == [(str(SCHEMA_VERSION),)]
