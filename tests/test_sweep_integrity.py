@@ -1,5 +1,6 @@
 """Sweeps that are identified by their whole configuration, never hang, and leave no orphans or extra seeds."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -15,8 +16,8 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, process_alive
-from ppdac_core.sweep import pack, run_job
+from ppdac_core.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
+from ppdac_core.sweep import find_or_create, pack, run_job
 from tests.conftest import REPO
 
 runner = CliRunner()
@@ -140,6 +141,11 @@ def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finishe
     with pytest.raises(RunsTaken):
         db.start_runs([a], exclusive=True)
     assert len(db.start_runs([a])) == 1  # not exclusive: `ppdac run` may repeat a run on purpose
+    sweep = find_or_create(db, Sweep(param="lambda", key="lam", algo="iac", env="coin2", values=[0.0], seeds=[1], steps=100))
+    [in_sweep] = db.start_runs([dataclasses.replace(a, sweep_id=sweep)], exclusive=True)  # a sweep's runs are its own
+    with pytest.raises(RunsTaken) as taken:
+        db.start_runs([dataclasses.replace(a, sweep_id=sweep)], exclusive=True)
+    assert f"runs {in_sweep} " in str(taken.value)
 
 
 def test_resuming_runs_that_a_live_process_trains_is_refused_and_changes_nothing(db_url: str) -> None:
