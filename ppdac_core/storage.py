@@ -449,7 +449,7 @@ class Database:
         process meanwhile (checked under the write lock, as in `start_runs`).
         """
         with self.session() as session:
-            _lock(session)
+            lock(session)
             taken = [r for r in session.scalars(select(Run).where(Run.id.in_(run_ids))) if _trained(r)]
             if taken:
                 raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
@@ -487,7 +487,7 @@ class Database:
         """
         with self.session() as session:
             if exclusive:
-                _lock(session)
+                lock(session)
                 wanted = {(r.config, r.sweep_id) for r in runs}
                 existing = session.scalars(select(Run).where(Run.config.in_({c for c, _ in wanted}))).all()
                 taken = [r for r in existing if (r.config, r.sweep_id) in wanted and _trained(r)]
@@ -593,7 +593,7 @@ def sqlite_file(url: str) -> Path | None:
     return Path(name) if name and name != ":memory:" else None
 
 
-def _lock(session: Session) -> None:
+def lock(session: Session) -> None:
     """Take the database's write lock at once, for a check and a write that no other process may come between.
 
     A no-op update of the schema-version row: SQLite's first write of a transaction waits for the write

@@ -25,7 +25,7 @@ from sqlalchemy import select
 
 from ppdac_core.config import Experiments, LBFEnvConfig, RunConfig, SweepConfig
 from ppdac_core.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.storage import Database, Run, RunsTaken, Sweep
+from ppdac_core.storage import Database, Run, RunsTaken, Sweep, lock
 from ppdac_core.trainer import CheckpointError, Interrupted, TrainResult, group_key, train_group
 
 
@@ -91,6 +91,7 @@ def find_or_create_sweep(db: Database, sweep: SweepConfig, digest: str, algo: st
 def find_or_create(db: Database, wanted: Sweep) -> int:
     """The id of the recorded sweep (or grid) with `wanted`'s settings, values, seeds and axes; else `wanted`'s, added now."""
     with db.session() as session:
+        lock(session)  # two processes planning the same sweep at once must find one row, not make two
         query = select(Sweep).where(
             Sweep.param == wanted.param, Sweep.algo == wanted.algo, Sweep.env == wanted.env,
             Sweep.steps == wanted.steps, Sweep.fingerprint == wanted.fingerprint,

@@ -169,22 +169,26 @@ def test_a_job_trains_around_a_run_another_process_started_after_planning(experi
     assert rows == [(other, 2, "running"), (other + 1, 1, "finished")]
 
 
-def test_the_same_figure_reproduced_twice_at_once_trains_each_run_once(tmp_path: Path) -> None:
+@pytest.mark.parametrize("command, runs", [
+    (["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--out", "plots"], 6),
+    (["sweep", "lambda", "--values", "0,0.5,1", "--seeds", "2", "--steps", "1100", "--eval-every", "550"], 6),
+])
+def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[str], runs: int, tmp_path: Path) -> None:
     db_url = f"sqlite:///{tmp_path}/r.db"
     config = small_evaluations(tmp_path)
     code = "from ppdac_cli.main import main; main()"
     processes = [
-        subprocess.Popen([sys.executable, "-c", code, "reproduce", "fig3a", "--steps", "1100", "--seeds", "1",
-                          "--workers", "2", "--db", db_url, "--out", str(tmp_path / f"plots{i}"), "--config", str(config)],
+        subprocess.Popen([sys.executable, "-c", code, *command, "--workers", "2", "--db", db_url, "--config", str(config)],
                          cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for i in range(2)
+        for _ in range(2)
     ]
     outputs = [p.communicate(timeout=240)[0] for p in processes]
     for process, output in zip(processes, outputs):
         assert process.returncode == 0 or "being trained by another process" in flat(output), output
     path = db_url.removeprefix("sqlite:///")
-    assert query(path, "select count(*), count(distinct config) from runs") == [(6, 6)]
+    assert query(path, "select count(*), count(distinct config) from runs") == [(runs, runs)]
     assert query(path, "select distinct status from runs") == [("finished",)]
+    assert query(path, "select count(*) from sweeps") == [(int(command[0] == "sweep"),)]
 
 
 def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
