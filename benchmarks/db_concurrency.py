@@ -16,7 +16,7 @@ import time
 from multiprocessing import get_context
 from pathlib import Path
 
-from ppdac_core.storage import Database, EvalResult, EvaluationRow
+from ppdac_core.storage import Database, EvalResult, EvaluationRow, NewRun
 
 
 def writer(url: str, worker: int, seconds: float) -> int:
@@ -24,7 +24,7 @@ def writer(url: str, worker: int, seconds: float) -> int:
     written = 0
     deadline = time.time() + seconds
     while time.time() < deadline:
-        run_id = db.start_run("iac", "coin2", worker, "{}", 1000)
+        [run_id] = db.start_runs([NewRun("iac", "coin2", worker, "{}", 1000)])
         for step in range(1, 6):
             db.add_evaluations(step * 100, 0.0, [EvaluationRow(run_id, EvalResult(1, float(step), 0.0, [float(step)]), {})])
             written += 1

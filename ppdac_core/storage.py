@@ -13,7 +13,7 @@ import re
 import socket
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -450,9 +450,7 @@ class Database:
         """
         with self.session() as session:
             lock(session)
-            taken = [r for r in session.scalars(select(Run).where(Run.id.in_(run_ids))) if _trained(r)]
-            if taken:
-                raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
+            _refuse_trained(session.scalars(select(Run).where(Run.id.in_(run_ids))))
             session.execute(delete(Evaluation).where(Evaluation.run_id.in_(run_ids), Evaluation.step > step))
             session.execute(
                 update(Run).where(Run.id.in_(run_ids)).values(
@@ -465,19 +463,6 @@ class Database:
     def session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
 
-    def start_run(
-        self,
-        algo: str,
-        env: str,
-        seed: int,
-        config_json: str,
-        total_steps: int,
-        sweep_id: int | None = None,
-        sweep_value: float | None = None,
-    ) -> int:
-        """Record a new run as running; returns its id."""
-        return self.start_runs([NewRun(algo, env, seed, config_json, total_steps, sweep_id, sweep_value)])[0]
-
     def start_runs(self, runs: Sequence[NewRun], exclusive: bool = False) -> list[int]:
         """Record new runs as running, in one transaction; returns their ids.
 
@@ -489,10 +474,8 @@ class Database:
             if exclusive:
                 lock(session)
                 wanted = {(r.config, r.sweep_id) for r in runs}
-                existing = session.scalars(select(Run).where(Run.config.in_({c for c, _ in wanted}))).all()
-                taken = [r for r in existing if (r.config, r.sweep_id) in wanted and _trained(r)]
-                if taken:
-                    raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
+                existing = session.scalars(select(Run).where(Run.config.in_({c for c, _ in wanted})))
+                _refuse_trained(r for r in existing if (r.config, r.sweep_id) in wanted)
             rows = [
                 Run(
                     algo=r.algo, env=r.env, seed=r.seed, config=r.config, total_steps=r.total_steps,
@@ -602,9 +585,11 @@ def lock(session: Session) -> None:
     session.execute(update(Meta).where(Meta.key == "schema_version").values(value=Meta.value))
 
 
-def _trained(run: Run) -> bool:
-    """Finished, or running in a process that is still alive: not to be started or resumed again."""
-    return run.status == "finished" or (run.status == "running" and not is_stale(run))
+def _refuse_trained(runs: Iterable[Run]) -> None:
+    """RunsTaken naming those of `runs` that finished or run in a live process: not to be started or resumed again."""
+    taken = [r for r in runs if r.status == "finished" or (r.status == "running" and not is_stale(r))]
+    if taken:
+        raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
 
 
 def _finite(value: float) -> float | None:

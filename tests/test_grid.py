@@ -6,7 +6,7 @@ from typer.testing import CliRunner
 from ppdac_cli.main import app
 from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.grid import GridConfig, grid_configs, parse_axes, parse_axis, plan_grid, point_label
-from ppdac_core.storage import Database
+from ppdac_core.storage import Database, NewRun
 
 runner = CliRunner()
 TINY = {"steps": 1200, "eval_every": 400}
@@ -66,7 +66,8 @@ def test_a_grid_resumes_where_it_stopped(experiments: Experiments, db_url: str) 
     first = plan_grid(experiments, db, spec, workers=1)
     wanted = grid_configs(experiments, spec)
     for value, config in wanted[:3]:  # three of the four runs finished before the grid was stopped
-        run_id = db.start_run("ppdac", "coin2", 1, config.to_json(), config.train.steps, first.sweep_id, value)
+        new = NewRun("ppdac", "coin2", 1, config.to_json(), config.train.steps, first.sweep_id, value)
+        [run_id] = db.start_runs([new])
         db.finish_run(run_id, "finished", config.train.steps, 1.0)
     again = plan_grid(experiments, db, grid("lam=0.0,1.0", "env.width=5,7.0", seeds=1), workers=1)
     assert again.sweep_id == first.sweep_id and (again.total, again.done) == (4, 3)

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import Database, EvaluationRow
+from ppdac_core.storage import Database, EvaluationRow, NewRun
 from ppdac_core.trainer import CheckpointError, EvalResult, Interrupted, train_group
 
 runner = CliRunner()
@@ -120,7 +120,7 @@ def test_a_bad_checkpoint_is_one_line_and_changes_nothing(damage, experiments: E
 def test_resume_in_core_refuses_foreign_run_ids(experiments: Experiments, tmp_path: Path) -> None:
     db = interrupted_run(experiments, f"sqlite:///{tmp_path / 'x.db'}", seed=1)
     config = experiments.resolve("iac", "coin2", OVERRIDES | {"seed": 1})
-    second = db.start_run("iac", "coin2", 1, config.to_json(), 1500)
+    second = db.start_runs([NewRun("iac", "coin2", 1, config.to_json(), 1500)])[0]
     db.set_checkpoint([second], db.run(1).checkpoint)
     with pytest.raises(CheckpointError, match=r"is of runs \[1\], not of runs \[2\]"):
         train_group([config], db, checkpoints=True, resume=[second])
@@ -162,7 +162,7 @@ def test_plot_keeps_configurations_apart_and_leaves_out_dead_attempts(
     for seed, extra in ((1, {"lr": 1e-4}), (1, {"lr": 3e-3}), (2, {"lr": 1e-4})):
         train_group([experiments.resolve("iac", "coin2", tiny | {"seed": seed} | extra)], db)
     config = experiments.resolve("iac", "coin2", tiny | {"seed": 3})
-    dead = db.start_run("iac", "coin2", 3, config.to_json(), 1000)  # a killed attempt: "running", process gone
+    dead = db.start_runs([NewRun("iac", "coin2", 3, config.to_json(), 1000)])[0]  # a killed attempt: "running", process gone
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
         raw.execute("insert into evaluations (run_id, step, episodes, mean_return, std_return, agent_returns, "
                     "diagnostics, wall_time) values (?, 500, 4, 9.0, 0.0, '[4.5, 4.5]', '{}', 1.0)", (dead,))
@@ -257,7 +257,7 @@ def test_a_database_from_a_pre_release_of_its_schema_gains_the_missing_columns(d
 
 def test_a_group_evaluation_is_written_whole_or_not_at_all(tmp_path: Path) -> None:
     db = Database(f"sqlite:///{tmp_path}/r.db")
-    ids = [db.start_run("ppdac", "coin2", seed, "{}", 1000) for seed in (1, 2)]
+    ids = db.start_runs([NewRun("ppdac", "coin2", seed, "{}", 1000) for seed in (1, 2)])
     result = EvalResult(episodes=4, mean_return=1.5, std_return=0.5, agent_returns=[1.0, 0.5])
 
     def account(rankings: int) -> list[dict]:

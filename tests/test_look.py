@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.policy import load_policy, play
-from ppdac_core.storage import Database
+from ppdac_core.storage import Database, NewRun
 from ppdac_core.trainer import Interrupted, eval_seed, train_group
 
 runner = CliRunner()
@@ -79,7 +79,7 @@ def test_bad_eval_and_render_input_is_one_line(args: list[str], expected: str, t
 
 def test_a_run_without_any_stored_policy_is_a_one_line_error(experiments: Experiments, db_url: str) -> None:
     db = Database(db_url)
-    db.start_run("iac", "coin2", 1, experiments.resolve("iac", "coin2").to_json(), 1000)
+    db.start_runs([NewRun("iac", "coin2", 1, experiments.resolve("iac", "coin2").to_json(), 1000)])
     result = runner.invoke(app, ["eval", "1", "--db", db_url])
     assert result.exit_code == 2 and "has no stored policy" in result.output
 
@@ -141,7 +141,7 @@ def listed(experiments: Experiments, db_url: str) -> Database:
     train_group([experiments.resolve("ppdac", "coin2", tiny | {"seed": 1, "zeta": z}) for z in (0.0, 0.4)], db,
                 checkpoints=True)
     train_group([experiments.resolve("iac", "coin2", tiny | {"seed": 1, "lr": 3e-3})], db)
-    dead = db.start_run("iac", "coin2", 2, experiments.resolve("iac", "coin2", tiny).to_json(), 700)
+    dead = db.start_runs([NewRun("iac", "coin2", 2, experiments.resolve("iac", "coin2", tiny).to_json(), 700)])[0]
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
         raw.execute("update runs set pid = 999999999 where id = ?", (dead,))
     return db

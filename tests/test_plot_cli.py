@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.privacy import composed_epsilon, epsilon
-from ppdac_core.storage import Database, Run, Sweep
+from ppdac_core.storage import Database, NewRun, Run, Sweep
 from ppdac_core.trainer import train
 
 runner = CliRunner()
@@ -30,7 +30,7 @@ def recorded(experiments: Experiments, tmp_path_factory: pytest.TempPathFactory)
     for seed in (1, 2):
         train(experiments.resolve("iac", "coin2", {**TINY, "steps": 1000, "seed": seed}), db)
         train(experiments.resolve("ppdac", "coin2", {**TINY, "steps": 1500, "seed": seed, "zeta": 0.4}), db)
-    failed = db.start_run("iac", "coin2", 3, "{}", 1000)
+    failed = db.start_runs([NewRun("iac", "coin2", 3, "{}", 1000)])[0]
     db.finish_run(failed, "failed", 0, 1.0, error="boom")
     with db.session() as session:
         sweep = Sweep(param="zeta", key="zeta", algo="ppdac", env="coin2", values=[0.2, 0.8], seeds=[1, 2], steps=1000)

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError
+from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
 from ppdac_core.trainer import Interrupted, train, train_group
 
 runner = CliRunner()
@@ -96,7 +96,7 @@ def test_after_sigkill_the_run_is_stale_and_resumes_from_its_checkpoint(
 
 def test_a_run_whose_process_is_alive_is_not_resumed(experiments: Experiments, db_url: str) -> None:
     db = Database(db_url)
-    run_id = db.start_run("iac", "coin2", 1, experiments.resolve("iac", "coin2").to_json(), 1000)
+    run_id = db.start_runs([NewRun("iac", "coin2", 1, experiments.resolve("iac", "coin2").to_json(), 1000)])[0]
     db.set_checkpoint([run_id], "x.pt")  # recorded as trained by this very process, which is alive
     refused = runner.invoke(app, ["resume", str(run_id), "--db", db_url])
     assert refused.exit_code == 2 and "still running" in refused.output
