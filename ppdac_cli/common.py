@@ -41,7 +41,7 @@ DeviceOption = Annotated[
 ]
 TensorBoardOption = Annotated[
     Optional[Path],
-    typer.Option("--tensorboard", help="Log every evaluation live for TensorBoard here (default: [tensorboard] dir)."),
+    typer.Option("--tensorboard", help="Log every evaluation live for TensorBoard here (default: the tensorboard.dir key of experiments.toml)."),
 ]
 
 

@@ -66,3 +66,32 @@ def test_state_of_another_layout_is_refused() -> None:
     other = Adam([nn.ParameterList([nn.Parameter(torch.ones(4))])], lr=0.1)
     with pytest.raises(ValueError, match="another layout"):
         opt.load_state_dict(other.state_dict())
+
+
+def test_per_member_clipping_is_torch_clip_grad_norm_of_each_member_alone() -> None:
+    """A member above the limit is scaled as torch scales it, one below it is untouched (never scaled up),
+    and one exactly at it still gets torch's factor max_norm / (norm + 1e-6), just under 1.
+
+    The norms agree with torch's to rounding only: torch takes the norm of the per-tensor norms."""
+    torch.manual_seed(0)
+    net = StackedMLP(3, 3, (4,), 2)
+    opt = Adam([net], lr=0.1)
+    opt.zero_grad()
+    (net(torch.randn(3, 6, 3)) * torch.tensor([30.0, 0.01, 1.0]).view(3, 1, 1)).sum().backward()
+    group = opt.groups[0]
+    group.grad[2] *= 0.5 / torch.linalg.vector_norm(group.grad[2])
+    members = []
+    for g in range(3):
+        alone = [nn.Parameter(p.detach()[g].clone()) for p in net.parameters()]
+        for a, p in zip(alone, net.parameters()):
+            a.grad = p.grad[g].clone()
+        members.append((alone, torch.nn.utils.clip_grad_norm_(alone, 0.5)))
+    before = group.grad.clone()
+    norms = opt.clip_per_member(0.5)[0]
+    assert norms[0] > 0.5 > norms[1] and torch.isclose(norms[2], torch.tensor(0.5))
+    assert torch.equal(group.grad[1], before[1])
+    assert torch.allclose(group.grad[2], before[2] * (0.5 / (0.5 + 1e-6)), rtol=5e-7, atol=0)
+    assert not torch.equal(group.grad[2], before[2])
+    for g, (alone, norm) in enumerate(members):
+        assert torch.allclose(norms[g], norm, rtol=1e-6, atol=0)
+        assert torch.allclose(group.grad[g], torch.cat([a.grad.reshape(-1) for a in alone]), rtol=1e-6, atol=0)
