@@ -15,7 +15,9 @@ from ppdac_core.stats import (
     iqm,
     probability_of_improvement,
     profile,
+    T_975,
     t_interval,
+    t_quantile,
 )
 from tests.test_report import make_run
 
@@ -143,3 +145,14 @@ def test_summary_and_curve_take_the_estimator() -> None:
     assert (summary.low, summary.high) == pytest.approx(scipy_bounds((np.array([0.0, 30.0, 31.0, 29.0]),), iqm))
     c = curve(group, Estimator("median", "bootstrap"))
     assert c.center == [29.5, 29.5] and c.low[0] == c.low[1]
+
+
+def test_t_quantile_is_scipys_to_the_tables_rounding_then_to_the_expansions_error() -> None:
+    """The table (4 decimals) up to its last row, which is its own value and not the expansion's;
+    beyond it the Cornish-Fisher expansion, within 2e-6 of scipy (its largest error is 1.75e-6)."""
+    for df in range(1, len(T_975) + 1):
+        assert abs(t_quantile(df) - sp.t.ppf(0.975, df)) <= 5e-5
+    assert t_quantile(len(T_975)) == T_975[-1] == 2.0423
+    assert max(abs(t_quantile(df) - sp.t.ppf(0.975, df)) for df in range(len(T_975) + 1, 2000)) < 2e-6
+    with pytest.raises(ValueError, match=r"degrees of freedom = 0; allowed: an integer >= 1"):
+        t_quantile(0)
