@@ -156,3 +156,24 @@ def test_t_quantile_is_scipys_to_the_tables_rounding_then_to_the_expansions_erro
     assert max(abs(t_quantile(df) - sp.t.ppf(0.975, df)) for df in range(len(T_975) + 1, 2000)) < 2e-6
     with pytest.raises(ValueError, match=r"degrees of freedom = 0; allowed: an integer >= 1"):
         t_quantile(0)
+
+
+def test_compare_edges_one_seed_on_either_side_two_seeds_and_one_side_constant() -> None:
+    """One seed on the second side leaves the intervals nan as on the first; two seeds a side are enough
+    for them; one constant side is not a degenerate comparison (only both constant is); BCa is BCa."""
+    one_b = compare([1.0, 2.0], [5.0], Estimator("iqm", "bootstrap"))
+    assert one_b.improvement[0] == 0.0 and math.isnan(one_b.improvement[1]) and math.isnan(one_b.difference[1])
+    two = compare([1.0, 2.0], [0.0, 0.5], Estimator())
+    ci = sp.ttest_ind([1.0, 2.0], [0.0, 0.5], equal_var=False).confidence_interval(0.95)
+    assert two.difference == pytest.approx((1.25, ci.low, ci.high))
+    a, b = [3.0, 3.0, 3.0], [1.0, 2.0, 4.0]
+    for x, y in ((a, b), (b, a)):
+        half = compare(x, y, Estimator("mean", "bootstrap"))
+        assert half.difference[1] < half.difference[0] < half.difference[2]
+        assert half.improvement[1] < half.improvement[2]
+    a, b = [30.0, 31.0, 0.0, 29.0, 27.0], [15.0, 16.0, 14.0, 18.0]
+    bca = compare(a, b, Estimator("mean", "bca"))
+    assert bca.difference[1:] == pytest.approx(scipy_bounds(
+        (np.array(a), np.array(b)), lambda x, y, axis: np.mean(x, axis) - np.mean(y, axis), "BCa"))
+    assert bca.difference[1:] != pytest.approx(scipy_bounds(
+        (np.array(a), np.array(b)), lambda x, y, axis: np.mean(x, axis) - np.mean(y, axis)))
