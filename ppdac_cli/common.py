@@ -41,7 +41,10 @@ DeviceOption = Annotated[
 ]
 TensorBoardOption = Annotated[
     Optional[Path],
-    typer.Option("--tensorboard", help="Log every evaluation live for TensorBoard here (default: the tensorboard.dir key of experiments.toml)."),
+    typer.Option(
+        "--tensorboard",
+        help="Log every evaluation live for TensorBoard here (default: the tensorboard.dir key of experiments.toml).",
+    ),
 ]
 
 

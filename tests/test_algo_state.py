@@ -63,14 +63,14 @@ def test_to_moves_every_tensor_of_ppdacs_learner(experiments: Experiments) -> No
     values = {"hidden": [6], "num_envs": ENVS, "trajectory_length": 2, "pairs_per_update": 2, "server_capacity": 8}
     algo = ALGORITHMS["ppdac"]([experiments.resolve("ppdac", "coin2", values)], OBS, ACTIONS, AGENTS)
 
-    def learner_tensors() -> list:
-        return tensors({k: v for k, v in algo.state_dict().items() if k not in ("servers", "answer_generators")})
+    def learner_tensors(state: dict) -> list[torch.Tensor]:
+        return tensors({k: v for k, v in state.items() if k not in ("servers", "answer_generators")})
 
-    before = [t.shape for t in learner_tensors()]
+    before = [t.shape for t in learner_tensors(algo.state_dict())]
     algo.to("meta")
     state = algo.state_dict()
     on_cpu = tensors([state["servers"], state["answer_generators"]])  # numpy ids and CPU generators stay
-    learner = learner_tensors()
+    learner = learner_tensors(state)
     assert [t.shape for t in learner] == before  # every tensor moved, none lost (the optimisers' moments too)
     assert learner and all(t.device.type == "meta" for t in learner)
     assert on_cpu and all(t.device.type == "cpu" for t in on_cpu)

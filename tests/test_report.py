@@ -15,7 +15,6 @@ from ppdac_core.report import (
     group_runs,
     summarize,
     t_interval,
-    t_quantile,
     write_curves_csv,
     write_summary_csv,
 )
@@ -54,17 +53,6 @@ def test_one_value_has_no_interval_and_none_is_an_error() -> None:
     assert mean == 2.5 and math.isnan(half)
     with pytest.raises(ValueError):
         t_interval([])
-
-
-def test_t_quantiles_table_and_beyond() -> None:
-    assert t_quantile(1) == pytest.approx(12.706, abs=1e-3)
-    assert t_quantile(2) == pytest.approx(4.303, abs=1e-3)
-    assert t_quantile(30) == pytest.approx(2.042, abs=1e-3)
-    # Past the table: the expansion continues it smoothly toward 1.96.
-    assert t_quantile(31) == pytest.approx(2.0395, abs=1e-4)
-    assert t_quantile(120) == pytest.approx(1.9799, abs=1e-4)
-    quantiles = [t_quantile(df) for df in range(1, 200)]
-    assert all(a > b for a, b in zip(quantiles, quantiles[1:])) and quantiles[-1] > 1.96
 
 
 def test_a_curve_is_one_full_configuration_labelled_by_what_differs() -> None:

@@ -10,12 +10,12 @@ from ppdac_core.report import Group, ReportError, curve, seed_scores, summarize
 from ppdac_core.stats import (
     BOOTSTRAP_SEED,
     RESAMPLES,
+    T_975,
     Estimator,
     compare,
     iqm,
     probability_of_improvement,
     profile,
-    T_975,
     t_interval,
     t_quantile,
 )
@@ -156,6 +156,14 @@ def test_t_quantile_is_scipys_to_the_tables_rounding_then_to_the_expansions_erro
     assert max(abs(t_quantile(df) - sp.t.ppf(0.975, df)) for df in range(len(T_975) + 1, 2000)) < 2e-6
     with pytest.raises(ValueError, match=r"degrees of freedom = 0; allowed: an integer >= 1"):
         t_quantile(0)
+    assert t_quantile(1) == pytest.approx(12.706, abs=1e-3)
+    assert t_quantile(2) == pytest.approx(4.303, abs=1e-3)
+    assert t_quantile(30) == pytest.approx(2.042, abs=1e-3)
+    # Past the table: the expansion continues it smoothly toward 1.96.
+    assert t_quantile(31) == pytest.approx(2.0395, abs=1e-4)
+    assert t_quantile(120) == pytest.approx(1.9799, abs=1e-4)
+    quantiles = [t_quantile(df) for df in range(1, 200)]
+    assert all(a > b for a, b in zip(quantiles, quantiles[1:])) and quantiles[-1] > 1.96
 
 
 def test_compare_edges_one_seed_on_either_side_two_seeds_and_one_side_constant() -> None:
