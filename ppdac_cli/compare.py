@@ -75,6 +75,11 @@ def _setting(flat: dict[str, Any], key: str) -> list[str]:
     return [key] if key in flat else [k for k in flat if k.rsplit(".", 1)[-1] == key]
 
 
+def curve_name(group: Group) -> str:
+    """A curve's label with its environment: labels name only what differs within one environment."""
+    return f"{group.label} on {group.env}"
+
+
 def select_side(db: str, text: str, which: str, env: str | None) -> Side:
     """The curve (or pooled runs) a side's filters name; anything else is a one-line error naming what there is."""
     selectors, wanted = parse_side(text, which)
@@ -95,12 +100,12 @@ def select_side(db: str, text: str, which: str, env: str | None) -> Side:
         if all(any(_same(flats[g][k], value) for k in _setting(flats[g], key)) for key, value in wanted.items())
     )
     if not groups:
-        curves = "; ".join(g.label for g in selection.groups)
+        curves = "; ".join(curve_name(g) for g in selection.groups)
         raise fail(f"{which} {text!r} matches no curve; the other filters leave: {curves}")
     if run_ids is None and len(groups) > 1:
-        curves = "; ".join(g.label for g in groups)
+        curves = "; ".join(curve_name(g) for g in groups)
         raise fail(f"{which} {text!r} matches {len(groups)} curves ({curves}); allowed: filters naming one, or run=ID+ID to pool runs")
-    label = groups[0].label if len(groups) == 1 else f"runs {selectors['run']}"
+    label = curve_name(groups[0]) if len(groups) == 1 else f"runs {selectors['run']}"
     return Side(label, groups)
 
 

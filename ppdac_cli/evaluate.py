@@ -36,7 +36,7 @@ def eval_(
         check_count("episodes", episodes, MAX_EPISODES)
         check_count("seed", seed, MAX_SEED, least=0)
         resolve_device(device)
-        database = Database(db)
+        database = Database(db, create=False)
         row = evaluate_policy(database, database.run(run_id), episodes, seed, device)
     table = Table(title=f"run {run_id}: {row.source} ({row.policy_steps:,} steps), {episodes:,} episodes, seed {seed}")
     for column in ("", "mean return", "95% interval"):
@@ -70,7 +70,7 @@ def render(
         check_format(out)
         if out.is_dir() or (out.exists() and not force):
             raise ConfigError(f"--out {str(out)!r} exists; allowed: a new file, or --force to replace a file")
-        database = Database(db)
+        database = Database(db, create=False)
         policy = load_policy(database, database.run(run_id))
         frames = record(policy, episodes, seed)
         path = write_animation(frames, policy, out)

@@ -30,7 +30,7 @@ def runs(
 ) -> None:
     """List the recorded runs, with the settings in which they differ."""
     with user_errors():
-        every = Database(db).runs()
+        every = Database(db, create=False).runs()
         rows = filter_runs(every, algo, env, status, sweep)
     differs = differences(rows)
     if json_:
@@ -118,7 +118,7 @@ def show(
 ) -> None:
     """Print one run: its configuration, evaluations, latest diagnostics, privacy account and re-evaluations."""
     with user_errors():
-        run = Database(db).run(run_id)
+        run = Database(db, create=False).run(run_id)
     if json_:
         record = run_record(run, ())
         record |= {
@@ -198,7 +198,7 @@ def delete(
     with user_errors():
         if bool(run_ids) == (sweep is not None):
             raise ConfigError("give run ids or --sweep N (one of them)")
-        database = Database(db)
+        database = Database(db, create=False)
         every = database.runs(evaluations=False)
         known = {r.id: r for r in every}
         if sweep is not None:

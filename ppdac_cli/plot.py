@@ -198,7 +198,7 @@ def draw_profile(
 
 def _sweep_ids(db: str) -> list[int]:
     with user_errors():
-        database = Database(db)
+        database = Database(db, create=False)
     with database.session() as session:
         return list(session.scalars(select(Sweep.id).order_by(Sweep.id)))
 
@@ -268,7 +268,7 @@ def select_runs(
         if name not in ALGO_CONFIGS:
             raise fail(f"unknown algorithm {name!r}; allowed: {', '.join(ALGO_CONFIGS)}")
     with user_errors():
-        database = Database(db)
+        database = Database(db, create=False)
         every = database.runs()
         runs = [database.run(i) for i in dict.fromkeys(run_ids)] if run_ids else every
     with database.session() as session:

@@ -85,7 +85,7 @@ def resume(
     with user_errors():
         logs = tensorboard_dir(tensorboard, "")
         resolve_device(device)
-        database = Database(db)
+        database = Database(db, create=False)
         run = database.run(run_id)
         if run.status == "finished":
             raise ConfigError(f"run {run_id} already finished; nothing to resume")

@@ -310,10 +310,25 @@ MIGRATE_ATTEMPTS = 3
 
 
 class Database:
-    """A connection to the results database; creates the schema on first use."""
+    """A connection to the results database; creates the schema on first use.
 
-    def __init__(self, url: str = DEFAULT_URL) -> None:
+    With `create` false (commands that only read, or act on runs already
+    recorded) a SQLite file that does not exist is a DatabaseError, so a
+    mistyped --db is named rather than left behind as a new empty database.
+    """
+
+    def __init__(self, url: str = DEFAULT_URL, create: bool = True) -> None:
         self.url = url
+        if not create:
+            try:
+                path = sqlite_file(url)
+            except ArgumentError:
+                path = None  # not a URL: _engine says so
+            if path is not None and not path.exists():
+                raise DatabaseError(
+                    f"--db {display_url(url)!r}: no database at {path}; allowed: an existing ppdac database "
+                    "(run, sweep and reproduce create one)"
+                )
         self.engine = _engine(url)
         for attempt in range(MIGRATE_ATTEMPTS):
             try:

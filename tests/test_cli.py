@@ -49,7 +49,7 @@ def test_envs_lists_presets() -> None:
         (["run", "--algo", "iac", "--env", "coin2", "--set", "bogus=1"], "--set bogus"),
         (["run", "--algo", "iac", "--env", "coin2", "--db", "nonsense"], "not a database URL"),
         (["run", "--algo", "iac", "--env", "coin2", "--db", "foo://x"], "no driver"),
-        (["show", "99"], "no run 99"),
+        (["show", "99"], "no database at"),
     ],
 )
 def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: str, db_url: str, tmp_path: Path) -> None:

@@ -115,6 +115,18 @@ def test_huge_ids_name_no_run(copy: Path) -> None:
     refused(invoke("plot", "--run", str(10**20), "--out", str(copy.parent / "p"), "--db", url(copy)), "no run")
 
 
+@pytest.mark.parametrize("command", [
+    ["runs"], ["show", "1"], ["resume", "1"], ["delete", "1", "--yes"], ["sweeps"], ["plot"], ["export"],
+    ["compare", "algo=ppdac", "algo=iac"], ["eval", "1"], ["render", "1", "--out", "episode.gif"],
+    ["privacy-eps", "--run", "1"],
+])
+def test_a_mistyped_database_is_named_and_never_created(command: list[str], tmp_path: Path) -> None:
+    db = tmp_path / "typo" / "ppdac.db"
+    refused(invoke(*command, "--db", url(db)), f"no database at {db}", "run, sweep and reproduce create one")
+    assert not db.parent.exists()
+    refused(invoke(*command, "--db", "nonsense"), "--db 'nonsense' is not a database URL")
+
+
 def test_non_utf8_config_is_refused(tmp_path: Path) -> None:
     (tmp_path / "bad.toml").write_bytes(b"[train]\nlr = 1e-3 # caf\xe9\n")
     for command in (["envs"], [*RUN, "--db", url(tmp_path / "x.db")], [*SWEEP, "--db", url(tmp_path / "x.db")]):
@@ -261,6 +273,7 @@ def test_a_write_lock_held_too_long_is_one_line(copy: Path, monkeypatch: pytest.
 
 def test_bad_busy_timeout_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PPDAC_DB_TIMEOUT", "soon")
+    (tmp_path / "x.db").touch()  # an empty file is an empty SQLite database
     refused(invoke("runs", "--db", url(tmp_path / "x.db")), "PPDAC_DB_TIMEOUT='soon'", "allowed")
 
 

@@ -134,6 +134,7 @@ def test_bad_selection_is_one_line(args: list[str], expected: str, recorded: tup
 
 
 def test_empty_database_has_nothing_to_plot(db_url: str, tmp_path: Path) -> None:
+    Database(db_url)
     result = invoke("plot", "--db", db_url, "--out", str(tmp_path / "out"))
     assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1
     assert "nothing to plot" in result.output

@@ -21,18 +21,16 @@ def invoke(*args: str):  # type: ignore[no-untyped-def]
     return runner.invoke(app, list(args))
 
 
-@pytest.fixture(scope="module")
-def url(tmp_path_factory: pytest.TempPathFactory) -> str:
-    """Four PPDAC seeds (ζ = 0.4) and three IAC seeds on coin2, each flat at its value over 25 evaluations."""
-    url = f"sqlite:///{tmp_path_factory.mktemp('stats') / 'ppdac.db'}"
+def record(url: str, curves: dict[tuple[str, str], tuple[float, ...]]) -> None:
+    """Flat runs in a real SQLite file: each (algo, env) curve's seeds at their values over 25 evaluations."""
     db = Database(url)
     with db.session() as session:
-        for algo, values in FINAL.items():
+        for (algo, env), values in curves.items():
             for seed, value in enumerate(values, 1):
                 params = {"zeta": 0.4, "lam": 1.0} if algo == "ppdac" else {}
-                config = {"algo": algo, "env_name": "coin2", "params": params, "train": {"seed": seed, "lr": 1e-4}}
+                config = {"algo": algo, "env_name": env, "params": params, "train": {"seed": seed, "lr": 1e-4}}
                 session.add(Run(
-                    algo=algo, env="coin2", seed=seed, config=json.dumps(config), status="finished", total_steps=2500,
+                    algo=algo, env=env, seed=seed, config=json.dumps(config), status="finished", total_steps=2500,
                     steps_done=2500, evaluations=[
                         Evaluation(step=100 * (i + 1), episodes=5, mean_return=value + (i % 2), std_return=0.0,
                                    agent_returns=[value / 2, value / 2], wall_time=1.0)
@@ -40,6 +38,13 @@ def url(tmp_path_factory: pytest.TempPathFactory) -> str:
                     ],
                 ))
         session.commit()
+
+
+@pytest.fixture(scope="module")
+def url(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Four PPDAC seeds (ζ = 0.4) and three IAC seeds on coin2, each flat at its value over 25 evaluations."""
+    url = f"sqlite:///{tmp_path_factory.mktemp('stats') / 'ppdac.db'}"
+    record(url, {(algo, "coin2"): values for algo, values in FINAL.items()})
     return url
 
 
@@ -95,6 +100,22 @@ def test_compare_by_setting_run_ids_and_auc(url: str) -> None:
     text = " ".join(by_setting.output.split())
     assert "runs 4+5+6" in text and "each seed's average return over training" in text
     assert "29.50 15.50 16.50" in text  # flat returns alternating v + 1, v: the average over training is v + 0.5
+
+
+def test_compare_names_each_curves_environment(tmp_path: Path) -> None:
+    # The same PPDAC configuration on two environments: two curves with one label, told apart by their env.
+    url = f"sqlite:///{tmp_path / 'ppdac.db'}"
+    record(url, {("ppdac", "coin2"): (3.0, 4.0), ("ppdac", "lbf2"): (0.5, 0.7), ("iac", "lbf2"): (0.2, 0.3)})
+    result = invoke("compare", "algo=ppdac", "algo=iac", "--db", url)
+    assert result.exit_code == 2
+    assert "A 'algo=ppdac' matches 2 curves (PPDAC (ζ=0.4) on coin2; PPDAC (ζ=0.4) on lbf2)" in " ".join(
+        result.output.split()
+    )
+    chosen = invoke("compare", "algo=ppdac,env=lbf2", "algo=iac", "--db", url)
+    assert chosen.exit_code == 0, chosen.output
+    text = " ".join(chosen.output.split())
+    assert "PPDAC (ζ=0.4) on lbf2" in text and "IAC on lbf2" in text
+    assert "difference A − B: 0.35" in text  # (0.5 + 0.7) / 2 - (0.2 + 0.3) / 2, each seed's last 20 + 0.5
 
 
 @pytest.mark.parametrize("a, b, message", [
