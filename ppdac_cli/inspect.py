@@ -30,11 +30,13 @@ def runs(
 ) -> None:
     """List the recorded runs, with the settings in which they differ."""
     with user_errors():
-        every = Database(db, create=False).runs()
+        database = Database(db, create=False)
+        every = database.runs(evaluations=False)
         rows = filter_runs(every, algo, env, status, sweep)
+        returns = database.last_returns()
     differs = differences(rows)
     if json_:
-        print(json.dumps([run_record(run, differs[run.id]) for run in rows], indent=2))
+        print(json.dumps([run_record(run, differs[run.id], returns.get(run.id)) for run in rows], indent=2))
         return
     table = Table(title=f"runs in {display_url(db)}", title_justify="left")
     for column, justify in (("id", "right"), ("algo", "left"), ("env", "left"), ("seed", "right"),
@@ -42,7 +44,7 @@ def runs(
         table.add_column(column, justify=justify, no_wrap=True)  # type: ignore[arg-type]
     table.add_column("differs", overflow="fold")
     for run in rows:
-        last = run.evaluations[-1].mean_return if run.evaluations else None
+        last = returns.get(run.id)
         table.add_row(
             str(run.id), run.algo, run.env, str(run.seed), state(run), f"{_short(run.steps_done)}/{_short(run.total_steps)}",
             f"{last:.2f}" if last is not None else "", str(run.sweep_id or ""),
@@ -88,12 +90,12 @@ def differences(rows: Sequence[Run]) -> dict[int, list[tuple[str, Any]]]:
     return out
 
 
-def run_record(run: Run, differs: Sequence[tuple[str, Any]]) -> dict[str, Any]:
-    """A run as plain JSON values."""
+def run_record(run: Run, differs: Sequence[tuple[str, Any]], last_return: float | None) -> dict[str, Any]:
+    """A run as plain JSON values; `last_return` is its latest evaluation's mean return (None before the first)."""
     return {
         "id": run.id, "algo": run.algo, "env": run.env, "seed": run.seed, "status": state(run),
         "steps_done": run.steps_done, "total_steps": run.total_steps, "sweep": run.sweep_id,
-        "sweep_value": run.sweep_value, "last_return": run.evaluations[-1].mean_return if run.evaluations else None,
+        "sweep_value": run.sweep_value, "last_return": last_return,
         "steps_per_second": run.steps_per_second, "error": run.error, "differs": dict(differs),
         "started_at": run.started_at.isoformat(), "finished_at": run.finished_at.isoformat() if run.finished_at else None,
     }
@@ -120,7 +122,7 @@ def show(
     with user_errors():
         run = Database(db, create=False).run(run_id)
     if json_:
-        record = run_record(run, ())
+        record = run_record(run, (), run.evaluations[-1].mean_return if run.evaluations else None)
         record |= {
             "config": json.loads(run.config),
             "evaluations": [{"step": e.step, "episodes": e.episodes, "mean_return": e.mean_return,

@@ -269,7 +269,7 @@ def select_runs(
             raise fail(f"unknown algorithm {name!r}; allowed: {', '.join(ALGO_CONFIGS)}")
     with user_errors():
         database = Database(db, create=False)
-        every = database.runs()
+        every = database.runs(evaluations=False)
         runs = [database.run(i) for i in dict.fromkeys(run_ids)] if run_ids else every
     with database.session() as session:
         sweeps = {s.id: s for s in session.scalars(select(Sweep).order_by(Sweep.id))}
@@ -289,6 +289,9 @@ def select_runs(
         runs = [r for r in runs if r.env == env]
     if algos:
         runs = [r for r in runs if r.algo in algos]
+    if not run_ids:
+        with user_errors():
+            runs = database.runs(ids=[r.id for r in runs])
     usable = [r for r in runs if r.status in USABLE and not is_stale(r) and r.evaluations]
     if not usable and not required:
         return Selection([], sweep)

@@ -32,6 +32,7 @@ from sqlalchemy import (
     create_engine,
     delete,
     event,
+    func,
     insert,
     inspect,
     select,
@@ -308,6 +309,9 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
 MIGRATE_ATTEMPTS = 3
 """Tries at creating or updating the schema: processes that open one new database at once race to create it."""
 
+IDS_PER_QUERY = 900
+"""Run ids bound in one IN list: under SQLite's oldest limit of 999 variables a statement."""
+
 
 class Database:
     """A connection to the results database; creates the schema on first use.
@@ -547,17 +551,43 @@ class Database:
             run.error = error
             session.commit()
 
-    def runs(self, algo: str | None = None, env: str | None = None, evaluations: bool = True) -> Sequence[Run]:
-        """Runs in id order, with their evaluations loaded unless `evaluations` is false (for cheap polling)."""
+    def runs(
+        self,
+        algo: str | None = None,
+        env: str | None = None,
+        evaluations: bool = True,
+        ids: Sequence[int] | None = None,
+    ) -> Sequence[Run]:
+        """Runs in id order (only `ids` if given), with their evaluations loaded unless `evaluations` is false.
+
+        Without evaluations a run is a row; with them a database of 10^7-step
+        runs reads some 500 rows per run, so listing and selecting take runs
+        without and load evaluations for the chosen ones only.
+        """
+        query = select(Run).order_by(Run.id)
+        if evaluations:
+            query = query.options(selectinload(Run.evaluations), selectinload(Run.privacy))
+        if algo is not None:
+            query = query.where(Run.algo == algo)
+        if env is not None:
+            query = query.where(Run.env == env)
         with self.session() as session:
-            query = select(Run).order_by(Run.id)
-            if evaluations:
-                query = query.options(selectinload(Run.evaluations), selectinload(Run.privacy))
-            if algo is not None:
-                query = query.where(Run.algo == algo)
-            if env is not None:
-                query = query.where(Run.env == env)
-            return session.scalars(query).all()
+            if ids is None:
+                return session.scalars(query).all()
+            wanted = sorted(set(ids))
+            return [
+                run for lo in range(0, len(wanted), IDS_PER_QUERY)
+                for run in session.scalars(query.where(Run.id.in_(wanted[lo:lo + IDS_PER_QUERY])))
+            ]
+
+    def last_returns(self) -> dict[int, float]:
+        """Each evaluated run's latest mean return, by run id, read without the other evaluations."""
+        latest = select(Evaluation.run_id, func.max(Evaluation.step).label("step")).group_by(Evaluation.run_id).subquery()
+        query = select(Evaluation.run_id, Evaluation.mean_return).join(
+            latest, (Evaluation.run_id == latest.c.run_id) & (Evaluation.step == latest.c.step)
+        )
+        with self.session() as session:
+            return {run_id: value for run_id, value in session.execute(query)}
 
     def run(self, run_id: int) -> Run:
         """A run with its evaluations loaded; a one-line DatabaseError if there is none."""

@@ -2,6 +2,7 @@
 
 import dataclasses
 import glob
+import json
 import sqlite3
 from pathlib import Path
 
@@ -12,7 +13,8 @@ from typer.testing import CliRunner
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.policy import load_policy, play
-from ppdac_core.storage import Database, NewRun
+from ppdac_core import storage
+from ppdac_core.storage import Database, Evaluation, NewRun
 from ppdac_core.trainer import Interrupted, eval_seed, train_group
 
 runner = CliRunner()
@@ -155,7 +157,7 @@ def test_runs_filters_fit_80_columns_and_name_what_differs(listed: Database, mon
     assert all(len(line) <= 80 for line in table.output.splitlines())
     assert "finished" in rows[0] and "ζ=0" in rows[0] and "ζ=0.4" in " ".join(rows)
     stale = runner.invoke(app, ["runs", "--status", "stale", "--json", "--db", listed.url])
-    records = __import__("json").loads(stale.output)
+    records = json.loads(stale.output)
     assert [(r["id"], r["status"]) for r in records] == [(4, "stale")]
     for args, expected in ((["--status", "done"], "--status 'done'; allowed: running, stale"),
                            (["--env", "maze"], "--env 'maze'; allowed: coin2"),
@@ -164,10 +166,33 @@ def test_runs_filters_fit_80_columns_and_name_what_differs(listed: Database, mon
         assert bad.exit_code == 2 and expected in bad.output
 
 
+def test_runs_lists_each_runs_latest_return_and_loads_runs_by_id(
+    experiments: Experiments, db_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = Database(db_url)
+    config = experiments.resolve("iac", "coin2").to_json()
+    ids = db.start_runs([NewRun("iac", "coin2", seed, config, 1000) for seed in (1, 2, 3)])
+    with db.session() as session:  # stored out of step order: the latest is the largest step, not the last row
+        for step, value in ((300, 3.5), (100, 1.5), (200, 2.5)):
+            session.add(Evaluation(run_id=ids[0], step=step, episodes=4, mean_return=value, std_return=0.0,
+                                   agent_returns=[value], wall_time=1.0))
+        session.add(Evaluation(run_id=ids[2], step=100, episodes=4, mean_return=-0.25, std_return=0.0,
+                               agent_returns=[-0.25], wall_time=1.0))
+        session.commit()
+    assert db.last_returns() == {ids[0]: 3.5, ids[2]: -0.25}
+    listing = json.loads(runner.invoke(app, ["runs", "--json", "--db", db_url]).output)
+    assert [(r["id"], r["last_return"]) for r in listing] == [(ids[0], 3.5), (ids[1], None), (ids[2], -0.25)]
+    table = runner.invoke(app, ["runs", "--db", db_url]).output
+    assert "3.50" in table and "-0.25" in table
+    monkeypatch.setattr(storage, "IDS_PER_QUERY", 2)  # three ids take two statements
+    chosen = db.runs(ids=[ids[2], ids[0], ids[2], ids[1]])
+    assert [r.id for r in chosen] == ids and [e.step for e in chosen[0].evaluations] == [100, 200, 300]
+
+
 def test_show_prints_config_diagnostics_privacy_and_json(listed: Database) -> None:
     text = " ".join(runner.invoke(app, ["show", "2", "--db", listed.url]).output.split())
     assert "params:" in text and "zeta=0.4" in text and "diagnostics" in text and "privacy agent 1: ζ=0.4" in text
-    record = __import__("json").loads(runner.invoke(app, ["show", "2", "--json", "--db", listed.url]).output)
+    record = json.loads(runner.invoke(app, ["show", "2", "--json", "--db", listed.url]).output)
     assert record["config"]["params"]["zeta"] == 0.4 and record["privacy"][0]["epsilon"] == pytest.approx(1.7047, abs=1e-3)  # ln((3 - 0.8) / 0.4)
     assert [e["step"] for e in record["evaluations"]] == [1100]
 
