@@ -96,11 +96,11 @@ def reproduce(
     if plan.sweep_id is not None:
         selection = select_runs(db, None, None, None, plan.sweep_id)
     else:
-        first_finished = {}  # a configuration that finished twice (the same run, reproduced) counts once
-        for r in database.runs(env=fig.env):
+        first_finished: dict[str, int] = {}  # a configuration that finished twice (the same run, reproduced) counts once
+        for r in database.runs(env=fig.env, evaluations=False):
             if r.config in wanted and r.status == "finished":
-                first_finished.setdefault(r.config, r)
-        selection = Selection(group_runs(first_finished.values()), None)
+                first_finished.setdefault(r.config, r.id)
+        selection = Selection(group_runs(database.runs(ids=list(first_finished.values()))), None)
     written = draw(selection, folder, ("png", "svg", "csv"), db, est)
     summaries = [summarize(g, estimator=est) for g in selection.groups]
     if fig.name == "privacy-utility":

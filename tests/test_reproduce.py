@@ -41,6 +41,17 @@ def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path)
     assert again.exit_code == 0 and "6/6 runs already finished, 0 to resume, 0 to start" in " ".join(again.output.split())
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
         assert raw.execute("select count(*) from runs").fetchone() == (6,)
+        # Run 1 finished a second time (its configuration reproduced again): a copy, every return 1000 higher.
+        columns = ", ".join(c for (_, c, *_) in raw.execute("pragma table_info(runs)") if c not in ("id", "policy"))
+        copy = raw.execute(f"insert into runs ({columns}) select {columns} from runs where id = 1").lastrowid
+        fields = [c for (_, c, *_) in raw.execute("pragma table_info(evaluations)") if c not in ("id", "run_id")]
+        shifted = ["mean_return + 1000" if c == "mean_return" else c for c in fields]
+        raw.execute(f"insert into evaluations (run_id, {', '.join(fields)}) "
+                    f"select ?, {', '.join(shifted)} from evaluations where run_id = 1", (copy,))
+    third = runner.invoke(app, args)
+    assert third.exit_code == 0, third.output
+    with (tmp_path / "fig3a" / "coin2-summary.csv").open() as f:
+        assert sorted(float(row["mean"]) for row in csv.DictReader(f)) == pytest.approx(sorted(m for _, m in finals))
 
 
 def test_budgets_follow_spec(experiments: Experiments) -> None:
