@@ -323,17 +323,7 @@ class Database:
 
     def __init__(self, url: str = DEFAULT_URL, create: bool = True) -> None:
         self.url = url
-        if not create:
-            try:
-                path = sqlite_file(url)
-            except ArgumentError:
-                path = None  # not a URL: _engine says so
-            if path is not None and not path.exists():
-                raise DatabaseError(
-                    f"--db {display_url(url)!r}: no database at {path}; allowed: an existing ppdac database "
-                    "(run, sweep and reproduce create one)"
-                )
-        self.engine = _engine(url)
+        self.engine = _engine(url, create)
         for attempt in range(MIGRATE_ATTEMPTS):
             try:
                 self._migrate()
@@ -651,7 +641,8 @@ def display_url(url: str) -> str:
         return re.sub(r"(://[^/@]*?:)[^/@]*@", r"\1***@", url)
 
 
-def _engine(url: str) -> Engine:
+def _engine(url: str, create: bool) -> Engine:
+    """An engine for the URL; a SQLite file's folder is made with `create`, else the file must exist."""
     shown = display_url(url)
     try:
         parsed = make_url(url)
@@ -660,6 +651,11 @@ def _engine(url: str) -> Engine:
     try:
         if parsed.get_backend_name() == "sqlite":
             path = sqlite_file(url)
+            if path is not None and not create and not path.exists():
+                raise DatabaseError(
+                    f"--db {shown!r}: no database at {path}; allowed: an existing ppdac database "
+                    "(run, sweep and reproduce create one)"
+                )
             if path is not None:
                 try:
                     path.parent.mkdir(parents=True, exist_ok=True)

@@ -11,9 +11,9 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
+from ppdac_core import storage
 from ppdac_core.config import Experiments
 from ppdac_core.policy import load_policy, play
-from ppdac_core import storage
 from ppdac_core.storage import Database, Evaluation, NewRun
 from ppdac_core.trainer import Interrupted, eval_seed, train_group
 
