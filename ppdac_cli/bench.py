@@ -7,11 +7,9 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import ConfigOption, DeviceOption, check_count, console, user_errors
-from ppdac_core.bench import bench as run_bench
+from ppdac_cli.common import ConfigOption, DeviceOption, check_count, check_device, console, user_errors
 from ppdac_core.config import MOST_PROCESSES, load_experiments
 from ppdac_core.resources import check_memory
-from ppdac_core.trainer import resolve_device
 
 
 def bench(
@@ -28,11 +26,12 @@ def bench(
 ) -> None:
     """Measure env steps/s of training (paper configuration, no evaluation) and of evaluation, CPU s per
     1,000 steps, peak memory, time to first step, and the bare env's steps/s."""
+    from ppdac_core.bench import bench as run_bench
     with user_errors():
         for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):
             check_count(name, value, MOST_PROCESSES)
         check_memory([load_experiments(config).resolve(algo, env, {"steps": steps})] * runs, processes)
-        resolve_device(device)
+        check_device(device)
     result = run_bench(algo, env, runs, steps, repeats, threads, processes, device)
     if json_:
         typer.echo(result.to_json())

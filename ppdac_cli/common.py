@@ -22,10 +22,9 @@ from sqlalchemy.exc import SQLAlchemyError
 from ppdac_core.config import ConfigError
 from ppdac_core.report import ReportError
 from ppdac_core.storage import (
-    DEFAULT_URL, Database, DatabaseError, Meta, Run, Sweep, busy_timeout_s, display_url, first_line,
+    DEFAULT_URL, CheckpointError, Database, DatabaseError, Meta, Run, Sweep, busy_timeout_s, display_url, first_line,
 )
 from ppdac_core.tensorboard import require_tensorboard
-from ppdac_core.trainer import CheckpointError
 
 console = Console()
 err_console = Console(stderr=True)
@@ -55,6 +54,13 @@ def tensorboard_dir(option: Path | None, configured: str) -> Path | None:
         require_tensorboard()
         check_folder_writable(folder, "--tensorboard")
     return folder
+
+
+def check_device(name: str) -> None:
+    """Fail now on a `--device` this machine lacks. It loads torch, as the training that follows will."""
+    from ppdac_core.trainer import resolve_device
+
+    resolve_device(name)
 
 
 def check_count(option: str, value: int, most: int, least: int = 1) -> None:

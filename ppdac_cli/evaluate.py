@@ -9,10 +9,9 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, DbOption, DeviceOption, check_count, console, user_errors
+from ppdac_cli.common import DEFAULT_DB, DbOption, DeviceOption, check_count, check_device, console, user_errors
 from ppdac_core.config import ConfigError
 from ppdac_core.storage import Database
-from ppdac_core.trainer import resolve_device
 
 RunArgument = Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")]
 SeedOption = Annotated[int, typer.Option(help="Seed of the episodes (their starts and the action noise).")]
@@ -35,7 +34,7 @@ def eval_(
     with user_errors():
         check_count("episodes", episodes, MAX_EPISODES)
         check_count("seed", seed, MAX_SEED, least=0)
-        resolve_device(device)
+        check_device(device)
         database = Database(db, create=False)
         row = evaluate_policy(database, database.run(run_id), episodes, seed, device)
     table = Table(title=f"run {run_id}: {row.source} ({row.policy_steps:,} steps), {episodes:,} episodes, seed {seed}")

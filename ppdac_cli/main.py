@@ -1,4 +1,10 @@
-"""The `ppdac` command: a thin Typer front over ppdac_core."""
+"""The `ppdac` command: a thin Typer front over ppdac_core.
+
+Every command module is imported to build the command line, so none imports
+torch at the top: the commands that train or play import it when they run, and
+listing, plotting and privacy accounting start in a fraction of the time (a
+test holds them to it).
+"""
 
 from __future__ import annotations
 

@@ -16,6 +16,7 @@ from ppdac_cli.common import (
     TensorBoardOption,
     check_can_record,
     check_count,
+    check_device,
     console,
     fail,
     tensorboard_dir,
@@ -31,7 +32,6 @@ from ppdac_core.reproduce import (
 )
 from ppdac_core.resources import check_memory
 from ppdac_core.storage import Database
-from ppdac_core.trainer import resolve_device
 
 FIT_HOURS = 4.0
 """The default budget is the paper's when that fits in this many hours on 2 cores."""
@@ -70,7 +70,7 @@ def reproduce(
             steps = budget_steps(experiments, fig, budget)
         else:
             budget = "custom"
-        resolve_device(device)
+        check_device(device)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_memory(figure_configs(experiments, fig, steps, seeds), workers)
         folder = out / fig.name if fig.sweep is None else out

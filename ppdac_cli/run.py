@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 from rich.markup import escape
@@ -17,6 +17,7 @@ from ppdac_cli.common import (
     DeviceOption,
     TensorBoardOption,
     check_can_record,
+    check_device,
     console,
     err_console,
     tensorboard_dir,
@@ -26,8 +27,10 @@ from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_as
 from ppdac_core.resources import check_memory
 from ppdac_core.signals import stop_on_signals
 from ppdac_core.storage import Database, display_url, is_stale
-from ppdac_core.trainer import Interrupted, TrainResult, resolve_device, train_group
-from ppdac_core.trainer import Progress as TrainProgress
+
+if TYPE_CHECKING:
+    from ppdac_core.trainer import Progress as TrainProgress
+    from ppdac_core.trainer import TrainResult
 
 
 def run(
@@ -64,7 +67,7 @@ def run(
         experiments = load_experiments(config)
         run_config = experiments.resolve(algo, env, overrides)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
-        resolve_device(device)
+        check_device(device)
         check_memory([run_config])
         database = Database(db)
     check_can_record(database)
@@ -84,7 +87,7 @@ def resume(
     """Continue an interrupted, failed or stale run from its last checkpoint, exactly as if it had not stopped."""
     with user_errors():
         logs = tensorboard_dir(tensorboard, "")
-        resolve_device(device)
+        check_device(device)
         database = Database(db, create=False)
         run = database.run(run_id)
         if run.status == "finished":
@@ -117,6 +120,8 @@ def train_with_progress(
     tensorboard: Path | None = None,
 ) -> list[TrainResult]:
     """Train (or resume) with a progress bar; Ctrl-C or SIGTERM checkpoints and exits non-zero."""
+    from ppdac_core.trainer import Interrupted, train_group
+
     bar = Progress(
         TextColumn("[progress.description]{task.description}"),
         BarColumn(),

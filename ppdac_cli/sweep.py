@@ -24,6 +24,7 @@ from ppdac_cli.common import (
     TensorBoardOption,
     check_can_record,
     check_count,
+    check_device,
     console,
     fail,
     tensorboard_dir,
@@ -38,7 +39,6 @@ from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_gri
 from ppdac_core.report import summarize
 from ppdac_core.signals import StopRequest, stop_on_signals
 from ppdac_core.storage import Database, Run, Sweep, display_url
-from ppdac_core.trainer import resolve_device
 from ppdac_core.resources import check_memory
 from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs, sweep_progress
 
@@ -93,7 +93,7 @@ def sweep(
         check_count("workers", workers, MOST_PROCESSES)
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
-        resolve_device(device)
+        check_device(device)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         wanted = grid_configs(experiments, spec) if isinstance(spec, GridConfig) else sweep_configs(experiments, spec)
         check_memory([config for _, config in wanted], workers)

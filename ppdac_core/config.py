@@ -325,6 +325,23 @@ class RunConfig:
         )
 
 
+PER_RUN_PARAMS = ("lam", "rho", "zeta")
+"""Algorithm values that may differ between the runs of one stacked group."""
+
+
+def group_key(config: RunConfig) -> str:
+    """Runs with equal keys can be stacked: everything but the seed and PER_RUN_PARAMS agrees.
+
+    A run under a privacy budget stacks with no other: its server may have no
+    trajectory left to draw while another run's has, and a stack ranks together.
+    """
+    params = {k: v for k, v in dataclasses.asdict(config.params).items() if k not in PER_RUN_PARAMS}
+    if params.get("max_epsilon", 0.0) > 0:
+        return repr(config)
+    train = dataclasses.replace(config.train, seed=0)
+    return repr((config.algo, config.env_name, config.env, train, params))
+
+
 STORED_KEYS = ("algo", "env_name", "env_kind", "env", "train", "params")
 """The keys of a stored run configuration (`RunConfig.to_json`)."""
 

@@ -20,10 +20,9 @@ from envs import VecEnv, make_vec_env
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.config import RunConfig
 from ppdac_core.report import t_interval
-from ppdac_core.storage import Database, PolicyEvaluation, Run
+from ppdac_core.storage import CheckpointError, Database, PolicyEvaluation, Run
 from ppdac_core.trainer import (
     POLICY_FORMAT,
-    CheckpointError,
     RunLayout,
     build_algorithm,
     check_identity,

@@ -10,8 +10,10 @@ privacy with ε = ln((3 − 2ζ)/ζ).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
 ANSWERS = (0.0, 0.5, 1.0)
 """0: the first trajectory is preferred, 1: the second, 0.5: they are alike."""
@@ -41,6 +43,8 @@ def randomized_response(answers: torch.Tensor, zeta: float, generator: torch.Gen
     The draws come from the agent's CPU generator wherever the answers live, so
     a run's answers are the same on every device.
     """
+    import torch  # here, not above: the accounting above serves commands that never load torch
+
     lie = (torch.rand(answers.shape, generator=generator) < zeta).to(answers.device)
     uniform = torch.randint(0, 3, answers.shape, generator=generator).to(answers.device, answers.dtype) / 2
     return torch.where(lie, uniform, answers)

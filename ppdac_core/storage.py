@@ -60,6 +60,10 @@ class DatabaseError(RuntimeError):
     """The database cannot be used; the message is one line for the user."""
 
 
+class CheckpointError(RuntimeError):
+    """A checkpoint or policy file in the database's folders cannot be written or read; one line for the user."""
+
+
 class RunsTaken(DatabaseError):
     """Runs this process was about to train that another live process is training, or that have finished."""
 

@@ -20,13 +20,16 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqlalchemy import select
 
-from ppdac_core.config import Experiments, LBFEnvConfig, RunConfig, SweepConfig
+from ppdac_core.config import Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
 from ppdac_core.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.storage import Database, Run, RunsTaken, Sweep, lock
-from ppdac_core.trainer import CheckpointError, Interrupted, TrainResult, group_key, train_group
+from ppdac_core.storage import CheckpointError, Database, Run, RunsTaken, Sweep, lock
+
+if TYPE_CHECKING:
+    from ppdac_core.trainer import TrainResult
 
 
 @dataclass(frozen=True)
@@ -234,6 +237,8 @@ def run_job(
     checkpoint turns out unusable is started again as new runs (the old
     attempt stays as it was).
     """
+    from ppdac_core.trainer import Interrupted, train_group  # here, not above: planning and listing need no torch
+
     db = Database(db_url)
     options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
                "tensorboard": Path(tensorboard) if tensorboard else None, "exclusive": True}

@@ -33,13 +33,11 @@ from envs import VecEnv, make_vec_env
 from ppdac_core import rng
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics, gumbel
-from ppdac_core.config import ConfigError, RunConfig
+from ppdac_core.config import ConfigError, RunConfig, group_key
 from ppdac_core.rollout import Rollout, RolloutBuffer
-from ppdac_core.storage import Database, EvalResult, EvaluationRow, NewRun, Run
+from ppdac_core.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun, Run
 from ppdac_core.tensorboard import TensorBoardLog, run_name
 
-PER_RUN_PARAMS = ("lam", "rho", "zeta")
-"""Algorithm values that may differ between the runs of one stacked group."""
 ACTION_NOISE = 1
 """Purpose id of the action-noise streams (the environment's own are purpose 0)."""
 
@@ -68,10 +66,6 @@ class TrainResult:
     @property
     def steps_per_second(self) -> float:
         return self.steps / self.wall_time if self.wall_time > 0 else 0.0
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint cannot be written or read; the message is one line for the user."""
 
 
 class Interrupted(Exception):
@@ -130,19 +124,6 @@ def check_identity(state: dict, path: Path, db_id: str, run_ids: Sequence[int], 
 def eval_seed(seed: int, index: int) -> int:
     """Independent, reproducible seed for the index-th evaluation of a run."""
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
-
-
-def group_key(config: RunConfig) -> str:
-    """Runs with equal keys can be stacked: everything but the seed and PER_RUN_PARAMS agrees.
-
-    A run under a privacy budget stacks with no other: its server may have no
-    trajectory left to draw while another run's has, and a stack ranks together.
-    """
-    params = {k: v for k, v in dataclasses.asdict(config.params).items() if k not in PER_RUN_PARAMS}
-    if params.get("max_epsilon", 0.0) > 0:
-        return repr(config)
-    train = dataclasses.replace(config.train, seed=0)
-    return repr((config.algo, config.env_name, config.env, train, params))
 
 
 class RunLayout:

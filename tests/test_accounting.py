@@ -13,11 +13,11 @@ from ppdac_cli.main import app
 from ppdac_core import algos
 from ppdac_core.accounting import basic_epsilon, most_answers_within, pld_epsilon, rdp_epsilon
 from ppdac_core.audit import audit, clopper_pearson
-from ppdac_core.config import ConfigError, Experiments
+from ppdac_core.config import ConfigError, Experiments, group_key
 from ppdac_core.privacy import epsilon
 from ppdac_core.server import TrajectoryServer
 from ppdac_core.storage import Database
-from ppdac_core.trainer import group_key, train_group
+from ppdac_core.trainer import train_group
 
 runner = CliRunner()
 dp_accounting = pytest.importorskip("dp_accounting")

@@ -2,6 +2,8 @@
 
 import json
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -74,3 +76,35 @@ def test_bench_reports_training_and_evaluation_speed() -> None:
     assert report["steps"] == 1500 and len(report["samples"]) == 1
     for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
         assert report[key] > 0, key
+
+
+PROBE = """
+import json, sys
+from typer.testing import CliRunner
+from ppdac_cli.main import app
+loaded = {}
+for args in json.loads(sys.argv[1]):
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, (args, result.output)
+    loaded[" ".join(args[:2])] = "torch" in sys.modules
+print(json.dumps(loaded))
+"""
+
+
+def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path) -> None:
+    """Importing torch is most of a command's start-up; listing, plotting and accounting never need it.
+
+    The last command trains, which must load torch: the probe sees a loaded module.
+    """
+    assert invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "500", "--db", db_url).exit_code == 0
+    db = ["--db", db_url]
+    commands = [
+        ["--help"], ["envs"], ["privacy-eps", "--zeta", "0.4"], ["runs", *db], ["show", "1", *db], ["sweeps", *db],
+        ["plot", "--out", str(tmp_path / "plots"), *db], ["export", "--out", str(tmp_path / "runs.csv"), *db],
+        ["compare", "run=1", "run=1", *db],
+        ["run", "--algo", "iac", "--env", "coin2", "--steps", "500", *db],
+    ]
+    done = subprocess.run([sys.executable, "-c", PROBE, json.dumps(commands)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    loaded = json.loads(done.stdout)
+    assert [name for name, torch_loaded in loaded.items() if torch_loaded] == ["run --algo"]

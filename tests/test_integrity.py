@@ -16,8 +16,8 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import Database, EvaluationRow, NewRun
-from ppdac_core.trainer import CheckpointError, EvalResult, Interrupted, train_group
+from ppdac_core.storage import CheckpointError, Database, EvaluationRow, NewRun
+from ppdac_core.trainer import EvalResult, Interrupted, train_group
 
 runner = CliRunner()
 OVERRIDES = {"steps": 1500, "eval_every": 500, "eval_episodes": 4}
