@@ -1,6 +1,7 @@
 """Stacked networks behave exactly like independent ones."""
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
@@ -33,11 +34,16 @@ def test_members_get_only_their_own_gradient() -> None:
         assert torch.count_nonzero(p.grad[1]) > 0
 
 
-def test_init_is_orthogonal_with_gain_sqrt2_and_zero_bias() -> None:
-    net = StackedMLP(2, 64, (64,), 64)
-    w = net.net[0].weight[1]
-    assert torch.allclose(w.T @ w, 2 * torch.eye(64), atol=1e-4)
-    assert torch.count_nonzero(net.net[0].bias) == 0
+@pytest.mark.parametrize("fan_out", [1, 5])
+def test_init_is_orthogonal_with_gain_sqrt2_and_zero_bias(fan_out: int) -> None:
+    """Every layer of every member, the output layer too (SPEC 2): all singular values sqrt 2, zero bias."""
+    net = StackedMLP(3, 21, (64, 64), fan_out)
+    assert len(net.linears) == 3
+    for layer in net.linears:
+        for g in range(3):
+            singular = torch.linalg.svdvals(layer.weight[g].detach())
+            assert torch.allclose(singular, torch.full_like(singular, 2**0.5), atol=1e-5)
+        assert torch.count_nonzero(layer.bias) == 0
 
 
 def test_clip_per_member_matches_clip_grad_norm_per_network() -> None:

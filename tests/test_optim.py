@@ -64,7 +64,7 @@ def test_state_round_trip_continues_identically() -> None:
 def test_state_of_another_layout_is_refused() -> None:
     opt = Adam([nn.ParameterList([nn.Parameter(torch.ones(5))])], lr=0.1)
     other = Adam([nn.ParameterList([nn.Parameter(torch.ones(4))])], lr=0.1)
-    with pytest.raises(ValueError, match="another layout"):
+    with pytest.raises(ValueError, match="^optimizer state of another layout$"):
         opt.load_state_dict(other.state_dict())
 
 
