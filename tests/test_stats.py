@@ -1,6 +1,7 @@
 """Statistics over seeds against values worked out by hand or by scipy directly, on small fixed data."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -116,8 +117,20 @@ def test_compare_with_one_seed_or_all_equal_seeds() -> None:
     assert one.improvement[0] == 1.0 and math.isnan(one.improvement[1]) and math.isnan(one.difference[2])
     same = compare([3.0, 3.0], [3.0, 3.0, 3.0], Estimator("iqm", "bootstrap"))
     assert same.difference == (0.0, 0.0, 0.0) and same.improvement == (0.5, 0.5, 0.5)
-    with pytest.raises(ValueError, match="at least one score on each side"):
+    for estimator in (Estimator(), Estimator("mean", "bca")):  # Welch's and BCa intervals are nan on such data
+        apart = compare([3.0, 3.0], [1.0, 1.0, 1.0], estimator)
+        assert apart.difference == (2.0, 2.0, 2.0) and apart.improvement == (1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="^compare needs at least one score on each side$"):
         compare([], [1.0], Estimator())
+    with pytest.raises(ValueError, match="^t_interval needs at least one value$"):
+        t_interval([])
+
+
+@pytest.mark.parametrize("values", [np.array([1.0, 2.0]), np.empty((0, 3))])
+def test_an_estimator_takes_seeds_by_points_with_at_least_one_seed(values: np.ndarray) -> None:
+    message = f"values of shape {values.shape}; allowed: (seeds >= 1, points)"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        Estimator()(values)
 
 
 def test_profile_is_the_fraction_above_each_threshold_with_scipys_band() -> None:
