@@ -27,6 +27,7 @@ def bench(
     """Measure env steps/s of training (paper configuration, no evaluation) and of evaluation, CPU s per
     1,000 steps, peak memory, time to first step, and the bare env's steps/s."""
     from ppdac_core.bench import bench as run_bench
+
     with user_errors():
         for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):
             check_count(name, value, MOST_PROCESSES)

@@ -16,7 +16,6 @@ committed to the database at once.
 from __future__ import annotations
 
 import ctypes
-import dataclasses
 import math
 import os
 import sys

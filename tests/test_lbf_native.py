@@ -26,7 +26,6 @@ pytest.importorskip("lbforaging")
 
 from lbforaging.foraging.environment import ForagingEnv, Player  # noqa: E402
 
-from envs import make_vec_env  # noqa: E402
 from envs.lbf import LBFVecEnv, foraging_kwargs  # noqa: E402
 from envs.lbf_native import LOAD, LBFState, NativeLBFVecEnv, _tries_until_fit, memory_bytes  # noqa: E402
 from ppdac_core.config import LBFEnvConfig, load_experiments  # noqa: E402
@@ -312,7 +311,6 @@ def test_resets_follow_the_package_distribution(name: str) -> None:
     native = native_starts(config, seed=1, again=False)
     package = package_starts(config, seed=10_000, again=False)
     assert_same_means(name, [layout_features(*x[:3]) for x in native], [layout_features(*x[:3]) for x in package])
-    top = 2 * min(3, config.players)
     for pos, level, field, _ in native:  # the rules hold in every native start
         foods = np.argwhere(field > 0)
         assert len({tuple(p) for p in pos}) == len(pos) and not field[tuple(pos.T)].any()
