@@ -82,13 +82,31 @@ def flops_of(fn: Callable[[], object]) -> float:
     return float(sum(event.flops for event in prof.key_averages() if event.flops))
 
 
+def count(text: str) -> int:
+    """A positive integer option, else argparse's one-line usage error."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: an integer >= 1")
+    return int(text)
+
+
+def rate(text: str) -> float:
+    """A positive number of env steps/s, else argparse's one-line usage error."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}; allowed: a number > 0")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=int, default=8, help="PPDAC coin2 runs stacked in the process")
-    parser.add_argument("--repeats", type=int, default=7, help="rounds of the interleaved measurements")
-    parser.add_argument("--updates", type=int, default=20, help="updates per round")
-    parser.add_argument("--target", type=float, default=100_000, help="aggregate env steps/s asked for")
-    parser.add_argument("--processes", type=int, default=2, help="processes the target is spread over")
+    parser.add_argument("--runs", type=count, default=8, help="PPDAC coin2 runs stacked in the process")
+    parser.add_argument("--repeats", type=count, default=7, help="rounds of the interleaved measurements")
+    parser.add_argument("--updates", type=count, default=20, help="updates per round")
+    parser.add_argument("--target", type=rate, default=100_000, help="aggregate env steps/s asked for")
+    parser.add_argument("--processes", type=count, default=2, help="processes the target is spread over")
     args = parser.parse_args()
     torch.set_num_threads(1)
     experiments = load_experiments()
