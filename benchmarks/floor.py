@@ -89,7 +89,7 @@ def count(text: str) -> int:
     return int(text)
 
 
-def rate(text: str) -> float:
+def steps_per_second(text: str) -> float:
     """A positive number of env steps/s, else argparse's one-line usage error."""
     try:
         value = float(text)
@@ -105,7 +105,7 @@ def main() -> None:
     parser.add_argument("--runs", type=count, default=8, help="PPDAC coin2 runs stacked in the process")
     parser.add_argument("--repeats", type=count, default=7, help="rounds of the interleaved measurements")
     parser.add_argument("--updates", type=count, default=20, help="updates per round")
-    parser.add_argument("--target", type=rate, default=100_000, help="aggregate env steps/s asked for")
+    parser.add_argument("--target", type=steps_per_second, default=100_000, help="aggregate env steps/s asked for")
     parser.add_argument("--processes", type=count, default=2, help="processes the target is spread over")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -192,10 +192,10 @@ def main() -> None:
         print(f"  {size:3d}: {t:6.2f} ms  {estimator_flops / t / 1e6:4.0f} GFLOP/s")
     print(f"the estimators' step takes {ms['estimators'] / floor:.2f}x its products' best ({best} per call)")
     print(f"with the step at that time, the loop would do {ceiling:,.0f} env steps/s ({ceiling * total / steps / 1e3:.2f}x)")
-    rate = estimator_flops / floor
-    least = floor + (update_flops - estimator_flops) / rate + env_floor
+    products_rate = estimator_flops / floor
+    least = floor + (update_flops - estimator_flops) / products_rate + env_floor
     print(f"floor: the estimators' products ({floor:.2f} ms), the rest's {(update_flops - estimator_flops) / 1e9:.3f} "
-          f"GFLOP at their rate ({(update_flops - estimator_flops) / rate:.2f} ms) and the bare env's "
+          f"GFLOP at their rate ({(update_flops - estimator_flops) / products_rate:.2f} ms) and the bare env's "
           f"{steps_per_update} steps of {env.num_envs} copies ({env_floor:.2f} ms), nothing else: {least:.2f} ms, "
           f"{steps / least * 1e3:,.0f} env steps/s")
     print(f"target {args.target:,.0f} over {args.processes} processes: {budget:.2f} ms per update, so the whole loop "
