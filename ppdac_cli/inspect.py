@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from typing import Annotated, Any, Optional
 
 import typer
+from rich import box
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
@@ -38,7 +39,9 @@ def runs(
     if json_:
         print(json.dumps([run_record(run, differs[run.id], returns.get(run.id)) for run in rows], indent=2))
         return
-    table = Table(title=f"runs in {display_url(db)}", title_justify="left")
+    table = Table(  # no vertical rules: at 80 columns they left `differs` 3 characters, one value over 6 lines
+        title=f"runs in {display_url(db)}", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True,
+    )
     for column, justify in (("id", "right"), ("algo", "left"), ("env", "left"), ("seed", "right"),
                             ("status", "left"), ("steps", "right"), ("return", "right"), ("sweep", "right")):
         table.add_column(column, justify=justify, no_wrap=True)  # type: ignore[arg-type]

@@ -153,7 +153,7 @@ def test_runs_filters_fit_80_columns_and_name_what_differs(listed: Database, mon
     monkeypatch.setenv("COLUMNS", "80")
     table = runner.invoke(app, ["runs", "--algo", "ppdac", "--db", listed.url])
     assert table.exit_code == 0
-    rows = [line for line in table.output.splitlines() if line.startswith("│")]
+    rows = [line for line in table.output.splitlines() if line.split() and line.split()[0].isdigit()]
     assert all(len(line) <= 80 for line in table.output.splitlines())
     assert "finished" in rows[0] and "ζ=0" in rows[0] and "ζ=0.4" in " ".join(rows)
     stale = runner.invoke(app, ["runs", "--status", "stale", "--json", "--db", listed.url])
