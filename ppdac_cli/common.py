@@ -14,8 +14,10 @@ from pathlib import Path
 from typing import Annotated, Any, Optional, TypeVar
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.markup import escape
+from rich.table import Table
 from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 
@@ -54,6 +56,14 @@ def tensorboard_dir(option: Path | None, configured: str) -> Path | None:
         require_tensorboard()
         check_folder_writable(folder, "--tensorboard")
     return folder
+
+
+def listing(title: str) -> Table:
+    """A table of many rows (runs, sweeps) drawn to fit 80 columns: no vertical rules, one space between columns.
+
+    A boxed table at 80 columns left the last column 3 characters wide, one value over six lines.
+    """
+    return Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
 
 
 def check_device(name: str) -> None:

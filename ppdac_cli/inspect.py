@@ -7,10 +7,9 @@ from collections.abc import Sequence
 from typing import Annotated, Any, Optional
 
 import typer
-from rich import box
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, listing, user_errors
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
 from ppdac_core.report import setting_name, settings, symbol, varying_keys
 from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale
@@ -39,9 +38,7 @@ def runs(
     if json_:
         print(json.dumps([run_record(run, differs[run.id], returns.get(run.id)) for run in rows], indent=2))
         return
-    table = Table(  # no vertical rules: at 80 columns they left `differs` 3 characters, one value over 6 lines
-        title=f"runs in {display_url(db)}", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True,
-    )
+    table = listing(f"runs in {display_url(db)}")
     for column, justify in (("id", "right"), ("algo", "left"), ("env", "left"), ("seed", "right"),
                             ("status", "left"), ("steps", "right"), ("return", "right"), ("sweep", "right")):
         table.add_column(column, justify=justify, no_wrap=True)  # type: ignore[arg-type]

@@ -13,7 +13,6 @@ from typing import Annotated, Optional
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
-from rich.table import Table
 from sqlalchemy import select
 
 from ppdac_cli.common import (
@@ -27,6 +26,7 @@ from ppdac_cli.common import (
     check_device,
     console,
     fail,
+    listing,
     tensorboard_dir,
     user_errors,
 )
@@ -235,9 +235,9 @@ def sweeps(db: DbOption = DEFAULT_DB) -> None:
         with database.session() as session:
             rows = session.scalars(select(Sweep).order_by(Sweep.id)).all()
             progress = {row.id: sweep_progress(database, row.id) for row in rows}
-    table = Table(title=f"sweeps in {display_url(db)}")
-    for column in ("id", "param", "env", "values", "seeds", "steps", "finished", "failed/interrupted", "created"):
-        table.add_column(column)
+    table = listing(f"sweeps in {display_url(db)}")
+    for column in ("id", "param", "env", "values", "seeds", "steps", "finished", "stopped", "created"):
+        table.add_column(column, no_wrap=column in ("id", "seeds", "steps", "finished", "stopped"), overflow="fold")
     for row in rows:
         runs = progress[row.id]
         finished = {(r.sweep_value, r.seed) for r in runs if r.status == "finished"}

@@ -14,7 +14,7 @@ from ppdac_cli.main import app
 from ppdac_core import storage
 from ppdac_core.config import Experiments
 from ppdac_core.policy import load_policy, play
-from ppdac_core.storage import Database, Evaluation, NewRun
+from ppdac_core.storage import Database, Evaluation, NewRun, Sweep
 from ppdac_core.trainer import Interrupted, eval_seed, train_group
 
 runner = CliRunner()
@@ -164,6 +164,28 @@ def test_runs_filters_fit_80_columns_and_name_what_differs(listed: Database, mon
                            (["--sweep", "3"], "--sweep 3; allowed: none in this database")):
         bad = runner.invoke(app, ["runs", *args, "--db", listed.url])
         assert bad.exit_code == 2 and expected in bad.output
+
+
+def test_sweeps_fit_80_columns_with_every_column_and_value(db_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The widest sweep of experiments.toml: a boxed table cut its name and date to an ellipsis at 80 columns."""
+    db = Database(db_url)
+    with db.session() as session:
+        session.add(Sweep(param="trajectory-length", key="trajectory_length", algo="ppdac", env="coin2",
+                          values=[1, 5, 10, 15, 20, 50], seeds=[1, 2, 3], steps=10_000_000))
+        session.commit()
+    monkeypatch.setenv("COLUMNS", "80")
+    table = runner.invoke(app, ["sweeps", "--db", db_url])
+    assert table.exit_code == 0
+    lines = table.output.splitlines()
+    assert all(len(line) <= 80 for line in lines) and "…" not in table.output
+    at = next(i for i, line in enumerate(lines) if "param" in line)
+    names = ["id", "param", "env", "values", "seeds", "steps", "finished", "stopped", "created"]
+    assert lines[at].split() == names
+    starts = [lines[at].index(f" {name} ") + 1 for name in names] + [80]
+    body = [line.ljust(80) for line in lines[at + 2:] if line.strip()]
+    cells = {name: " ".join(line[lo:hi].strip() for line in body).split() for name, lo, hi in zip(names, starts, starts[1:])}
+    assert "".join(cells["param"]) == "trajectory-length" and " ".join(cells["values"]) == "1, 5, 10, 15, 20, 50"
+    assert cells["steps"] == ["10,000,000"] and cells["finished"] == ["0/18"] and len("".join(cells["created"])) == 15
 
 
 def test_runs_lists_each_runs_latest_return_and_loads_runs_by_id(
