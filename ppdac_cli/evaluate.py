@@ -11,6 +11,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, DeviceOption, check_count, check_device, console, user_errors
 from ppdac_core.config import ConfigError
+from ppdac_core.protect import refuse_protected
 from ppdac_core.storage import Database
 
 RunArgument = Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")]
@@ -67,6 +68,7 @@ def render(
         check_count("episodes", episodes, MAX_RENDERED)
         check_count("seed", seed, MAX_SEED, least=0)
         check_format(out)
+        refuse_protected(out, db)
         if out.is_dir() or (out.exists() and not force):
             raise ConfigError(f"--out {str(out)!r} exists; allowed: a new file, or --force to replace a file")
         database = Database(db, create=False)

@@ -17,7 +17,6 @@ from typing import Annotated, Optional
 
 import typer
 from sqlalchemy import select
-from sqlalchemy.exc import ArgumentError
 
 from ppdac_cli.common import (
     DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, tensorboard_dir, user_errors,
@@ -39,8 +38,9 @@ from ppdac_core.report import (
     write_curves_csv,
     write_summary_csv,
 )
+from ppdac_core.protect import refuse_protected
 from ppdac_core.stats import Estimator
-from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale, sqlite_file
+from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale
 from ppdac_core.tensorboard import export_runs
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
@@ -104,18 +104,6 @@ def check_output_folder(out: Path) -> None:
     check_folder_writable(out, "--out")
 
 
-def database_files(db: str) -> set[Path]:
-    """The files of an SQLite database (with its WAL, shared-memory and journal files), which nothing may overwrite."""
-    try:
-        path = sqlite_file(db)
-    except ArgumentError:
-        return set()
-    if path is None:
-        return set()
-    path = path.resolve()
-    return {path, *(path.with_name(path.name + suffix) for suffix in ("-wal", "-shm", "-journal"))}
-
-
 def safe_name(name: str) -> str:
     """`name` (from the database) as one file name inside the output folder: no separators, no leading dot.
 
@@ -130,10 +118,9 @@ def safe_name(name: str) -> str:
 def output_stem(out: Path, name: str, db: str) -> Path:
     """Where the files named `name` go in `out`; none of them may be the database's."""
     stem = out / safe_name(name)
-    protected = database_files(db)
-    for suffix in (".png", ".svg", ".csv", "-summary.csv"):
-        if stem.with_name(stem.name + suffix).resolve() in protected:
-            raise fail(f"--out {out}: {stem.name}{suffix} is the database {display_url(db)}; allowed: another folder")
+    with user_errors():
+        for suffix in (".png", ".svg", ".csv", "-summary.csv"):
+            refuse_protected(stem.with_name(stem.name + suffix), db)
     return stem
 
 
@@ -242,8 +229,8 @@ def check_output_file(path: Path, force: bool, db: str) -> None:
     """A file export may write: not a folder, not the database, not an existing file unless `force`; its folder writable."""
     if path.is_dir():
         raise fail(f"--out {path} is a folder; allowed: a file name (CSV)")
-    if path.resolve() in database_files(db):
-        raise fail(f"--out {path} is the database {display_url(db)}; allowed: any other file")
+    with user_errors():
+        refuse_protected(path, db)
     if path.exists() and not force:
         raise fail(f"--out {path} exists; allowed: a new file, or --force to overwrite it")
     check_folder_writable(path.parent, "--out folder")

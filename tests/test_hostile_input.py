@@ -17,36 +17,18 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from click.testing import Result
 from sqlalchemy.dialects import registry
 from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
 from sqlalchemy.engine import URL
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
-from tests.conftest import REPO
+from tests.conftest import REPO, invoke, refused
 
-runner = CliRunner()
 TINY = ["--steps", "200", "--eval-every", "100"]
 RUN = ["run", "--algo", "iac", "--env", "coin2", *TINY]
 SWEEP = ["sweep", "lambda", "--seeds", "1", "--steps", "1200", "--eval-every", "400", "--workers", "1"]
 """PPDAC needs 640 steps before its first ranking at the default sizes."""
-
-
-def invoke(*args: str) -> Result:
-    return runner.invoke(app, list(args))
-
-
-def refused(result: Result, *expected: str) -> None:
-    """One error line naming what was wrong, exit status 2, no traceback."""
-    assert result.exit_code == 2, result.output
-    assert isinstance(result.exception, SystemExit), result.exception
-    assert "Traceback" not in result.output
-    assert result.stdout == "", result.stdout
-    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
-    for text in expected:
-        assert text in result.stderr, result.stderr
 
 
 def rows(path: Path, table: str = "runs") -> int:

@@ -1,0 +1,97 @@
+"""No command destroys data: outputs never land on a database's files, whatever links point where.
+
+Every case runs the real CLI on a real database with a finished run and its
+policy, and checks that each of its files is byte-identical afterwards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sqlite3
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import invoke, refused
+
+RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
+
+
+def url(path: Path) -> str:
+    return f"sqlite:///{path}"
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder holding db.gif, a database (named like an animation) with one finished run and its policy."""
+    folder = tmp_path_factory.mktemp("recorded")
+    result = invoke(*RUN, "--db", url(folder / "db.gif"))
+    assert result.exit_code == 0, result.output
+    with sqlite3.connect(folder / "db.gif") as raw:
+        raw.execute("pragma wal_checkpoint(truncate)")
+    return folder
+
+
+@pytest.fixture
+def folder(recorded: Path, tmp_path: Path) -> Path:
+    target = tmp_path / "work"
+    shutil.copytree(recorded, target, ignore=shutil.ignore_patterns("*-wal", "*-shm"))
+    return target
+
+
+def digests(folder: Path) -> dict[str, str]:
+    """Every file's digest, but SQLite's shared-memory index and an empty log, which a reader of a WAL database
+    makes while it has the file open and which hold no data."""
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file() and not p.is_symlink()
+            and not p.name.endswith("-shm") and not (p.name.endswith("-wal") and p.stat().st_size == 0)}
+
+
+def policy(folder: Path) -> Path:
+    return next((folder / "policies").iterdir())
+
+
+Link = Callable[[Path, Path], None]
+LINKS: dict[str, Link] = {"same name": lambda target, link: None, "symlink": lambda target, link: link.symlink_to(target),
+                          "hard link": lambda target, link: os.link(target, link)}
+
+
+@pytest.mark.parametrize("link", LINKS)
+@pytest.mark.parametrize("target", ["database", "policy"])
+def test_render_never_writes_over_the_database_or_its_files(link: str, target: str, folder: Path) -> None:
+    victim = folder / "db.gif" if target == "database" else policy(folder)
+    out = victim if link == "same name" else folder / "out.gif"
+    LINKS[link](victim, out)
+    before = digests(folder)
+    refused(invoke("render", "1", "--out", str(out), "--force", "--db", url(folder / "db.gif")), victim.name)
+    assert digests(folder) == before
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_export_never_writes_over_the_database(link: str, folder: Path) -> None:
+    victim = folder / "db.gif"
+    out = victim if link == "same name" else folder / "hard.csv"
+    LINKS[link](victim, out)
+    before = digests(folder)
+    refused(invoke("export", "--out", str(out), "--force", "--db", url(victim)), "db.gif")
+    assert digests(folder) == before
+
+
+def test_a_dangling_link_to_the_wal_is_refused(folder: Path) -> None:
+    """SQLite would take a file written at db.gif-wal for the database's log: the link's target is checked by name."""
+    out = folder / "wal.csv"
+    out.symlink_to(folder / "db.gif-wal")
+    refused(invoke("export", "--out", str(out), "--force", "--db", url(folder / "db.gif")), "db.gif-wal")
+    assert not (folder / "db.gif-wal").exists()
+
+
+def test_plot_never_writes_through_a_hard_link_to_the_database(folder: Path) -> None:
+    plots = folder / "plots"
+    plots.mkdir()
+    os.link(folder / "db.gif", plots / "coin2.png")
+    before = digests(folder)
+    refused(invoke("plot", "--out", str(plots), "--db", url(folder / "db.gif")), "coin2.png", "db.gif")
+    assert digests(folder) == before
