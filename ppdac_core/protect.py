@@ -51,5 +51,5 @@ def refuse_protected(path: Path, url: str, option: str = "--out") -> None:
         hit = next((p for p in protected if p.resolve() == resolved), None)
     if hit is not None:
         raise DatabaseError(
-            f"{option} {path} is {hit.name}, a file of the database {display_url(url)}; allowed: any other file"
+            f"{option} {path} is the database's own {hit.name} ({display_url(url)}); allowed: any other file"
         )

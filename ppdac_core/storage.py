@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import socket
+import sqlite3
 import time
 import uuid
 from collections.abc import Iterable, Sequence
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlparse
+from urllib.parse import quote, urlparse
 
 from sqlalchemy import (
     JSON,
@@ -62,6 +63,10 @@ class DatabaseError(RuntimeError):
 
 class CheckpointError(RuntimeError):
     """A checkpoint or policy file in the database's folders cannot be written or read; one line for the user."""
+
+
+class _BeingCreated(RuntimeError):
+    """ppdac's tables seen in the moment between another process creating them and marking them: look again."""
 
 
 class RunsTaken(DatabaseError):
@@ -268,6 +273,20 @@ class PolicyEvaluation(Base):
 
 
 @dataclass(frozen=True)
+class Found:
+    """What a read-only look at a database found: its tables' columns, ppdac's schema version and the database's id."""
+
+    tables: dict[str, set[str]]
+    version: int | None
+    db_id: str | None
+
+    def lacking(self) -> bool:
+        """Whether a table or column of today's schema is missing (a migration has something to add)."""
+        return any(table.name not in self.tables or {c.name for c in table.columns} - self.tables[table.name]
+                   for table in Base.metadata.sorted_tables)
+
+
+@dataclass(frozen=True)
 class EvalResult:
     """What one evaluation measured."""
 
@@ -310,7 +329,7 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor.close()
 
 
-MIGRATE_ATTEMPTS = 3
+MIGRATE_ATTEMPTS = 10
 """Tries at creating or updating the schema: processes that open one new database at once race to create it."""
 
 IDS_PER_QUERY = 900
@@ -327,39 +346,56 @@ class Database:
 
     def __init__(self, url: str = DEFAULT_URL, create: bool = True) -> None:
         self.url = url
+        self.create = create
         self.engine = _engine(url, create)
         for attempt in range(MIGRATE_ATTEMPTS):
             try:
-                self._migrate()
+                self._migrate(last=attempt == MIGRATE_ATTEMPTS - 1)
                 break
-            except SQLAlchemyError as err:  # e.g. "table meta already exists": another process made it just now
+            except (SQLAlchemyError, _BeingCreated) as err:  # "table meta already exists": another process made it now
                 if attempt == MIGRATE_ATTEMPTS - 1:
                     raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
                 time.sleep(0.1)
 
-    def _migrate(self) -> None:
-        """Refuse a newer schema; bring an older one forward by creating the tables and columns it lacks."""
-        tables = set(inspect(self.engine).get_table_names())
-        if tables and not tables & {"runs", "meta"}:
+    def _migrate(self, last: bool = True) -> None:
+        """Decide from a read-only look whether this is ppdac's database, then write only if it needs it.
+
+        A database with tables of its own but no ppdac schema version is
+        refused before anything is written, whatever its tables are named; an
+        empty one becomes ppdac's only for a command that creates databases;
+        one from a newer ppdac is refused; an older one is brought forward by
+        creating the tables and columns it lacks. A current database is only read.
+        """
+        found = self._look()
+        shown = display_url(self.url)
+        if not found.tables and not self.create:
+            raise DatabaseError(f"--db {shown!r} is empty, not a ppdac database; allowed: an existing ppdac database "
+                                "(run, sweep and reproduce create one)")
+        if found.tables and found.version is None and found.tables.keys() <= Base.metadata.tables.keys() and not last:
+            raise _BeingCreated("ppdac's tables without their schema version: another process is creating them")
+        if found.tables and found.version is None:
             raise DatabaseError(
-                f"database {display_url(self.url)!r} holds other tables ({', '.join(sorted(tables)[:5])}) and is not "
-                f"a ppdac database; ppdac adds nothing to it: give a new or a ppdac database"
+                f"database {shown!r} holds other tables ({', '.join(sorted(found.tables)[:5])}) and is not a ppdac "
+                f"database (it has no ppdac schema version); ppdac changes nothing in it: give a new or a ppdac database"
             )
-        version = 1
-        if "meta" in tables:
-            with self.engine.connect() as conn:
-                row = conn.execute(select(Meta.value).where(Meta.key == "schema_version")).first()
-            version = int(row[0]) if row else version
-        if version > SCHEMA_VERSION:
+        if found.version is not None and found.version > SCHEMA_VERSION:
             raise DatabaseError(
-                f"database {display_url(self.url)!r} has schema version {version}, written by a newer ppdac; "
+                f"database {shown!r} has schema version {found.version}, written by a newer ppdac; "
                 f"this ppdac {__version__} reads versions up to {SCHEMA_VERSION}"
             )
+        for table in Base.metadata.sorted_tables:
+            present = found.tables.get(table.name)
+            missing = [c.name for c in table.columns if present is not None and c.name not in present and not c.nullable]
+            if missing:
+                raise DatabaseError(f"database {shown!r}: table {table.name} lacks the required column {missing[0]}; "
+                                    "it is not a ppdac database and is left as it is")
+        if found.db_id is not None and found.version == SCHEMA_VERSION and not found.lacking():
+            self.db_id = found.db_id
+            return
         if self.engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
             with self.engine.connect() as conn:
                 conn.exec_driver_sql("PRAGMA journal_mode = WAL")
-        Base.metadata.create_all(self.engine)
-        self._add_missing_columns()
+        Base.metadata.create_all(self.engine, tables=[Meta.__table__])  # first: it marks the other tables ppdac's
         with Session(self.engine) as session:
             session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
             if session.get(Meta, "db_id") is None:
@@ -367,6 +403,34 @@ class Database:
             session.commit()
             self.db_id = session.get_one(Meta, "db_id").value
         """This database's own identity: checkpoints and policies carry it, so no other database's are used."""
+        Base.metadata.create_all(self.engine)
+        self._add_missing_columns()
+
+    def _look(self) -> Found:
+        """What the database holds, read without writing (an SQLite file through a read-only connection)."""
+        path = sqlite_file(self.url)
+        if path is not None and (not path.exists() or path.stat().st_size == 0):
+            return Found({}, None, None)
+        engine = self.engine
+        if path is not None:
+            uri = f"file:{quote(str(path.resolve()))}?mode=ro"
+            engine = create_engine("sqlite://", creator=lambda: sqlite3.connect(uri, uri=True, timeout=busy_timeout_s()))
+        try:
+            inspector = inspect(engine)
+            tables = {name: {c["name"] for c in inspector.get_columns(name)} for name in inspector.get_table_names()}
+            facts: dict[str, str] = {}
+            if {"key", "value"} <= tables.get("meta", set()):
+                with engine.connect() as conn:
+                    facts = {str(k): str(v) for k, v in conn.execute(
+                        select(Meta.key, Meta.value).where(Meta.key.in_(("schema_version", "db_id"))))}
+        finally:
+            if engine is not self.engine:
+                engine.dispose()
+        raw = facts.get("schema_version")
+        if raw is not None and not raw.isdigit():
+            raise DatabaseError(f"database {display_url(self.url)!r}: its meta table is damaged (schema version "
+                                f"{raw[:40]!r}, not a number)")
+        return Found(tables, int(raw) if raw is not None else None, facts.get("db_id"))
 
     def _add_missing_columns(self) -> None:
         """Add every nullable column the models have and the tables lack (an older schema, or a pre-release of

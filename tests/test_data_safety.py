@@ -95,3 +95,58 @@ def test_plot_never_writes_through_a_hard_link_to_the_database(folder: Path) -> 
     before = digests(folder)
     refused(invoke("plot", "--out", str(plots), "--db", url(folder / "db.gif")), "coin2.png", "db.gif")
     assert digests(folder) == before
+
+
+FOREIGN = {
+    "its own runs table": ["create table runs (id integer primary key, name text)"],
+    "its own meta table": ["create table meta (key text primary key, value text)", "insert into meta values ('owner', 'app')"],
+    "a meta table of other columns": ["create table meta (id integer primary key, note text)", "create table runs (x)"],
+    "ppdac's tables but no version": ["create table meta (key varchar(64) primary key, value varchar(256))",
+                                      "create table sweeps (id integer primary key)"],
+}
+
+
+@pytest.mark.parametrize("schema", FOREIGN)
+@pytest.mark.parametrize("command", [RUN, ["runs"], ["plot"], ["sweeps"]], ids=lambda c: c[0])
+def test_a_database_that_is_not_ppdacs_is_refused_byte_identical(schema: str, command: list[str], tmp_path: Path) -> None:
+    """Decided from a read-only look: no table added, no column, no switch to WAL, nothing."""
+    path = tmp_path / "theirs.db"
+    with sqlite3.connect(path) as raw:
+        for statement in FOREIGN[schema]:
+            raw.execute(statement)
+    raw.close()
+    before = path.read_bytes()
+    refused(invoke(*command, "--db", url(path)), "not a ppdac database")
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["theirs.db"]
+
+
+@pytest.mark.parametrize("command", [["runs"], ["plot"], ["show", "1"], ["export"], ["sweeps"]], ids=lambda c: c[0])
+def test_an_empty_file_stays_empty_under_a_read_command(command: list[str], tmp_path: Path) -> None:
+    path = tmp_path / "empty.db"
+    path.touch()
+    refused(invoke(*command, "--db", url(path)), "is empty, not a ppdac database")
+    assert path.stat().st_size == 0
+
+
+def test_an_empty_file_becomes_a_database_when_a_run_is_asked_to_create_it(tmp_path: Path) -> None:
+    path = tmp_path / "empty.db"
+    path.touch()
+    assert invoke(*RUN, "--db", url(path)).exit_code == 0
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select count(*) from runs").fetchone() == (1,)
+
+
+def test_a_damaged_schema_version_is_one_line(folder: Path) -> None:
+    with sqlite3.connect(folder / "db.gif") as raw:
+        raw.execute("update meta set value = 'three' where key = 'schema_version'")
+    before = digests(folder)
+    refused(invoke("runs", "--db", url(folder / "db.gif")), "meta table is damaged", "'three'")
+    assert digests(folder) == before
+
+
+def test_reading_a_current_database_writes_nothing(folder: Path) -> None:
+    before = digests(folder)
+    for command in (["runs"], ["show", "1"], ["export", "--out", str(folder.parent / "c.csv")]):
+        assert invoke(*command, "--db", url(folder / "db.gif")).exit_code == 0
+    assert digests(folder) == before
