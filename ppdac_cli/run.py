@@ -105,6 +105,9 @@ def resume(
         group = [r for r in database.runs(evaluations=False) if r.checkpoint == run.checkpoint]
         group.sort(key=lambda r: r.member or 0)
         configs = [RunConfig.from_json(r.config) for r in group]
+        from ppdac_core.trainer import verify_checkpoint
+
+        verify_checkpoint(database, [r.id for r in group], configs)
     check_can_record(database)
     names = ", ".join(str(r.id) for r in group)
     console.print(f"resuming run(s) {names} from {path} at step {run.steps_done:,}")

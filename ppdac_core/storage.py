@@ -16,7 +16,7 @@ import time
 import uuid
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlparse
@@ -113,16 +113,35 @@ def process_alive(pid: int) -> bool:
         return True
 
 
+def process_started(pid: int) -> datetime | None:
+    """When the process with this id started (UTC, to the clock tick), from /proc; None where that cannot be read."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/stat", encoding="ascii") as f:
+            boot = next(int(line.split()[1]) for line in f if line.startswith("btime "))
+    except (OSError, ValueError, IndexError, StopIteration):
+        return None
+    return datetime.fromtimestamp(boot + ticks / os.sysconf("SC_CLK_TCK"), timezone.utc).replace(tzinfo=None)
+
+
 def is_stale(run: Run) -> bool:
     """A run still marked running whose process is gone.
 
-    On the host that runs it, a missing process says so at once; elsewhere
-    (another machine of a cluster) the heartbeat stopping for STALE_AFTER_S does.
+    On the host that runs it the process decides, not the clock: a live
+    process in a long evaluation is not stale however old its heartbeat, and
+    a process that started after the run's last heartbeat is another that
+    took a dead one's id. Elsewhere (another machine of a cluster) the
+    heartbeat stopping for STALE_AFTER_S says so.
     """
     if run.status != "running":
         return False
-    if run.host == HOST and run.pid is not None and not process_alive(run.pid):
-        return True
+    if run.host == HOST and run.pid is not None:
+        if not process_alive(run.pid):
+            return True
+        started = process_started(run.pid)
+        seen = run.heartbeat_at or run.started_at
+        return started is not None and seen is not None and started > seen + timedelta(seconds=2)
     return run.heartbeat_at is None or (utcnow() - run.heartbeat_at).total_seconds() > STALE_AFTER_S
 
 

@@ -32,7 +32,7 @@ from envs import VecEnv, make_vec_env
 from ppdac_core import rng
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics, gumbel
-from ppdac_core.config import ConfigError, RunConfig, group_key
+from ppdac_core.config import ConfigError, RunConfig, TrainConfig, group_key
 from ppdac_core.rollout import Rollout, RolloutBuffer
 from ppdac_core.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun, Run
 from ppdac_core.tensorboard import TensorBoardLog, run_name
@@ -118,6 +118,44 @@ def check_identity(state: dict, path: Path, db_id: str, run_ids: Sequence[int], 
         raise CheckpointError(f"checkpoint {path} is of runs {state.get('run_ids')}, not of runs {list(run_ids)}")
     if list(state.get("configs", [])) != list(configs):
         raise CheckpointError(f"checkpoint {path} was written for other configurations than runs {list(run_ids)}")
+
+
+def evaluation_steps(train: TrainConfig, steps: int) -> list[int]:
+    """The steps, up to `steps`, at which the loop evaluates: the first update to reach each multiple of eval_every."""
+    batch, every = train.batch_steps, train.eval_every
+    return [k * batch for k in range(1, steps // batch + 1) if k * batch // every > (k - 1) * batch // every]
+
+
+def check_counters(state: object, path: Path, train: TrainConfig, runs: Sequence[Run]) -> None:
+    """Refuse a checkpoint whose step and evaluation counters the database does not bear out, before anything is
+    written: a count off the update grid, beyond the budget, or past evaluations the runs never recorded would
+    finish a run with evaluations missing, delete recorded ones, or shift the rest off the grid."""
+    steps = state.get("steps") if isinstance(state, dict) else None
+    evals = state.get("evals_done") if isinstance(state, dict) else None
+    if type(steps) is not int or type(evals) is not int:
+        raise CheckpointError(f"checkpoint {path} has no whole step and evaluation counts; it is not used")
+    if not 0 <= steps <= train.steps or steps % train.batch_steps:
+        raise CheckpointError(
+            f"checkpoint {path} says {steps} steps; allowed: a multiple of {train.batch_steps} from 0 to "
+            f"{train.steps}, the runs' budget; it is not used"
+        )
+    grid = evaluation_steps(train, steps)
+    if evals != len(grid):
+        raise CheckpointError(f"checkpoint {path} counts {evals} evaluations at step {steps}, where the runs make "
+                              f"{len(grid)}; it is not used")
+    for run in runs:
+        recorded = [e.step for e in run.evaluations if e.step <= steps]
+        whole = recorded == grid or (run.status == "failed" and recorded == grid[:len(recorded)])
+        if not whole:
+            raise CheckpointError(
+                f"checkpoint {path} is at step {steps}, but run {run.id} recorded evaluations at "
+                f"{_steps_list(recorded)} up to there, not at {_steps_list(grid)}; it is not used"
+            )
+
+
+def _steps_list(steps: Sequence[int]) -> str:
+    shown = ", ".join(map(str, steps[:3])) + (f", ... {steps[-1]}" if len(steps) > 3 else "")
+    return f"[{shown}]" if steps else "no step"
 
 
 def eval_seed(seed: int, index: int) -> int:
@@ -283,12 +321,17 @@ class Trainer:
             self.obs = obs
         self.steps += self.configs[0].train.batch_steps
 
-    def evaluate(self) -> list[EvalResult]:
-        """One episode in each evaluation copy; every run's result depends only on its seed and policy."""
+    def evaluate(self, alive: Callable[[], None] | None = None) -> list[EvalResult]:
+        """One episode in each evaluation copy; every run's result depends only on its seed and policy.
+
+        `alive()` is called before every step: an evaluation of many long episodes can outlast a heartbeat.
+        """
         seeds = [eval_seed(seed, self.evals_done) for seed in self.seeds]
         self.evals_done += 1
         layout, env = self.eval_layout, self.eval_env
-        per_run = play_episodes(self.algo, env, layout, seeds).reshape(layout.runs, layout.copies, env.num_agents)
+        before_step = (lambda _t, _running, _totals: alive()) if alive is not None else None
+        per_run = play_episodes(self.algo, env, layout, seeds, before_step).reshape(
+            layout.runs, layout.copies, env.num_agents)
         return [
             EvalResult(
                 episodes=layout.copies,
@@ -351,6 +394,18 @@ def _per_run(metrics: dict[str, torch.Tensor], runs: int) -> list[dict[str, floa
 
 
 HEARTBEAT_EVERY_S = 30.0
+
+
+class Heartbeat:
+    """Tells the database, at most every HEARTBEAT_EVERY_S, that the group's unfinished runs are alive."""
+
+    def __init__(self, db: Database, results: Sequence[TrainResult]) -> None:
+        self.db, self.results, self.last = db, results, time.perf_counter()
+
+    def __call__(self) -> None:
+        if time.perf_counter() - self.last > HEARTBEAT_EVERY_S:
+            self.db.heartbeat([r.run_id for r in self.results if r.status == "running"])
+            self.last = time.perf_counter()
 CHECKPOINT_EVERY_S = 60.0
 """Least time between two checkpoints taken at evaluations: 8 stacked PPDAC coin2 runs evaluating every 10
 updates spent about 4% of their time writing one at each; a run killed outright loses this much work, plus
@@ -440,7 +495,7 @@ def train_group(
     try:
         runs = len(configs)
         updates = math.ceil(train_cfg.steps / train_cfg.batch_steps)
-        beat = time.perf_counter()
+        beat = Heartbeat(db, results)
         for update in range(trainer.steps // train_cfg.batch_steps, updates):
             trainer.collect()
             rollout = trainer.rollout()
@@ -454,7 +509,7 @@ def train_group(
             every = train_cfg.eval_every
             crossed = trainer.steps // every > (trainer.steps - train_cfg.batch_steps) // every
             if crossed or update == updates - 1:
-                evaluations = trainer.evaluate()
+                evaluations = trainer.evaluate(beat)
                 diagnostics = _per_run({k: v / count for k, v in sums.items()}, runs) if count else [{}] * runs
                 accounts = trainer.algo.accounting()
                 sums, count = {}, 0
@@ -473,9 +528,7 @@ def train_group(
                     result.steps = trainer.steps
             if all(r.status != "running" for r in results):
                 break
-            if time.perf_counter() - beat > HEARTBEAT_EVERY_S:
-                db.heartbeat([r.run_id for r in results if r.status == "running"])
-                beat = time.perf_counter()
+            beat()
             if stop is not None and stop() and update < updates - 1:
                 checkpoint()
                 raise Interrupted(run_ids)
@@ -507,8 +560,9 @@ def train_group(
     return results
 
 
-def _resume_state(trainer: Trainer, db: Database, run_ids: list[int], configs: Sequence[RunConfig]) -> dict:
-    """The group's checkpoint, checked to be theirs and loaded into `trainer`; CheckpointError otherwise."""
+def verify_checkpoint(db: Database, run_ids: Sequence[int], configs: Sequence[RunConfig]) -> tuple[Path, dict]:
+    """The group's checkpoint and its contents, checked to be this group's, of this database, with counters the
+    database bears out; CheckpointError otherwise, with nothing written."""
     with db.session() as session:
         first = session.get(Run, run_ids[0])
         path = db.checkpoint_path(first) if first is not None else None
@@ -516,6 +570,13 @@ def _resume_state(trainer: Trainer, db: Database, run_ids: list[int], configs: S
         raise CheckpointError(f"run {run_ids[0]} has no checkpoint")
     state = load_checkpoint(path)
     check_identity(state, path, db.db_id, run_ids, _stored_configs(db, run_ids))
+    check_counters(state.get("trainer"), path, configs[0].train, db.runs(ids=run_ids))
+    return path, state
+
+
+def _resume_state(trainer: Trainer, db: Database, run_ids: list[int], configs: Sequence[RunConfig]) -> dict:
+    """The group's checkpoint, verified and loaded into `trainer`; CheckpointError otherwise."""
+    path, state = verify_checkpoint(db, run_ids, configs)
     try:
         trainer.load_state_dict(state["trainer"])
         if not isinstance(state["sums"], dict) or not isinstance(state["count"], int):

@@ -10,11 +10,18 @@ import hashlib
 import os
 import shutil
 import sqlite3
+import subprocess
+import time
 from collections.abc import Callable
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
+import torch
 
+from ppdac_core.config import Experiments
+from ppdac_core.storage import Database, NewRun, Run, is_stale, process_started, utcnow
+from ppdac_core.trainer import Interrupted, Trainer, train_group
 from tests.conftest import invoke, refused
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
@@ -150,3 +157,84 @@ def test_reading_a_current_database_writes_nothing(folder: Path) -> None:
     for command in (["runs"], ["show", "1"], ["export", "--out", str(folder.parent / "c.csv")]):
         assert invoke(*command, "--db", url(folder / "db.gif")).exit_code == 0
     assert digests(folder) == before
+
+
+@pytest.fixture
+def stopped(experiments: Experiments, tmp_path: Path) -> Path:
+    """A run stopped at step 800 of 1500 (evaluations at 500), its checkpoint beside the database."""
+    config = experiments.resolve("iac", "coin2", {"steps": 1500, "eval_every": 500, "eval_episodes": 2, "seed": 2})
+    path = tmp_path / "stopped.db"
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group([config], Database(url(path)), checkpoints=True, stop=lambda: next(updates) >= 7)
+    with sqlite3.connect(path) as raw:
+        raw.execute("pragma wal_checkpoint(truncate)")
+    return path
+
+
+@pytest.mark.parametrize(("steps", "evals", "expected"), [
+    (10**12, 1, "says 1000000000000 steps; allowed: a multiple of 100 from 0 to 1500"),
+    (-5, 1, "says -5 steps"),
+    (850, 1, "says 850 steps"),
+    (1200, 2, "recorded evaluations at [500] up to there, not at [500, 1000]"),
+    (800, 0, "counts 0 evaluations at step 800, where the runs make 1"),
+    (800.0, 1, "no whole step and evaluation counts"),
+])
+def test_a_checkpoints_counters_are_checked_against_the_database(
+    steps: object, evals: int, expected: str, stopped: Path
+) -> None:
+    checkpoint = next((stopped.parent / "checkpoints").iterdir())
+    state = torch.load(checkpoint, weights_only=True)
+    state["trainer"]["steps"], state["trainer"]["evals_done"] = steps, evals
+    torch.save(state, checkpoint)
+    before = digests(stopped.parent)
+    refused(invoke("resume", "1", "--db", url(stopped)), expected, "it is not used")
+    assert digests(stopped.parent) == before
+
+
+def test_an_untouched_checkpoint_still_resumes(stopped: Path) -> None:
+    assert invoke("resume", "1", "--db", url(stopped)).exit_code == 0
+    with sqlite3.connect(stopped) as raw:
+        assert raw.execute("select step from evaluations order by step").fetchall() == [(500,), (1000,), (1500,)]
+
+
+def started_run(path: Path, pid: int, heartbeat_age_s: float) -> None:
+    db = Database(url(path))
+    [run_id] = db.start_runs([NewRun("iac", "coin2", 1, "{}", 1000)])
+    with db.session() as session:
+        run = session.get_one(Run, run_id)
+        run.pid, run.heartbeat_at = pid, utcnow() - timedelta(seconds=heartbeat_age_s)
+        session.commit()
+
+
+def test_a_live_process_with_an_old_heartbeat_is_not_stale(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A long evaluation is no death: on its own host a run is stale only when its process is gone."""
+    import ppdac_core.storage as storage
+
+    monkeypatch.setattr(storage, "STALE_AFTER_S", 0.5)
+    started = process_started(os.getpid())
+    assert started is not None
+    heartbeat = started + timedelta(seconds=2.5)  # after this process started, past the (shortened) stale window
+    time.sleep(max(0.0, (heartbeat - utcnow()).total_seconds() + 1))
+    started_run(tmp_path / "r.db", os.getpid(), heartbeat_age_s=(utcnow() - heartbeat).total_seconds())
+    db = Database(url(tmp_path / "r.db"))
+    assert not is_stale(db.run(1))
+    assert db.close_dead_runs() == []
+    refused(invoke("resume", "1", "--db", url(tmp_path / "r.db")), "still running")
+    with sqlite3.connect(tmp_path / "r.db") as raw:
+        raw.execute("update runs set pid = 2147483647")  # no such process: stale at once, whatever the clock says
+    assert is_stale(Database(url(tmp_path / "r.db")).run(1))
+
+
+def test_a_process_that_took_a_dead_runs_id_later_is_not_that_run(tmp_path: Path) -> None:
+    started_run(tmp_path / "r.db", os.getpid(), heartbeat_age_s=0)
+    with sqlite3.connect(tmp_path / "r.db") as raw:  # the run's last sign of life was before this process began
+        raw.execute("update runs set heartbeat_at = '2000-01-01 00:00:00', started_at = '2000-01-01 00:00:00'")
+    assert is_stale(Database(url(tmp_path / "r.db")).run(1))
+
+
+def test_evaluation_says_it_is_alive_at_every_step(experiments: Experiments) -> None:
+    config = experiments.resolve("iac", "coin2", {"eval_episodes": 3})
+    calls: list[int] = []
+    Trainer([config]).evaluate(lambda: calls.append(1))
+    assert len(calls) == config.env.episode_length
