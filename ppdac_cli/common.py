@@ -79,6 +79,12 @@ def check_count(option: str, value: int, most: int, least: int = 1) -> None:
         raise ConfigError(f"--{option} {value}; allowed: an integer from {least} to {most}")
 
 
+def warn(database: Database) -> None:
+    """Print what the user should know before trusting the database's contents, one line each, on stderr."""
+    for message in database.warnings:
+        err_console.print(f"[bold yellow]warning:[/] {escape(message)}", soft_wrap=True)
+
+
 def fail(message: str) -> typer.Exit:
     """Print one error line; the caller raises the returned Exit (status 2)."""
     err_console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True)

@@ -71,7 +71,7 @@ def render(
         refuse_protected(out, db)
         if out.is_dir() or (out.exists() and not force):
             raise ConfigError(f"--out {str(out)!r} exists; allowed: a new file, or --force to replace a file")
-        database = Database(db, create=False)
+        database = Database(db, create=False, readonly=True)
         policy = load_policy(database, database.run(run_id))
         frames = record(policy, episodes, seed)
         path = write_animation(frames, policy, out)

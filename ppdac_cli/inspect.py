@@ -9,7 +9,7 @@ from typing import Annotated, Any, Optional
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, listing, user_errors
+from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, listing, user_errors, warn
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
 from ppdac_core.report import setting_name, settings, symbol, varying_keys
 from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale
@@ -30,7 +30,8 @@ def runs(
 ) -> None:
     """List the recorded runs, with the settings in which they differ."""
     with user_errors():
-        database = Database(db, create=False)
+        database = Database(db, create=False, readonly=True)
+        warn(database)
         every = database.runs(evaluations=False)
         rows = filter_runs(every, algo, env, status, sweep)
         returns = database.last_returns()
@@ -120,7 +121,7 @@ def show(
 ) -> None:
     """Print one run: its configuration, evaluations, latest diagnostics, privacy account and re-evaluations."""
     with user_errors():
-        run = Database(db, create=False).run(run_id)
+        run = Database(db, create=False, readonly=True).run(run_id)
     if json_:
         record = run_record(run, (), run.evaluations[-1].mean_return if run.evaluations else None)
         record |= {

@@ -185,7 +185,7 @@ def draw_profile(
 
 def _sweep_ids(db: str) -> list[int]:
     with user_errors():
-        database = Database(db, create=False)
+        database = Database(db, create=False, readonly=True)
     with database.session() as session:
         return list(session.scalars(select(Sweep.id).order_by(Sweep.id)))
 
@@ -255,7 +255,7 @@ def select_runs(
         if name not in ALGO_CONFIGS:
             raise fail(f"unknown algorithm {name!r}; allowed: {', '.join(ALGO_CONFIGS)}")
     with user_errors():
-        database = Database(db, create=False)
+        database = Database(db, create=False, readonly=True)
         every = database.runs(evaluations=False)
         runs = [database.run(i) for i in dict.fromkeys(run_ids)] if run_ids else every
     with database.session() as session:

@@ -57,7 +57,7 @@ def privacy_eps(
         _print_zetas(zeta)
     if run_id is not None:
         with user_errors():
-            run = Database(db, create=False).run(run_id)
+            run = Database(db, create=False, readonly=True).run(run_id)
         _print_run(run, delta)
 
 

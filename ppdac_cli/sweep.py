@@ -231,7 +231,7 @@ def execute_plan(
 def sweeps(db: DbOption = DEFAULT_DB) -> None:
     """List the recorded sweeps with their progress."""
     with user_errors():
-        database = Database(db, create=False)
+        database = Database(db, create=False, readonly=True)
         with database.session() as session:
             rows = session.scalars(select(Sweep).order_by(Sweep.id)).all()
             progress = {row.id: sweep_progress(database, row.id) for row in rows}

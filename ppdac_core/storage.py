@@ -14,7 +14,7 @@ import socket
 import sqlite3
 import time
 import uuid
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -123,6 +123,28 @@ def process_started(pid: int) -> datetime | None:
     except (OSError, ValueError, IndexError, StopIteration):
         return None
     return datetime.fromtimestamp(boot + ticks / os.sysconf("SC_CLK_TCK"), timezone.utc).replace(tzinfo=None)
+
+
+WRITER_MARK = "writer:"
+"""Key prefix of the meta rows by which a process says it is writing runs: writer:PID:HOST."""
+
+
+def writer_mark() -> str:
+    """This process's mark (the host cut to fit the key's 64 characters)."""
+    return f"{WRITER_MARK}{os.getpid()}:{HOST[:40]}"
+
+
+def _mark_is_dead(key: str, since: str) -> bool:
+    """Whether the writer that left this mark is gone: on this host, its process is (or was replaced)."""
+    try:
+        pid_text, host = key.removeprefix(WRITER_MARK).split(":", 1)
+        pid, started = int(pid_text), datetime.fromisoformat(since)
+    except ValueError:
+        return False
+    if host != HOST[:40] or pid <= 0:
+        return False
+    begun = process_started(pid)
+    return not process_alive(pid) or (begun is not None and begun > started + timedelta(seconds=2))
 
 
 def is_stale(run: Run) -> bool:
@@ -363,10 +385,16 @@ class Database:
     mistyped --db is named rather than left behind as a new empty database.
     """
 
-    def __init__(self, url: str = DEFAULT_URL, create: bool = True) -> None:
+    def __init__(self, url: str = DEFAULT_URL, create: bool = True, readonly: bool = False) -> None:
         self.url = url
         self.create = create
-        self.engine = _engine(url, create)
+        self.readonly = readonly
+        """Commands that only read open an SQLite file read-only: a reader needs no write permission and never
+        folds the WAL into the main file, so a log left by a killed writer stays there to be seen."""
+        self.engine = _engine(url, create, readonly)
+        self.file = sqlite_file(url)
+        wal = self.file.with_name(self.file.name + "-wal") if self.file is not None else None
+        self.wal_present = wal is not None and wal.exists() and wal.stat().st_size > 0
         for attempt in range(MIGRATE_ATTEMPTS):
             try:
                 self._migrate(last=attempt == MIGRATE_ATTEMPTS - 1)
@@ -375,6 +403,8 @@ class Database:
                 if attempt == MIGRATE_ATTEMPTS - 1:
                     raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
                 time.sleep(0.1)
+        self.warnings = self._check_writers()
+        """What a user should know before trusting this database's contents (a lost write-ahead log)."""
 
     def _migrate(self, last: bool = True) -> None:
         """Decide from a read-only look whether this is ppdac's database, then write only if it needs it.
@@ -411,19 +441,24 @@ class Database:
         if found.db_id is not None and found.version == SCHEMA_VERSION and not found.lacking():
             self.db_id = found.db_id
             return
-        if self.engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
-            with self.engine.connect() as conn:
-                conn.exec_driver_sql("PRAGMA journal_mode = WAL")
-        Base.metadata.create_all(self.engine, tables=[Meta.__table__])  # first: it marks the other tables ppdac's
-        with Session(self.engine) as session:
-            session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
-            if session.get(Meta, "db_id") is None:
-                session.add(Meta(key="db_id", value=uuid.uuid4().hex))
-            session.commit()
-            self.db_id = session.get_one(Meta, "db_id").value
-        """This database's own identity: checkpoints and policies carry it, so no other database's are used."""
-        Base.metadata.create_all(self.engine)
-        self._add_missing_columns()
+        engine = _engine(self.url, self.create, readonly=False) if self.readonly else self.engine
+        try:
+            if engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
+                with engine.connect() as conn:
+                    conn.exec_driver_sql("PRAGMA journal_mode = WAL")
+            Base.metadata.create_all(engine, tables=[Meta.__table__])  # first: it marks the other tables ppdac's
+            with Session(engine) as session:
+                session.merge(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
+                if session.get(Meta, "db_id") is None:
+                    session.add(Meta(key="db_id", value=uuid.uuid4().hex))
+                session.commit()
+                self.db_id = session.get_one(Meta, "db_id").value
+            """This database's own identity: checkpoints and policies carry it, so no other database's are used."""
+            Base.metadata.create_all(engine)
+            _add_missing_columns(engine, self.url)
+        finally:
+            if engine is not self.engine:
+                engine.dispose()
 
     def _look(self) -> Found:
         """What the database holds, read without writing (an SQLite file through a read-only connection)."""
@@ -431,9 +466,8 @@ class Database:
         if path is not None and (not path.exists() or path.stat().st_size == 0):
             return Found({}, None, None)
         engine = self.engine
-        if path is not None:
-            uri = f"file:{quote(str(path.resolve()))}?mode=ro"
-            engine = create_engine("sqlite://", creator=lambda: sqlite3.connect(uri, uri=True, timeout=busy_timeout_s()))
+        if path is not None and not self.readonly:
+            engine = create_engine("sqlite://", creator=_read_only(path))
         try:
             inspector = inspect(engine)
             tables = {name: {c["name"] for c in inspector.get_columns(name)} for name in inspector.get_table_names()}
@@ -451,21 +485,50 @@ class Database:
                                 f"{raw[:40]!r}, not a number)")
         return Found(tables, int(raw) if raw is not None else None, facts.get("db_id"))
 
-    def _add_missing_columns(self) -> None:
-        """Add every nullable column the models have and the tables lack (an older schema, or a pre-release of
-        this one); a missing column that may not be NULL is refused rather than guessed."""
-        inspector = inspect(self.engine)
-        with self.engine.begin() as conn:
-            for table in Base.metadata.sorted_tables:
-                present = {column["name"] for column in inspector.get_columns(table.name)}
-                for column in table.columns:
-                    if column.name in present:
-                        continue
-                    if not column.nullable:
-                        raise DatabaseError(f"database {display_url(self.url)!r}: table {table.name} lacks the "
-                                            f"required column {column.name}; it cannot be migrated")
-                    kind = column.type.compile(dialect=self.engine.dialect)
-                    conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
+    def _check_writers(self) -> list[str]:
+        """Warnings about the write-ahead log, from the marks writers leave in meta until they close.
+
+        A writer marks itself (and folds the log into the main file) when it
+        starts runs, and unmarks itself when it has closed them. A mark of a
+        process that is gone, with no log beside the file, means what that
+        process committed since it started lives in a log that was deleted or
+        never copied. A writing command records that, so it stays said.
+        """
+        if self.file is None:
+            return []
+        with self.engine.connect() as conn:
+            marks = dict(conn.execute(select(Meta.key, Meta.value).where(
+                Meta.key.startswith(WRITER_MARK, autoescape=True) | (Meta.key == "wal_lost"))).all())
+        lost = marks.pop("wal_lost", None)
+        dead = {key: since for key, since in marks.items() if _mark_is_dead(key, since)}
+        if dead and not self.wal_present:
+            key, since = min(dead.items(), key=lambda item: item[1])
+            pid, host = key.removeprefix(WRITER_MARK).split(":", 1)
+            lost = (f"its write-ahead log {self.file.name}-wal is missing, yet process {pid} on {host}, which wrote "
+                    f"to it from {since} UTC, never closed it: what it committed since may be lost")
+        if dead and not self.readonly:
+            with self.session() as session:
+                session.execute(delete(Meta).where(Meta.key.in_(dead)))
+                if lost is not None:
+                    session.merge(Meta(key="wal_lost", value=lost[:256]))
+                session.commit()
+        return [f"database {display_url(self.url)!r}: {lost}"] if lost else []
+
+    def checkpoint_wal(self) -> None:
+        """Fold an SQLite database's write-ahead log into its main file, so the .db alone holds what is committed."""
+        if self.file is not None and not self.readonly:
+            with self.engine.connect() as conn:
+                conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+
+    def release(self) -> None:
+        """This process has closed its runs here: drop its writer's mark once none is left running, fold the log."""
+        with self.session() as session:
+            mine = session.scalar(select(func.count()).select_from(Run).where(
+                Run.status == "running", Run.host == HOST, Run.pid == os.getpid()))
+            if not mine:
+                session.execute(delete(Meta).where(Meta.key == writer_mark()))
+                session.commit()
+        self.checkpoint_wal()
 
     @property
     def checkpoint_dir(self) -> Path:
@@ -554,7 +617,9 @@ class Database:
                     host=HOST, pid=os.getpid(),
                 )
             )
+            session.merge(Meta(key=writer_mark(), value=utcnow().isoformat(" ", "seconds")))
             session.commit()
+        self.checkpoint_wal()
 
     def session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
@@ -581,8 +646,10 @@ class Database:
                 for r in runs
             ]
             session.add_all(rows)
+            session.merge(Meta(key=writer_mark(), value=utcnow().isoformat(" ", "seconds")))
             session.commit()
-            return [row.id for row in rows]
+        self.checkpoint_wal()
+        return [row.id for row in rows]
 
     def add_evaluations(self, step: int, wall_time: float, rows: Sequence[EvaluationRow]) -> None:
         """Commit the evaluations a group made at `step`, each run's progress and privacy account, in one
@@ -681,6 +748,23 @@ class Database:
             return run
 
 
+def _add_missing_columns(engine: Engine, url: str) -> None:
+    """Add every nullable column the models have and the tables lack (an older schema, or a pre-release of
+    this one); a missing column that may not be NULL is refused rather than guessed."""
+    inspector = inspect(engine)
+    with engine.begin() as conn:
+        for table in Base.metadata.sorted_tables:
+            present = {column["name"] for column in inspector.get_columns(table.name)}
+            for column in table.columns:
+                if column.name in present:
+                    continue
+                if not column.nullable:
+                    raise DatabaseError(f"database {display_url(url)!r}: table {table.name} lacks the "
+                                        f"required column {column.name}; it cannot be migrated")
+                kind = column.type.compile(dialect=engine.dialect)
+                conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
+
+
 def checkpoint_dir_for(url: str) -> Path:
     """Checkpoints live beside an SQLite file, else under results/checkpoints."""
     path = sqlite_file(url)
@@ -728,8 +812,12 @@ def display_url(url: str) -> str:
         return re.sub(r"(://[^/@]*?:)[^/@]*@", r"\1***@", url)
 
 
-def _engine(url: str, create: bool) -> Engine:
-    """An engine for the URL; a SQLite file's folder is made with `create`, else the file must exist."""
+def _engine(url: str, create: bool, readonly: bool = False) -> Engine:
+    """An engine for the URL; a SQLite file's folder is made with `create`, else the file must exist.
+
+    `readonly` opens an existing SQLite file read-only; in a folder this user cannot write, and with no
+    write-ahead log to read, as immutable too, since SQLite could not make its shared-memory file there.
+    """
     shown = display_url(url)
     try:
         parsed = make_url(url)
@@ -743,6 +831,10 @@ def _engine(url: str, create: bool) -> Engine:
                     f"--db {shown!r}: no database at {path}; allowed: an existing ppdac database "
                     "(run, sweep and reproduce create one)"
                 )
+            if path is not None and readonly and path.exists():
+                engine = create_engine("sqlite://", creator=_read_only(path))
+                event.listen(engine, "connect", _sqlite_pragmas)
+                return engine
             if path is not None:
                 try:
                     path.parent.mkdir(parents=True, exist_ok=True)
@@ -756,6 +848,15 @@ def _engine(url: str, create: bool) -> Engine:
         raise DatabaseError(f"--db {shown!r}: no driver for it ({first_line(err)})") from None
     except ArgumentError as err:
         raise DatabaseError(f"--db {shown!r}: {first_line(err)}") from None
+
+
+def _read_only(path: Path) -> Callable[[], sqlite3.Connection]:
+    """A connection factory for the SQLite file at `path`, read-only."""
+    wal = path.with_name(path.name + "-wal")
+    immutable = not os.access(path.parent, os.W_OK) and not wal.exists()
+    uri = f"file:{quote(str(path.resolve()))}?mode=ro" + ("&immutable=1" if immutable else "")
+    timeout = busy_timeout_s()
+    return lambda: sqlite3.connect(uri, uri=True, timeout=timeout)
 
 
 def first_line(err: BaseException) -> str:

@@ -652,11 +652,13 @@ def _fail_non_finite(
 
 
 def _close(results: list[TrainResult], status: str, error: str | None, db: Database, start: float) -> None:
+    """Close the group's unfinished runs with `status`, then fold the database's log into its main file."""
     for result in results:
         if result.status == "running":
             result.status, result.error = status, error
             result.wall_time = time.perf_counter() - start
             db.finish_run(result.run_id, status, result.steps, result.wall_time, error)
+    db.release()
 
 
 def train(

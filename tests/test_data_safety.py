@@ -11,8 +11,9 @@ import os
 import shutil
 import sqlite3
 import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import timedelta
 from pathlib import Path
 
@@ -238,3 +239,79 @@ def test_evaluation_says_it_is_alive_at_every_step(experiments: Experiments) -> 
     calls: list[int] = []
     Trainer([config]).evaluate(lambda: calls.append(1))
     assert len(calls) == config.env.episode_length
+
+
+def test_a_finished_run_is_in_the_main_file_alone(tmp_path: Path) -> None:
+    """Copying the .db without its -wal, as people do, keeps every evaluation of a closed run."""
+    path = tmp_path / "r.db"
+    assert invoke(*RUN, "--db", url(path)).exit_code == 0
+    shutil.copy(path, tmp_path / "copy.db")
+    with sqlite3.connect(tmp_path / "copy.db") as raw:
+        assert raw.execute("select count(*) from evaluations").fetchone() == (2,)
+        assert raw.execute("select status from runs").fetchall() == [("finished",)]
+
+
+def killed_mid_run(path: Path) -> None:
+    """`ppdac run` in its own process, killed with SIGKILL once it has committed two evaluations."""
+    code = "from ppdac_cli.main import main; main()"
+    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "10000000", "--eval-every", "100", "--db", url(path)]
+    process = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.2)
+            try:
+                with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as raw:
+                    if raw.execute("select count(*) from evaluations").fetchone()[0] >= 2:
+                        break
+            except sqlite3.OperationalError:
+                continue
+    finally:
+        process.kill()
+        process.wait()
+    assert (path.parent / f"{path.name}-wal").stat().st_size > 0, "the evaluations should be in the log"
+
+
+def test_a_lost_write_ahead_log_is_said_by_runs(tmp_path: Path) -> None:
+    path = tmp_path / "r.db"
+    killed_mid_run(path)
+    shutil.copy(path, tmp_path / "copied.db")  # the .db alone, its log left behind
+    listing = invoke("runs", "--db", url(tmp_path / "copied.db"))
+    assert listing.exit_code == 0
+    assert "copied.db-wal is missing" in listing.stderr and "never closed it" in listing.stderr
+    assert invoke(*RUN, "--db", url(tmp_path / "copied.db")).exit_code == 0  # a writer records it ...
+    later = invoke("runs", "--db", url(tmp_path / "copied.db"))
+    assert "copied.db-wal is missing" in later.stderr  # ... so it stays said once the log's absence is not news
+
+
+def test_a_killed_writers_intact_log_raises_no_alarm_and_keeps_its_evaluations(tmp_path: Path) -> None:
+    path = tmp_path / "r.db"
+    killed_mid_run(path)
+    for _ in range(2):  # a reader leaves the log where it is; so the second reader finds it too
+        listing = invoke("runs", "--db", url(path))
+        assert listing.exit_code == 0 and "warning" not in listing.stderr, listing.stderr
+    assert invoke(*RUN, "--db", url(path)).exit_code == 0
+    assert "warning" not in invoke("runs", "--db", url(path)).stderr
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select count(*) from evaluations where run_id = 1").fetchone()[0] >= 2
+        assert raw.execute("select count(*) from meta where key like 'writer:%'").fetchone() == (0,)
+
+
+@pytest.fixture
+def frozen_folder(folder: Path) -> Iterator[Path]:
+    """The database's folder made immutable (chattr +i), which stops root too; skipped where that is not allowed."""
+    if shutil.which("chattr") is None or subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode:
+        pytest.skip("chattr +i is not available here")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["chattr", "-i", str(folder)], check=True)
+
+
+def test_reading_needs_no_write_permission(frozen_folder: Path, tmp_path: Path) -> None:
+    db = url(frozen_folder / "db.gif")
+    for command in (["runs"], ["show", "1"], ["sweeps"], ["export", "--out", str(tmp_path / "c.csv")],
+                    ["plot", "--out", str(tmp_path / "plots")]):
+        result = invoke(*command, "--db", db)
+        assert result.exit_code == 0, (command, result.output)
+    assert "coin2" in invoke("runs", "--db", db).stdout
