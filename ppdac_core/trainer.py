@@ -16,6 +16,7 @@ committed to the database at once.
 from __future__ import annotations
 
 import ctypes
+import io
 import math
 import os
 import sys
@@ -81,11 +82,27 @@ POLICY_FORMAT = 1
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    """Write atomically: a crash mid-write leaves the previous checkpoint intact."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write atomically: a crash mid-write leaves the previous checkpoint intact.
+
+    A write that fails (a full disk, a file size limit) removes its temporary
+    file, so it does not keep the disk full, and is a CheckpointError: the
+    previous file stays in force.
+    """
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    data = io.BytesIO()
+    torch.save(state, data)  # in memory first: torch's own file writer words a full disk as an internal assertion
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(data.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        reason = err.strerror or str(err)
+        raise CheckpointError(f"cannot write {path} ({reason}); the previous file stays in force, and the run "
+                              "resumes from it once the disk has room (ppdac resume)") from None
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -548,6 +565,9 @@ def train_group(
     except (KeyboardInterrupt, Interrupted):
         _close(results, "interrupted", None, db, start)
         raise Interrupted(run_ids) from None
+    except CheckpointError as err:  # resumable from the last checkpoint written
+        _close(results, "interrupted", str(err), db, start)
+        raise
     except Exception as err:
         _close(results, "failed", f"{type(err).__name__}: {err}", db, start)
         raise

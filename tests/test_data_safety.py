@@ -23,7 +23,7 @@ import torch
 from ppdac_core.config import Experiments
 from ppdac_core.storage import Database, NewRun, Run, is_stale, process_started, utcnow
 from ppdac_core.trainer import Interrupted, Trainer, train_group
-from tests.conftest import invoke, refused
+from tests.conftest import REPO, invoke, refused
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
 
@@ -315,3 +315,43 @@ def test_reading_needs_no_write_permission(frozen_folder: Path, tmp_path: Path) 
         result = invoke(*command, "--db", db)
         assert result.exit_code == 0, (command, result.output)
     assert "coin2" in invoke("runs", "--db", db).stdout
+
+
+FULL_DISK = """
+import resource, signal, sys
+from pathlib import Path
+from ppdac_core.config import load_experiments
+from ppdac_core.storage import CheckpointError, Database
+import ppdac_core.trainer as trainer
+
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
+trainer.CHECKPOINT_EVERY_S = 0.0
+config = load_experiments(Path(sys.argv[1])).resolve("iac", "coin2", {"steps": 1500, "eval_every": 500, "eval_episodes": 2})
+updates = iter(range(100))
+
+def full_after_seven_updates():
+    if next(updates) == 7:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (150_000, resource.RLIM_INFINITY))
+    return False
+
+try:
+    trainer.train_group([config], Database(sys.argv[2]), checkpoints=True, stop=full_after_seven_updates)
+except CheckpointError as err:
+    print(err)
+"""
+
+
+def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: Path) -> None:
+    path = tmp_path / "r.db"
+    out = subprocess.run([sys.executable, "-c", FULL_DISK, str(REPO / "experiments.toml"), url(path)],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    assert "the previous file stays in force" in out.stdout and "File too large" in out.stdout, out.stdout
+    checkpoints = list((tmp_path / "checkpoints").iterdir())
+    assert [p.suffix for p in checkpoints] == [".pt"], "no temporary file is left to fill the disk"
+    assert torch.load(checkpoints[0], weights_only=True)["trainer"]["steps"] == 500
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select status, error like '%stays in force%' from runs").fetchall() == [("interrupted", 1)]
+    assert invoke("resume", "1", "--db", url(path)).exit_code == 0  # once there is room again
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select step from evaluations order by step").fetchall() == [(500,), (1000,), (1500,)]
