@@ -78,13 +78,14 @@ class _ReluChain(torch.autograd.Function):
         grad = grad.contiguous()
         for c in _chunks(inputs[0], weights):
             d = grad[c]
+            ones = d.new_ones(d.shape[0], 1, d.shape[1])
             for i in reversed(range(layers)):
                 a = inputs[i][c]
                 if d.shape[-1] < a.shape[-1]:
                     weight_grads[i][c] = torch.bmm(d.transpose(1, 2), a).transpose(1, 2)
                 else:
                     torch.bmm(a.transpose(1, 2), d, out=weight_grads[i][c])
-                torch.sum(d, 1, keepdim=True, out=bias_grads[i][c])
+                torch.bmm(ones, d, out=bias_grads[i][c])  # a sum over samples that rounds alike in any chunk
                 if i > 0 or input_grad is not None:
                     d = torch.bmm(d, weights[i][c].transpose(1, 2))
                     if i > 0:

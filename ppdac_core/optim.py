@@ -23,12 +23,24 @@ warnings.filterwarnings("ignore", message="grad and param do not obey the gradie
 views of `FlatParameters` are such gradients on purpose."""
 
 
+ROW_ALIGN = 64
+"""Each member's row of a flat buffer is padded with zeros to a multiple of this many floats.
+
+The fused Adam kernel takes a buffer in vectors of up to 16 floats and its
+last few elements one by one, which rounds differently; unpadded, the last
+member's last parameters met the scalar tail alone but the vector loop in a
+stack, and a run drifted from itself stacked. Padded, every parameter sits in
+the same vector lane whatever the stack, and the tail holds only zeros, which
+stay zero (no gradient, no step).
+"""
+
+
 class FlatParameters:
     """One network's parameters (leading dimension: the member) as views of one (members, size) buffer.
 
-    Row g of `data` is member g's parameters, in parameter order; `grad` is laid
-    out the same way and every parameter's `.grad` is a view of it, so autograd
-    accumulates straight into it.
+    Row g of `data` is member g's parameters, in parameter order, then zeros up
+    to a multiple of ROW_ALIGN; `grad` is laid out the same way and every
+    parameter's `.grad` is a view of it, so autograd accumulates straight into it.
     """
 
     def __init__(self, network: torch.nn.Module) -> None:
@@ -40,7 +52,11 @@ class FlatParameters:
         which may have replaced the parameter objects)."""
         self.params = list(self.network.parameters())
         members = self.params[0].shape[0]
-        self.data = torch.cat([p.detach().reshape(members, -1) for p in self.params], 1)
+        rows = [p.detach().reshape(members, -1) for p in self.params]
+        self.width = sum(r.shape[1] for r in rows)
+        """Parameters per member, before the padding."""
+        rows.append(rows[0].new_zeros(members, -self.width % ROW_ALIGN))
+        self.data = torch.cat(rows, 1)
         self.grad = torch.zeros_like(self.data)
         self.grads = []
         offset = 0
@@ -126,10 +142,16 @@ class Adam:
         return {"steps": self.steps, "exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq}
 
     def load_state_dict(self, state: dict) -> None:
+        """Moments saved unpadded (before ROW_ALIGN) load into the padded rows' leading columns."""
         saved = state["exp_avg"] + state["exp_avg_sq"]
         mine = self.exp_avg + self.exp_avg_sq
-        if len(saved) != len(mine) or any(a.shape != b.shape for a, b in zip(mine, saved)):
+        widths = [g.width for g in self.groups] * 2
+        if len(saved) != len(mine) or any(
+            a.dim() != 2 or a.shape[0] != b.shape[0] or a.shape[1] not in (width, b.shape[1])
+            for b, a, width in zip(mine, saved, widths)
+        ):
             raise ValueError("optimizer state of another layout")
         self.steps = state["steps"]
-        for m, s in zip(mine, saved):
-            m.copy_(s)
+        for m, s in zip(mine, saved, strict=True):
+            m.zero_()
+            m[:, :s.shape[1]].copy_(s)

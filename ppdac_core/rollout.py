@@ -99,7 +99,8 @@ def nstep_returns(
     ends_before = torch.cumsum(stop, 0) - stop.long()
     discounts = _discounts(steps, gamma, rewards.dtype, rewards.device).view(steps, steps, *([1] * (rewards.dim() - 1)))
     same_segment = ends_before[None] == ends_before[:, None]
-    return (torch.where(same_segment, discounts, 0.0) * a[None]).sum(1)
+    terms = torch.where(same_segment, discounts, 0.0) * a[None]  # [t, k, ...]
+    return terms.movedim(1, -1).contiguous().sum(-1)  # over k in contiguous rows: see `over_samples`
 
 
 @functools.lru_cache(maxsize=16)
@@ -110,9 +111,28 @@ def _discounts(steps: int, gamma: float, dtype: torch.dtype, device: torch.devic
     return torch.where(lag >= 0, gamma ** lag.clamp(min=0).to(dtype), 0.0)
 
 
-def normalise(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
-    """Zero mean, unit std over `dims` (each agent over its own batch)."""
-    return (x - x.mean(dims, keepdim=True)) / (x.std(dims, keepdim=True) + 1e-8)
+def over_samples(x: torch.Tensor) -> torch.Tensor:
+    """(T, B, G, ...) -> (G, ..., T*B): each member's samples as one contiguous row.
+
+    torch reduces over leading dimensions in an order that depends on the
+    size of the trailing ones, so a mean over (T, B) of (T, B, G) rounds
+    differently for 2 members than for 12, and a run's curve would depend on
+    the stack it trained in. A reduction over a contiguous last dimension
+    takes every row the same way whatever the number of rows.
+    """
+    return x.movedim((0, 1), (-2, -1)).reshape(*x.shape[2:], -1).contiguous()
+
+
+def sample_mean(x: torch.Tensor) -> torch.Tensor:
+    """Each member's mean over its (T, B) samples: (T, B, G, ...) -> (G, ...), the same stacked or alone."""
+    return over_samples(x).mean(-1)
+
+
+def normalise(x: torch.Tensor) -> torch.Tensor:
+    """Zero mean, unit std over the (T, B) samples, each member over its own, the same stacked or alone."""
+    rows = over_samples(x)
+    mean, std = rows.mean(-1), rows.std(-1)
+    return (x - mean) / (std + 1e-8)
 
 
 def member_major(x: torch.Tensor) -> torch.Tensor:

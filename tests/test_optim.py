@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from ppdac_core.nets import StackedMLP
-from ppdac_core.optim import Adam
+from ppdac_core.optim import ROW_ALIGN, Adam
 
 
 def test_matches_torch_adam_over_several_steps() -> None:
@@ -31,7 +31,7 @@ def test_flat_buffers_are_the_parameters_and_their_gradients() -> None:
     net = StackedMLP(2, 3, (4,), 2)
     opt = Adam([net], lr=0.1)
     group = opt.groups[0]
-    assert group.data.shape == (2, 3 * 4 + 4 + 4 * 2 + 2)
+    assert group.data.shape == (2, ROW_ALIGN)  # 3 * 4 + 4 + 4 * 2 + 2 = 26 parameters, then zeros
     with torch.no_grad():
         net.net[0].bias[1, 0, 2] = 7.0
     assert group.data[1, 12 + 2] == 7.0
@@ -94,4 +94,32 @@ def test_per_member_clipping_is_torch_clip_grad_norm_of_each_member_alone() -> N
     assert not torch.equal(group.grad[2], before[2])
     for g, (alone, norm) in enumerate(members):
         assert torch.allclose(norms[g], norm, rtol=1e-6, atol=0)
-        assert torch.allclose(group.grad[g], torch.cat([a.grad.reshape(-1) for a in alone]), rtol=1e-6, atol=0)
+        flat = torch.cat([a.grad.reshape(-1) for a in alone])
+        assert torch.allclose(group.grad[g, :len(flat)], flat, rtol=1e-6, atol=0)
+
+
+def test_rows_are_padded_with_zeros_that_adam_never_moves() -> None:
+    """Each member's row ends in zeros up to a multiple of ROW_ALIGN, so no parameter meets the fused kernel's
+    scalar tail in one stack and its vector loop in another; the zeros get no gradient and no step."""
+    torch.manual_seed(0)
+    net = StackedMLP(3, 3, (4,), 2)
+    opt = Adam([net], lr=0.1)
+    group = opt.groups[0]
+    for _ in range(3):
+        opt.zero_grad()
+        net(torch.randn(3, 5, 3)).pow(2).sum().backward()
+        opt.step()
+    assert group.data.shape[1] % ROW_ALIGN == 0
+    assert torch.count_nonzero(group.data[:, 26:]) == 0 and torch.count_nonzero(opt.exp_avg_sq[0][:, 26:]) == 0
+    assert torch.count_nonzero(opt.exp_avg_sq[0][:, :26]) > 0
+
+
+def test_moments_saved_before_the_padding_load_into_the_rows_leading_columns() -> None:
+    net = StackedMLP(2, 3, (4,), 2)
+    opt = Adam([net], lr=0.1)
+    saved = {"steps": 4, "exp_avg": [torch.full((2, 26), 0.5)], "exp_avg_sq": [torch.full((2, 26), 2.0)]}
+    opt.load_state_dict(saved)
+    assert opt.steps == 4
+    assert torch.equal(opt.exp_avg[0][:, :26], saved["exp_avg"][0]) and torch.count_nonzero(opt.exp_avg[0][:, 26:]) == 0
+    with pytest.raises(ValueError, match="another layout"):
+        opt.load_state_dict({"steps": 1, "exp_avg": [torch.ones(2, 25)], "exp_avg_sq": [torch.ones(2, 25)]})

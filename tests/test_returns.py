@@ -54,7 +54,7 @@ def test_envs_and_agents_are_independent() -> None:
 
 def test_normalise_gives_zero_mean_unit_std_per_agent() -> None:
     x = torch.tensor([[[1.0, 10.0]], [[3.0, 30.0]]])  # (T=2, B=1, N=2)
-    out = normalise(x, (0, 1))
+    out = normalise(x)
     assert out[:, 0, 0].tolist() == pytest.approx([-0.70710678, 0.70710678], abs=1e-6)
     assert out[:, 0, 1].tolist() == pytest.approx([-0.70710678, 0.70710678], abs=1e-6)
 

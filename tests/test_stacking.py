@@ -1,6 +1,7 @@
 """Runs stacked into one batched computation give the same results as the same runs alone."""
 
 import numpy as np
+import torch
 import pytest
 
 from ppdac_core import rng
@@ -70,3 +71,43 @@ def test_draws_of_every_site_at_once_are_each_sites_own() -> None:
     assert every.shape == (3, 3, 4)
     for site in range(3):
         np.testing.assert_array_equal(every[:, site], rng.uniform(keys, counters, site=site, shape=(4,)))
+
+
+def advance(trainer: Trainer) -> None:
+    """One iteration of the training loop: collect, let the algorithm observe, update once warmed up."""
+    trainer.collect()
+    rollout = trainer.rollout()
+    trainer.algo.observe(rollout)
+    if trainer.steps >= trainer.configs[0].train.warmup_steps:
+        trainer.algo.update(rollout)
+
+
+def member_state(trainer: Trainer, run: int) -> list[torch.Tensor]:
+    """Run `run`'s slice of every stacked parameter and Adam moment (a module may hold several rows per member)."""
+    algo = trainer.algo
+    tensors = [p.detach() for m in algo.stacked_modules() for p in m.parameters()]
+    tensors += algo.optimizer.exp_avg + algo.optimizer.exp_avg_sq
+    return [t[run * t.shape[0] // algo.runs:(run + 1) * t.shape[0] // algo.runs].clone() for t in tensors]
+
+
+@pytest.mark.parametrize("env", ["coin2", "lbf2"])
+@pytest.mark.parametrize("algo", sorted(VARIANTS))
+def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(
+    algo: str, env: str, experiments: Experiments
+) -> None:
+    """Reductions over samples, the bias gradients and the fused Adam's tail once rounded by stack size and
+    position: stacked runs matched alone for a few thousand steps, then their actions parted (a λ sweep's
+    member differed from itself alone by 0.3 in return at 3·10^5 steps). Every parameter, moment and action
+    must stay equal to the bit, well past the tenth update where the first rounding difference used to show."""
+    extras = [{"lam": 0.1 * k, "zeta": 0.1 * k} if algo == "ppdac" else {} for k in range(6)]
+    configs = [experiments.resolve(algo, env, {"seed": k + 1, "steps": 10**6} | extra) for k, extra in enumerate(extras)]
+    stacked, alone = Trainer(configs), [Trainer([c]) for c in configs]
+    n = stacked.env.num_agents
+    for _ in range(60):
+        advance(stacked)
+        for run, single in enumerate(alone):
+            advance(single)
+            np.testing.assert_array_equal(stacked.buffer.actions[:, :, run * n:(run + 1) * n], single.buffer.actions)
+    for run, single in enumerate(alone):
+        for a, b in zip(member_state(stacked, run), member_state(single, 0), strict=True):
+            assert torch.equal(a, b)

@@ -22,7 +22,7 @@ from torch import nn
 from ppdac_core.config import RunConfig
 from ppdac_core.nets import StackedMLP
 from ppdac_core.optim import Adam
-from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, time_major
+from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, sample_mean, time_major
 
 Metrics = dict[str, torch.Tensor]
 """Diagnostics of one update, each a (G,) tensor of per-member values."""
@@ -123,8 +123,8 @@ class ActorCritic:
         with torch.no_grad():
             next_values = self.values(critic, rollout.next_obs)
         returns = nstep_returns(rewards, next_values, rollout.terminated, rollout.truncated, self.train.gamma)
-        value_loss = (returns - values).pow(2).mean((0, 1))
-        return value_loss, normalise(returns - values.detach(), (0, 1))
+        value_loss = sample_mean((returns - values).pow(2))
+        return value_loss, normalise(returns - values.detach())
 
     def log_probs(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """log π(a|o) and the policy entropy for (T, B, G, D) observations: both (T, B, G)."""
@@ -136,7 +136,7 @@ class ActorCritic:
 
     def policy_loss(self, logp: torch.Tensor, advantages: torch.Tensor, entropy: torch.Tensor) -> torch.Tensor:
         """Per-member −log π · A minus the entropy bonus, averaged over samples: (G,)."""
-        return -(logp * advantages.detach()).mean((0, 1)) - self.train.entropy_coef * entropy.mean((0, 1))
+        return -sample_mean(logp * advantages.detach()) - self.train.entropy_coef * sample_mean(entropy)
 
     def state_dict(self) -> dict:
         """Networks and optimiser state, for checkpoints (tensors and plain values only)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from ppdac_core.algos.base import ActorCritic, Metrics
-from ppdac_core.rollout import Rollout
+from ppdac_core.rollout import Rollout, sample_mean
 
 
 class IAC(ActorCritic):
@@ -15,4 +15,4 @@ class IAC(ActorCritic):
         value_loss, advantages = self.critic_terms(self.critic, rollout, rollout.rewards)
         logp, entropy = self.log_probs(rollout.obs, rollout.actions)
         loss = self.policy_loss(logp, advantages, entropy) + self.train.value_coef * value_loss
-        return loss.sum(), {"value_loss": value_loss.detach(), "entropy": entropy.detach().mean((0, 1))}
+        return loss.sum(), {"value_loss": value_loss.detach(), "entropy": sample_mean(entropy.detach())}

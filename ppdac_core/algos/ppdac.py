@@ -32,7 +32,7 @@ from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
 from ppdac_core.nets import StackedMLP
 from ppdac_core.optim import Adam
 from ppdac_core.privacy import composed_epsilon, epsilon, randomized_response
-from ppdac_core.rollout import Rollout, member_major, time_major
+from ppdac_core.rollout import Rollout, member_major, sample_mean, time_major
 from ppdac_core.server import TrajectoryServer
 
 
@@ -213,8 +213,8 @@ class PPDAC(ActorCritic):
         return loss.sum(), {
             "value_loss": local_loss.detach(),
             "coop_value_loss": coop_loss.detach(),
-            "coop_reward": coop_rewards.mean((0, 1)),
-            "entropy": entropy.detach().mean((0, 1)),
+            "coop_reward": sample_mean(coop_rewards),
+            "entropy": sample_mean(entropy.detach()),
         }
 
     def state_dict(self) -> dict:

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from ppdac_core.algos.base import ActorCritic, Metrics
-from ppdac_core.rollout import Rollout, normalise, nstep_returns
+from ppdac_core.rollout import Rollout, normalise, nstep_returns, sample_mean
 
 
 class SEAC(ActorCritic):
@@ -49,13 +49,13 @@ class SEAC(ActorCritic):
         own_index = members % n
         behaviour = logp.detach()[:, :, members, own_index]  # π_k(a^k|o^k), (T, B, G)
         ratio = (logp.detach() - self.within_run(behaviour)).exp()
-        advantages = normalise(returns - values.detach(), (0, 1))
-        policy = (-(ratio * logp * advantages).mean((0, 1)) * weights).sum(-1)
-        value = ((ratio * (returns - values).pow(2)).mean((0, 1)) * weights).sum(-1)
-        entropy = -(logp_all.exp() * logp_all).sum(-1)[:, :, members, own_index].mean((0, 1))
+        advantages = normalise(returns - values.detach())
+        policy = (-sample_mean(ratio * logp * advantages) * weights).sum(-1)
+        value = (sample_mean(ratio * (returns - values).pow(2)) * weights).sum(-1)
+        entropy = sample_mean(-(logp_all.exp() * logp_all).sum(-1)[:, :, members, own_index])
         loss = policy + self.train.value_coef * value - self.train.entropy_coef * entropy
         return loss.sum(), {
             "value_loss": value.detach(),
             "entropy": entropy.detach(),
-            "importance_weight": ratio.mean((0, 1, 3)),
+            "importance_weight": sample_mean(ratio).mean(-1),
         }
