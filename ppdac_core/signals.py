@@ -50,13 +50,15 @@ def stop_on_signals(request: StopRequest | None = None) -> Iterator[StopRequest]
             signal.signal(sig, handler)
 
 
-def stop_when_orphaned(request: StopRequest, then: Callable[[], None], every_s: float = 0.5) -> None:
-    """Once this process's parent is gone, ask `request` to stop and call `then`, from a daemon thread.
+def stop_when_orphaned(request: StopRequest, then: Callable[[], None], parent: int, every_s: float = 0.5) -> None:
+    """Once this process's parent (`parent`, as the parent itself said) is gone, ask `request` to stop and call
+    `then`, from a daemon thread.
 
     A sweep's workers must not train on for hours when the command that
-    started them was killed: this makes them checkpoint, close their runs and exit.
+    started them was killed: this makes them checkpoint, close their runs and
+    exit. The parent's id comes from the parent: read here, a parent killed
+    while the worker started would already have been replaced by init's.
     """
-    parent = os.getppid()
 
     def watch() -> None:
         while os.getppid() == parent:

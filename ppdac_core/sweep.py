@@ -214,11 +214,12 @@ WORKER_BUSY = threading.Lock()
 """Held while a worker trains, so an orphaned worker exits only once its runs are closed."""
 
 
-def init_worker() -> None:
-    """Make this worker process stop cleanly (checkpoint, close its runs) when signalled, and exit when orphaned."""
+def init_worker(parent: int) -> None:
+    """Make this worker process stop cleanly (checkpoint, close its runs) when signalled, and exit when orphaned
+    from `parent`, the process that started it."""
     for sig in STOP_SIGNALS:
         signal.signal(sig, WORKER_STOP._handle)
-    stop_when_orphaned(WORKER_STOP, then=_exit_when_idle)
+    stop_when_orphaned(WORKER_STOP, then=_exit_when_idle, parent=parent)
 
 
 def _exit_when_idle() -> None:
@@ -288,7 +289,8 @@ def run_local(
     ones to checkpoint and close their runs; it returns when they have.
     """
     context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker,
+                               initargs=(os.getpid(),))
     futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
     pending = set(futures)
 

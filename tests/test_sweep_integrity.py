@@ -7,6 +7,7 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from typer.testing import CliRunner
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
+from ppdac_core.signals import StopRequest, stop_when_orphaned
 from ppdac_core.sweep import find_or_create, pack, run_job
 from tests.conftest import REPO
 
@@ -201,3 +203,42 @@ def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path)
         errors = [p.communicate(timeout=60)[1] for p in processes]
         assert [p.returncode for p in processes] == [0] * 6, errors
     assert query(f"{tmp_path}/new0.db", "select value from meta where key = 'schema_version'") == [(str(SCHEMA_VERSION),)]
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is `pid`, from /proc."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return found
+
+
+def test_workers_of_a_sweep_killed_while_they_start_exit_too(db_url: str, tmp_path: Path) -> None:
+    """The parent's id once came from the worker, which a parent dead before the worker's start read as init's."""
+    process = start_sweep(db_url, tmp_path, small_evaluations(tmp_path))
+    workers: list[int] = []
+
+    def spawned() -> bool:
+        workers[:] = children(process.pid)
+        return bool(workers)
+
+    try:
+        wait_until(spawned, 60, "a worker to be spawned")
+        process.kill()
+        process.wait(timeout=30)
+        wait_until(lambda: not any(process_alive(pid) for pid in workers), 60, "the orphaned workers to exit")
+    finally:
+        for pid in workers:
+            if process_alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_the_orphan_watcher_fires_for_a_parent_gone_before_it_started() -> None:
+    fired = threading.Event()
+    request = StopRequest()
+    stop_when_orphaned(request, then=fired.set, parent=2**22 + 1, every_s=0.05)  # not this process's parent
+    assert fired.wait(5) and request()
