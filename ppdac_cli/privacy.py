@@ -14,13 +14,11 @@ import typer
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
-from ppdac_core.accounting import DEFAULT_DELTA, NEIGHBOURING, basic_epsilon, pld_epsilon, rdp_epsilon
+from ppdac_core.accounting import DEFAULT_DELTA, MOST_ANSWERS, NEIGHBOURING, basic_epsilon, pld_bound, pld_epsilon, rdp_epsilon
 from ppdac_core.config import load_experiments
-from ppdac_core.privacy import composed_epsilon, epsilon, truthful_probability
+from ppdac_core.privacy import SMALLEST_ZETA, composed_epsilon, epsilon, truthful_probability
 from ppdac_core.storage import Database, Run
 
-MOST_TIMES = 100_000
-"""More answers than any run gives one trajectory; the accountants take seconds at this count."""
 NO_ACCOUNT = {
     "iac": "shares nothing between agents: no privacy cost",
     "seac": "shares raw experience between agents: no privacy guarantee",
@@ -45,10 +43,10 @@ def privacy_eps(
     if not zeta and run_id is None:
         raise fail("give --zeta Z (repeatable) or --run RUN")
     for z in zeta or []:
-        if not 0.0 <= z <= 1.0:
-            raise fail(f"--zeta {z:g}; allowed: a number in [0, 1]")
-    if times is not None and not 1 <= times <= MOST_TIMES:
-        raise fail(f"--times {times}; allowed: an integer from 1 to {MOST_TIMES:,}")
+        if not (z == 0.0 or SMALLEST_ZETA <= z <= 1.0):
+            raise fail(f"--zeta {z:g}; allowed: 0, or a number from {SMALLEST_ZETA:g} to 1")
+    if times is not None and not 1 <= times <= MOST_ANSWERS:
+        raise fail(f"--times {times}; allowed: an integer from 1 to {MOST_ANSWERS:,}")
     if not 0.0 < delta < 1.0:
         raise fail(f"--delta {delta:g}; allowed: a number in (0, 1)")
     if zeta and times is not None:
@@ -66,11 +64,16 @@ def _print_composed(zetas: list[float], times: int, delta: float) -> None:
     for column in ("ζ", "ε per answer", f"basic: {times}·ε", "tight PLD ε(δ)", "RDP ε(δ)"):
         table.add_column(column, justify="right")
     for z in zetas:
-        table.add_row(f"{z:g}", eps_text(epsilon(z)), eps_text(basic_epsilon(z, times)),
-                      eps_text(pld_epsilon(z, times, delta)), eps_text(rdp_epsilon(z, times, delta)))
+        basic = basic_epsilon(z, times)
+        marked = [eps_text(value) + ("*" if basic <= raw and basic < math.inf and value == basic else "")
+                  for value, raw in ((pld_epsilon(z, times, delta), pld_bound(z, times, delta)),
+                                     (rdp_epsilon(z, times, delta), math.inf))]
+        table.add_row(f"{z:g}", eps_text(epsilon(z)), eps_text(basic), *marked)
     console.print(table)
-    console.print(f"neighbouring datasets: {NEIGHBOURING} (dp-accounting REPLACE_ONE); where ε per answer is large "
-                  f"the tight figure equals the basic one", highlight=False, soft_wrap=True)
+    console.print(f"neighbouring datasets: {NEIGHBOURING} (dp-accounting REPLACE_ONE); * marks where the accountant's "
+                  "own bound was not below basic composition's k·ε, which is shown instead: ε per answer large "
+                  "(the tight figure then equals it), or so small that the PLD's discretisation exceeds it",
+                  highlight=False, soft_wrap=True)
 
 
 def eps_text(value: float | None) -> str:

@@ -29,14 +29,17 @@ ACCOUNTANTS = ("pld", "rdp", "basic")
 """How a budget is charged: the tight privacy-loss distribution, Rényi DP, or basic composition."""
 BUCKETS = 3
 """The answers 0, 0.5 and 1."""
+MOST_ANSWERS = 4096
+"""The most answers about one trajectory the accountants compose: the PLD's self-composition takes 8 s at
+this count and grows with it (85 s at 30,000). A run ranks its most-ranked trajectory a few dozen times."""
 
 
 def _trivial(zeta: float, times: int, delta: float) -> float | None:
     """The ε of the cases no accountant is needed for (no answer, pure noise, no noise); None otherwise."""
     if not 0.0 <= zeta <= 1.0:
         raise ValueError(f"zeta = {zeta}; allowed: a number in [0, 1]")
-    if times < 0:
-        raise ValueError(f"times = {times}; allowed: an integer >= 0")
+    if not 0 <= times <= MOST_ANSWERS:
+        raise ValueError(f"times = {times}; allowed: an integer from 0 to {MOST_ANSWERS:,}")
     if not 0.0 < delta < 1.0:
         raise ValueError(f"delta = {delta}; allowed: a number in (0, 1)")
     if times == 0 or zeta == 1.0:
@@ -49,23 +52,35 @@ def basic_epsilon(zeta: float, times: int) -> float:
     return 0.0 if times == 0 else times * epsilon(zeta)
 
 
-@functools.lru_cache(maxsize=4096)
 def pld_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
-    """The tight ε(δ) of `times` answers, from the privacy-loss distribution of randomized response."""
+    """The tight ε(δ) of `times` answers, from the privacy-loss distribution of randomized response.
+
+    The smaller of it and basic composition's k·ε: both bound the true ε, and where one answer's ε is tiny the
+    PLD's discretisation (1e-4 per answer) lies above k·ε.
+    """
+    return min(pld_bound(zeta, times, delta), basic_epsilon(zeta, times))
+
+
+@functools.lru_cache(maxsize=4096)
+def pld_bound(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
+    """The PLD accountant's own ε(δ); basic composition's where ζ is too small for it to represent."""
     trivial = _trivial(zeta, times, delta)
     if trivial is not None:
         return trivial
     from dp_accounting.pld import privacy_loss_distribution
 
-    pld = privacy_loss_distribution.from_randomized_response(zeta, BUCKETS)
-    return float(pld.self_compose(times).get_epsilon_for_delta(delta)) if times > 1 else float(
-        pld.get_epsilon_for_delta(delta)
-    )
+    try:
+        pld = privacy_loss_distribution.from_randomized_response(zeta, BUCKETS)
+        return float(pld.self_compose(times).get_epsilon_for_delta(delta)) if times > 1 else float(
+            pld.get_epsilon_for_delta(delta)
+        )
+    except (ValueError, OverflowError):  # log(ζ / 3) underflows: the loss is beyond any float discretisation
+        return basic_epsilon(zeta, times)
 
 
 @functools.lru_cache(maxsize=4096)
 def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
-    """ε(δ) of `times` answers by the Rényi accountant (a looser bound, for comparison)."""
+    """ε(δ) of `times` answers by the Rényi accountant (a looser bound, for comparison), at most k·ε."""
     trivial = _trivial(zeta, times, delta)
     if trivial is not None:
         return trivial
@@ -73,10 +88,14 @@ def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     from dp_accounting import rdp
 
     accountant = rdp.RdpAccountant(neighboring_relation=dp_accounting.NeighboringRelation.REPLACE_ONE)
-    accountant.compose(dp_accounting.SelfComposedDpEvent(
-        dp_accounting.RandomizedResponseDpEvent(noise_parameter=zeta, num_buckets=BUCKETS), times
-    ))
-    return float(accountant.get_epsilon(delta))
+    try:
+        accountant.compose(dp_accounting.SelfComposedDpEvent(
+            dp_accounting.RandomizedResponseDpEvent(noise_parameter=zeta, num_buckets=BUCKETS), times
+        ))
+        bound = float(accountant.get_epsilon(delta))
+    except (ValueError, OverflowError):
+        bound = math.inf
+    return min(bound, basic_epsilon(zeta, times))
 
 
 def spent(accountant: str, zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
@@ -89,18 +108,27 @@ def spent(accountant: str, zeta: float, times: int, delta: float = DEFAULT_DELTA
 def most_answers_within(
     zeta: float, budget: float, delta: float = DEFAULT_DELTA, accountant: str = "pld"
 ) -> int | float:
-    """The most answers about one trajectory whose ε under `accountant` stays within `budget` (∞ where all do)."""
+    """The most answers about one trajectory whose ε under `accountant` stays within `budget` (∞ where all do).
+
+    ∞ also where MOST_ANSWERS answers stay within it: no run ranks one trajectory that often. Basic
+    composition bounds every accountant's ε from above (randomized response is pure ε-DP), so a budget it
+    already covers is settled without the PLD's slow self-compositions.
+    """
     if accountant not in ACCOUNTANTS:
         raise ValueError(f"accountant = {accountant!r}; allowed: {', '.join(ACCOUNTANTS)}")
     if zeta == 1.0 or budget == math.inf:
         return math.inf
     if zeta == 0.0:
         return 0
+    if basic_epsilon(zeta, MOST_ANSWERS) <= budget:
+        return math.inf
     low, high = 0, 1
     while spent(accountant, zeta, high, delta) <= budget:
         low, high = high, high * 2
-        if high > 2**20:
-            return math.inf
+        if high > MOST_ANSWERS:
+            if spent(accountant, zeta, MOST_ANSWERS, delta) <= budget:
+                return math.inf
+            high = MOST_ANSWERS
     while high - low > 1:
         middle = (low + high) // 2
         low, high = (middle, high) if spent(accountant, zeta, middle, delta) <= budget else (low, middle)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Literal, Union
 
 from ppdac_core import lbf_layout
+from ppdac_core.privacy import SMALLEST_ZETA
 
 ALGORITHMS = ("iac", "seac", "ppdac")
 EFFECTS = ("coin", "bomb", "star", "nothing")
@@ -61,6 +62,11 @@ def non_negative(value: Any) -> bool:
 
 def unit_interval(value: Any) -> bool:
     return 0.0 <= value <= 1.0
+
+
+def zeta_value(value: Any) -> bool:
+    """0 (no noise) or a probability the accountants can represent (see privacy.SMALLEST_ZETA)."""
+    return value == 0.0 or SMALLEST_ZETA <= value <= 1.0
 
 
 @dataclass(frozen=True)
@@ -244,7 +250,7 @@ class PPDACConfig:
 
     lam: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
     """Cooperation factor λ weighting the cooperation advantage."""
-    zeta: float = field(default=0.0, metadata=check(unit_interval, "a number in [0, 1]"))
+    zeta: float = field(default=0.0, metadata=check(zeta_value, f"0, or a number from {SMALLEST_ZETA:g} to 1"))
     """Randomized-response probability ζ."""
     rho: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
     """Similarity threshold ρ below which two trajectories tie."""

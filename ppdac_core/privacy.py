@@ -19,11 +19,15 @@ ANSWERS = (0.0, 0.5, 1.0)
 """0: the first trajectory is preferred, 1: the second, 0.5: they are alike."""
 
 
+SMALLEST_ZETA = 1e-300
+"""The least ζ above 0 the accountants take: below it dp-accounting's PLD of one answer is ∞ and its RDP bound 0."""
+
+
 def epsilon(zeta: float) -> float:
     """Per-ranking ε of randomized response with probability ζ; ∞ for ζ = 0 (no privacy)."""
     if not 0.0 <= zeta <= 1.0:
         raise ValueError(f"zeta = {zeta}; allowed: a number in [0, 1]")
-    return math.inf if zeta == 0 else math.log((3 - 2 * zeta) / zeta)
+    return math.inf if zeta == 0 else math.log(3 - 2 * zeta) - math.log(zeta)  # the quotient overflows below 1e-308
 
 
 def truthful_probability(zeta: float) -> float:

@@ -11,13 +11,14 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core import algos
-from ppdac_core.accounting import basic_epsilon, most_answers_within, pld_epsilon, rdp_epsilon
+from ppdac_core.accounting import MOST_ANSWERS, basic_epsilon, most_answers_within, pld_bound, pld_epsilon, rdp_epsilon
 from ppdac_core.audit import audit, clopper_pearson
 from ppdac_core.config import ConfigError, Experiments, group_key
-from ppdac_core.privacy import epsilon
+from ppdac_core.privacy import SMALLEST_ZETA, epsilon
 from ppdac_core.server import TrajectoryServer
 from ppdac_core.storage import Database
 from ppdac_core.trainer import train_group
+from tests.conftest import invoke, refused
 
 runner = CliRunner()
 dp_accounting = pytest.importorskip("dp_accounting")
@@ -180,3 +181,42 @@ def test_the_budget_is_charged_by_the_chosen_accountant(experiments: Experiments
     assert most_answers_within(0.8, 10.0, accountant="pld") >= most_answers_within(0.8, 10.0, accountant="rdp") >= 17
     with pytest.raises(ConfigError, match="accountant = 'exact'; allowed"):
         experiments.resolve("ppdac", "coin2", {"accountant": "exact"})
+
+
+def test_the_smallest_zeta_still_has_a_finite_epsilon() -> None:
+    """(3 − 2ζ)/ζ overflows below about 1e-308: the logarithm of the quotient read ∞ for a finite ε."""
+    assert epsilon(5e-324) == pytest.approx(math.log(3) - math.log(5e-324))
+    assert math.isfinite(epsilon(SMALLEST_ZETA))
+
+
+def test_no_accountant_prints_more_than_basic_composition() -> None:
+    """Near ζ = 1 one answer's ε is 3e-10 and the PLD's discretisation alone gave 0.15 for 4,096 of them."""
+    raw = pld_bound(0.9999999999, MOST_ANSWERS)
+    basic = basic_epsilon(0.9999999999, MOST_ANSWERS)
+    assert raw > basic and pld_epsilon(0.9999999999, MOST_ANSWERS) == basic
+    assert pld_epsilon(0.4, 100) == pld_bound(0.4, 100) < basic_epsilon(0.4, 100)
+
+
+def test_a_huge_budget_is_settled_without_composing_thousands_of_answers() -> None:
+    pld_bound.cache_clear()
+    assert most_answers_within(0.4, 1e9) == math.inf
+    assert pld_bound.cache_info().currsize == 0, "basic composition settles it"
+    most = most_answers_within(0.4, 30.0)
+    assert pld_bound.cache_info().currsize < 12, "a doubling then a bisection of small counts"
+    assert most == max(times for times in range(1, 40) if pld_epsilon(0.4, times) <= 30.0)
+
+
+@pytest.mark.parametrize(("args", "expected"), [
+    (["--zeta", "5e-324"], "--zeta 4.94066e-324; allowed: 0, or a number from 1e-300 to 1"),
+    (["--zeta", "0.4", "--times", "4097"], "--times 4097; allowed: an integer from 1 to 4,096"),
+])
+def test_privacy_figures_beyond_the_accountants_are_refused(args: list[str], expected: str) -> None:
+    refused(invoke("privacy-eps", *args), expected)
+
+
+def test_privacy_figures_at_the_edges_are_finite_and_marked() -> None:
+    result = invoke("privacy-eps", "--zeta", "1e-300", "--zeta", "0.9999999999", "--times", "50")
+    assert result.exit_code == 0 and "Traceback" not in result.output
+    rows = [line for line in result.stdout.splitlines() if line.startswith("│")]
+    assert len(rows) == 2 and not any("∞" in row for row in rows)
+    assert all("*" in row for row in rows), "each shows basic composition where it is the smaller, and says so"

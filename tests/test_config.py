@@ -78,7 +78,7 @@ def test_user_defined_coin_setting_needs_no_code(tmp_path: Path) -> None:
         (MINIMAL.replace('kind = "coin"', 'kind = "maze"'), "envs.tiny.kind = 'maze'; allowed: coin, lbf"),
         (MINIMAL + "[train]\nlr = -1\n", "train.lr = -1; allowed: a number > 0"),
         (MINIMAL + "[algos.dqn]\n", "unknown algorithm [algos.dqn]"),
-        (MINIMAL + "[algos.ppdac]\nzeta = 1.5\n", "algos.ppdac.zeta = 1.5; allowed: a number in [0, 1]"),
+        (MINIMAL + "[algos.ppdac]\nzeta = 1.5\n", "algos.ppdac.zeta = 1.5; allowed: 0, or a number from 1e-300 to 1"),
         ("[envs\n", "not valid TOML"),
     ],
 )
@@ -100,7 +100,7 @@ def test_bad_files_give_one_line_errors_naming_file_and_key(tmp_path: Path, text
         ("iac", "tiny", {"steps": 0}, "steps = 0; allowed: an integer >= 1"),
         ("iac", "tiny", {"nope": 1}, "--set nope: unknown key"),
         ("iac", "tiny", {"env.nope": 1}, "--set env.nope: unknown key 'nope'"),
-        ("ppdac", "tiny", {"zeta": -0.1}, "zeta = -0.1; allowed: a number in [0, 1]"),
+        ("ppdac", "tiny", {"zeta": -0.1}, "zeta = -0.1; allowed: 0, or a number from 1e-300 to 1"),
     ],
 )
 def test_bad_overrides(tmp_path: Path, algo: str, env: str, overrides: dict, expected: str) -> None:
