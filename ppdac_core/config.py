@@ -646,8 +646,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
 
 
 def default_experiments_path() -> Path:
-    """`$PPDAC_EXPERIMENTS`, else ./experiments.toml, else the one beside the package."""
-    if "PPDAC_EXPERIMENTS" in os.environ:
+    """`$PPDAC_EXPERIMENTS` (unless empty), else ./experiments.toml, else the one beside the package."""
+    if os.environ.get("PPDAC_EXPERIMENTS"):
         return Path(os.environ["PPDAC_EXPERIMENTS"])
     local = Path("experiments.toml")
     if local.exists():
@@ -655,11 +655,22 @@ def default_experiments_path() -> Path:
     return Path(__file__).resolve().parents[1] / "experiments.toml"
 
 
+MAX_CONFIG_BYTES = 2**20
+"""The largest experiments.toml read: the bundled one is 5 KB."""
+
+
 def load_experiments(path: Path | None = None) -> Experiments:
     """Read and validate experiments.toml; every problem is a one-line ConfigError."""
+    from_env = path is None and bool(os.environ.get("PPDAC_EXPERIMENTS"))
     path = path or default_experiments_path()
-    where = str(path)
+    where = f"PPDAC_EXPERIMENTS={str(path)!r}" if from_env else str(path)
     try:
+        if not path.is_file():  # a FIFO or a device would block, or never end
+            kind = "a folder" if path.is_dir() else "missing" if not path.exists() else "not a regular file"
+            raise ConfigError(f"{where}: cannot read ({kind}); allowed: a TOML file")
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{where}: {path.stat().st_size:,} bytes; allowed: a TOML file of at most "
+                              f"{MAX_CONFIG_BYTES:,} bytes")
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as err:
         raise ConfigError(f"{where}: cannot read ({err.strerror})") from None
