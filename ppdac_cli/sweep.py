@@ -33,7 +33,7 @@ from ppdac_cli.common import (
 from ppdac_cli.plot import select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_core.config import (
-    MOST_PROCESSES, MOST_SEEDS, SWEEP_PARAMS, ConfigError, Experiments, SweepConfig, load_experiments,
+    MOST_PROCESSES, MOST_RUNS, MOST_SEEDS, SWEEP_PARAMS, ConfigError, Experiments, SweepConfig, load_experiments,
 )
 from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label, show
 from ppdac_core.report import summarize
@@ -91,6 +91,7 @@ def sweep(
         spec = sweep_spec(experiments, param, values, grid_params, seeds, env, steps, eval_every)
         check_count("seeds", spec.seeds, MOST_SEEDS)
         check_count("workers", workers, MOST_PROCESSES)
+        check_plan_size(spec)
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         check_device(device)
@@ -226,6 +227,17 @@ def execute_plan(
         return (f"{len(taken) + plan.elsewhere} runs are being trained by another process, which records them; "
                 f"run the same command again once it is done to see them all")
     return None
+
+
+def check_plan_size(spec: SweepConfig | GridConfig) -> None:
+    """Refuse, before resolving any run, a sweep or grid of more runs than one command may plan."""
+    if isinstance(spec, GridConfig):
+        points, what = math.prod(len(values) for _, values in spec.axes), "points"
+    else:
+        points, what = len(spec.values), "values"
+    if points * spec.seeds > MOST_RUNS:
+        raise ConfigError(f"{points:,} {what} x {spec.seeds} seeds = {points * spec.seeds:,} runs; allowed: at most "
+                          f"{MOST_RUNS:,} runs in one command (split it into several)")
 
 
 def sweeps(db: DbOption = DEFAULT_DB) -> None:

@@ -32,6 +32,12 @@ NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 """Preset names: they become file names (figures, CSVs), so no separators, no leading dot."""
 MOST_SEEDS = 1000
 """Seeds per value of a sweep or curve of a figure: each is a run, resolved before the first write."""
+MOST_RUNS = 2000
+"""Runs one sweep, grid or figure may plan: each is resolved, checked and recorded before the first trains
+(a grid of 10^4 points x 3 seeds planned for minutes), and at most MOST_STACK of them share a job."""
+MOST_STACK = 16
+"""Runs stacked into one job: a stack's memory and checkpoint grow with it (1,000 stacked runs made 1.9 GB
+checkpoints), and two processes of 8 are where a sweep's speed levels off."""
 MOST_PROCESSES = 1024
 """Workers, processes or threads one command starts: beyond any machine, and a pool must be able to hold them."""
 BombRule = Literal["block", "penalty"]

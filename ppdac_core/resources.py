@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
-from ppdac_core.config import CoinEnvConfig, ConfigError, EnvConfig, PPDACConfig, RunConfig
+from ppdac_core.config import MOST_STACK, CoinEnvConfig, ConfigError, EnvConfig, PPDACConfig, RunConfig, group_key
 
 FLOAT = 4
 """Bytes of a float32 (observations, rewards, weights)."""
@@ -93,18 +93,25 @@ def available_memory() -> int | None:
 def check_memory(configs: Sequence[RunConfig], workers: int = 1) -> None:
     """Refuse, with the estimate and what is available, runs that cannot fit in memory.
 
-    The runs are trained `workers` at a time, so the largest of them, that many
-    times over, must fit in what the machine has available now.
+    The runs are trained `workers` jobs at a time, each a stack of up to
+    MOST_STACK runs that can share one computation, so the largest such stack,
+    that many times over, must fit in what the machine has available now.
     """
     available = available_memory()
     if available is None or not configs:
         return
+    groups: dict[str, list[RunConfig]] = {}
+    for c in configs:
+        groups.setdefault(group_key(c), []).append(c)
+    stacks = [group[:MOST_STACK] for group in groups.values()]
     parallel = min(workers, len(configs))
-    config, parts = max(((c, memory_parts([c])) for c in configs), key=lambda item: sum(item[1].values()))
+    stack, parts = max(((s, memory_parts(s)) for s in stacks), key=lambda item: sum(item[1].values()))
+    config = stack[0]
     need = parallel * sum(parts.values())
     if need > available:
         part, size = max(parts.items(), key=lambda item: item[1])
-        largest = f"{part}: {_gib(size)}" + (f" per run, {parallel} runs at once" if parallel > 1 else "")
+        per = f" per stack of {len(stack)} runs" if len(stack) > 1 else " per run"
+        largest = f"{part}: {_gib(size)}" + (f"{per}, {parallel} at once" if parallel > 1 or len(stack) > 1 else "")
         raise ConfigError(
             f"{config.algo} on {config.env_name} ({_setting(config.env)}) needs about {_gib(need)} of memory "
             f"({largest}); this machine has {_gib(available)} available; "

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import multiprocessing
 import os
 import signal
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import select
 
-from ppdac_core.config import Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
+from ppdac_core.config import MOST_STACK, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
 from ppdac_core.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
 from ppdac_core.storage import CheckpointError, Database, Run, RunsTaken, Sweep, lock
 
@@ -204,8 +205,15 @@ def pack(pending: Sequence[tuple[float, RunConfig]], workers: int, stack: bool =
         jobs.remove(largest)
         half = (len(largest) + 1) // 2
         jobs += [largest[:half], largest[half:]]
+    jobs = [part for job in jobs for part in _at_most(job, MOST_STACK)]
     jobs.sort(key=cost, reverse=True)
     return tuple(Job(configs=tuple(c.to_json() for _, c in job), values=tuple(v for v, _ in job)) for job in jobs)
+
+
+def _at_most(job: list[tuple[float, RunConfig]], size: int) -> list[list[tuple[float, RunConfig]]]:
+    """`job` in near-equal consecutive parts of at most `size` runs."""
+    parts = math.ceil(len(job) / size)
+    return [job[len(job) * i // parts:len(job) * (i + 1) // parts] for i in range(parts)]
 
 
 WORKER_STOP = StopRequest()

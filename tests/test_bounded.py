@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from ppdac_core.config import MOST_STACK, ConfigError, Experiments
+from ppdac_core.sweep import pack
 from tests.conftest import invoke, refused
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "100"]
@@ -35,3 +37,32 @@ def test_configuration_from_the_environment_is_named_and_an_empty_one_ignored(
     refused(invoke("envs"), "PPDAC_EXPERIMENTS='no-such.toml': cannot read (missing)")
     monkeypatch.setenv("PPDAC_EXPERIMENTS", "")  # was read as ".", a folder
     assert invoke("envs").exit_code == 0
+
+
+def test_a_grid_beyond_what_one_command_may_plan_is_refused_before_resolving_a_run(tmp_path: Path) -> None:
+    """10^4 points x 3 seeds planned for minutes before the first run; the size is known from the axes alone."""
+    values = ",".join(str(i / 1000) for i in range(1000))
+    result = invoke("sweep", "grid", "--param", f"lam={values}", "--param", "zeta=0,0.2,0.4", "--steps", "2000",
+                    "--db", f"sqlite:///{tmp_path / 'g.db'}")
+    refused(result, "3,000 points x 3 seeds = 9,000 runs; allowed: at most 2,000 runs in one command")
+    assert not (tmp_path / "g.db").exists()
+
+
+def test_no_job_stacks_more_than_its_limit(experiments: Experiments) -> None:
+    """1,000 stackable runs went to one worker as one stack, which the memory check counted as one run."""
+    wanted = [(0.0, experiments.resolve("ppdac", "coin2", {"seed": seed})) for seed in range(1, 41)]
+    jobs = pack(wanted, workers=1)
+    assert [len(job.configs) for job in jobs] == [14, 13, 13]
+    assert sorted(c for job in jobs for c in job.configs) == sorted(c.to_json() for _, c in wanted)
+
+
+def test_the_memory_check_counts_a_whole_stack(experiments: Experiments, monkeypatch: pytest.MonkeyPatch) -> None:
+    import ppdac_core.resources as resources
+
+    configs = [experiments.resolve("ppdac", "coin2", {"seed": seed}) for seed in range(1, 41)]
+    one = sum(resources.memory_parts(configs[:1]).values())
+    stack = sum(resources.memory_parts(configs[:MOST_STACK]).values())
+    monkeypatch.setattr(resources, "available_memory", lambda: (one + stack) // 2)
+    resources.check_memory(configs[:1])
+    with pytest.raises(ConfigError, match=f"per stack of {MOST_STACK} runs"):
+        resources.check_memory(configs)

@@ -45,7 +45,7 @@ def test_axes_that_cannot_be_a_grid_are_refused(texts: list[str], message: str) 
 def test_unknown_parameters_and_bad_values_are_refused_before_anything_is_written(experiments: Experiments) -> None:
     with pytest.raises(ConfigError, match="--param zet: unknown key for ppdac; allowed: .*zeta"):
         grid_configs(experiments, grid("zet=0,1"))
-    with pytest.raises(ConfigError, match=r"--param at lam=0, zeta=2: zeta = 2.0; allowed: a number in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"--param at lam=0, zeta=2: zeta = 2.0; allowed: 0, or a number from 1e-300 to 1"):
         grid_configs(experiments, grid("lam=0,1", "zeta=0,2"))
 
 
