@@ -22,7 +22,7 @@ def protected_files(url: str) -> list[Path]:
     """The database file with its journal files (existing or not) and every file in its checkpoint and policy folders."""
     try:
         path = sqlite_file(url)
-    except ArgumentError:
+    except (ArgumentError, ValueError):
         return []
     files = [] if path is None else [path, *(path.with_name(path.name + s) for s in JOURNAL_SUFFIXES)]
     checkpoints = checkpoint_dir_for(url)

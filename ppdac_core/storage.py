@@ -803,13 +803,20 @@ def _finite(value: float) -> float | None:
     return None if value == float("inf") else value
 
 
+SECRET_KEYS = re.compile(r"(?i)([?&](?:password|passwd|pwd|secret|token|sslpassword)=)[^&]*")
+
+
 def display_url(url: str) -> str:
-    """`url` as printed anywhere: its password masked, also where SQLAlchemy cannot parse it."""
-    try:
-        parsed = make_url(url)
-        return url if parsed.password is None else parsed.render_as_string(hide_password=True)
-    except ArgumentError:
-        return re.sub(r"(://[^/@]*?:)[^/@]*@", r"\1***@", url)
+    """`url` as printed anywhere: the password masked, whether after the user name (even one holding `@`, up to
+    the last `@` before the host) or in the query string, also where SQLAlchemy cannot parse the URL."""
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        return SECRET_KEYS.sub(r"\1***", url)
+    authority, slash, tail = rest.partition("/")
+    user, at, host = authority.rpartition("@")
+    if at and ":" in user:
+        authority = f"{user.split(':', 1)[0]}:***@{host}"
+    return SECRET_KEYS.sub(r"\1***", f"{scheme}://{authority}{slash}{tail}")
 
 
 def _engine(url: str, create: bool, readonly: bool = False) -> Engine:
@@ -821,11 +828,15 @@ def _engine(url: str, create: bool, readonly: bool = False) -> Engine:
     shown = display_url(url)
     try:
         parsed = make_url(url)
-    except ArgumentError:
-        raise DatabaseError(f"--db {shown!r} is not a database URL; e.g. sqlite:///results/ppdac.db") from None
+    except (ArgumentError, ValueError) as err:  # ValueError: a port that is not a number
+        reason = "" if isinstance(err, ArgumentError) else f" ({first_line(err)})"
+        raise DatabaseError(f"--db {shown!r} is not a database URL{reason}; e.g. sqlite:///results/ppdac.db") from None
     try:
         if parsed.get_backend_name() == "sqlite":
             path = sqlite_file(url)
+            if path is not None and (path.is_dir() or not path.name):
+                raise DatabaseError(f"--db {shown!r} names a folder; allowed: a database file in it, "
+                                    "e.g. sqlite:///results/ppdac.db")
             if path is not None and not create and not path.exists():
                 raise DatabaseError(
                     f"--db {shown!r}: no database at {path}; allowed: an existing ppdac database "

@@ -66,3 +66,23 @@ def test_the_memory_check_counts_a_whole_stack(experiments: Experiments, monkeyp
     resources.check_memory(configs[:1])
     with pytest.raises(ConfigError, match=f"per stack of {MOST_STACK} runs"):
         resources.check_memory(configs)
+
+
+@pytest.mark.parametrize(("url", "shown", "hidden"), [
+    ("postgresql://u:pa@ss@localhost/db", "postgresql://u:***@localhost/db", "ss"),
+    ("postgresql://localhost/db?password=hunter2&sslmode=require", "password=***&sslmode=require", "hunter2"),
+    ("mysql://u:secret@localhost:abc/db", "mysql://u:***@localhost:abc/db", "secret"),
+])
+def test_passwords_never_show_in_any_part_of_a_url(url: str, shown: str, hidden: str) -> None:
+    result = invoke("runs", "--db", url)
+    refused(result, shown)
+    assert hidden not in result.stderr.replace(shown, "")
+
+
+@pytest.mark.parametrize(("url", "expected"), [
+    ("mysql://u@localhost:abc/db", "is not a database URL (invalid literal"),
+    ("sqlite:////", "names a folder"),
+])
+def test_malformed_urls_are_one_line(url: str, expected: str) -> None:
+    refused(invoke("runs", "--db", url), expected)
+    refused(invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "100", "--db", url), expected)
