@@ -7,8 +7,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import ConfigOption, DeviceOption, check_count, check_device, console, user_errors
-from ppdac_core.config import MOST_PROCESSES, load_experiments
+from ppdac_cli.common import ConfigOption, DeviceOption, check_count, check_device, console, fail, user_errors
+from ppdac_core.config import MOST_PROCESSES, default_experiments_path, load_experiments
 from ppdac_core.resources import check_memory
 
 
@@ -33,7 +33,10 @@ def bench(
             check_count(name, value, MOST_PROCESSES)
         check_memory([load_experiments(config).resolve(algo, env, {"steps": steps})] * runs, processes)
         check_device(device)
-    result = run_bench(algo, env, runs, steps, repeats, threads, processes, device)
+    try:
+        result = run_bench(algo, env, runs, steps, repeats, threads, processes, device, config or default_experiments_path())
+    except RuntimeError as err:  # a measuring process failed: its last line says why
+        raise fail(str(err)) from None
     if json_:
         typer.echo(result.to_json())
         return

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -63,12 +64,12 @@ class BenchResult:
         return json.dumps(asdict(self), indent=2)
 
 
-def bare_env_speed(env_name: str, copies: int, steps: int) -> float:
+def bare_env_speed(env_name: str, copies: int, steps: int, config: Path | None = None) -> float:
     """Random-action steps per second of `copies` copies of the bare env (median of 3)."""
     from envs import make_vec_env
     from ppdac_core.config import load_experiments
 
-    env = make_vec_env(load_experiments().envs[env_name].env, copies)
+    env = make_vec_env(load_experiments(config).envs[env_name].env, copies)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     actions = [rng.integers(0, env.num_actions, (copies, env.num_agents)) for _ in range(64)]
@@ -82,13 +83,15 @@ def bare_env_speed(env_name: str, copies: int, steps: int) -> float:
 
 
 def child(
-    algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1, device: str = "cpu"
+    algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1, device: str = "cpu",
+    config: Path | None = None,
 ) -> TrainSample:
-    """Train `runs` stacked seeds for `steps` steps each without evaluation; measure it."""
+    """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml)
+    sets them; measure it."""
     from ppdac_core.config import load_experiments
     from ppdac_core.trainer import Trainer, act, action_noise, eval_seed, play_episodes
 
-    experiments = load_experiments()
+    experiments = load_experiments(config)
     configs = [
         experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps})
         for seed in range(1, runs + 1)
@@ -141,8 +144,9 @@ def bench(
     threads: int = 1,
     processes: int = 1,
     device: str = "cpu",
+    config: Path | None = None,
 ) -> BenchResult:
-    """Medians over `repeats` fresh measurements, plus the bare env's speed.
+    """Medians over `repeats` fresh measurements, plus the bare env's speed, all under `config`.
 
     With `processes` > 1 the runs are split over that many concurrent processes
     (as `ppdac sweep --workers` does): speeds add up, CPU time and memory are
@@ -154,7 +158,8 @@ def bench(
         shares = [runs // processes + (p < runs % processes) for p in range(processes)]
         children = [
             subprocess.Popen(
-                [sys.executable, "-m", "ppdac_core.bench", algo, env, str(share), str(steps), repr(launched), str(threads), device],
+                [sys.executable, "-m", "ppdac_core.bench", algo, env, str(share), str(steps), repr(launched), str(threads),
+                 device, str(config.resolve()) if config is not None else ""],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             )
             for share in shares if share > 0
@@ -177,7 +182,7 @@ def bench(
         )
     from ppdac_core.config import load_experiments
 
-    copies = load_experiments().resolve(algo, env).train.num_envs
+    copies = load_experiments(config).resolve(algo, env).train.num_envs
 
     def median(field: str) -> float:
         return statistics.median(getattr(s, field) for s in samples)
@@ -187,13 +192,14 @@ def bench(
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         eval_steps_per_second=median("eval_steps_per_second"),
-        bare_env_steps_per_second=bare_env_speed(env, copies, 5000),
-        bare_env_1024_steps_per_second=bare_env_speed(env, 1024, 200),
+        bare_env_steps_per_second=bare_env_speed(env, copies, 5000, config),
+        bare_env_1024_steps_per_second=bare_env_speed(env, 1024, 200, config),
         samples=[asdict(s) for s in samples],
     )
 
 
 if __name__ == "__main__":
-    algo_, env_, runs_, steps_, launched_, threads_, device_ = sys.argv[1:8]
-    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_), device_)
+    algo_, env_, runs_, steps_, launched_, threads_, device_, config_ = sys.argv[1:9]
+    sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_), device_,
+                   Path(config_) if config_ else None)
     print(json.dumps(asdict(sample)))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 
 from ppdac_core.config import MOST_STACK, ConfigError, Experiments
 from ppdac_core.sweep import pack
-from tests.conftest import invoke, refused
+from tests.conftest import REPO, invoke, refused
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "100"]
 
@@ -86,3 +87,17 @@ def test_passwords_never_show_in_any_part_of_a_url(url: str, shown: str, hidden:
 def test_malformed_urls_are_one_line(url: str, expected: str) -> None:
     refused(invoke("runs", "--db", url), expected)
     refused(invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "100", "--db", url), expected)
+
+
+def test_bench_measures_an_environment_that_only_its_config_file_has(tmp_path: Path) -> None:
+    """The measuring processes reloaded the default experiments.toml: an environment of --config was unknown to
+    them, a traceback, and its network and env sizes were the default's."""
+    text = (REPO / "experiments.toml").read_text()
+    start = text.index("[envs.coin2]")
+    block = text[start:text.index("\n[", start + 1)].replace("[envs.coin2]", "[envs.mine]")
+    config = tmp_path / "mine.toml"
+    config.write_text(f"{text}\n{block}\n")
+    result = invoke("bench", "--algo", "iac", "--env", "mine", "--config", str(config), "--steps", "500",
+                    "--repeats", "1", "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["env"] == "mine"
