@@ -21,7 +21,6 @@ from sqlalchemy.dialects import registry
 from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
 from sqlalchemy.engine import URL
 
-from ppdac_cli.main import app
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
 from tests.conftest import REPO, invoke, refused
 
