@@ -127,6 +127,9 @@ def guarded(command: Command) -> Command:
                 return command(*args, **kwargs)
         except SQLAlchemyError as err:
             raise fail(database_failure(err, kwargs.get("db"))) from None
+        except OSError as err:  # an output that cannot be written: a full device, a folder, no permission
+            where = f" {err.filename}" if err.filename else ""
+            raise fail(f"cannot write{where}: {err.strerror or err}; nothing else was changed") from None
         except ValueError as err:
             if not stored_value_error(err):
                 raise

@@ -267,11 +267,15 @@ def summarize(group: Group, last: int = LAST_EVALUATIONS, estimator: Estimator =
 
 
 def _write_csv(path: Path, header: Sequence[str], rows: Iterable[Sequence[object]]) -> Path:
+    """Write the table; a failed write (a full device) is an OSError that names `path`."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        writer.writerows(rows)
+    try:
+        with path.open("w", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            writer.writerow(header)
+            writer.writerows(rows)
+    except OSError as err:
+        raise OSError(err.errno, err.strerror, str(path)) from None
     return path
 
 

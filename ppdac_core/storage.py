@@ -717,12 +717,27 @@ class Database:
             query = query.where(Run.env == env)
         with self.session() as session:
             if ids is None:
-                return session.scalars(query).all()
-            wanted = sorted(set(ids))
-            return [
-                run for lo in range(0, len(wanted), IDS_PER_QUERY)
-                for run in session.scalars(query.where(Run.id.in_(wanted[lo:lo + IDS_PER_QUERY])))
-            ]
+                found = session.scalars(query).all()
+            else:
+                wanted = sorted(set(ids))
+                found = [
+                    run for lo in range(0, len(wanted), IDS_PER_QUERY)
+                    for run in session.scalars(query.where(Run.id.in_(wanted[lo:lo + IDS_PER_QUERY])))
+                ]
+        if evaluations:
+            self._check_numbers(found)
+        return found
+
+    def _check_numbers(self, runs: Sequence[Run]) -> None:
+        """A one-line DatabaseError for an evaluation whose numbers are not numbers (SQLite keeps any value in
+        any column, and a text there used to end in a traceback deep in a plot)."""
+        for run in runs:
+            for e in run.evaluations:
+                for name in ("step", "episodes", "mean_return", "std_return", "wall_time"):
+                    value = getattr(e, name)
+                    if isinstance(value, bool) or not isinstance(value, (int, float)):
+                        raise DatabaseError(f"database {display_url(self.url)!r}: evaluation {e.id} of run {run.id} "
+                                            f"holds {name} = {str(value)[:40]!r}, not a number; it is damaged")
 
     def last_returns(self) -> dict[int, float]:
         """Each evaluated run's latest mean return, by run id, read without the other evaluations."""
@@ -731,7 +746,13 @@ class Database:
             latest, (Evaluation.run_id == latest.c.run_id) & (Evaluation.step == latest.c.step)
         )
         with self.session() as session:
-            return {run_id: value for run_id, value in session.execute(query)}
+            returns = {run_id: value for run_id, value in session.execute(query)}
+        damaged = next(((i, v) for i, v in returns.items() if isinstance(v, bool) or not isinstance(v, (int, float))),
+                       None)
+        if damaged is not None:
+            raise DatabaseError(f"database {display_url(self.url)!r}: run {damaged[0]}'s latest evaluation holds "
+                                f"mean_return = {str(damaged[1])[:40]!r}, not a number; it is damaged")
+        return returns
 
     def run(self, run_id: int) -> Run:
         """A run with its evaluations loaded; a one-line DatabaseError if there is none."""
@@ -745,7 +766,8 @@ class Database:
                 last = session.scalars(select(Run.id).order_by(Run.id.desc()).limit(1)).first()
                 known = f"runs 1 to {last}" if last else "no runs yet"
                 raise DatabaseError(f"no run {run_id} in {display_url(self.url)}; this database has {known}")
-            return run
+        self._check_numbers([run])
+        return run
 
 
 def _add_missing_columns(engine: Engine, url: str) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sqlite3
 from pathlib import Path
 
 import pytest
@@ -101,3 +102,26 @@ def test_bench_measures_an_environment_that_only_its_config_file_has(tmp_path: P
                     "--repeats", "1", "--json")
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["env"] == "mine"
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here")
+def test_an_output_on_a_full_device_is_one_line(recorded_db: str) -> None:
+    refused(invoke("export", "--out", "/dev/full", "--force", "--db", recorded_db), "cannot write /dev/full",
+            "No space left on device")
+
+
+@pytest.mark.parametrize("command", [["plot"], ["export"], ["show", "1"], ["compare", "run=1", "run=1"]],
+                         ids=lambda c: c[0])
+def test_a_text_where_a_number_belongs_is_named_as_damage(command: list[str], recorded_db: str) -> None:
+    """SQLite keeps any value in any column: a text return ended in a traceback inside a plot or a table."""
+    with sqlite3.connect(recorded_db.removeprefix("sqlite:///")) as raw:
+        raw.execute("update evaluations set mean_return = 'abc' where id = 1")
+    extra = ["--out", str(Path(recorded_db.removeprefix("sqlite:///")).parent / "out")] if command[0] == "plot" else []
+    refused(invoke(*command, *extra, "--db", recorded_db), "evaluation 1 of run 1 holds mean_return = 'abc', not a number")
+
+
+@pytest.fixture
+def recorded_db(tmp_path: Path) -> str:
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    assert invoke(*RUN, "--eval-every", "50", "--db", url).exit_code == 0
+    return url
