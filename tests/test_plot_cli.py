@@ -157,7 +157,7 @@ def test_privacy_eps_table_and_bad_zeta() -> None:
     for bad in ("1.5", "-0.1", "nan"):
         result = invoke("privacy-eps", "--zeta", bad)
         assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1
-        assert "allowed: a number in [0, 1]" in result.output
+        assert "allowed: 0, or a number from 1e-300 to 1" in result.output
     assert invoke("privacy-eps").exit_code == 2
 
 
