@@ -2,6 +2,7 @@
 
 import math
 import os
+import random
 import re
 import signal
 import sqlite3
@@ -225,3 +226,29 @@ def test_checkpoints_are_written_at_the_first_evaluation_then_once_a_minute(
     train_group([config], db, checkpoints=True)
     assert steps == saved_at
     assert [row[0] for row in evaluations(str(tmp_path / "x.db"), 1)] == [500, 1000, 1500, 2000]
+
+
+def test_sigkill_at_seeded_random_moments_then_resume_matches_a_straight_run(
+    experiments: Experiments, db_url: str, tmp_path: Path
+) -> None:
+    """Fault injection: the run and then its resumption are each killed at a moment drawn from a seeded stream
+    (mid-update, mid-evaluation, mid-commit or mid-checkpoint, wherever it falls); the database stays whole
+    and the final curve is the straight run's, every evaluation once."""
+    path = db_url.removeprefix("sqlite:///")
+    moments = random.Random(2026)
+    code = "from ppdac_cli.main import main; main()"
+    process = start_run(db_url, tmp_path)
+    for attempt in range(2):
+        wait_for_evaluations(path, 1 + attempt, process)
+        time.sleep(moments.uniform(0.2, 1.0))  # from 0.2 s: the first checkpoint follows the first evaluation
+        process.kill()
+        process.wait(timeout=30)
+        with sqlite3.connect(path) as raw:
+            assert raw.execute("pragma integrity_check").fetchone() == ("ok",)
+        process = subprocess.Popen([sys.executable, "-c", code, "resume", "1", "--db", db_url], cwd=tmp_path,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output = process.communicate(timeout=120)[0]
+    assert process.returncode == 0, output
+    steps = [row[0] for row in evaluations(path, 1)]
+    assert steps == sorted(set(steps)) == list(range(500, 4001, 500))
+    assert evaluations(path, 1) == straight(experiments, tmp_path)
