@@ -214,8 +214,8 @@ def export(
         export_runs(runs, tensorboard)
         console.print(f"wrote TensorBoard logs of {len(runs)} runs under {tensorboard}", soft_wrap=True, highlight=False)
         return
-    if not out.name or out.is_dir():
-        raise fail(f"--out {str(out)!r} is a folder; allowed: a file name (CSV)")
+    if not out.name:
+        raise fail(f"--out {str(out)!r} names no file; allowed: a file name (CSV)")
     summary = out.with_name(f"{out.stem}-summary.csv")
     for path in (out, summary) if sweep is not None else (out,):
         check_output_file(path, force, db)

@@ -19,6 +19,7 @@ loop of k compositions in the tests).
 from __future__ import annotations
 
 import functools
+import logging
 import math
 
 from ppdac_core.privacy import epsilon
@@ -87,6 +88,7 @@ def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     import dp_accounting
     from dp_accounting import rdp
 
+    logging.getLogger("absl").setLevel(logging.ERROR)  # at extreme ζ it warns once per Rényi order, hundreds of lines
     accountant = rdp.RdpAccountant(neighboring_relation=dp_accounting.NeighboringRelation.REPLACE_ONE)
     try:
         accountant.compose(dp_accounting.SelfComposedDpEvent(

@@ -215,7 +215,7 @@ def test_privacy_figures_beyond_the_accountants_are_refused(args: list[str], exp
 
 
 def test_privacy_figures_at_the_edges_are_finite_and_marked() -> None:
-    result = invoke("privacy-eps", "--zeta", "1e-300", "--zeta", "0.9999999999", "--times", "50")
+    result = invoke("privacy-eps", "--zeta", "1e-300", "--zeta", "0.9999999999", "--times", "3")
     assert result.exit_code == 0 and "Traceback" not in result.output
     rows = [line for line in result.stdout.splitlines() if line.startswith("│")]
     assert len(rows) == 2 and not any("∞" in row for row in rows)

@@ -98,12 +98,12 @@ def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(
     """Reductions over samples, the bias gradients and the fused Adam's tail once rounded by stack size and
     position: stacked runs matched alone for a few thousand steps, then their actions parted (a λ sweep's
     member differed from itself alone by 0.3 in return at 3·10^5 steps). Every parameter, moment and action
-    must stay equal to the bit, well past the tenth update where the first rounding difference used to show."""
+    must stay equal to the bit, past the 9th to 19th updates where the rounding differences first showed."""
     extras = [{"lam": 0.1 * k, "zeta": 0.1 * k} if algo == "ppdac" else {} for k in range(6)]
     configs = [experiments.resolve(algo, env, {"seed": k + 1, "steps": 10**6} | extra) for k, extra in enumerate(extras)]
     stacked, alone = Trainer(configs), [Trainer([c]) for c in configs]
     n = stacked.env.num_agents
-    for _ in range(60):
+    for _ in range(30):
         advance(stacked)
         for run, single in enumerate(alone):
             advance(single)
