@@ -60,6 +60,12 @@ def memory_parts(configs: Sequence[RunConfig]) -> dict[str, int]:
     parts = {
         "training envs": env_bytes(env, runs * train.num_envs),
         "evaluation envs": env_bytes(env, runs * train.eval_episodes),
+        # Acting on every evaluation copy at once: observations, two layers' activations, logits, and the
+        # float64 noise with its Gumbel transform and the noisy logits (coin2 at 200,000 episodes measured
+        # 491 MB in evaluation against 164 MB for its envs alone).
+        "evaluation acting": runs * train.eval_episodes * agents * (
+            (obs_dim + 2 * max(train.hidden, default=0) + actions) * FLOAT + 3 * actions * INT
+        ),
         "rollout buffer": batch * members * (2 * obs_dim * FLOAT + INT + FLOAT + 2) + batch * INT,
         "networks": 3 * members * network_bytes(obs_dim, train.hidden, max(actions, 1), batch),
     }
