@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -125,3 +127,14 @@ def recorded_db(tmp_path: Path) -> str:
     url = f"sqlite:///{tmp_path / 'r.db'}"
     assert invoke(*RUN, "--eval-every", "50", "--db", url).exit_code == 0
     return url
+
+
+def test_ctrl_c_while_the_command_starts_is_one_line() -> None:
+    """SIGINT during the second of imports surfaced as a KeyboardInterrupt traceback from inside an import."""
+    code = ("import os, signal, threading; threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start(); "
+            "from ppdac_cli.entry import main; main()")
+    out = subprocess.run([sys.executable, "-c", code, "envs"], capture_output=True, text=True, timeout=60)
+    if out.returncode in (0, 1):
+        pytest.skip("the command had finished starting before the signal came")
+    assert out.returncode == 130, out.stderr
+    assert out.stderr.strip() == "error: interrupted while starting; nothing was written"
