@@ -515,10 +515,14 @@ class Database:
         return [f"database {display_url(self.url)!r}: {lost}"] if lost else []
 
     def checkpoint_wal(self) -> None:
-        """Fold an SQLite database's write-ahead log into its main file, so the .db alone holds what is committed."""
+        """Fold an SQLite database's write-ahead log into its main file, so the .db alone holds what is committed.
+
+        PASSIVE: as much as no other process's open snapshot holds back, without waiting. A blocking
+        checkpoint would stall every closing group of a sweep behind the other workers' writes.
+        """
         if self.file is not None and not self.readonly:
             with self.engine.connect() as conn:
-                conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+                conn.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)")
 
     def release(self) -> None:
         """This process has closed its runs here: drop its writer's mark once none is left running, fold the log."""
