@@ -1,5 +1,9 @@
 """Shared fixtures: the repository's experiments.toml and a real SQLite file per test."""
 
+import shutil
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -38,3 +42,14 @@ def refused(result: Result, *expected: str) -> None:
     assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     for text in expected:
         assert text in result.stderr, result.stderr
+
+
+@contextmanager
+def frozen(path: Path) -> Iterator[Path]:
+    """`path` made immutable (chattr +i), which stops root too; the test is skipped where that is not allowed."""
+    if shutil.which("chattr") is None or subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode:
+        pytest.skip("chattr +i is not available here")
+    try:
+        yield path
+    finally:
+        subprocess.run(["chattr", "-i", str(path)], check=True)

@@ -23,7 +23,7 @@ import torch
 from ppdac_core.config import Experiments
 from ppdac_core.storage import Database, NewRun, Run, is_stale, process_started, utcnow
 from ppdac_core.trainer import Interrupted, Trainer, train_group
-from tests.conftest import REPO, invoke, refused
+from tests.conftest import REPO, frozen, invoke, refused
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
 
@@ -299,13 +299,9 @@ def test_a_killed_writers_intact_log_raises_no_alarm_and_keeps_its_evaluations(t
 
 @pytest.fixture
 def frozen_folder(folder: Path) -> Iterator[Path]:
-    """The database's folder made immutable (chattr +i), which stops root too; skipped where that is not allowed."""
-    if shutil.which("chattr") is None or subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode:
-        pytest.skip("chattr +i is not available here")
-    try:
+    """The database's folder made immutable: nothing can be created in it."""
+    with frozen(folder):
         yield folder
-    finally:
-        subprocess.run(["chattr", "-i", str(folder)], check=True)
 
 
 def test_reading_needs_no_write_permission(frozen_folder: Path, tmp_path: Path) -> None:

@@ -12,7 +12,6 @@ import json
 import re
 import shutil
 import sqlite3
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
 from sqlalchemy.engine import URL
 
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
-from tests.conftest import REPO, invoke, refused
+from tests.conftest import REPO, frozen, invoke, refused
 
 TINY = ["--steps", "200", "--eval-every", "100"]
 RUN = ["run", "--algo", "iac", "--env", "coin2", *TINY]
@@ -129,13 +128,9 @@ def test_read_only_database_is_refused_before_training(copy: Path, monkeypatch: 
 
 @pytest.fixture
 def immutable(copy: Path) -> Iterator[Path]:
-    """The database file made immutable (chattr +i), which stops root too; skipped where that is not allowed."""
-    if shutil.which("chattr") is None or subprocess.run(["chattr", "+i", str(copy)], capture_output=True).returncode:
-        pytest.skip("chattr +i is not available here")
-    try:
+    """The database file made immutable."""
+    with frozen(copy):
         yield copy
-    finally:
-        subprocess.run(["chattr", "-i", str(copy)], check=True)
 
 
 def test_unwritable_database_file_is_refused_before_training(immutable: Path) -> None:
