@@ -111,6 +111,9 @@ def database_failure(err: SQLAlchemyError, db: str | None) -> str:
         )
     if "readonly database" in reason:
         return f"{where} is read-only here; allowed: a database this user can write"
+    if "disk I/O error" in reason or "disk is full" in reason:
+        return (f"{where} could not be written ({reason}: the disk is full or failing); what was committed is kept, "
+                "and a run stopped by it resumes once there is room (ppdac resume)")
     return f"{where} cannot be used: {reason}"
 
 

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import resource
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -351,3 +353,28 @@ def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: 
     assert invoke("resume", "1", "--db", url(path)).exit_code == 0  # once there is room again
     with sqlite3.connect(path) as raw:
         assert raw.execute("select step from evaluations order by step").fetchall() == [(500,), (1000,), (1500,)]
+
+
+def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tmp_path: Path) -> None:
+    """The run's log grows past a real file size limit mid-run: one line, the file whole, the run resumable."""
+    path = tmp_path / "r.db"
+    code = "from ppdac_cli.entry import main; main()"
+    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "20000", "--eval-every", "100", "--db", url(path)]
+
+    def small_files() -> None:  # the checkpoint (about 250 kB) fits, the log outgrows the limit within a few dozen evaluations
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))
+
+    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120,
+                         preexec_fn=small_files, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert "the disk is full or failing" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("pragma integrity_check").fetchone() == ("ok",)
+        steps = [row[0] for row in raw.execute("select step from evaluations order by step")]
+    assert 0 < len(steps) < 200 and steps == list(range(100, 100 * len(steps) + 1, 100))
+    assert invoke("resume", "1", "--db", url(path)).exit_code == 0  # its process is gone: stale at once
+    with sqlite3.connect(path) as raw:
+        assert raw.execute("select status, count(*) from runs join evaluations on run_id = runs.id").fetchone() == (
+            "finished", 200)
