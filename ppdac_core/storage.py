@@ -134,6 +134,20 @@ def writer_mark() -> str:
     return f"{WRITER_MARK}{os.getpid()}:{HOST[:40]}"
 
 
+def process_gone(pid: int, seen: datetime | None) -> bool:
+    """Whether the process `pid` of this host, last seen alive at `seen`, is gone: no such process, or one that
+    started after it was seen (another that took a dead one's id)."""
+    if not process_alive(pid):
+        return True
+    started = process_started(pid)
+    return started is not None and seen is not None and started > seen + timedelta(seconds=2)
+
+
+def _mark_writer(session: Session) -> None:
+    """Record, in the session's transaction, that this process writes runs from now (see `_check_writers`)."""
+    session.merge(Meta(key=writer_mark(), value=utcnow().isoformat(" ", "seconds")))
+
+
 def _mark_is_dead(key: str, since: str) -> bool:
     """Whether the writer that left this mark is gone: on this host, its process is (or was replaced)."""
     try:
@@ -141,10 +155,7 @@ def _mark_is_dead(key: str, since: str) -> bool:
         pid, started = int(pid_text), datetime.fromisoformat(since)
     except ValueError:
         return False
-    if host != HOST[:40] or pid <= 0:
-        return False
-    begun = process_started(pid)
-    return not process_alive(pid) or (begun is not None and begun > started + timedelta(seconds=2))
+    return host == HOST[:40] and pid > 0 and process_gone(pid, started)
 
 
 def is_stale(run: Run) -> bool:
@@ -159,11 +170,7 @@ def is_stale(run: Run) -> bool:
     if run.status != "running":
         return False
     if run.host == HOST and run.pid is not None:
-        if not process_alive(run.pid):
-            return True
-        started = process_started(run.pid)
-        seen = run.heartbeat_at or run.started_at
-        return started is not None and seen is not None and started > seen + timedelta(seconds=2)
+        return process_gone(run.pid, run.heartbeat_at or run.started_at)
     return run.heartbeat_at is None or (utcnow() - run.heartbeat_at).total_seconds() > STALE_AFTER_S
 
 
@@ -462,7 +469,7 @@ class Database:
 
     def _look(self) -> Found:
         """What the database holds, read without writing (an SQLite file through a read-only connection)."""
-        path = sqlite_file(self.url)
+        path = self.file
         if path is not None and (not path.exists() or path.stat().st_size == 0):
             return Found({}, None, None)
         engine = self.engine
@@ -621,7 +628,7 @@ class Database:
                     host=HOST, pid=os.getpid(),
                 )
             )
-            session.merge(Meta(key=writer_mark(), value=utcnow().isoformat(" ", "seconds")))
+            _mark_writer(session)
             session.commit()
         self.checkpoint_wal()
 
@@ -650,7 +657,7 @@ class Database:
                 for r in runs
             ]
             session.add_all(rows)
-            session.merge(Meta(key=writer_mark(), value=utcnow().isoformat(" ", "seconds")))
+            _mark_writer(session)
             session.commit()
         self.checkpoint_wal()
         return [row.id for row in rows]
@@ -739,7 +746,7 @@ class Database:
             for e in run.evaluations:
                 for name in ("step", "episodes", "mean_return", "std_return", "wall_time"):
                     value = getattr(e, name)
-                    if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    if not _is_number(value):
                         raise DatabaseError(f"database {display_url(self.url)!r}: evaluation {e.id} of run {run.id} "
                                             f"holds {name} = {str(value)[:40]!r}, not a number; it is damaged")
 
@@ -751,8 +758,7 @@ class Database:
         )
         with self.session() as session:
             returns = {run_id: value for run_id, value in session.execute(query)}
-        damaged = next(((i, v) for i, v in returns.items() if isinstance(v, bool) or not isinstance(v, (int, float))),
-                       None)
+        damaged = next(((i, v) for i, v in returns.items() if not _is_number(v)), None)
         if damaged is not None:
             raise DatabaseError(f"database {display_url(self.url)!r}: run {damaged[0]}'s latest evaluation holds "
                                 f"mean_return = {str(damaged[1])[:40]!r}, not a number; it is damaged")
@@ -822,6 +828,11 @@ def _refuse_trained(runs: Iterable[Run]) -> None:
     taken = [r for r in runs if r.status == "finished" or (r.status == "running" and not is_stale(r))]
     if taken:
         raise RunsTaken({r.config for r in taken}, [r.id for r in taken])
+
+
+def _is_number(value: object) -> bool:
+    """Whether a stored value is a number (SQLite keeps any value in any column; a bool is no measurement)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _finite(value: float) -> float | None:

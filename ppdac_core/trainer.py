@@ -137,10 +137,15 @@ def check_identity(state: dict, path: Path, db_id: str, run_ids: Sequence[int], 
         raise CheckpointError(f"checkpoint {path} was written for other configurations than runs {list(run_ids)}")
 
 
+def crosses_evaluation(train: TrainConfig, steps: int) -> bool:
+    """Whether the update that ends at `steps` is the first to reach a multiple of eval_every (the loop evaluates)."""
+    return steps // train.eval_every > (steps - train.batch_steps) // train.eval_every
+
+
 def evaluation_steps(train: TrainConfig, steps: int) -> list[int]:
-    """The steps, up to `steps`, at which the loop evaluates: the first update to reach each multiple of eval_every."""
-    batch, every = train.batch_steps, train.eval_every
-    return [k * batch for k in range(1, steps // batch + 1) if k * batch // every > (k - 1) * batch // every]
+    """The steps, up to `steps`, at which the loop evaluates on its grid (the last update's extra one aside)."""
+    batch = train.batch_steps
+    return [k * batch for k in range(1, steps // batch + 1) if crosses_evaluation(train, k * batch)]
 
 
 def check_counters(state: object, path: Path, train: TrainConfig, runs: Sequence[Run]) -> None:
@@ -523,9 +528,7 @@ def train_group(
                 for key, value in metrics.items():
                     sums[key] = sums.get(key, 0) + value
                 count += 1
-            every = train_cfg.eval_every
-            crossed = trainer.steps // every > (trainer.steps - train_cfg.batch_steps) // every
-            if crossed or update == updates - 1:
+            if crosses_evaluation(train_cfg, trainer.steps) or update == updates - 1:
                 evaluations = trainer.evaluate(beat)
                 diagnostics = _per_run({k: v / count for k, v in sums.items()}, runs) if count else [{}] * runs
                 accounts = trainer.algo.accounting()
