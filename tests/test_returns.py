@@ -74,3 +74,10 @@ def test_double_precision_rollouts_keep_double_precision_discounts() -> None:
     out = nstep_returns(rewards, torch.zeros_like(rewards), flags(2), flags(), gamma)
     assert out.dtype == torch.float64
     assert out.flatten().tolist() == [gamma**2, gamma, 1.0]
+
+
+def test_normalise_keeps_the_signs_of_a_nearly_constant_member() -> None:
+    """The 1e-8 is added to the std: a member whose advantages barely vary (std 7e-10) keeps their signs, each
+    far below 1, where subtracting it would flip them."""
+    signs = normalise(torch.tensor([[[0.0]], [[1e-9]]]))[:, 0, 0]  # (T=2, B=1, N=1)
+    assert signs[0] < 0 < signs[1] and signs.abs().max() < 0.1
