@@ -148,7 +148,7 @@ class Adam:
         widths = [g.width for g in self.groups] * 2
         if len(saved) != len(mine) or any(
             a.dim() != 2 or a.shape[0] != b.shape[0] or a.shape[1] not in (width, b.shape[1])
-            for b, a, width in zip(mine, saved, widths)
+            for b, a, width in zip(mine, saved, widths, strict=True)
         ):
             raise ValueError("optimizer state of another layout")
         self.steps = state["steps"]
