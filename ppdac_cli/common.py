@@ -37,6 +37,10 @@ ConfigOption = Annotated[
     typer.Option("--config", help="experiments.toml to read (default: ./experiments.toml, else the bundled one)."),
 ]
 DEFAULT_DB = DEFAULT_URL
+SettingsOption = Annotated[
+    str,
+    typer.Option("--settings", help="Named settings: paper (Table 1) or authors (the figures' runs); docs/settings.md."),
+]
 DeviceOption = Annotated[
     str, typer.Option("--device", help="Where the learner runs: cpu, cuda or cuda:N (envs and acting stay on the CPU).")
 ]

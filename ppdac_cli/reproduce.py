@@ -42,7 +42,10 @@ def reproduce(
     budget: Annotated[
         Optional[str], typer.Option(help=f"paper or quick (default: paper if it fits {FIT_HOURS:g} h, else quick).")
     ] = None,
-    seeds: Annotated[int, typer.Option(help="Seeds per curve.")] = 3,
+    seeds: Annotated[Optional[int], typer.Option(help="Seeds per curve (default: as the authors ran it, 3 or 5).")] = None,
+    settings: Annotated[Optional[str], typer.Option(
+        "--settings", help="paper (Table 1) or authors (the figures' runs); default: the one that matches the figure.")
+    ] = None,
     steps: Annotated[Optional[int], typer.Option(help="Steps per run, instead of a named budget.")] = None,
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = os.cpu_count() or 1,
     out: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("results/plots"),
@@ -58,13 +61,18 @@ def reproduce(
     with user_errors():
         experiments = load_experiments(config)
         fig = figure(name)
+        chosen = "given" if settings is not None else "the settings that match this figure; --settings to change"
+        settings = settings or fig.settings
+        if settings not in experiments.settings:
+            raise ConfigError(f"unknown settings {settings!r}; allowed: {', '.join(experiments.settings)}")
+        seeds = fig.default_seeds(settings) if seeds is None else seeds
         check_count("seeds", seeds, MOST_SEEDS)
         check_count("workers", workers, MOST_PROCESSES)
         if steps is not None and steps <= 0:
             raise ConfigError(f"--steps {steps}; allowed: an integer >= 1")
         if budget is None:
             paper = budget_steps(experiments, fig, "paper")
-            fits = fig.sweep is not None or estimate_hours(figure_runs(experiments, fig, paper, seeds)) <= FIT_HOURS
+            fits = fig.sweep is not None or estimate_hours(figure_runs(experiments, fig, paper, seeds, settings)) <= FIT_HOURS
             budget = "paper" if fits and fig.sweep is None else "quick"
         if steps is None:
             steps = budget_steps(experiments, fig, budget)
@@ -72,15 +80,16 @@ def reproduce(
             budget = "custom"
         check_device(device)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
-        check_memory(figure_configs(experiments, fig, steps, seeds), workers)
+        check_memory(figure_configs(experiments, fig, steps, seeds, settings), workers)
         folder = out / fig.name if fig.sweep is None else out
         check_output_folder(folder)
         database = Database(db)
     check_can_record(database)
     with user_errors():
-        plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers)
+        plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers, settings)
     console.print(
-        f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget); "
+        f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget), "
+        f"{settings} settings ({chosen}); "
         f"{describe_plan(plan)}; expect about {hours_left(plan):.1f} h on 2 cores"
     )
     wanted = {c.to_json() for c in configs}

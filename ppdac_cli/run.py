@@ -15,6 +15,7 @@ from ppdac_cli.common import (
     ConfigOption,
     DbOption,
     DeviceOption,
+    SettingsOption,
     TensorBoardOption,
     check_can_record,
     check_device,
@@ -23,7 +24,7 @@ from ppdac_cli.common import (
     tensorboard_dir,
     user_errors,
 )
-from ppdac_core.config import ConfigError, RunConfig, load_experiments, parse_assignment
+from ppdac_core.config import PAPER, ConfigError, RunConfig, load_experiments, parse_assignment
 from ppdac_core.resources import check_memory
 from ppdac_core.signals import stop_on_signals
 from ppdac_core.storage import Database, display_url, is_stale
@@ -49,6 +50,7 @@ def run(
     set_: Annotated[
         Optional[list[str]], typer.Option("--set", help="Override any value: key=value (e.g. lr=3e-4, env.width=3).")
     ] = None,
+    settings: SettingsOption = PAPER,
     device: DeviceOption = "cpu",
     tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
@@ -65,14 +67,15 @@ def run(
                 raise ConfigError(f"--{key.replace('_', '-')} applies to --algo ppdac only, not {algo!r}")
         overrides |= {key: value for key, value in (flags | ppdac_flags).items() if value is not None}
         experiments = load_experiments(config)
-        run_config = experiments.resolve(algo, env, overrides)
+        run_config = experiments.resolve(algo, env, overrides, settings)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_device(device)
         check_memory([run_config])
         database = Database(db)
     check_can_record(database)
     console.print(
-        f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/], seed {run_config.train.seed}, "
+        f"[bold]{run_config.algo}[/] on [bold]{run_config.env_name}[/] ({run_config.settings} settings), "
+        f"seed {run_config.train.seed}, "
         f"{run_config.train.steps:,} steps -> {display_url(db)}"
     )
     show_results(train_with_progress([run_config], database, db, device=device, tensorboard=logs))

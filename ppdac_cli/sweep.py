@@ -20,6 +20,7 @@ from ppdac_cli.common import (
     ConfigOption,
     DbOption,
     DeviceOption,
+    SettingsOption,
     TensorBoardOption,
     check_can_record,
     check_count,
@@ -33,6 +34,7 @@ from ppdac_cli.common import (
 from ppdac_cli.plot import select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_core.config import (
+    PAPER,
     MOST_PROCESSES, MOST_RUNS, MOST_SEEDS, SWEEP_PARAMS, ConfigError, Experiments, SweepConfig, load_experiments,
 )
 from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label, show
@@ -74,6 +76,7 @@ def sweep(
     stack: Annotated[bool, typer.Option("--stack/--no-stack", help="Train runs that can share an env as one batched computation.")] = True,
     backend: Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")] = Backend.local,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (with --backend ray; default: a local Ray).")] = None,
+    settings: SettingsOption = PAPER,
     device: DeviceOption = "cpu",
     tensorboard: TensorBoardOption = None,
     db: DbOption = DEFAULT_DB,
@@ -88,7 +91,7 @@ def sweep(
     est = estimator(stat, interval)
     with user_errors():
         experiments = load_experiments(config)
-        spec = sweep_spec(experiments, param, values, grid_params, seeds, env, steps, eval_every)
+        spec = sweep_spec(experiments, param, values, grid_params, seeds, env, steps, eval_every, settings)
         check_count("seeds", spec.seeds, MOST_SEEDS)
         check_count("workers", workers, MOST_PROCESSES)
         check_plan_size(spec)
@@ -113,7 +116,7 @@ def sweep(
         what = f"{param} = {list(spec.values)}"
         label = lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}"
     console.print(
-        f"sweep {plan.sweep_id}: {what} on {spec.env}, {spec.seeds} seeds, "
+        f"sweep {plan.sweep_id}: {what} on {spec.env} ({spec.settings} settings), {spec.seeds} seeds, "
         f"{wanted[0][1].train.steps:,} steps each; {describe_plan(plan)} on {backend.value}"
     )
     if plan.jobs:
@@ -131,7 +134,7 @@ def sweep(
 
 def sweep_spec(
     experiments: Experiments, param: str, values: str | None, grid_params: Sequence[str] | None,
-    seeds: int | None, env: str | None, steps: int | None, eval_every: int | None,
+    seeds: int | None, env: str | None, steps: int | None, eval_every: int | None, settings: str = PAPER,
 ) -> SweepConfig | GridConfig:
     """The sweep the options ask for: a named one (experiments.toml's, with the options' changes) or a grid."""
     for name, value in (("steps", steps), ("eval_every", eval_every)):
@@ -140,14 +143,15 @@ def sweep_spec(
     if param == GRID:
         if values is not None:
             raise ConfigError(f"--values is for a named sweep; allowed with {GRID}: --param key=v1,v2,...")
-        return GridConfig(parse_axes(grid_params or []), env or "coin2", 3 if seeds is None else seeds, steps, eval_every)
+        return GridConfig(parse_axes(grid_params or []), env or "coin2", 3 if seeds is None else seeds, steps, eval_every,
+                          settings=settings)
     if param not in SWEEP_PARAMS:
         raise ConfigError(f"unknown sweep {param!r}; allowed: {', '.join(SWEEP_PARAMS)}, {GRID}")
     if grid_params:
         raise ConfigError(f"--param is for `ppdac sweep {GRID}`; allowed with {param}: --values v1,v2,...")
     base = experiments.sweeps.get(param) or SweepConfig(param=param, values=(1.0,))
     changes = {"values": parse_values(values) if values is not None else None, "seeds": seeds, "env": env,
-               "steps": steps, "eval_every": eval_every}
+               "steps": steps, "eval_every": eval_every, "settings": settings if settings != PAPER else None}
     return dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
 
 

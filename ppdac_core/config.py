@@ -44,6 +44,12 @@ BombRule = Literal["block", "penalty"]
 """How a bomb cell treats an agent moving into it (SPEC 1.1, issue 12)."""
 LBFBackend = Literal["native", "lbforaging"]
 """Which implementation of lbforaging 2.0.0's rules steps an LBF setting."""
+TimeLimit = Literal["truncation", "termination"]
+"""What the end of a coin episode is to the critics: a cut they bootstrap over, or a true end."""
+ValueTargets = Literal["matched", "broadcast"]
+"""How values meet n-step targets in the critic loss and the advantages (docs/settings.md)."""
+PAPER = "paper"
+"""The settings of Table 1, which every run stored before named settings existed was trained under."""
 
 
 class ConfigError(ValueError):
@@ -103,6 +109,9 @@ class CoinEnvConfig:
     """`block`: a bomb cell cannot be entered (the reference code, which made the paper's figures);
     `penalty`: entering one pays -0.5 and removes it (the paper's text). The default is the rule
     every run stored before this key existed was trained under."""
+    time_limit: TimeLimit = "truncation"
+    """How the episode's last step is reported: `truncation` (the critics bootstrap from the last
+    observation, the paper's reading) or `termination` (no bootstrap: the authors' coin env)."""
 
     kind: typing.ClassVar[str] = "coin"
 
@@ -230,6 +239,10 @@ class TrainConfig:
     """Episodes per evaluation, run in parallel copies."""
     seed: int = field(default=0, metadata=check(non_negative, "an integer >= 0"))
     """Seed of every random number generator of the run."""
+    value_targets: ValueTargets = "matched"
+    """`matched`: each value V(o_t) regresses on its own target Y_t, and A_t = Y_t - V(o_t);
+    `broadcast`: every value meets every target of the batch, as the authors' (batch, 1) values
+    minus (batch,) targets did, so the critic learns the batch's mean and A_t = Y_t - mean(Y)."""
 
     @property
     def batch_steps(self) -> int:
@@ -248,6 +261,12 @@ class SEACConfig:
 
     shared_coef: float = field(default=1.0, metadata=check(non_negative, "a number >= 0"))
     """Weight of the losses on the other agents' experience."""
+    importance: Literal["ratio", "target"] = "ratio"
+    """Weight of agent k's sample in agent i's losses: `ratio` π_i(a|o) / π_k(a|o) (SEAC's), or `target`
+    π_i(a|o) alone (the authors' code never stored π_k's probability, so its denominator was 1)."""
+    shared_bootstrap: Literal["learner", "owner"] = "learner"
+    """Whose critic bootstraps agent k's n-step targets in agent i's losses: the learner i's, or the
+    owner k's (the authors' code computed them in k's buffer with k's values)."""
 
 
 @dataclass(frozen=True)
@@ -276,10 +295,28 @@ class PPDACConfig:
     """Privacy budget per trajectory: ε(δ) a trajectory may spend before the server retires it; 0: none."""
     accountant: Literal["pld", "rdp", "basic"] = "pld"
     """How the budget is charged: the tight PLD accountant, Rényi DP, or basic composition k·ε."""
+    estimate_rewards: Literal["at_update", "at_collection"] = "at_update"
+    """When r̂ of a rollout's steps is computed: after the update's estimator step, or with the
+    estimators the steps were collected under (the authors stored r̂ with each sample)."""
+    pairing: Literal["trajectories", "rows"] = "trajectories"
+    """`trajectories`: distinct trajectories of any copies are paired; `rows`: the server keeps rows
+    of m ids shared by every copy and pairs pairs_per_update / num_envs rows against as many, each
+    row over every copy, so a pair is one copy in two windows, and the row being overwritten can be
+    drawn (the authors' server)."""
 
 
 AlgoConfig = Union[IACConfig, SEACConfig, PPDACConfig]
 ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
+
+
+ADDED_LATER: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
+    "env": {"time_limit": "truncation"},
+    "train": {"value_targets": "matched"},
+    "params": {"importance": "ratio", "shared_bootstrap": "learner", "estimate_rewards": "at_update",
+               "pairing": "trajectories"},
+})
+"""Keys added after runs were stored, left out of a stored configuration while they hold the value
+those runs had: a run of the paper's settings is stored as it always was, and matches them."""
 
 
 @dataclass(frozen=True)
@@ -291,18 +328,18 @@ class RunConfig:
     env: EnvConfig
     train: TrainConfig
     params: AlgoConfig
+    settings: str = PAPER
+    """The named settings the run was resolved under (`paper`, `authors`; docs/settings.md)."""
 
     def to_json(self) -> str:
         """The whole configuration as JSON, as stored in the results database."""
+        sections = {
+            name: {k: v for k, v in dataclasses.asdict(part).items() if (k, v) not in ADDED_LATER[name].items()}
+            for name, part in (("env", self.env), ("train", self.train), ("params", self.params))
+        }
+        named = {} if self.settings == PAPER else {"settings": self.settings}
         return json.dumps(
-            {
-                "algo": self.algo,
-                "env_name": self.env_name,
-                "env_kind": self.env.kind,
-                "env": dataclasses.asdict(self.env),
-                "train": dataclasses.asdict(self.train),
-                "params": dataclasses.asdict(self.params),
-            },
+            {"algo": self.algo, "env_name": self.env_name, "env_kind": self.env.kind, **sections, **named},
             sort_keys=True,
         )
 
@@ -334,6 +371,7 @@ class RunConfig:
             env=build(env_cls, _env_table(env), where),
             train=build(TrainConfig, train, where),
             params=build(ALGO_CONFIGS[data["algo"]], params, where),
+            settings=_convert(data.get("settings", PAPER), str, "settings", where),
         )
 
 
@@ -351,7 +389,7 @@ def group_key(config: RunConfig) -> str:
     if params.get("max_epsilon", 0.0) > 0:
         return repr(config)
     train = dataclasses.replace(config.train, seed=0)
-    return repr((config.algo, config.env_name, config.env, train, params))
+    return repr((config.algo, config.env_name, config.env, train, params, config.settings))
 
 
 STORED_KEYS = ("algo", "env_name", "env_kind", "env", "train", "params")
@@ -505,6 +543,8 @@ class SweepConfig:
     """Steps between evaluations."""
     steps: int = field(default=10_000_000, metadata=check(positive, "an integer >= 1"))
     """Steps per run."""
+    settings: str = PAPER
+    """The named settings every run of the sweep is resolved under."""
 
     @property
     def key(self) -> str:
@@ -520,6 +560,23 @@ class TensorBoardConfig:
 
 
 @dataclass(frozen=True)
+class SettingRule:
+    """Values a named setting gives the runs of some algorithms on some environments (all when left empty)."""
+
+    values: Mapping[str, Any]
+    """Keys as `--set` takes them (`lr`, `env.time_limit`) and their values."""
+    algos: tuple[str, ...] = ()
+    envs: tuple[str, ...] = ()
+    """Preset names or environment kinds (`coin`, `lbf`)."""
+    source: str = ""
+    """Where the values come from, for docs and for the reader of experiments.toml."""
+
+    def applies(self, algo: str, preset: EnvPreset) -> bool:
+        return (not self.algos or algo in self.algos) and (
+            not self.envs or preset.name in self.envs or preset.env.kind in self.envs)
+
+
+@dataclass(frozen=True)
 class Experiments:
     """The contents of experiments.toml: defaults, algorithms and environment presets."""
 
@@ -529,11 +586,13 @@ class Experiments:
     envs: Mapping[str, EnvPreset]
     sweeps: Mapping[str, SweepConfig] = field(default_factory=dict)
     tensorboard: TensorBoardConfig = TensorBoardConfig()
+    settings: Mapping[str, tuple[SettingRule, ...]] = field(default_factory=lambda: {PAPER: ()})
+    """Named settings: rules applied over the presets, before `--set` (docs/settings.md)."""
 
     def resolve(
-        self, algo: str, env: str, overrides: Mapping[str, Any] = types.MappingProxyType({})
+        self, algo: str, env: str, overrides: Mapping[str, Any] = types.MappingProxyType({}), settings: str = PAPER
     ) -> RunConfig:
-        """Combine defaults, the preset's values and user overrides into one RunConfig.
+        """Combine defaults, the preset's values, the named settings' rules and user overrides into one RunConfig.
 
         Override keys are `name` (a training or algorithm value), `train.name`,
         `algo.name` or `env.name`; values are TOML literals or already typed.
@@ -542,22 +601,27 @@ class Experiments:
             raise ConfigError(f"unknown algorithm {algo!r}; allowed: {', '.join(self.algos)}")
         if env not in self.envs:
             raise ConfigError(f"unknown environment {env!r}; allowed: {', '.join(self.envs)}")
+        if settings not in self.settings:
+            raise ConfigError(f"unknown settings {settings!r}; allowed: {', '.join(self.settings)}")
         preset = self.envs[env]
         train = dataclasses.asdict(self.train) | {"steps": preset.budget, "eval_every": preset.eval_every}
         train |= dict(preset.train)
         params = dataclasses.asdict(self.algos[algo])
         env_table = _env_table(dataclasses.asdict(preset.env))
         sections = {"train": train, "algo": params, "env": env_table}
-        for key, value in overrides.items():
-            section, name = _override_target(key, train, params, env_table, algo)
-            sections[section][name] = value
-        where = "command line" if overrides else str(self.path)
+        rules = [rule.values for rule in self.settings[settings] if rule.applies(algo, preset)]
+        for values in [*rules, overrides]:
+            for key, value in values.items():
+                section, name = _override_target(key, train, params, env_table, algo)
+                sections[section][name] = value
+        where = "command line" if overrides else str(self.path) if settings == PAPER else f"{self.path} ({settings})"
         config = RunConfig(
             algo=algo,
             env_name=env,
             env=build(type(preset.env), env_table, where, "env."),
             train=build(TrainConfig, train, where),
             params=build(ALGO_CONFIGS[algo], params, where),
+            settings=settings,
         )
         if algo == "ppdac" and config.env.agents < 2:
             raise ConfigError(
@@ -588,6 +652,16 @@ def _check_protocol_can_run(config: RunConfig, where: str) -> None:
     train, p = config.train, config.params
     assert isinstance(p, PPDACConfig)
     copies, m, needed = train.num_envs, p.trajectory_length, 2 * p.pairs_per_update
+    if p.pairing == "rows" and p.pairs_per_update % copies:
+        raise ConfigError(
+            f"{where}: pairing = \"rows\" asks each pair of rows of all {copies} copies, so pairs_per_update = "
+            f"{p.pairs_per_update} cannot be met; allowed: a multiple of num_envs = {copies}"
+        )
+    if p.pairing == "rows" and p.max_epsilon > 0:
+        raise ConfigError(
+            f"{where}: pairing = \"rows\" with max_epsilon = {p.max_epsilon:g}: the rows server keeps no budget; "
+            "allowed: max_epsilon = 0, or pairing = \"trajectories\""
+        )
     if p.max_epsilon > 0 and _answers_within_budget(p) < 1:
         from ppdac_core.accounting import spent
 
@@ -686,7 +760,7 @@ def load_experiments(path: Path | None = None) -> Experiments:
         ) from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{where}: not valid TOML ({err})") from None
-    allowed_top = {"train", "algos", "envs", "sweeps", "tensorboard"}
+    allowed_top = {"train", "algos", "envs", "sweeps", "tensorboard", "settings"}
     for key in data:
         if key not in allowed_top:
             raise ConfigError(f"{where}: unknown table [{key}]; allowed: {', '.join(sorted(allowed_top))}")
@@ -710,7 +784,63 @@ def load_experiments(path: Path | None = None) -> Experiments:
         for name, table in tables["sweeps"].items()
     }
     tensorboard = build(TensorBoardConfig, tables["tensorboard"], where, "tensorboard.")
-    return Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=sweeps, tensorboard=tensorboard)
+    experiments = Experiments(path=path, train=train, algos=algos, envs=envs, sweeps=sweeps, tensorboard=tensorboard)
+    named = {PAPER: ()} | {
+        name: _settings(name, rules, experiments, where) for name, rules in tables["settings"].items()
+    }
+    return dataclasses.replace(experiments, settings=types.MappingProxyType(named))
+
+
+def _settings(name: str, rules: Any, experiments: Experiments, where: str) -> tuple[SettingRule, ...]:
+    """The rules of [[settings.NAME]], each checked: known algorithms, environments and keys."""
+    if name == PAPER or not NAME_PATTERN.fullmatch(name):
+        raise ConfigError(f"{where}: [settings.{_short(name)}]: bad name; allowed: a name other than {PAPER!r} "
+                          "(Table 1's values, which need no rules), of letters, digits, '_', '.' or '-'")
+    if not isinstance(rules, list):
+        raise ConfigError(f"{where}: settings.{name} = {_short(rules)}; allowed: an array of tables [[settings.{name}]]")
+    kinds = {preset.env.kind for preset in experiments.envs.values()}
+    out = []
+    for i, table in enumerate(rules):
+        at = f"settings.{name}[{i}]"
+        table = dict(_table(table, at, where))
+        unknown = sorted(set(table) - {"algos", "envs", "set", "source"})
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {at}.{unknown[0]}; allowed: algos, envs, set, source")
+        algos = _convert(table.get("algos", []), tuple[str, ...], f"{at}.algos", where)
+        envs = _convert(table.get("envs", []), tuple[str, ...], f"{at}.envs", where)
+        for algo in algos:
+            if algo not in ALGO_CONFIGS:
+                raise ConfigError(f"{where}: {at}.algos: {algo!r}; allowed: {', '.join(ALGORITHMS)}")
+        for env in envs:
+            if env not in experiments.envs and env not in kinds:
+                raise ConfigError(f"{where}: {at}.envs: {env!r}; allowed: a preset ({', '.join(experiments.envs)}) "
+                                  f"or a kind ({', '.join(sorted(kinds))})")
+        values = _flat_keys(_table(table.get("set", {}), f"{at}.set", where))
+        rule = SettingRule(values=types.MappingProxyType(values), algos=algos, envs=envs,
+                           source=_convert(table.get("source", ""), str, f"{at}.source", where))
+        for algo in algos or ALGORITHMS:
+            for preset in experiments.envs.values():
+                if rule.applies(algo, preset):
+                    train, params = dataclasses.asdict(experiments.train), dataclasses.asdict(experiments.algos[algo])
+                    env_table = _env_table(dataclasses.asdict(preset.env))
+                    for key in values:
+                        try:
+                            _override_target(key, train, params, env_table, algo)
+                        except ConfigError as err:
+                            raise ConfigError(f"{where}: {at}.set: {str(err).removeprefix('--set ')}") from None
+        out.append(rule)
+    return tuple(out)
+
+
+def _flat_keys(table: Mapping[str, Any]) -> dict[str, Any]:
+    """TOML reads `env.time_limit = ...` as a nested table; rules name it by its dotted key, as --set does."""
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in ("train", "algo", "env") and isinstance(value, dict):
+            out |= {f"{key}.{inner}": v for inner, v in value.items()}
+        else:
+            out[key] = value
+    return out
 
 
 def _sweep(name: str, table: Mapping[str, Any], envs: Mapping[str, EnvPreset], where: str) -> SweepConfig:

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from ppdac_core.config import SWEEP_PARAMS, ConfigError, Experiments, RunConfig, parse_assignment
+from ppdac_core.config import PAPER, SWEEP_PARAMS, ConfigError, Experiments, RunConfig, parse_assignment
 from ppdac_core.storage import Database, Sweep
 from ppdac_core.sweep import Plan, find_or_create, plan_runs
 
@@ -42,6 +42,8 @@ class GridConfig:
     """Steps per run; None: the environment preset's budget."""
     eval_every: int | None = None
     algo: str = "ppdac"
+    settings: str = PAPER
+    """The named settings every point is resolved under, before its own values."""
 
     @property
     def points(self) -> list[dict[str, Any]]:
@@ -108,7 +110,7 @@ def grid_configs(experiments: Experiments, grid: GridConfig) -> list[tuple[float
     for index, point in enumerate(grid.points):
         for seed in range(1, grid.seeds + 1):
             try:
-                config = experiments.resolve(grid.algo, grid.env, {**base, "seed": seed, **point})
+                config = experiments.resolve(grid.algo, grid.env, {**base, "seed": seed, **point}, grid.settings)
             except ConfigError as err:
                 message = str(err).removeprefix("command line: ")
                 if message.startswith("--set "):  # an unknown key, the same at every point

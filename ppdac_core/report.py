@@ -11,6 +11,7 @@ All but the `render_*` functions are pure; they read Run objects as
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -20,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ppdac_core.config import ConfigError, RunConfig
+from ppdac_core.config import PAPER, ConfigError, RunConfig, load_experiments
 from ppdac_core.stats import CURVE_RESAMPLES, Estimator, profile
 from ppdac_core.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
 from ppdac_core.storage import Run
@@ -83,11 +84,15 @@ def settings(run: Run) -> dict[str, Any]:
     shows the value the run had (a coin run stored before `bombs` shows
     `bombs=penalty`); a configuration that no longer parses is shown as stored.
     """
-    flat: dict[str, Any] = {}
     try:
         text = RunConfig.from_json(run.config).to_json()
     except ConfigError:
         text = run.config
+    return _flat(text)
+
+
+def _flat(text: str) -> dict[str, Any]:
+    flat: dict[str, Any] = {}
 
     def walk(value: Any, prefix: str) -> None:
         if isinstance(value, dict):
@@ -98,10 +103,11 @@ def settings(run: Run) -> dict[str, Any]:
 
     walk(json.loads(text), "")
     flat.pop("train.seed", None)
+    flat.setdefault("settings", PAPER)
     return flat
 
 
-SECTION_ORDER = ("params", "train", "env")
+SECTION_ORDER = ("settings", "params", "train", "env")
 ALWAYS_NAMED = {"ppdac": ("params.zeta",)}
 """Settings named in an algorithm's labels even when no other curve differs in them (PPDAC's privacy level)."""
 
@@ -168,12 +174,31 @@ def varying_keys(flats: Sequence[Mapping[str, Any]], always: Sequence[str]) -> l
     """The keys whose values are not the same in every one of `flats` (and `always`), params first, then train, env."""
     keys = {key for flat in flats for key in flat}
     varying = [key for key in keys if len({json.dumps(f.get(key), default=str) for f in flats}) > 1 or key in always]
+    if "settings" in varying:  # a value a curve has from its named settings is named by them
+        defaults = [_settings_default(f) for f in flats]
+        varying = [key for key in varying if key == "settings" or key in always or any(
+            d is None or json.dumps(d.get(key), default=str) != json.dumps(f.get(key), default=str)
+            for f, d in zip(flats, defaults, strict=True))]
 
     def rank(key: str) -> tuple[int, str]:
         section = key.split(".", 1)[0]
         return (SECTION_ORDER.index(section) if section in SECTION_ORDER else len(SECTION_ORDER), key)
 
     return sorted(varying, key=rank)
+
+
+@functools.lru_cache(maxsize=256)
+def _resolved_flat(algo: str, env: str, name: str) -> dict[str, Any] | None:
+    """The flat configuration experiments.toml gives `algo` on `env` under settings `name`; None if it cannot."""
+    try:
+        config = load_experiments().resolve(algo, env, {}, name)
+    except ConfigError:
+        return None
+    return _flat(config.to_json())
+
+
+def _settings_default(flat: Mapping[str, Any]) -> dict[str, Any] | None:
+    return _resolved_flat(str(flat.get("algo")), str(flat.get("env_name")), str(flat.get("settings")))
 
 
 def setting_name(key: str, varying: Sequence[str]) -> str:

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 
-from ppdac_core.config import ConfigError, Experiments, RunConfig, SweepConfig
+from ppdac_core.config import PAPER, ConfigError, Experiments, RunConfig, SweepConfig
 from ppdac_core.storage import Database
 from ppdac_core.sweep import Plan, job_cost, plan_runs, plan_sweep, run_cost, sweep_configs
 
@@ -36,6 +36,13 @@ class Figure:
     """The documented smaller budget of `--budget quick`."""
     sweep: str | None = None
     """For Figure 4: the swept parameter; otherwise the figure compares COMPARISON."""
+    settings: str = PAPER
+    """The named settings `reproduce` uses unless told: those whose runs match the paper's curve."""
+    seeds: Mapping[str, int] = dataclasses.field(default_factory=dict)
+    """Seeds per curve under named settings where the authors ran other than 3."""
+
+    def default_seeds(self, settings: str) -> int:
+        return self.seeds.get(settings, 3)
 
 
 FIGURES = {
@@ -71,10 +78,10 @@ def budget_steps(experiments: Experiments, fig: Figure, budget: str) -> int:
     return experiments.sweeps[fig.sweep].steps if fig.sweep else experiments.envs[fig.env].budget
 
 
-def figure_runs(experiments: Experiments, fig: Figure, steps: int, seeds: int) -> list[RunConfig]:
-    """Every run of a Figure-3 comparison at `steps` steps per run."""
+def figure_runs(experiments: Experiments, fig: Figure, steps: int, seeds: int, settings: str = PAPER) -> list[RunConfig]:
+    """Every run of a Figure-3 comparison at `steps` steps per run, under the named settings."""
     return [
-        experiments.resolve(algo, fig.env, {"seed": seed, "steps": steps, **overrides})
+        experiments.resolve(algo, fig.env, {"seed": seed, "steps": steps, **overrides}, settings)
         for algo, overrides in COMPARISON
         for seed in range(1, seeds + 1)
     ]
@@ -91,24 +98,25 @@ def hours_left(plan: Plan) -> float:
 
 
 def plan_figure(
-    experiments: Experiments, db: Database, fig: Figure, steps: int, seeds: int, workers: int
+    experiments: Experiments, db: Database, fig: Figure, steps: int, seeds: int, workers: int, settings: str = PAPER
 ) -> tuple[Plan, list[RunConfig]]:
     """The jobs still to run for `fig` (resuming its checkpointed runs), and all of its runs' configurations."""
     if fig.sweep is not None:
-        sweep = figure_sweep(experiments, fig, steps, seeds)
-        return plan_sweep(experiments, db, sweep, workers), figure_configs(experiments, fig, steps, seeds)
-    configs = figure_runs(experiments, fig, steps, seeds)
+        sweep = figure_sweep(experiments, fig, steps, seeds, settings)
+        return plan_sweep(experiments, db, sweep, workers), figure_configs(experiments, fig, steps, seeds, settings)
+    configs = figure_runs(experiments, fig, steps, seeds, settings)
     return plan_runs(db, [(0.0, c) for c in configs], None, workers), configs
 
 
-def figure_sweep(experiments: Experiments, fig: Figure, steps: int, seeds: int) -> SweepConfig:
+def figure_sweep(experiments: Experiments, fig: Figure, steps: int, seeds: int, settings: str = PAPER) -> SweepConfig:
     """The ablation behind a Figure-4 panel at `steps` steps and `seeds` seeds."""
     assert fig.sweep is not None, f"{fig.name} is a comparison, not a sweep"
-    return dataclasses.replace(experiments.sweeps[fig.sweep], steps=steps, seeds=seeds)
+    return dataclasses.replace(experiments.sweeps[fig.sweep], steps=steps, seeds=seeds, settings=settings)
 
 
-def figure_configs(experiments: Experiments, fig: Figure, steps: int, seeds: int) -> list[RunConfig]:
+def figure_configs(experiments: Experiments, fig: Figure, steps: int, seeds: int, settings: str = PAPER) -> list[RunConfig]:
     """Every run of `fig`, resolved (and so checked) before anything is written; seeds vary fastest."""
     if fig.sweep is None:
-        return figure_runs(experiments, fig, steps, seeds)
-    return [config for _, config in sweep_configs(experiments, figure_sweep(experiments, fig, steps, seeds))]
+        return figure_runs(experiments, fig, steps, seeds, settings)
+    sweep = figure_sweep(experiments, fig, steps, seeds, settings)
+    return [config for _, config in sweep_configs(experiments, sweep)]

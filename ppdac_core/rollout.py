@@ -135,6 +135,38 @@ def normalise(x: torch.Tensor) -> torch.Tensor:
     return (x - mean) / (std + 1e-8)
 
 
+def broadcast_value_loss(
+    returns: torch.Tensor, values: torch.Tensor, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean over every pair (i, j) of a member's samples of w_j (Y_j − V_i)²: (T, B, G, ...) -> (G, ...).
+
+    The authors' critic loss: their values are (batch, 1) and their targets
+    (batch,), so the difference broadcasts to (batch, batch). Expanded,
+    mean_j(w_j Y_j²) − 2 mean_j(w_j Y_j) mean_i(V_i) + mean_j(w_j) mean_i(V_i²),
+    without the batch² matrix; each V_i is pulled towards the batch's mean target.
+    """
+    w = torch.ones_like(returns) if weights is None else weights
+    return (
+        sample_mean(w * returns.pow(2))
+        - 2 * sample_mean(w * returns) * sample_mean(values)
+        + sample_mean(w) * sample_mean(values.pow(2))
+    )
+
+
+def broadcast_advantages(returns: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """The advantage the authors' actor loss amounts to: (Y_j − mean Y) / s for every sample j, (T, B, G, ...).
+
+    Their (batch, batch) differences A_ij = Y_j − V_i are normalised as a whole
+    and multiply log π_j along j; the mean over i of the normalised A_ij is
+    (Y_j − mean Y) / s, with s² the unbiased variance of all batch² entries:
+    n² (var Y + var V) / (n² − 1), population variances over the n samples.
+    """
+    y, v = over_samples(returns), over_samples(values)
+    n2 = y.shape[-1] ** 2
+    std = ((y.var(-1, correction=0) + v.var(-1, correction=0)) * n2 / max(n2 - 1, 1)).sqrt()
+    return (returns - y.mean(-1)) / (std + 1e-8)
+
+
 def member_major(x: torch.Tensor) -> torch.Tensor:
     """(T, B, N, ...) -> (N, T*B, ...), the layout stacked networks take."""
     t, b, n = x.shape[:3]

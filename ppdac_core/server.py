@@ -7,6 +7,12 @@ steps of one copy, draws disjoint pairs of them, and collects every agent's
 (perturbed) answer. It also counts how often each trajectory was ranked, for the
 privacy account: a histogram over every trajectory it ever cut, those that left
 the window included (counts it holds anyway, so it learns nothing new).
+
+With `rows` it draws as the authors' server did (docs/settings.md): the window
+is a ring of rows of m positions shared by every copy; a pair is two rows, and
+it is asked of every copy, so one copy in two time windows. The row being
+written holds new ids up to the current step and the previous round's after
+it, and can be drawn; such a row is counted as a ranking of both chunks.
 """
 
 from __future__ import annotations
@@ -21,14 +27,18 @@ class TrajectoryServer:
     """Holds the ids of the last `capacity` steps and the rankings collected for them."""
 
     def __init__(
-        self, num_envs: int, capacity: int, trajectory_length: int, pairs: int, seed: int, cap: float = math.inf
+        self, num_envs: int, capacity: int, trajectory_length: int, pairs: int, seed: int, cap: float = math.inf,
+        rows: bool = False,
     ) -> None:
         self.num_envs = num_envs
         self.cap = cap
         """Most rankings one trajectory may receive (a privacy budget); a trajectory that reached it is never drawn."""
         self.length = trajectory_length
         self.pairs = pairs
+        self.rows = rows
         self.window = max(capacity // num_envs, trajectory_length)
+        if rows:
+            self.window -= self.window % trajectory_length
         self.ids = np.zeros((num_envs, self.window), np.int64)
         self.steps = 0
         """Steps registered per env copy."""
@@ -46,11 +56,15 @@ class TrajectoryServer:
         for t in range(ids.shape[0]):
             self.ids[:, self.steps % self.window] = ids[t]
             self.steps += 1
-            chunk = self.steps // self.length - 1
-            if self.steps % self.length == 0 and chunk >= self.slots:
+            chunk = self.counted(self.steps) - 1
+            if chunk > self.counted(self.steps - 1) - 1 and chunk >= self.slots:
                 slot = chunk % self.slots
                 self.retired = _merged(self.retired, np.bincount(self.times_ranked[:, slot]))
                 self.times_ranked[:, slot] = 0
+
+    def counted(self, steps: int) -> int:
+        """Chunks that can have been ranked after `steps` steps: the complete ones, and under `rows` the one begun."""
+        return -(-steps // self.length) if self.rows else steps // self.length
 
     def _available(self) -> np.ndarray:
         """Chunk indices k of complete trajectories fully inside the window."""
@@ -63,6 +77,8 @@ class TrajectoryServer:
         Only trajectories ranked fewer than `cap` times are drawn: one that
         reached its budget is retired, however recent.
         """
+        if self.rows:
+            return self._draw_rows()
         chunks = self._available()
         candidates = np.arange(len(chunks) * self.num_envs)
         if self.cap != math.inf:
@@ -75,6 +91,20 @@ class TrajectoryServer:
         np.add.at(self.times_ranked, (env, chunk % self.slots), 1)
         positions = (chunk[:, None] * self.length + np.arange(self.length)) % self.window
         return self.ids[env[:, None], positions].reshape(self.pairs, 2, self.length)
+
+    def _draw_rows(self) -> np.ndarray | None:
+        """`pairs // num_envs` rows against as many, each pair asked of every copy: (pairs, 2, m), copy-major."""
+        per_side = self.pairs // self.num_envs
+        rows = self.window // self.length if self.steps >= self.window else self.steps // self.length
+        if rows < 2 * per_side:
+            return None
+        drawn = self.rng.permutation(rows)[: 2 * per_side]
+        positions = drawn[:, None] * self.length + np.arange(self.length)  # (2 * per_side, m)
+        written = self.steps - 1 - (self.steps - 1 - positions) % self.window  # the step last written there
+        for chunks in written // self.length:
+            self.times_ranked[:, np.unique(chunks) % self.slots] += 1
+        ids = self.ids[:, positions]  # (B, 2 * per_side, m)
+        return np.stack([ids[:, :per_side], ids[:, per_side:]], 2).reshape(self.pairs, 2, self.length)
 
     def collect(self, answers: np.ndarray) -> np.ndarray:
         """Take every agent's answers (N, pairs); return each agent's target: the others' mean (N, pairs)."""
@@ -101,8 +131,9 @@ class TrajectoryServer:
 
     def histogram(self) -> np.ndarray:
         """h[k]: how many of the complete trajectories cut so far were ranked k times."""
-        live = min(self.steps // self.length, self.slots)
-        slots = (self.steps // self.length - 1 - np.arange(live)) % self.slots
+        counted = self.counted(self.steps)
+        live = min(counted, self.slots)
+        slots = (counted - 1 - np.arange(live)) % self.slots
         return _merged(self.retired, np.bincount(self.times_ranked[:, slots].ravel()))
 
     @property

@@ -69,7 +69,8 @@ def sweep_configs(experiments: Experiments, sweep: SweepConfig) -> list[tuple[fl
     """Every (value, seed) run of the sweep, fully resolved; bad values fail here, before anything is written."""
     return [
         (float(value), experiments.resolve(
-            "ppdac", sweep.env, {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value}
+            "ppdac", sweep.env, {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value},
+            sweep.settings,
         ))
         for value in sweep.values
         for seed in range(1, sweep.seeds + 1)

@@ -22,7 +22,16 @@ from torch import nn
 from ppdac_core.config import RunConfig
 from ppdac_core.nets import StackedMLP
 from ppdac_core.optim import Adam
-from ppdac_core.rollout import Rollout, member_major, normalise, nstep_returns, sample_mean, time_major
+from ppdac_core.rollout import (
+    Rollout,
+    broadcast_advantages,
+    broadcast_value_loss,
+    member_major,
+    normalise,
+    nstep_returns,
+    sample_mean,
+    time_major,
+)
 
 Metrics = dict[str, torch.Tensor]
 """Diagnostics of one update, each a (G,) tensor of per-member values."""
@@ -118,11 +127,16 @@ class ActorCritic:
     def critic_terms(
         self, critic: nn.Module, rollout: Rollout, rewards: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-member critic loss (G,) (mean squared n-step error) and normalised advantages (T, B, G)."""
+        """Per-member critic loss (G,) (mean squared n-step error) and normalised advantages (T, B, G).
+
+        Under `value_targets = "broadcast"` both are the authors' all-pairs forms.
+        """
         values = self.values(critic, rollout.obs)
         with torch.no_grad():
             next_values = self.values(critic, rollout.next_obs)
         returns = nstep_returns(rewards, next_values, rollout.terminated, rollout.truncated, self.train.gamma)
+        if self.train.value_targets == "broadcast":
+            return broadcast_value_loss(returns, values), broadcast_advantages(returns, values.detach())
         value_loss = sample_mean((returns - values).pow(2))
         return value_loss, normalise(returns - values.detach())
 

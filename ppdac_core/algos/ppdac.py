@@ -13,8 +13,10 @@ boundary runs through `update`:
 Agent i's private data (its row of `PrivateHistory` and of each rollout)
 enters agent i's computations only; what reaches anyone else is agent i's
 perturbed answers. Several runs may be stacked (G = R x N members); each run
-has its own server, which sees only its own run's ids and answers. r̂ and the critics' values are computed for a whole rollout in one
-batch at update time (after the estimators' step), not when a step is stored.
+has its own server, which sees only its own run's ids and answers. r̂ and the
+critics' values are computed for a whole rollout in one batch: r̂ at update
+time, after the estimators' step, or under `estimate_rewards = "at_collection"`
+(the authors' code) when the rollout is observed, before it.
 """
 
 from __future__ import annotations
@@ -104,10 +106,13 @@ class PPDAC(ActorCritic):
                 TrajectoryServer(
                     self.train.num_envs, p.server_capacity, p.trajectory_length, p.pairs_per_update, int(server_seed),
                     most_answers_within(p.zeta, p.max_epsilon, p.delta, p.accountant) if p.max_epsilon > 0 else math.inf,
+                    rows=p.pairing == "rows",
                 )
             )
             self.answer_generators.append(torch.Generator().manual_seed(int(answer_seed)))
         self.history = PrivateHistory(self.members, self.servers[0].window * self.train.num_envs, obs_dim)
+        self.collected_rewards: torch.Tensor | None = None
+        """r̂ of the rollout last observed, when it is estimated at collection."""
 
     def extra_networks(self, obs_dim: int) -> list[nn.Module]:
         self.coop_critic = StackedMLP(self.members, obs_dim, self.train.hidden, 1)
@@ -124,6 +129,9 @@ class PPDAC(ActorCritic):
 
     def observe(self, rollout: Rollout) -> None:
         self.history.store(rollout)
+        self.collected_rewards = None
+        if self.params[0].estimate_rewards == "at_collection":
+            self.collected_rewards = self.cooperation_rewards(rollout)
         ids = rollout.ids.cpu().numpy()
         for server in self.servers:
             server.register(ids)
@@ -202,7 +210,9 @@ class PPDAC(ActorCritic):
     def loss(self, rollout: Rollout) -> tuple[torch.Tensor, Metrics]:
         first = self.params[0]
         local_loss, local_adv = self.critic_terms(self.critic, rollout, rollout.rewards)
-        coop_rewards = self.cooperation_rewards(rollout)
+        coop_rewards = self.collected_rewards
+        if coop_rewards is None:
+            coop_rewards = self.cooperation_rewards(rollout)
         coop_loss, coop_adv = self.critic_terms(self.coop_critic, rollout, coop_rewards)
         logp, entropy = self.log_probs(rollout.obs, rollout.actions)
         loss = (
