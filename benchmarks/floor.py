@@ -21,6 +21,7 @@ can beat it, so a target above it is out of reach here.
 
 from __future__ import annotations
 
+from itertools import pairwise
 import argparse
 import statistics
 import time
@@ -61,7 +62,7 @@ def product_calls(algo: PPDAC, x: torch.Tensor, chunk: int) -> tuple[Callable[[]
                 if i > 0:
                     torch.bmm(grads[i][c], weights[i][c].transpose(1, 2), out=grads[i - 1][c])
 
-    pairs = list(zip(sizes[:-1], sizes[1:]))
+    pairs = list(pairwise(sizes))
     flops = 2 * members * samples * (2 * sum(a * b for a, b in pairs) + sum(a * b for a, b in pairs[1:]))
     return run, float(flops)
 
@@ -160,7 +161,7 @@ def main() -> None:
             marks.append(time.perf_counter())
             ActorCritic.update(algo, rollout)
             marks.append(time.perf_counter())
-            for phase, (lo, hi) in zip(phases, zip(marks, marks[1:])):
+            for phase, (lo, hi) in zip(phases, pairwise(marks), strict=True):
                 sums[phase] += (hi - lo) / args.updates
         for phase in phases:
             times[phase].append(sums[phase] * 1e3)

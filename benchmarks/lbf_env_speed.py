@@ -46,7 +46,7 @@ def bare_run(config, actions: np.ndarray, seed: int) -> float:
     from lbforaging.foraging.environment import ForagingEnv
 
     envs = [ForagingEnv(**foraging_kwargs(config)) for _ in range(NUM_ENVS)]
-    for env, s in zip(envs, copy_seeds(seed, NUM_ENVS)):
+    for env, s in zip(envs, copy_seeds(seed, NUM_ENVS), strict=True):
         env.reset(seed=s)
     return bare_loop(envs, actions, config.episode_length)
 

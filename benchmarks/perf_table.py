@@ -38,17 +38,17 @@ CASES = [  # algo, env, stacked runs, processes they are split over
     ("seac", "lbf2", 15, 2),
 ]
 TARGETS: dict[tuple[str, str, int, int], float | str] = {
-    ("ppdac", "coin2", 1, 1): 17_000,  # issue 14
+    ("ppdac", "coin2", 1, 1): 17_000,  # the target of docs/performance.md
     ("iac", "coin2", 1, 1): 30_000,
     ("iac", "coin2", 15, 2): 250_000,
     ("ppdac", "coin2", 15, 2): 100_000,
-    ("ppdac", "coin3", 1, 1): 4_700,  # measured floors less 15% (issue 14 asks for them)
+    ("ppdac", "coin3", 1, 1): 4_700,  # measured floors less 15%
     ("iac", "coin3", 1, 1): 8_700,
     ("ppdac", "coin10", 1, 1): 2_900,
     ("iac", "coin10", 1, 1): 8_700,
     **{(algo, "lbf2", runs, procs): "coin2" for algo in ("ppdac", "iac", "seac") for runs, procs in ((1, 1), (15, 2))},
 }
-"""Least training env steps/s per case; "coin2" means within 1.3x of the same case on coin2 (issue 15)."""
+"""Least training env steps/s per case; "coin2" means within 1.3x of the same case on coin2."""
 LBF_SLACK = 1.3
 
 

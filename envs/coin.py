@@ -1,4 +1,4 @@
-"""Coin-gathering (SPEC 1.1), vectorised: one `step` advances every copy with array operations.
+"""Coin-gathering (docs/environments.md), vectorised: one `step` advances every copy with array operations.
 
 Each of the N agents lives alone in its own `width x height` room. Moving onto a
 coin pays +1, onto a star clears the room's bombs. A bomb cell either cannot be

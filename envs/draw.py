@@ -31,7 +31,7 @@ def draw_state(config: EnvConfig, state: Mapping[str, np.ndarray], returns: Sequ
         legend = "disc with black rim: the room's agent   yellow: coin   X: bomb   blue star: star"
     else:
         fig = Figure(figsize=(4.6, 5.2), dpi=100)
-        _lbf_field(fig.subplots(), state, getattr(config, "size"))
+        _lbf_field(fig.subplots(), state, config.size)
         legend = "discs: players   green squares: food   numbers: levels"
     fig.text(0.5, 0.01, legend, ha="center", va="bottom", fontsize=7, color="#444444")
     scores = "  ".join(f"agent {i}: {r:+.2f}" for i, r in enumerate(returns))
@@ -69,12 +69,12 @@ def _coin_room(ax: Any, state: dict[str, np.ndarray], i: int, config: CoinEnvCon
 def _lbf_field(ax: Any, state: dict[str, np.ndarray], size: int) -> None:
     """The field: foods as squares and players as discs, each with its level."""
     _grid(ax, size, size)
-    for cell, level in zip(state["food"], state["food_level"]):
+    for cell, level in zip(state["food"], state["food_level"], strict=True):
         if level > 0:
             row, col = divmod(int(cell), size)
             ax.scatter([col], [row], marker="s", s=300, color="#009E73", zorder=2)
             ax.text(col, row, str(int(level)), ha="center", va="center", color="white", fontsize=9, zorder=3)
-    for i, (cell, level) in enumerate(zip(state["pos"], state["level"])):
+    for i, (cell, level) in enumerate(zip(state["pos"], state["level"], strict=True)):
         row, col = divmod(int(cell), size)
         ax.scatter([col], [row], marker="o", s=300, color=COLOURS[i % len(COLOURS)], edgecolors="black", zorder=3)
         ax.text(col, row, str(int(level)), ha="center", va="center", color="white", fontsize=9, zorder=4)

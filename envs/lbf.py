@@ -1,4 +1,4 @@
-"""Level-based foraging (SPEC 1.2) through the real `lbforaging` package, as a VecEnv (`backend = "lbforaging"`).
+"""Level-based foraging (docs/environments.md) through the real `lbforaging` package, as a VecEnv (`backend = "lbforaging"`).
 
 `LBFVecEnv` steps B copies of lbforaging's raw `ForagingEnv` in a plain loop
 (no gymnasium wrappers: the package's own step costs ~80 us, so a process pool
@@ -181,10 +181,10 @@ class LBFVecEnv:
         return {"copies": copies, "steps": list(self._steps)}
 
     def load_state_dict(self, state: dict) -> None:
-        for env, saved in zip(self.envs, state["copies"]):
+        for env, saved in zip(self.envs, state["copies"], strict=True):
             env.field = saved["field"].numpy().copy()
             for player, (y, x, level), score, reward in zip(
-                env.players, saved["players"].tolist(), saved["scores"], saved["rewards"]
+                env.players, saved["players"].tolist(), saved["scores"], saved["rewards"], strict=True
             ):
                 player.setup((y, x), level, env.field_size)
                 player.score, player.reward = score, reward

@@ -1,4 +1,4 @@
-"""Level-based foraging (SPEC 1.2) in numpy (`backend = "native"`): lbforaging 2.0.0's rules, one `step` for all copies.
+"""Level-based foraging (docs/environments.md) in numpy (`backend = "native"`): lbforaging 2.0.0's rules, one `step` for all copies.
 
 Every rule is an array operation over (copies, players, foods), read from
 `lbforaging/foraging/environment.py` and checked against the package state by

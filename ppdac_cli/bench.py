@@ -40,7 +40,8 @@ def bench(
     if json_:
         typer.echo(result.to_json())
         return
-    table = Table(title=f"{algo} on {env}: {runs} run(s) in {processes} process(es), {threads} thread(s) on {device}, {steps:,} steps, median of {repeats}")
+    table = Table(title=f"{algo} on {env}: {runs} run(s) in {processes} process(es), {threads} thread(s) on {device}, "
+                        f"{steps:,} steps, median of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_row("training env steps/s (all runs)", f"{result.steps_per_second:,.0f}")

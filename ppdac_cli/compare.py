@@ -143,7 +143,7 @@ def comparison_table(
     table = Table(title=f"{est.name} over seeds of {what}, {est.band}")
     for column in ("side", "curve", "seeds", est.name, "95% interval", "per seed"):
         table.add_column(column, justify="left" if column in ("side", "curve") else "right")
-    for name, side, values, stat in zip("AB", sides, scores, (result.a, result.b)):
+    for name, side, values, stat in zip("AB", sides, scores, (result.a, result.b), strict=True):
         per_seed = " ".join(f"{v:.2f}" for v in values)
         table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", span(*stat[1:]), per_seed)
     return table

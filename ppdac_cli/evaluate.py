@@ -42,7 +42,7 @@ def eval_(
     for column in ("", "mean return", "95% interval"):
         table.add_column(column, justify="right")
     table.add_row("total", f"{row.mean_return:.3f}", _interval(row.mean_return, row.half_width))
-    for i, (mean, half) in enumerate(zip(row.agent_returns, row.agent_half_widths)):
+    for i, (mean, half) in enumerate(zip(row.agent_returns, row.agent_half_widths, strict=True)):
         table.add_row(f"agent {i}", f"{mean:.3f}", _interval(mean, half))
     console.print(table)
     console.print(f"recorded as policy evaluation {row.id} of run {run_id} (not part of its training curve)")

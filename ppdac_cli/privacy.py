@@ -1,4 +1,4 @@
-"""`ppdac privacy-eps`: the ε of randomized response for given ζ, or what a recorded run has spent (SPEC 3).
+"""`ppdac privacy-eps`: the ε of randomized response for given ζ, or what a recorded run has spent (docs/privacy.md).
 
 A run of IAC or SEAC has no privacy account; that is an answer, not an error:
 it prints what the algorithm shares (nothing, or raw experience) and exits 0.

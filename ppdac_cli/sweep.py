@@ -7,7 +7,7 @@ import math
 import os
 import threading
 from collections.abc import Callable, Sequence
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -45,7 +45,7 @@ from ppdac_core.resources import check_memory
 from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs, sweep_progress
 
 
-class Backend(str, Enum):
+class Backend(StrEnum):
     local = "local"
     ray = "ray"
 
@@ -111,10 +111,14 @@ def sweep(
         axes = [[key, list(values)] for key, values in spec.axes]
         shown = " × ".join(f"{key} = [{', '.join(map(show, values))}]" for key, values in axes)
         what = f"grid {shown} ({len(spec.points)} points)"
-        label: Callable[[Run], str] = lambda run: f"{point_label(axes, int(run.sweep_value or 0))} seed {run.seed}"
+
+        def label(run: Run) -> str:
+            return f"{point_label(axes, int(run.sweep_value or 0))} seed {run.seed}"
     else:
         what = f"{param} = {list(spec.values)}"
-        label = lambda run: f"{spec.key}={run.sweep_value:g} seed {run.seed}"
+
+        def label(run: Run) -> str:
+            return f"{spec.key}={run.sweep_value:g} seed {run.seed}"
     console.print(
         f"sweep {plan.sweep_id}: {what} on {spec.env} ({spec.settings} settings), {spec.seeds} seeds, "
         f"{wanted[0][1].train.steps:,} steps each; {describe_plan(plan)} on {backend.value}"

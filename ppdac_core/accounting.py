@@ -1,4 +1,4 @@
-"""Composition of PPDAC's randomized response through Google's dp-accounting (SPEC 3).
+"""Composition of PPDAC's randomized response through Google's dp-accounting (docs/privacy.md).
 
 One ranking answer is 3-ary randomized response with noise parameter ζ
 (dp-accounting's `RandomizedResponseDpEvent(ζ, 3)`), ε = ln((3 − 2ζ)/ζ). A

@@ -19,7 +19,7 @@ import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Any, Literal
 
 from ppdac_core import lbf_layout
 from ppdac_core.privacy import SMALLEST_ZETA
@@ -41,7 +41,7 @@ checkpoints), and two processes of 8 are where a sweep's speed levels off."""
 MOST_PROCESSES = 1024
 """Workers, processes or threads one command starts: beyond any machine, and a pool must be able to hold them."""
 BombRule = Literal["block", "penalty"]
-"""How a bomb cell treats an agent moving into it (SPEC 1.1, issue 12)."""
+"""How a bomb cell treats an agent moving into it (docs/environments.md, docs/paper-vs-code.md)."""
 LBFBackend = Literal["native", "lbforaging"]
 """Which implementation of lbforaging 2.0.0's rules steps an LBF setting."""
 TimeLimit = Literal["truncation", "termination"]
@@ -93,7 +93,7 @@ class Lever:
 
 @dataclass(frozen=True)
 class CoinEnvConfig:
-    """The coin-gathering game of SPEC 1.1: one room per agent, shared levers."""
+    """The coin-gathering game of docs/environments.md: one room per agent, shared levers."""
 
     agents: int = field(metadata=check(positive, "an integer >= 1"))
     """Number of agents, one room each."""
@@ -132,7 +132,7 @@ class CoinEnvConfig:
 
 @dataclass(frozen=True)
 class LBFEnvConfig:
-    """Level-based foraging (SPEC 1.2): lbforaging 2.0.0's rules, natively or through the package."""
+    """Level-based foraging (docs/environments.md): lbforaging 2.0.0's rules, natively or through the package."""
 
     size: int = field(metadata=check(lambda s: s >= 5, "an integer >= 5"))
     """Side of the square grid."""
@@ -187,7 +187,7 @@ class LBFEnvConfig:
         return 6
 
 
-EnvConfig = Union[CoinEnvConfig, LBFEnvConfig]
+EnvConfig = CoinEnvConfig | LBFEnvConfig
 ENV_KINDS: dict[str, type] = {"coin": CoinEnvConfig, "lbf": LBFEnvConfig}
 
 
@@ -207,7 +207,7 @@ class EnvPreset:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Hyperparameters shared by every algorithm (SPEC 2, Table 1)."""
+    """Hyperparameters shared by every algorithm (docs/algorithms.md, Table 1)."""
 
     num_envs: int = field(default=4, metadata=check(positive, "an integer >= 1"))
     """Parallel environment copies collecting experience."""
@@ -257,7 +257,7 @@ class IACConfig:
 
 @dataclass(frozen=True)
 class SEACConfig:
-    """SEAC's shared-experience weight (SPEC 2.2)."""
+    """SEAC's shared-experience weight (docs/algorithms.md)."""
 
     shared_coef: float = field(default=1.0, metadata=check(non_negative, "a number >= 0"))
     """Weight of the losses on the other agents' experience."""
@@ -271,7 +271,7 @@ class SEACConfig:
 
 @dataclass(frozen=True)
 class PPDACConfig:
-    """PPDAC's own hyperparameters (SPEC 2.3)."""
+    """PPDAC's own hyperparameters (docs/algorithms.md)."""
 
     lam: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
     """Cooperation factor λ weighting the cooperation advantage."""
@@ -305,7 +305,7 @@ class PPDACConfig:
     drawn (the authors' server)."""
 
 
-AlgoConfig = Union[IACConfig, SEACConfig, PPDACConfig]
+AlgoConfig = IACConfig | SEACConfig | PPDACConfig
 ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
 
 

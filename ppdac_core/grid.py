@@ -49,7 +49,7 @@ class GridConfig:
     def points(self) -> list[dict[str, Any]]:
         """Every combination of the axes' values, the last axis varying fastest."""
         keys = [key for key, _ in self.axes]
-        return [dict(zip(keys, values)) for values in itertools.product(*(values for _, values in self.axes))]
+        return [dict(zip(keys, values, strict=True)) for values in itertools.product(*(values for _, values in self.axes))]
 
 
 def parse_axis(text: str) -> tuple[str, tuple[Any, ...]]:

@@ -9,7 +9,7 @@ ever fit and whether an unlucky layout can leave no room for the last ones.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 SEARCH_BUDGET = 200_000
 """Most packings one search examines before giving up."""
@@ -42,7 +42,7 @@ def _roomy(size: int, players: int, foods: int) -> bool:
     return foods <= ((inner + 2) // 3) ** 2 and inner * inner - 13 * (foods - 1) > players
 
 
-@lru_cache(maxsize=None)
+@cache
 def _blocks(inner: int) -> tuple[int, ...]:
     """For each inner cell, the bitmask of inner cells a food there rules out (itself included)."""
     masks = []
@@ -59,7 +59,7 @@ def _blocks(inner: int) -> tuple[int, ...]:
     return tuple(masks)
 
 
-@lru_cache(maxsize=None)
+@cache
 def max_foods(inner: int, wanted: int) -> int:
     """min(wanted, the most foods the spacing rule fits on an inner x inner area).
 
@@ -92,7 +92,7 @@ def max_foods(inner: int, wanted: int) -> int:
     return best[0]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _may_jam(inner: int, players: int, foods: int) -> bool:
     """Whether some placement of fewer than `foods` foods leaves no more free inner cells than players."""
     blocks = _blocks(inner)

@@ -14,6 +14,7 @@ rather than (H x S) @ (S x 1).
 
 from __future__ import annotations
 
+from itertools import pairwise
 import math
 from collections.abc import Sequence
 
@@ -60,7 +61,7 @@ class _ReluChain(torch.autograd.Function):
         outs = [x.new_empty(*x.shape[:2], w.shape[-1]) for w in weights]
         for c in _chunks(x, weights):
             h = x[c]
-            for i, (w, b, out) in enumerate(zip(weights, biases, outs)):
+            for i, (w, b, out) in enumerate(zip(weights, biases, outs, strict=True)):
                 h = torch.bmm(h, w[c], out=out[c]).add_(b[c])
                 if i < len(weights) - 1:
                     h.clamp_(min=0)
@@ -92,7 +93,7 @@ class _ReluChain(torch.autograd.Function):
                         d = torch.ops.aten.threshold_backward(d, a, 0)
             if input_grad is not None:
                 input_grad[c] = d
-        return (input_grad, *(g for pair in zip(weight_grads, bias_grads) for g in pair))
+        return (input_grad, *(g for pair in zip(weight_grads, bias_grads, strict=True) for g in pair))
 
 
 def _chunks(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> list[slice]:
@@ -117,7 +118,7 @@ same stacked or alone.
 
 
 class StackedMLP(nn.Module):
-    """G MLPs with ReLU hidden layers; every layer orthogonal with gain sqrt 2 and zero bias (SPEC 2)."""
+    """G MLPs with ReLU hidden layers; every layer orthogonal with gain sqrt 2 and zero bias (docs/algorithms.md)."""
 
     def __init__(
         self,
@@ -130,7 +131,7 @@ class StackedMLP(nn.Module):
         super().__init__()
         sizes = [fan_in, *hidden]
         layers: list[nn.Module] = []
-        for a, b in zip(sizes[:-1], sizes[1:]):
+        for a, b in pairwise(sizes):
             layers += [StackedLinear(members, a, b, gain=math.sqrt(2)), nn.ReLU()]
         layers.append(StackedLinear(members, sizes[-1], fan_out, gain=math.sqrt(2)))
         if out_activation is not None:

@@ -74,7 +74,7 @@ class FlatParameters:
     def zero_grad(self) -> None:
         """Zero the gradient buffer and point every `.grad` at its view (whatever set it elsewhere)."""
         self.grad.zero_()
-        for p, g in zip(self.params, self.grads):
+        for p, g in zip(self.params, self.grads, strict=True):
             p.grad = g
 
     def clip_per_member(self, max_norm: float) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Randomized response and its privacy accounting (SPEC 3).
+"""Randomized response and its privacy accounting (docs/privacy.md).
 
 An agent's answer to a ranking query is one of three values {0, 0.5, 1}. With
 probability ζ it is replaced by a uniform draw over the three (the 3-ary Warner

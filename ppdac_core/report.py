@@ -1,4 +1,4 @@
-"""Learning curves and sweep summaries from recorded runs, as figures and CSV (SPEC 4).
+"""Learning curves and sweep summaries from recorded runs, as figures and CSV (docs/evaluation.md).
 
 Settings have few seeds (three), so the paper's interval is Student-t with the
 sample standard deviation: 1.96·σ/√n would be about 2.7 times too narrow at
@@ -29,6 +29,9 @@ from ppdac_core.storage import Run
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+
+MEAN_T = Estimator()
+"""The default estimator: the mean over seeds with its Student-t interval."""
 
 LAST_EVALUATIONS = 20
 """Appendix B scores a setting by the mean of each seed's last 20 evaluations."""
@@ -233,7 +236,7 @@ class Curve:
         return len(self.group.runs)
 
 
-def curve(group: Group, estimator: Estimator = Estimator()) -> Curve:
+def curve(group: Group, estimator: Estimator = MEAN_T) -> Curve:
     """The statistic over a group's runs at the evaluation steps they all share (a running run shortens the curve)."""
     returns = [{ev.step: ev.mean_return for ev in run.evaluations} for run in group.runs]
     steps = sorted(set.intersection(*(set(r) for r in returns)))
@@ -284,7 +287,7 @@ class Summary:
     estimator: Estimator = Estimator()
 
 
-def summarize(group: Group, last: int = LAST_EVALUATIONS, estimator: Estimator = Estimator()) -> Summary:
+def summarize(group: Group, last: int = LAST_EVALUATIONS, estimator: Estimator = MEAN_T) -> Summary:
     """Appendix B's score: each seed's mean of its last `last` evaluations, then the statistic over seeds."""
     per_seed = seed_scores(group, "final", last)
     center, low, high = (float(v[0]) for v in estimator(np.array(per_seed)[:, None]))
@@ -318,7 +321,7 @@ def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
     return _write_csv(path, (*CURVE_COLUMNS[:5], est.stat, "ci_low", "ci_high", "interval"), (
         [c.group.label, c.group.algo, c.group.env, step, c.n_seeds, center, low, high, est.interval]
         for c in curves
-        for step, center, low, high in zip(c.steps, c.center, c.low, c.high)
+        for step, center, low, high in zip(c.steps, c.center, c.low, c.high, strict=True)
     ))
 
 
@@ -353,7 +356,7 @@ def render_sweep(
     fig = _figure((12.0, 4.5))
     score, curves_ax = fig.subplots(1, 2, width_ratios=[1, 1.7])
     colours = _colours(len(summaries))
-    for x, (s, colour) in enumerate(zip(summaries, colours)):
+    for x, (s, colour) in enumerate(zip(summaries, colours, strict=True)):
         score.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
         if seed_lines:
             _seed_points(score, x, s.per_seed, colour)
@@ -382,17 +385,17 @@ def render_grid(
     """
     values = list(dict.fromkeys(point[key] for point in points))
     series: dict[str, list[tuple[int, Summary]]] = {}
-    for s, point in zip(summaries, points):
+    for s, point in zip(summaries, points, strict=True):
         rest = ", ".join(f"{symbol(k)}={_show(v)}" for k, v in point.items() if k != key)
         series.setdefault(rest or ALGO_NAMES.get(s.group.algo, s.group.algo), []).append((values.index(point[key]), s))
     fig = _figure((8.0, 4.5))
     ax = fig.add_subplot()
     spread = min(0.3, 0.08 * (len(series) - 1))
-    for n, ((name, items), colour) in enumerate(zip(series.items(), _colours(len(series)))):
+    for n, ((name, items), colour) in enumerate(zip(series.items(), _colours(len(series)), strict=True)):
         offset = spread * (n / (len(series) - 1) - 0.5) if len(series) > 1 else 0.0
         xs = [x + offset for x, _ in items]
         ax.plot(xs, [s.center for _, s in items], color=colour, linewidth=1.0, alpha=0.6, label=name)
-        for x, (_, s) in zip(xs, items):
+        for x, (_, s) in zip(xs, items, strict=True):
             ax.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=4, markersize=6, elinewidth=1.6)
             if seed_lines:
                 _seed_points(ax, x, s.per_seed, colour)
@@ -425,7 +428,7 @@ def render_profile(
     thresholds = np.linspace(min(scores) - pad, max(scores) + pad, PROFILE_POINTS)
     fig = _figure((8.0, 4.5))
     ax = fig.add_subplot()
-    for s, colour in zip(summaries, _colours(len(summaries))):
+    for s, colour in zip(summaries, _colours(len(summaries)), strict=True):
         fraction, low, high = profile(s.per_seed, thresholds)
         ax.plot(thresholds, fraction, color=colour, linewidth=1.8, label=f"{s.group.label}, {len(s.per_seed)} seeds")
         ax.fill_between(thresholds, low, high, color=colour, alpha=0.12, linewidth=0)
@@ -473,7 +476,7 @@ def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: It
     right, left = max(finite, default=1.0) * 3, min(finite, default=1.0) / 3
     fig = _figure((7.0, 4.5))
     ax = fig.add_subplot()
-    for s, row, colour in zip(summaries, spent, _colours(len(summaries))):
+    for s, row, colour in zip(summaries, spent, _colours(len(summaries)), strict=True):
         values = [e for e in row if not math.isnan(e)]
         if not values:
             continue
@@ -514,7 +517,7 @@ def _colours(n: int) -> list[str]:
 def _draw_curves(ax: Axes, curves: Sequence[Curve], seed_lines: bool = False) -> None:
     from matplotlib.ticker import EngFormatter
 
-    for c, colour in zip(curves, _colours(len(curves))):
+    for c, colour in zip(curves, _colours(len(curves)), strict=True):
         steps = np.asarray(c.steps)
         if seed_lines:
             for seed in c.seeds:

@@ -1,4 +1,4 @@
-"""The experiments behind the paper's figures (SPEC 5), as plans of runs.
+"""The experiments behind the paper's figures (docs/evaluation.md), as plans of runs.
 
 Figure 3 compares IAC, SEAC and PPDAC (ζ ∈ {0, 0.2, 0.4, 0.8}) on one
 environment; Figure 4 is one of the coin2 ablations, i.e. a sweep. A figure's
@@ -22,9 +22,7 @@ from ppdac_core.storage import Database
 from ppdac_core.sweep import Plan, job_cost, plan_runs, plan_sweep, run_cost, sweep_configs
 
 ZETAS = (0.0, 0.2, 0.4, 0.8)
-COMPARISON: tuple[tuple[str, Mapping[str, float]], ...] = (
-    ("iac", {}), ("seac", {}), *(("ppdac", {"zeta": z}) for z in ZETAS)
-)
+"""PPDAC's privacy levels in Figure 3."""
 BUDGETS = ("paper", "quick")
 
 
@@ -35,20 +33,26 @@ class Figure:
     quick_steps: int
     """The documented smaller budget of `--budget quick`."""
     sweep: str | None = None
-    """For Figure 4: the swept parameter; otherwise the figure compares COMPARISON."""
+    """For Figure 4: the swept parameter; otherwise the figure compares `comparison(settings)`."""
     settings: str = PAPER
     """The named settings `reproduce` uses unless told: those whose runs match the paper's curve."""
     seeds: Mapping[str, int] = dataclasses.field(default_factory=dict)
     """Seeds per curve under named settings where the authors ran other than 3."""
+    zetas: Mapping[str, tuple[float, ...]] = dataclasses.field(default_factory=dict)
+    """PPDAC's ζ values under named settings where the authors ran other than ZETAS."""
 
     def default_seeds(self, settings: str) -> int:
         return self.seeds.get(settings, 3)
+
+    def comparison(self, settings: str) -> tuple[tuple[str, Mapping[str, float]], ...]:
+        """The curves of a Figure-3 panel: IAC, SEAC and PPDAC at each ζ."""
+        return (("iac", {}), ("seac", {}), *(("ppdac", {"zeta": z}) for z in self.zetas.get(settings, ZETAS)))
 
 
 FIGURES = {
     f.name: f
     for f in (
-        Figure("fig3a", "coin2", 1_000_000),
+        Figure("fig3a", "coin2", 1_000_000, seeds={"authors": 5}, zetas={"authors": (*ZETAS, 1.0)}),
         Figure("fig3b", "coin3", 1_000_000),
         Figure("fig3a-penalty", "coin2_penalty", 1_000_000),
         Figure("fig3b-penalty", "coin3_penalty", 1_000_000),
@@ -82,7 +86,7 @@ def figure_runs(experiments: Experiments, fig: Figure, steps: int, seeds: int, s
     """Every run of a Figure-3 comparison at `steps` steps per run, under the named settings."""
     return [
         experiments.resolve(algo, fig.env, {"seed": seed, "steps": steps, **overrides}, settings)
-        for algo, overrides in COMPARISON
+        for algo, overrides in fig.comparison(settings)
         for seed in range(1, seeds + 1)
     ]
 

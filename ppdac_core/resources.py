@@ -10,6 +10,7 @@ catch settings orders of magnitude too large, not to budget tightly.
 
 from __future__ import annotations
 
+from itertools import pairwise
 import os
 from collections.abc import Sequence
 
@@ -44,7 +45,7 @@ def env_bytes(env: EnvConfig, copies: int) -> int:
 def network_bytes(inputs: int, hidden: Sequence[int], outputs: int, batch: int) -> int:
     """Weights, gradients and Adam's two moments of one MLP, and its activations on `batch` samples."""
     sizes = [inputs, *hidden, outputs]
-    weights = sum((a + 1) * b for a, b in zip(sizes, sizes[1:]))
+    weights = sum((a + 1) * b for a, b in pairwise(sizes))
     return 4 * weights * FLOAT + 2 * batch * sum(sizes) * FLOAT
 
 

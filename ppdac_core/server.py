@@ -1,4 +1,4 @@
-"""The trajectory server of PPDAC (SPEC 2.3): it sees timestep ids and rankings, nothing else.
+"""The trajectory server of PPDAC (docs/algorithms.md): it sees timestep ids and rankings, nothing else.
 
 The server never receives an observation, action or reward. It is told the ids
 of each collected step, laid out (steps, envs) so that a column is one env copy's

@@ -1,4 +1,4 @@
-"""Statistics over seeds a reviewer accepts (issue 18): mean, median and IQM with t or bootstrap intervals.
+"""Statistics over seeds a reviewer accepts (docs/evaluation.md): mean, median and IQM with t or bootstrap intervals.
 
 The paper's statistic is the mean over seeds with a Student-t interval. With
 three seeds and one of them stuck in a poor basin that band spans most of

@@ -152,7 +152,7 @@ def plan_runs(
                 resume=tuple(r.id for r in group), steps_done=min(r.steps_done for r in group),
             ))
             covered |= {r.config for r in group}
-    pending = [item for item, text in zip(wanted, wanted_texts) if text not in covered]
+    pending = [item for item, text in zip(wanted, wanted_texts, strict=True) if text not in covered]
     jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
     done = sum(1 for text in wanted_texts if text in finished)
     elsewhere = sum(1 for text in wanted_texts if text in live)
@@ -277,7 +277,7 @@ def run_job(
             return ["taken"] * len(job.configs)
         except Interrupted:
             return ["interrupted"] * len(job.configs)
-        statuses = dict(zip(keep, (r.status for r in results or [])))
+        statuses = dict(zip(keep, (r.status for r in results or []), strict=True))
         return [statuses.get(i, "taken") for i in range(len(job.configs))]
 
 

@@ -269,9 +269,9 @@ def build_algorithm(
     else:
         group = cls(configs, obs_dim, num_actions, num_agents)
         with torch.no_grad():
-            modules = zip(group.stacked_modules(), *(s.stacked_modules() for s in singles))
+            modules = zip(group.stacked_modules(), *(s.stacked_modules() for s in singles), strict=True)
             for stacked, *parts in modules:
-                for target, *sources in zip(stacked.parameters(), *(p.parameters() for p in parts)):
+                for target, *sources in zip(stacked.parameters(), *(p.parameters() for p in parts), strict=True):
                     target.copy_(torch.cat(sources))
     group.to(device)
     return group
@@ -499,7 +499,7 @@ def train_group(
     if tensorboard is not None:
         log = TensorBoardLog(tensorboard, [
             run_name(i, c, (sweep[0], sweep[1][r]) if sweep else _stored_sweep(db, i))
-            for r, (i, c) in enumerate(zip(run_ids, configs))
+            for r, (i, c) in enumerate(zip(run_ids, configs, strict=True))
         ])
     identity = {"format": CHECKPOINT_FORMAT, "db_id": db.db_id, "run_ids": run_ids, "configs": _stored_configs(db, run_ids)}
 

@@ -1,7 +1,7 @@
-"""Plain re-computations of SPEC 2, one agent and one sample at a time, for the pinned tests.
+"""Plain re-computations of docs/algorithms.md, one agent and one sample at a time, for the pinned tests.
 
 Nothing here calls the code under test: networks are evaluated from cloned
-weights with explicit loops, returns by the backward recursion of SPEC 2, and
+weights with explicit loops, returns by the backward recursion of docs/algorithms.md, and
 every loss is written out per agent. The stacked, vectorised implementation
 must agree with these to float precision, values and gradients.
 """
@@ -113,7 +113,7 @@ def grads(loss: torch.Tensor, nets: Sequence[PlainMLP]) -> list[list[torch.Tenso
     """d loss / d every member's parameters, per member."""
     flat = [p for net in nets for p in net.params()]
     found = torch.autograd.grad(loss, flat, allow_unused=True, retain_graph=True)
-    found = [torch.zeros_like(p) if g is None else g for p, g in zip(flat, found)]
+    found = [torch.zeros_like(p) if g is None else g for p, g in zip(flat, found, strict=True)]
     per = len(nets[0].params())
     return [list(found[i * per:(i + 1) * per]) for i in range(len(nets))]
 
@@ -123,7 +123,7 @@ def clipped(member_grads: list[list[torch.Tensor]], max_norm: float) -> list[lis
     out = []
     for parts in member_grads:
         copies = [torch.nn.Parameter(torch.zeros_like(g)) for g in parts]
-        for c, g in zip(copies, parts):
+        for c, g in zip(copies, parts, strict=True):
             c.grad = g.clone()
         torch.nn.utils.clip_grad_norm_(copies, max_norm)
         out.append([c.grad for c in copies])
@@ -141,6 +141,6 @@ def stacked_grads(net: StackedMLP) -> list[list[torch.Tensor]]:
 
 def assert_grads_close(actual: list[list[torch.Tensor]], expected: list[list[torch.Tensor]]) -> None:
     assert len(actual) == len(expected)
-    for a_parts, e_parts in zip(actual, expected):
-        for a, e in zip(a_parts, e_parts):
+    for a_parts, e_parts in zip(actual, expected, strict=True):
+        for a, e in zip(a_parts, e_parts, strict=True):
             assert torch.allclose(a, e, atol=1e-6, rtol=1e-4), (a - e).abs().max()

@@ -112,7 +112,7 @@ def drive(server, updates: int) -> list:  # type: ignore[no-untyped-def]
 
 def test_without_a_budget_the_server_draws_exactly_as_before() -> None:
     plain, unlimited = TrajectoryServer(4, 400, 10, 8, seed=3), TrajectoryServer(4, 400, 10, 8, seed=3, cap=math.inf)
-    for a, b in zip(drive(plain, 12), drive(unlimited, 12)):
+    for a, b in zip(drive(plain, 12), drive(unlimited, 12), strict=True):
         assert (a is None and b is None) or np.array_equal(a, b)
 
 

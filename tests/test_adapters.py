@@ -138,7 +138,7 @@ def test_gymnasium_seeded_resets_repeat() -> None:
     for (oa, ra), (ob, rb) in zip(a, b, strict=True):
         np.testing.assert_array_equal(oa, ob)
         assert ra == rb
-    assert any(not np.array_equal(oa, oc) for (oa, _), (oc, _) in zip(a, c))
+    assert any(not np.array_equal(oa, oc) for (oa, _), (oc, _) in zip(a, c, strict=True))
 
 
 def test_unknown_or_non_coin_presets_are_config_errors() -> None:

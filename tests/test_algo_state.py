@@ -40,8 +40,8 @@ def test_restored_algorithm_continues_identically(experiments: Experiments, name
     restored.load_state_dict(state)
 
     assert learn(restored, range(4, 7)) == learn(original, range(4, 7))
-    for a, b in zip(original.stacked_modules(), restored.stacked_modules()):
-        for p, q in zip(a.parameters(), b.parameters()):
+    for a, b in zip(original.stacked_modules(), restored.stacked_modules(), strict=True):
+        for p, q in zip(a.parameters(), b.parameters(), strict=True):
             assert torch.equal(p, q)
     assert restored.accounting() == original.accounting()
     if name == "ppdac":
@@ -89,7 +89,7 @@ def test_a_restored_coin_env_continues_exactly(experiments: Experiments) -> None
     restored.load_state_dict(env.state_dict())
     for _ in range(40):  # past the truncation at step 100, with lever draws from the restored counters
         actions = rng.integers(0, env.num_actions, (6, env.num_agents))
-        for a, b in zip(env.step(actions), restored.step(actions)):
+        for a, b in zip(env.step(actions), restored.step(actions), strict=True):
             if isinstance(a, dict):
                 assert a.keys() == b.keys()
                 for key in a:

@@ -1,4 +1,4 @@
-"""The vectorised coin-gathering environment against the rules of SPEC 1.1.
+"""The vectorised coin-gathering environment against the rules of docs/environments.md.
 
 States are built by hand through `env.state` (a `CoinState`), then stepped, and
 the results are checked exactly. Rows: y grows downward, the middle row is
@@ -365,7 +365,7 @@ def test_block_a_sealed_coin2_room_stays_sealed_until_the_episode_ends() -> None
     s.bombs[:, 1] = True
     s.pos[:, 1] = np.stack([np.arange(512) % 2, np.arange(512) % 4], -1)
     gen = np.random.default_rng(4)
-    for step in range(99):
+    for _ in range(99):
         actions = np.stack([gen.integers(4, 6, 512), gen.integers(0, 6, 512)], -1)
         _, rewards, _, truncated, _ = env.step(actions)
         s = env.state
@@ -886,7 +886,7 @@ def test_same_seed_gives_identical_trajectories() -> None:
     second = run_episode(env, seed=123)
     again = run_episode(env, seed=123)  # re-seeding the same env reproduces it too
     assert len(first) == len(second) == len(again)
-    for x, y, z in zip(first, second, again):
+    for x, y, z in zip(first, second, again, strict=True):
         np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(x, z)
 
@@ -895,7 +895,7 @@ def test_different_seeds_give_different_trajectories() -> None:
     config = preset("coin3")
     first = run_episode(CoinGatheringVecEnv(config, 4), seed=1)
     second = run_episode(CoinGatheringVecEnv(config, 4), seed=2)
-    assert any(not np.array_equal(x, y) for x, y in zip(first, second))
+    assert any(not np.array_equal(x, y) for x, y in zip(first, second, strict=True))
 
 
 def test_copies_with_moves_only_evolve_like_single_copies() -> None:

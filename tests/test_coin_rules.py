@@ -1,5 +1,5 @@
 """Coin spawn rules at their edges, on both step paths (room tables and array code): the last free
-cell of a region is used, and a region without one gets nothing (SPEC 1.1). Large settings such as
+cell of a region is used, and a region without one gets nothing (docs/environments.md). Large settings such as
 coin3 step through the array code, so it must hold there too."""
 
 import numpy as np

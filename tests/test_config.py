@@ -72,7 +72,9 @@ def test_user_defined_coin_setting_needs_no_code(tmp_path: Path) -> None:
     [
         (MINIMAL + "colour = 3\n", "unknown key envs.tiny.colour"),
         (MINIMAL.replace("[0, 0, 0, 1]", "[0, 0, 0.5, 0.4]"), "summing to 1"),
-        (MINIMAL.replace("height = 5", "height = 3").replace("levers = [", "levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] },"), "levers: 2 given; allowed: 1 to height // 2 = 1"),
+        (MINIMAL.replace("height = 5", "height = 3").replace(
+            "levers = [", "levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] },"),
+         "levers: 2 given; allowed: 1 to height // 2 = 1"),
         (MINIMAL.replace("agents = 2", "agents = 0"), "envs.tiny.agents = 0; allowed: an integer >= 1"),
         (MINIMAL.replace("agents = 2", 'agents = "two"'), "envs.tiny.agents = 'two'; allowed: an integer"),
         (MINIMAL.replace('kind = "coin"', 'kind = "maze"'), "envs.tiny.kind = 'maze'; allowed: coin, lbf"),

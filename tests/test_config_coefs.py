@@ -1,4 +1,4 @@
-"""One name per quantity: the local critic's weight is `value_coef` in every algorithm (issue 13)."""
+"""One name per quantity: the local critic's weight is `value_coef` in every algorithm."""
 
 import json
 

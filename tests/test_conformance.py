@@ -30,10 +30,10 @@ def test_environment_conformance(name: str) -> None:
     twin.reset(seed=5)
     actions = random_actions(env, config.episode_length + 5, seed=1)
     lengths = np.zeros(3, int)
-    for t, a in enumerate(actions):
+    for a in actions:
         obs, rewards, terminated, truncated, infos = env.step(a)
         twin_out = twin.step(a)
-        for mine, theirs in zip((obs, rewards, terminated, truncated), twin_out[:4]):
+        for mine, theirs in zip((obs, rewards, terminated, truncated), twin_out[:4], strict=True):
             np.testing.assert_array_equal(mine, theirs)  # the seed fixes everything
         assert rewards.shape == (3, env.num_agents) and rewards.dtype == np.float32
         assert terminated.shape == truncated.shape == (3,) and not (terminated & truncated).any()
@@ -64,5 +64,5 @@ def test_per_run_seeds_and_checkpoint_state(name: str) -> None:
     copy.reset(seed=0)
     copy.load_state_dict(stacked.state_dict())
     for a in random_actions(stacked, 30, seed=3):
-        for mine, theirs in zip(stacked.step(a)[:4], copy.step(a)[:4]):
+        for mine, theirs in zip(stacked.step(a)[:4], copy.step(a)[:4], strict=True):
             np.testing.assert_array_equal(mine, theirs)

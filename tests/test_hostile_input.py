@@ -265,7 +265,8 @@ def test_settings_beyond_memory_are_refused_before_anything_is_written(command: 
     toml = tmp_path / "huge.toml"
     toml.write_text((REPO / "experiments.toml").read_text().replace("height = 9", "height = 1_000_000"))
     db = tmp_path / "x.db"
-    result = invoke(*command, "--config", str(toml), "--db", url(db), *(["--out", str(tmp_path / "p")] if command[0] == "reproduce" else []))
+    out = ["--out", str(tmp_path / "p")] if command[0] == "reproduce" else []
+    result = invoke(*command, "--config", str(toml), "--db", url(db), *out)
     refused(result, "height 1000000", "GiB of memory", "available")
     assert not db.exists() and not (tmp_path / "checkpoints").exists()
     refused(invoke(*RUN, "--set", "env.height=100000", "--db", url(db)), "GiB of memory")

@@ -131,7 +131,7 @@ def test_a_finished_run_keeps_its_final_policy(experiments: Experiments, tmp_pat
     configs = [experiments.resolve("ppdac", "coin2", OVERRIDES | {"seed": s, "steps": 2000}) for s in (1, 2)]
     results = train_group(configs, db, checkpoints=True)
     assert not list(db.checkpoint_dir.glob("*.pt"))  # the checkpoint goes, the policy stays
-    for r, result in enumerate(results):
+    for result in results:
         run = db.run(result.run_id)
         policy = torch.load(db.policy_dir / run.policy, weights_only=True)
         assert policy["run_id"] == run.id and policy["db_id"] == db.db_id and policy["config"] == run.config

@@ -1,4 +1,4 @@
-"""The LBF settings, and LBFVecEnv (`backend = "lbforaging"`) against the real lbforaging package (SPEC 1.2).
+"""The LBF settings, and LBFVecEnv (`backend = "lbforaging"`) against the real lbforaging package (docs/environments.md).
 
 The native backend is checked against the package in tests/test_lbf_native.py.
 """
@@ -92,7 +92,7 @@ def test_observation_layout_foods_then_players_self_first() -> None:
     env = LBFVecEnv(LBF2, 1)
     obs, _ = env.reset(seed=4)
     inner = env.envs[0]
-    foods = sorted((int(r), int(c), int(inner.field[r, c])) for r, c in zip(*np.nonzero(inner.field)))
+    foods = sorted((int(r), int(c), int(inner.field[r, c])) for r, c in zip(*np.nonzero(inner.field), strict=True))
     players = [(*p.position, p.level) for p in inner.players]
     for i in range(2):
         row = obs[0, i].reshape(-1, 3).astype(int).tolist()
@@ -146,7 +146,7 @@ def test_same_seed_same_episodes_and_different_seeds_differ() -> None:
 def test_stacked_runs_see_what_they_see_alone() -> None:
     alone = [LBFVecEnv(LBF2, 2) for _ in range(2)]
     stacked = LBFVecEnv(LBF2, 4)
-    expect = np.concatenate([env.reset(seed=s)[0] for env, s in zip(alone, (3, 11))])
+    expect = np.concatenate([env.reset(seed=s)[0] for env, s in zip(alone, (3, 11), strict=True)])
     np.testing.assert_array_equal(stacked.reset(seed=[3, 11])[0], expect)
     assert copy_seeds([3, 11], 4) == copy_seeds(3, 2) + copy_seeds(11, 2)
     assert copy_seeds(3, 2) == copy_seeds(3, 5)[:2]
@@ -169,7 +169,7 @@ def test_matches_bare_lbforaging_step_for_step() -> None:
     env = LBFVecEnv(LBF2, num_envs)
     obs, _ = env.reset(seed=seed)
     bares = [bare_env(LBF2) for _ in range(num_envs)]
-    bare_obs = [np.stack(b.reset(seed=s)[0]) for b, s in zip(bares, copy_seeds(seed, num_envs))]
+    bare_obs = [np.stack(b.reset(seed=s)[0]) for b, s in zip(bares, copy_seeds(seed, num_envs), strict=True)]
     for b in range(num_envs):
         np.testing.assert_array_equal(obs[b], bare_obs[b])
     live = [True] * num_envs
@@ -240,7 +240,7 @@ def test_random_play_terminates_and_team_reward_is_at_most_one() -> None:
         env.reset(seed=1)
         team = np.zeros(8)
         finished: list[tuple[float, bool]] = []
-        for _, (obs, rewards, terminated, truncated, infos) in run_random(env, steps, seed=3):
+        for _, (_obs, rewards, terminated, truncated, _infos) in run_random(env, steps, seed=3):
             assert not (terminated & truncated).any()
             assert (rewards >= 0).all()
             team += rewards.sum(1)

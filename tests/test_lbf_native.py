@@ -69,10 +69,10 @@ def into_package(env: ForagingEnv, s: LBFState, b: int, ranks: tuple[int, ...]) 
     """Set copy `b` of `s` into the package's env, its players hashed by `ranks`."""
     size = env.field.shape[0]
     env.field = np.zeros((size, size), np.int32)
-    for cell, level in zip(s.food[b], s.food_level[b]):
+    for cell, level in zip(s.food[b], s.food_level[b], strict=True):
         if level:
             env.field[divmod(int(cell), size)] = level
-    for player, cell, level, rank in zip(env.players, s.pos[b], s.level[b], ranks):
+    for player, cell, level, rank in zip(env.players, s.pos[b], s.level[b], ranks, strict=True):
         player.setup(divmod(int(cell), size), int(level), env.field_size)
         player.rank = rank
     env._food_spawned = int(s.spawned[b])
@@ -92,7 +92,7 @@ def native_outcome(env: NativeLBFVecEnv, b: int, out: tuple) -> tuple:
     obs, rewards, terminated = out[:3]
     s, size = env.state, env.size
     field = np.zeros((size, size), np.int32)
-    for cell, level in zip(s.food[b], s.food_level[b]):
+    for cell, level in zip(s.food[b], s.food_level[b], strict=True):
         if level:
             field[divmod(int(cell), size)] = level
     positions = tuple(divmod(int(c), size) for c in s.pos[b])
@@ -101,9 +101,9 @@ def native_outcome(env: NativeLBFVecEnv, b: int, out: tuple) -> tuple:
 
 def undetermined_risk(s: LBFState, b: int, actions: np.ndarray, size: int) -> list[int]:
     """The players that load and stand next to two or more foods: only then can the pop order matter."""
-    foods = [divmod(int(c), size) for c, lv in zip(s.food[b], s.food_level[b]) if lv]
+    foods = [divmod(int(c), size) for c, lv in zip(s.food[b], s.food_level[b], strict=True) if lv]
     loaders = []
-    for i, (cell, a) in enumerate(zip(s.pos[b], actions)):
+    for i, (cell, a) in enumerate(zip(s.pos[b], actions, strict=True)):
         r, c = divmod(int(cell), size)
         near = sum(abs(r - fr) + abs(c - fc) == 1 for fr, fc in foods)
         if a == LOAD and near:
@@ -126,7 +126,7 @@ def compare(name: str, config: LBFEnvConfig, s: LBFState, actions: np.ndarray, p
         outcomes = set()
         for order in itertools.permutations(risky):  # the loaders' pop orders (one order if no risk)
             ranks = list(range(n))
-            for slot, who in zip(risky, order):
+            for slot, who in zip(risky, order, strict=True):
                 ranks[who] = slot
             into_package(package, s, b, tuple(ranks))
             outcomes.add(package_outcome(package, actions[b]))
@@ -249,7 +249,7 @@ def layout_features(pos: np.ndarray, level: np.ndarray, field: np.ndarray) -> di
     out: dict[str, float] = {f"foods={k}": float(len(foods) == k) for k in range(1, 5)}
     for v in range(1, 7):
         out[f"food level {v}"] = float((field == v).sum())
-    for i, ((r, c), lv) in enumerate(zip(pos, level)):
+    for i, ((r, c), lv) in enumerate(zip(pos, level, strict=True)):
         out[f"player {i} level 2"] = float(lv == 2)
         out[f"player {i} border"] = float(min(r, c) == 0 or max(r, c) == size - 1)
         for k in range(size):
@@ -276,7 +276,7 @@ def native_starts(config: LBFEnvConfig, seed: int, again: bool) -> list[tuple]:
     starts = []
     for b in range(RESETS):
         field = np.zeros((size, size), np.int64)
-        for cell, lv in zip(s.food[b], s.food_level[b]):
+        for cell, lv in zip(s.food[b], s.food_level[b], strict=True):
             if lv:
                 field[divmod(int(cell), size)] = lv
         starts.append((np.array(np.divmod(s.pos[b], size)).T, s.level[b].copy(), field, np.array(np.divmod(old[b], size)).T))
@@ -302,7 +302,8 @@ def assert_same_means(name: str, native: list[dict[str, float]], package: list[d
         a = np.array([x[key] for x in native])
         b = np.array([x[key] for x in package])
         tolerance = Z * np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
-        assert abs(a.mean() - b.mean()) <= tolerance, f"{name}: {key}: native {a.mean():.4f}, package {b.mean():.4f}, tolerance {tolerance:.4f}"
+        assert abs(a.mean() - b.mean()) <= tolerance, (
+            f"{name}: {key}: native {a.mean():.4f}, package {b.mean():.4f}, tolerance {tolerance:.4f}")
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -315,7 +316,8 @@ def test_resets_follow_the_package_distribution(name: str) -> None:
         foods = np.argwhere(field > 0)
         assert len({tuple(p) for p in pos}) == len(pos) and not field[tuple(pos.T)].any()
         assert ((foods >= 1) & (foods <= config.size - 2)).all()
-        assert all(max(abs(a - b)) >= 2 and not (min(abs(a - b)) == 0 and max(abs(a - b)) == 2) for a, b in itertools.combinations(foods, 2))
+        assert all(max(abs(a - b)) >= 2 and not (min(abs(a - b)) == 0 and max(abs(a - b)) == 2)
+                   for a, b in itertools.combinations(foods, 2))
         assert set(level) <= {1, 2}
         lowest = np.sort(level)[:3].sum()
         assert (field[field > 0] == lowest).all() if config.coop else (field <= lowest).all()
@@ -426,8 +428,8 @@ def test_a_restored_env_goes_on_exactly_as_the_original() -> None:
     original = [env.step(a)[:4] for a in actions[40:]]
     restored = NativeLBFVecEnv(config, 4)
     restored.load_state_dict(saved)
-    for mine, theirs in zip((restored.step(a)[:4] for a in actions[40:]), original):
-        for x, y in zip(mine, theirs):
+    for mine, theirs in zip((restored.step(a)[:4] for a in actions[40:]), original, strict=True):
+        for x, y in zip(mine, theirs, strict=True):
             np.testing.assert_array_equal(x, y)
     assert restored.counters.tolist() == env.counters.tolist() and restored.counters.dtype == np.uint64
 

@@ -1,5 +1,6 @@
 """See what was learned: `ppdac eval`, `ppdac render` and TensorBoard logs, on real short runs."""
 
+from itertools import pairwise
 import dataclasses
 import glob
 import json
@@ -183,7 +184,8 @@ def test_sweeps_fit_80_columns_with_every_column_and_value(db_url: str, monkeypa
     assert lines[at].split() == names
     starts = [lines[at].index(f" {name} ") + 1 for name in names] + [80]
     body = [line.ljust(80) for line in lines[at + 2:] if line.strip()]
-    cells = {name: " ".join(line[lo:hi].strip() for line in body).split() for name, lo, hi in zip(names, starts, starts[1:])}
+    cells = {name: " ".join(line[lo:hi].strip() for line in body).split()
+             for name, (lo, hi) in zip(names, pairwise(starts), strict=True)}
     assert "".join(cells["param"]) == "trajectory-length" and " ".join(cells["values"]) == "1, 5, 10, 15, 20, 50"
     assert cells["steps"] == ["10,000,000"] and cells["finished"] == ["0/18"] and len("".join(cells["created"])) == 15
 
@@ -215,7 +217,8 @@ def test_show_prints_config_diagnostics_privacy_and_json(listed: Database) -> No
     text = " ".join(runner.invoke(app, ["show", "2", "--db", listed.url]).output.split())
     assert "params:" in text and "zeta=0.4" in text and "diagnostics" in text and "privacy agent 1: ζ=0.4" in text
     record = json.loads(runner.invoke(app, ["show", "2", "--json", "--db", listed.url]).output)
-    assert record["config"]["params"]["zeta"] == 0.4 and record["privacy"][0]["epsilon"] == pytest.approx(1.7047, abs=1e-3)  # ln((3 - 0.8) / 0.4)
+    assert record["config"]["params"]["zeta"] == 0.4
+    assert record["privacy"][0]["epsilon"] == pytest.approx(1.7047, abs=1e-3)  # ln((3 - 0.8) / 0.4)
     assert [e["step"] for e in record["evaluations"]] == [1100]
 
 

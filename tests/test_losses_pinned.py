@@ -41,7 +41,7 @@ def build(configs: list[RunConfig], agents: int = 2) -> ActorCritic:
 
 
 def iac_reference(algo, rollout: Rollout):  # type: ignore[no-untyped-def]
-    """IAC of SPEC 2.1 for each agent: −log π · A − 0.07 H + 0.3 (Y − V)², each term a mean over samples."""
+    """IAC of docs/algorithms.md for each agent: −log π · A − 0.07 H + 0.3 (Y − V)², each term a mean over samples."""
     actors, critics = members(algo.actor, 2), members(algo.critic, 2)
     total, value_losses, entropies = torch.tensor(0.0), [], []
     for i in range(2):
@@ -68,7 +68,7 @@ def test_iac_loss_term_by_term(experiments: Experiments) -> None:
 
 
 def seac_reference(algo, rollout: Rollout, runs: int, shared: float):  # type: ignore[no-untyped-def]
-    """SEAC of SPEC 2.2 for member (r, i): its own terms plus, on every k ≠ i of run r, the same
+    """SEAC of docs/algorithms.md for member (r, i): its own terms plus, on every k ≠ i of run r, the same
     terms weighted by shared · π_i(a^k|o^k) / π_k(a^k|o^k)."""
     g = 2 * runs
     actors, critics = members(algo.actor, g), members(algo.critic, g)
@@ -130,7 +130,7 @@ def test_update_clips_each_network_per_agent_then_takes_one_adam_step(experiment
         assert_grads_close(stacked_grads(net), want)
         # Adam's first step moves every coordinate by −lr · g / (|g| + eps): m̂ = g, v̂ = g²
         new = members(net, 2)
-        moved = [[a - b for a, b in zip(n.params(), o.params())] for n, o in zip(new, old)]
+        moved = [[a - b for a, b in zip(n.params(), o.params(), strict=True)] for n, o in zip(new, old, strict=True)]
         assert_grads_close(moved, [[-0.01 * g / (g.abs() + 1e-4) for g in parts] for parts in want])
 
 
@@ -219,7 +219,8 @@ def test_bradley_terry_step_of_every_estimator_on_its_own_data(experiments: Expe
     assert got.tolist() == pytest.approx(per_member, rel=1e-5)
     want = clipped(grads(total, estimators), 0.05)
     assert_grads_close(stacked_grads(algo.estimators), want)
-    moved = [[a - b for a, b in zip(n.params(), o.params())] for n, o in zip(members(algo.estimators, 12), estimators)]
+    moved = [[a - b for a, b in zip(n.params(), o.params(), strict=True)]
+             for n, o in zip(members(algo.estimators, 12), estimators, strict=True)]
     assert_grads_close(moved, [[-0.01 * g / (g.abs() + 1e-4) for g in parts] for parts in want])
 
 

@@ -36,7 +36,7 @@ def test_members_get_only_their_own_gradient() -> None:
 
 @pytest.mark.parametrize("fan_out", [1, 5])
 def test_init_is_orthogonal_with_gain_sqrt2_and_zero_bias(fan_out: int) -> None:
-    """Every layer of every member, the output layer too (SPEC 2): all singular values sqrt 2, zero bias."""
+    """Every layer of every member, the output layer too (docs/algorithms.md): all singular values sqrt 2, zero bias."""
     net = StackedMLP(3, 21, (64, 64), fan_out)
     assert len(net.linears) == 3
     for layer in net.linears:
@@ -54,14 +54,14 @@ def test_clip_per_member_matches_clip_grad_norm_per_network() -> None:
     expected = []
     for g in range(2):
         copies = [nn.Parameter(p.detach()[g].clone()) for p in net.parameters()]
-        for c, p in zip(copies, net.parameters()):
+        for c, p in zip(copies, net.parameters(), strict=True):
             c.grad = p.grad[g].clone()
         torch.nn.utils.clip_grad_norm_(copies, 0.5)
         expected.append([c.grad for c in copies])
     norms = flat.clip_per_member(0.5)
     assert norms.shape == (2,)
     for g in range(2):
-        for p, e in zip(net.parameters(), expected[g]):
+        for p, e in zip(net.parameters(), expected[g], strict=True):
             assert torch.allclose(p.grad[g], e, atol=1e-6)
 
 
@@ -90,7 +90,7 @@ def test_written_out_backward_equals_autograd_of_the_layers() -> None:
         (net.net(x) * weights).sum().backward()
         slow = [p.grad for p in net.parameters()] + [x.grad]
         assert torch.allclose(net(x), net.net(x), atol=1e-12)
-        for a, b in zip(fast, slow):
+        for a, b in zip(fast, slow, strict=True):
             assert torch.allclose(a, b, atol=1e-10)
 
 
@@ -124,7 +124,7 @@ def test_numpy_forward_of_large_batches_matches_and_does_not_depend_on_the_stack
     for g in range(4):
         alone = StackedMLP(1, 5, (8, 8), 3)
         with torch.no_grad():
-            for a, b in zip(alone.parameters(), net.parameters()):
+            for a, b in zip(alone.parameters(), net.parameters(), strict=True):
                 a.copy_(b[g : g + 1])
         assert np.array_equal(alone.numpy_forward(x[g : g + 1].numpy()), out[g : g + 1])
 

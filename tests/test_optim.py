@@ -21,7 +21,7 @@ def test_matches_torch_adam_over_several_steps() -> None:
             opt.zero_grad()
             ((params[0] ** 2).sum() * (step + 1) + params[1].sin().sum() + (e**3).sum()).backward()
             opt.step()
-    for a, b in zip([*ours, extra], [*theirs, extra_theirs]):
+    for a, b in zip([*ours, extra], [*theirs, extra_theirs], strict=True):
         assert torch.allclose(a, b, atol=1e-6)
 
 
@@ -83,7 +83,7 @@ def test_per_member_clipping_is_torch_clip_grad_norm_of_each_member_alone() -> N
     members = []
     for g in range(3):
         alone = [nn.Parameter(p.detach()[g].clone()) for p in net.parameters()]
-        for a, p in zip(alone, net.parameters()):
+        for a, p in zip(alone, net.parameters(), strict=True):
             a.grad = p.grad[g].clone()
         members.append((alone, torch.nn.utils.clip_grad_norm_(alone, 0.5)))
     before = group.grad.clone()

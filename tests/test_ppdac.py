@@ -76,7 +76,7 @@ def test_lambda_zero_ppdac_reaches_the_same_actor_as_iac(experiments: Experiment
     overrides = {"seed": 5, "warmup_steps": 0}
     iac = run_updates(experiments.resolve("iac", "coin2", overrides), 12)
     ppdac = run_updates(experiments.resolve("ppdac", "coin2", overrides | {"lam": 0.0, "zeta": 0.4}), 12)
-    for a, b in zip(iac.algo.actor.parameters(), ppdac.algo.actor.parameters()):
+    for a, b in zip(iac.algo.actor.parameters(), ppdac.algo.actor.parameters(), strict=True):
         assert torch.equal(a, b)
     with_lambda = run_updates(experiments.resolve("ppdac", "coin2", overrides | {"lam": 0.5}), 12)
     assert not torch.equal(next(iac.algo.actor.parameters()), next(with_lambda.algo.actor.parameters()))
@@ -159,23 +159,23 @@ def test_ppdac_agent_updates_depend_on_others_only_through_their_answers(experim
     assert held, "the server must have queried the agents"
     changed = after_updates("ppdac", experiments, 2, held)
     for i in (0, 1):
-        for a, b in zip(member_rows(base, i), member_rows(changed, i)):
+        for a, b in zip(member_rows(base, i), member_rows(changed, i), strict=True):
             assert torch.equal(a, b)
-    assert any(not torch.equal(a, b) for a, b in zip(member_rows(base, 2), member_rows(changed, 2)))
+    assert any(not torch.equal(a, b) for a, b in zip(member_rows(base, 2), member_rows(changed, 2), strict=True))
 
 
 def test_ppdac_answers_carry_the_influence_when_not_held(experiments: Experiments) -> None:
     held: dict = {}
     base = after_updates("ppdac", experiments, None, held)
     free = after_updates("ppdac", experiments, 2)  # nothing held: agent 2's new answers flow
-    moved = [not torch.equal(a, b) for a, b in zip(member_rows(base, 0), member_rows(free, 0))]
+    moved = [not torch.equal(a, b) for a, b in zip(member_rows(base, 0), member_rows(free, 0), strict=True)]
     assert any(moved)
 
 
 def test_seac_fails_the_same_information_flow_test(experiments: Experiments) -> None:
     base = after_updates("seac", experiments, None)
     changed = after_updates("seac", experiments, 2)
-    assert any(not torch.equal(a, b) for a, b in zip(member_rows(base, 0), member_rows(changed, 0)))
+    assert any(not torch.equal(a, b) for a, b in zip(member_rows(base, 0), member_rows(changed, 0), strict=True))
 
 
 def test_server_sees_only_integer_ids_and_answers(experiments: Experiments) -> None:

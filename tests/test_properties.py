@@ -3,11 +3,11 @@
 Config: random experiments.toml texts and random `--set key=value` assignments either
 load into exactly the configuration they describe, or raise `ConfigError` whose
 message is one line, names the file (for files) and names an offending key; never
-any other exception. An oracle written here from SPEC 1.1 and the documented bounds
+any other exception. An oracle written here from docs/environments.md and the documented bounds
 of every field (not from the loader's code) decides which of the two must happen,
 and which keys are at fault.
 
-Coin env (SPEC 1.1): random settings and action sequences keep the rules' invariants
+Coin env (docs/environments.md): random settings and action sequences keep the rules' invariants
 after every step, agree step for step with a small pure-Python reference model fed
 with the env's own counter-based draws, are reproducible from the seed, and stacking
 runs into one batch changes nothing.
@@ -181,7 +181,7 @@ def expect_value(spec: Spec, raw: Any) -> Any:
 
 
 def expect_distribution(raw: Any) -> Any:
-    """SPEC 1.1: 4 probabilities >= 0 of [coin, bomb, star, nothing] summing to 1."""
+    """docs/environments.md: 4 probabilities >= 0 of [coin, bomb, star, nothing] summing to 1."""
     if type(raw) is not list:
         return BAD
     probs = tuple(as_float(p) for p in raw)
@@ -236,7 +236,7 @@ def assert_same(actual: Any, expected: Any, what: str) -> None:
     assert type(actual) is type(expected), f"{what}: {actual!r} is not a {type(expected).__name__}"
     if isinstance(expected, tuple):
         assert len(actual) == len(expected), f"{what}: {actual!r} != {expected!r}"
-        for i, (a, e) in enumerate(zip(actual, expected)):
+        for i, (a, e) in enumerate(zip(actual, expected, strict=True)):
             assert_same(a, e, f"{what}[{i}]")
     else:
         assert actual == expected, f"{what}: {actual!r} != {expected!r}"
@@ -637,7 +637,7 @@ def test_random_experiments_files_load_exactly_or_give_one_line_errors(tmp_dir: 
 
 @pytest.mark.parametrize("height", range(3, 13))
 def test_lever_count_bounds_for_every_height(tmp_dir: Path, height: int) -> None:
-    """SPEC 1.1: at least one lever, at most height // 2; every count from 0 to one too many."""
+    """docs/environments.md: at least one lever, at most height // 2; every count from 0 to one too many."""
     lever = "{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] }"
     for count in range(height // 2 + 2):
         path = tmp_dir / f"levers_{height}_{count}.toml"
@@ -679,7 +679,7 @@ def test_lever_count_bounds_for_every_height(tmp_dir: Path, height: int) -> None
     ],
 )
 def test_distribution_rules(tmp_dir: Path, side: str, probs: str, valid: bool) -> None:
-    """SPEC 1.1: each lever distribution is 4 probabilities >= 0 of [coin, bomb, star, nothing] summing to 1."""
+    """docs/environments.md: each lever distribution is 4 probabilities >= 0 of [coin, bomb, star, nothing] summing to 1."""
     path = tmp_dir / "distribution.toml"
     own, other = (probs, "[1, 0, 0, 0]") if side == "self" else ("[1, 0, 0, 0]", probs)
     lever = f"{{ self = {own}, other = {other} }}"
@@ -977,7 +977,7 @@ def rollouts(draw: Callable, max_envs: int = 6, max_steps: int = 150) -> Rollout
 
 
 def layout(pos, coin, coin_pos, star, star_pos, bombs) -> np.ndarray:
-    """SPEC 1.1's observation: x, y, coin, coin dx, dy, star, star dx, dy, bomb per middle-row cell."""
+    """docs/environments.md's observation: x, y, coin, coin dx, dy, star, star dx, dy, bomb per middle-row cell."""
     coin_d = np.where(coin[..., None], coin_pos - pos, 0)
     star_d = np.where(star[..., None], star_pos - pos, 0)
     parts = [pos, coin[..., None], coin_d, star[..., None], star_d, bombs]
@@ -1023,12 +1023,12 @@ def test_room_tables_step_exactly_like_the_array_code(roll: Rollout) -> None:
         env.reset(seed=roll.seed)
     for step, actions in enumerate(roll.actions):
         mine, theirs = tabled.step(actions), plain.step(actions)
-        for a, b in zip(mine[:4], theirs[:4]):
+        for a, b in zip(mine[:4], theirs[:4], strict=True):
             np.testing.assert_array_equal(a, b, err_msg=f"step {step}")
         assert mine[4].keys() == theirs[4].keys()
         for key in mine[4]:
             np.testing.assert_array_equal(mine[4][key], theirs[4][key])
-        for a, b in zip(_meaningful(tabled), _meaningful(plain)):
+        for a, b in zip(_meaningful(tabled), _meaningful(plain), strict=True):
             np.testing.assert_array_equal(a, b, err_msg=f"state after step {step}")
 
 
@@ -1050,7 +1050,7 @@ def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
         obs, rewards, terminated, truncated, infos = env.step(actions)
         twin_out = twin.step(actions.copy())
         # same seed, same actions: the same trajectory
-        for mine, theirs in zip((obs, rewards, terminated, truncated), twin_out[:4]):
+        for mine, theirs in zip((obs, rewards, terminated, truncated), twin_out[:4], strict=True):
             np.testing.assert_array_equal(mine, theirs, err_msg=f"step {step}: not reproducible")
         t += 1
         ends = t == cfg.episode_length
@@ -1104,7 +1104,7 @@ def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
         hit_cell = np.zeros_like(p_bombs)
         hit_cell[b_idx[hit_bomb], a_idx[hit_bomb], pos[hit_bomb][:, 0]] = True
         assert not (bomb_gone & ~hit_cell & ~got_star[..., None]).any()
-        # items appear only from a pulled lever, in the region SPEC 1.1 gives them
+        # items appear only from a pulled lever, in the region docs/environments.md gives them
         new_coin = coin & (~p_coin | (coin_pos != p_coin_pos).any(-1))
         new_star = star & (~p_star | (star_pos != p_star_pos).any(-1))
         new_bomb = (bombs & ~p_bombs).any(-1)
@@ -1138,7 +1138,7 @@ class Room:
 
 
 def model_spawn(room: Room, effect: int, u: float, width: int, height: int) -> None:
-    """SPEC 1.1 spawn rules; the cell is the floor(u * count)-th free one in row-major order."""
+    """docs/environments.md spawn rules; the cell is the floor(u * count)-th free one in row-major order."""
     mid = height // 2
     if effect == NOTHING or (effect == COIN and room.coin is not None):
         return
@@ -1170,7 +1170,7 @@ def model_step(rooms: list[Room], actions: np.ndarray, draws: np.ndarray, cfg: C
     """One step of one copy: all agents move and collect, then levers act in agent order."""
     W, H, mid = cfg.width, cfg.height, cfg.height // 2
     rewards = []
-    for room, action in zip(rooms, actions):
+    for room, action in zip(rooms, actions, strict=True):
         reward = 0.0
         if action < 4:
             dx, dy = MOVES[int(action)]
@@ -1251,7 +1251,7 @@ def test_stacking_runs_into_one_batch_changes_nothing(config, runs, per_run, see
     stacked = CoinGatheringVecEnv(config, runs * per_run)
     alone = [CoinGatheringVecEnv(config, per_run) for _ in seeds]
     first = stacked.reset(seed=seeds)[0]
-    for r, (env, s) in enumerate(zip(alone, seeds)):
+    for r, (env, s) in enumerate(zip(alone, seeds, strict=True)):
         np.testing.assert_array_equal(first[r * per_run:(r + 1) * per_run], env.reset(seed=s)[0])
     gen = np.random.default_rng(action_seed)
     for _ in range(steps):
@@ -1260,7 +1260,7 @@ def test_stacking_runs_into_one_batch_changes_nothing(config, runs, per_run, see
         for r, env in enumerate(alone):
             part = slice(r * per_run, (r + 1) * per_run)
             mine = env.step(actions[part])
-            for got, want in zip(out[:4], mine[:4]):
+            for got, want in zip(out[:4], mine[:4], strict=True):
                 np.testing.assert_array_equal(got[part], want)
 
 

@@ -53,7 +53,7 @@ def known_rollout() -> Rollout:
 def two_runs(experiments: Experiments, zetas: tuple[float, float] = (0.0, 0.0)) -> PPDAC:
     configs = [
         experiments.resolve("ppdac", "coin2", SMALL | {"rho": rho, "zeta": zeta, "seed": seed})
-        for seed, (rho, zeta) in enumerate(zip((0.25, 1.0), zetas))
+        for seed, (rho, zeta) in enumerate(zip((0.25, 1.0), zetas, strict=True))
     ]
     torch.manual_seed(0)
     algo = PPDAC(configs, OBS, ACTIONS, 2)
@@ -174,7 +174,7 @@ def test_accounting_rows_carry_the_histogram(experiments: Experiments) -> None:
     algo = two_runs(experiments, zetas=(0.4, 0.8))
     for _ in range(3):
         algo.query()
-    for run, server, zeta in zip(algo.accounting(), algo.servers, (0.4, 0.8)):
+    for run, server, zeta in zip(algo.accounting(), algo.servers, (0.4, 0.8), strict=True):
         hist = server.histogram()
         assert [row["agent"] for row in run] == [0, 1]
         for row in run:

@@ -64,7 +64,8 @@ def test_budgets_follow_spec(experiments: Experiments) -> None:
 
 
 def test_bad_figure_and_budget_are_one_line_errors(db_url: str) -> None:
-    for args, expected in ((["reproduce", "fig9"], "unknown figure 'fig9'"), (["reproduce", "fig3a", "--budget", "huge"], "--budget 'huge'")):
+    for args, expected in ((["reproduce", "fig9"], "unknown figure 'fig9'"),
+                           (["reproduce", "fig3a", "--budget", "huge"], "--budget 'huge'")):
         result = runner.invoke(app, [*args, "--db", db_url])
         assert result.exit_code == 2 and expected in result.output and len(result.output.strip().splitlines()) == 1
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from conftest import invoke, refused
-from reference import PlainMLP, log_policy, normalised, random_rollout, returns
+from reference import PlainMLP, log_policy, normalised, returns
 from ppdac_core.config import ADDED_LATER, ConfigError, Experiments, RunConfig, group_key, load_experiments
 from envs import make_vec_env
 from ppdac_core.rollout import broadcast_advantages, broadcast_value_loss, nstep_returns, sample_mean

@@ -21,18 +21,18 @@ VARIANTS = {
 def test_stacked_runs_match_runs_alone(algo: str, experiments: Experiments, db_url: str) -> None:
     configs = [
         experiments.resolve(algo, "coin2", {"seed": seed, "steps": 2500, "eval_every": 1250, "eval_episodes": 20} | extra)
-        for seed, extra in zip((1, 2, 3), VARIANTS[algo])
+        for seed, extra in zip((1, 2, 3), VARIANTS[algo], strict=True)
     ]
     db = Database(db_url)
     stacked = train_group(configs, db)
     alone = [train(config, db) for config in configs]
-    for s, a in zip(stacked, alone):
+    for s, a in zip(stacked, alone, strict=True):
         assert [(step, e.mean_return, e.agent_returns) for step, e in s.evaluations] == [
             (step, e.mean_return, e.agent_returns) for step, e in a.evaluations
         ]
     assert len({tuple(e.mean_return for _, e in r.evaluations) for r in stacked}) == 3  # the runs do differ
     if algo == "ppdac":
-        for s, a in zip(stacked, alone):
+        for s, a in zip(stacked, alone, strict=True):
             assert [p.most_ranked for p in db.run(s.run_id).privacy] == [p.most_ranked for p in db.run(a.run_id).privacy]
 
 

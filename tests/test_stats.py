@@ -1,5 +1,6 @@
 """Statistics over seeds against values worked out by hand or by scipy directly, on small fixed data."""
 
+from itertools import pairwise
 import math
 import re
 
@@ -176,7 +177,7 @@ def test_t_quantile_is_scipys_to_the_tables_rounding_then_to_the_expansions_erro
     assert t_quantile(31) == pytest.approx(2.0395, abs=1e-4)
     assert t_quantile(120) == pytest.approx(1.9799, abs=1e-4)
     quantiles = [t_quantile(df) for df in range(1, 200)]
-    assert all(a > b for a, b in zip(quantiles, quantiles[1:])) and quantiles[-1] > 1.96
+    assert all(a > b for a, b in pairwise(quantiles)) and quantiles[-1] > 1.96
 
 
 def test_compare_edges_one_seed_on_either_side_two_seeds_and_one_side_constant() -> None:

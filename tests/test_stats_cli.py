@@ -74,7 +74,8 @@ def test_export_median_and_refusals(url: str, tmp_path: Path) -> None:
         header = next(csv.reader(f))
     assert header[5:] == ["median", "ci_low", "ci_high", "interval"]
     for args, message in (
-        (("--stat", "iqm", "--interval", "t"), "--interval t with --stat iqm: the Student-t interval is the mean's; allowed: bootstrap, bca"),
+        (("--stat", "iqm", "--interval", "t"),
+         "--interval t with --stat iqm: the Student-t interval is the mean's; allowed: bootstrap, bca"),
         (("--stat", "max"), "--stat 'max'; allowed: mean, median, iqm"),
     ):
         refused = invoke("plot", "--db", url, "--out", str(tmp_path / "refused"), *args)

@@ -60,7 +60,8 @@ def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiment
 
 
 def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: str) -> None:
-    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "1200", "--eval-every", "400", "--workers", "1", "--db", db_url]
+    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "1200", "--eval-every", "400", "--workers", "1",
+            "--db", db_url]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     assert "0/4 runs already finished" in " ".join(first.output.split())

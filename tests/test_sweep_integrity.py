@@ -185,7 +185,7 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
         for _ in range(2)
     ]
     outputs = [p.communicate(timeout=240)[0] for p in processes]
-    for process, output in zip(processes, outputs):
+    for process, output in zip(processes, outputs, strict=True):
         assert process.returncode == 0 or "being trained by another process" in flat(output), output
     path = db_url.removeprefix("sqlite:///")
     assert query(path, "select count(*), count(distinct config) from runs") == [(runs, runs)]

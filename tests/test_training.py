@@ -28,7 +28,8 @@ def test_same_seed_gives_identical_evaluations(experiments: Experiments, db_url:
     db = Database(db_url)
     first = [e.mean_return for _, e in train(config, db).evaluations]
     second = [e.mean_return for _, e in train(config, db).evaluations]
-    other = [e.mean_return for _, e in train(experiments.resolve("iac", "coin2", {"steps": 3000, "eval_every": 1500, "seed": 4}), db).evaluations]
+    config = experiments.resolve("iac", "coin2", {"steps": 3000, "eval_every": 1500, "seed": 4})
+    other = [e.mean_return for _, e in train(config, db).evaluations]
     assert first == second
     assert first != other
 

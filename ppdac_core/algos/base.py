@@ -1,4 +1,4 @@
-"""The advantage actor-critic machinery every algorithm shares (SPEC 2, common part).
+"""The advantage actor-critic machinery every algorithm shares (docs/algorithms.md, common part).
 
 An algorithm subclasses `ActorCritic` and states only its loss (and, for PPDAC,
 what it does before the update). Networks are stacked over G = R x N members:
@@ -160,7 +160,7 @@ class ActorCritic:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        for module, saved in zip(self.stacked_modules(), state["modules"]):
+        for module, saved in zip(self.stacked_modules(), state["modules"], strict=True):
             module.load_state_dict(saved)
         self.optimizer.load_state_dict(state["optimizer"])
         self.sync_acting()

@@ -1,4 +1,4 @@
-"""Independent actor-critic (SPEC 2.1): every agent learns from its own rewards alone."""
+"""Independent actor-critic (docs/algorithms.md): every agent learns from its own rewards alone."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Privacy-preserving decentralized actor-critic (SPEC 2.3).
+"""Privacy-preserving decentralized actor-critic (docs/algorithms.md).
 
 Each agent learns, besides its own actor-critic, what the OTHER agents value:
 an ensemble of reward estimators trained from the others' rankings of
@@ -100,7 +100,7 @@ class PPDAC(ActorCritic):
         self.estimator_optimizer = Adam([self.estimators], lr=self.train.lr, eps=self.train.adam_eps)
         self.servers: list[TrajectoryServer] = []
         self.answer_generators: list[torch.Generator] = []
-        for config, p in zip(configs, params):
+        for config, p in zip(configs, params, strict=True):
             server_seed, answer_seed = np.random.SeedSequence([config.train.seed, 1]).generate_state(2)
             self.servers.append(
                 TrajectoryServer(
@@ -152,7 +152,7 @@ class PPDAC(ActorCritic):
         n = self.num_agents
         answers = torch.cat([
             randomized_response(truthful[r * n:(r + 1) * n], params.zeta, generator)
-            for r, (params, generator) in enumerate(zip(self.params, self.answer_generators))
+            for r, (params, generator) in enumerate(zip(self.params, self.answer_generators, strict=True))
         ])
         return answers, truthful
 
@@ -238,9 +238,9 @@ class PPDAC(ActorCritic):
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.estimator_optimizer.load_state_dict(state["estimator_optimizer"])
-        for server, saved in zip(self.servers, state["servers"]):
+        for server, saved in zip(self.servers, state["servers"], strict=True):
             server.load_state_dict(saved)
-        for generator, saved in zip(self.answer_generators, state["answer_generators"]):
+        for generator, saved in zip(self.answer_generators, state["answer_generators"], strict=True):
             generator.set_state(saved)
         for name, value in state["history"].items():
             getattr(self.history, name).copy_(value)
@@ -253,7 +253,7 @@ class PPDAC(ActorCritic):
         `tight_epsilon` is the most-ranked trajectory's ε(δ) by the PLD accountant.
         """
         accounts = []
-        for params, server in zip(self.params, self.servers):
+        for params, server in zip(self.params, self.servers, strict=True):
             most = server.most_ranked
             row = {
                 "zeta": params.zeta,

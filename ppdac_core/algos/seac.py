@@ -1,4 +1,4 @@
-"""Shared experience actor-critic (SPEC 2.2): the non-private baseline.
+"""Shared experience actor-critic (docs/algorithms.md): the non-private baseline.
 
 Agent i also learns from every other agent k's experience (o^k, a^k, r^k) of its
 run, with the importance weight π_i(a^k|o^k) / π_k(a^k|o^k) (no gradient through
