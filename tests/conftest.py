@@ -1,5 +1,6 @@
 """Shared fixtures: the repository's experiments.toml and a real SQLite file per test."""
 
+import os
 import shutil
 import subprocess
 from collections.abc import Iterator
@@ -18,6 +19,23 @@ REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def few_evaluation_episodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Commands the tests run read experiments.toml with 4 evaluation episodes instead of 100.
+
+    An evaluation of 100 episodes of 100 steps costs more than the training
+    between two of a test's evaluations; 4 show every behaviour the tests check.
+    A command given --config, or a test that sets PPDAC_EXPERIMENTS, reads its own.
+    """
+    path = tmp_path_factory.mktemp("config") / "experiments.toml"
+    text = (REPO / "experiments.toml").read_text()
+    assert "eval_episodes = 100" in text
+    path.write_text(text.replace("eval_episodes = 100", "eval_episodes = 4", 1))
+    os.environ["PPDAC_EXPERIMENTS"] = str(path)
+    yield
+    os.environ.pop("PPDAC_EXPERIMENTS", None)
+
+
 @pytest.fixture(scope="session")
 def experiments() -> Experiments:
     return load_experiments(REPO / "experiments.toml")
@@ -26,6 +44,11 @@ def experiments() -> Experiments:
 @pytest.fixture
 def db_url(tmp_path: Path) -> str:
     return f"sqlite:///{tmp_path / 'results' / 'ppdac.db'}"
+
+
+def url(path: Path) -> str:
+    """The SQLAlchemy URL of a SQLite file."""
+    return f"sqlite:///{path}"
 
 
 def invoke(*args: str) -> Result:

@@ -7,7 +7,6 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core import algos
@@ -18,9 +17,8 @@ from ppdac_core.privacy import SMALLEST_ZETA, epsilon
 from ppdac_core.server import TrajectoryServer
 from ppdac_core.storage import Database
 from ppdac_core.trainer import train_group
-from tests.conftest import invoke, refused
+from tests.conftest import invoke, refused, runner
 
-runner = CliRunner()
 dp_accounting = pytest.importorskip("dp_accounting")
 
 

@@ -7,15 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
-
-runner = CliRunner()
-
-
-def invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args))
+from tests.conftest import invoke, runner
 
 
 def test_run_then_runs_and_show(db_url: str) -> None:
@@ -70,7 +64,7 @@ def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: st
 
 def test_bench_reports_training_and_evaluation_speed() -> None:
     """One fresh process trains and evaluates; every figure the table shows is a measured, positive number."""
-    result = CliRunner().invoke(app, ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--json"])
+    result = runner.invoke(app, ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     assert report["steps"] == 1500 and len(report["samples"]) == 1

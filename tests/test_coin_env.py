@@ -105,7 +105,7 @@ def test_gymnasium_names_and_spaces_of_presets(name: str) -> None:
     assert env.single_action_space.nvec.tolist() == [4 + levers] * n
 
 
-def test_preset_sizes_match_spec() -> None:
+def test_preset_sizes_match_the_documented_games() -> None:
     coin2, coin3, coin10 = preset("coin2"), preset("coin3"), preset("coin10")
     assert (coin2.agents, coin2.width, coin2.height, len(coin2.levers)) == (2, 2, 9, 2)
     assert (coin3.agents, coin3.width, coin3.height, len(coin3.levers)) == (3, 5, 12, 4)

@@ -25,13 +25,9 @@ import torch
 from ppdac_core.config import Experiments
 from ppdac_core.storage import Database, NewRun, Run, is_stale, process_started, utcnow
 from ppdac_core.trainer import Interrupted, Trainer, train_group
-from tests.conftest import REPO, frozen, invoke, refused
+from tests.conftest import REPO, frozen, invoke, refused, url
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
-
-
-def url(path: Path) -> str:
-    return f"sqlite:///{path}"
 
 
 @pytest.fixture(scope="module")
@@ -359,7 +355,8 @@ def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tm
     """The run's log grows past a real file size limit mid-run: one line, the file whole, the run resumable."""
     path = tmp_path / "r.db"
     code = "from ppdac_cli.entry import main; main()"
-    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "20000", "--eval-every", "100", "--db", url(path)]
+    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "20000", "--eval-every", "100", "--set", "eval_episodes=2",
+            "--db", url(path)]
 
     def small_files() -> None:  # the checkpoint (about 250 kB) fits, the log outgrows the limit within a few dozen evaluations
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)

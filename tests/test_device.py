@@ -10,9 +10,9 @@ import copy
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
+from tests.conftest import runner
 from ppdac_core.config import ConfigError, Experiments
 from ppdac_core.trainer import Trainer, resolve_device
 
@@ -75,7 +75,7 @@ def test_the_device_is_checked_before_anything_is_written(tmp_path) -> None:
         with pytest.raises(ConfigError, match="sees no CUDA device"):
             resolve_device("cuda")
         db = tmp_path / "r.db"
-        result = CliRunner().invoke(app, ["run", "--algo", "iac", "--env", "coin2", "--device", "cuda", "--db", f"sqlite:///{db}"])
+        result = runner.invoke(app, ["run", "--algo", "iac", "--env", "coin2", "--device", "cuda", "--db", f"sqlite:///{db}"])
         assert result.exit_code == 2
         assert "sees no CUDA device" in result.output and len(result.output.strip().splitlines()) == 1
         assert not db.exists()

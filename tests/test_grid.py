@@ -1,14 +1,13 @@
 """Grids over any parameters: parsing, refusals, stacking, resuming, and `ppdac sweep grid` end to end."""
 
 import pytest
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.grid import GridConfig, grid_configs, parse_axes, parse_axis, plan_grid, point_label
 from ppdac_core.storage import Database, NewRun
+from tests.conftest import runner
 
-runner = CliRunner()
 TINY = {"steps": 1200, "eval_every": 400}
 
 

@@ -21,7 +21,7 @@ from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
 from sqlalchemy.engine import URL
 
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
-from tests.conftest import REPO, frozen, invoke, refused
+from tests.conftest import REPO, frozen, invoke, refused, url
 
 TINY = ["--steps", "200", "--eval-every", "100"]
 RUN = ["run", "--algo", "iac", "--env", "coin2", *TINY]
@@ -57,10 +57,6 @@ def copy(recorded: Path, tmp_path: Path) -> Path:
     target.parent.mkdir()
     shutil.copy(recorded, target)
     return target
-
-
-def url(path: Path) -> str:
-    return f"sqlite:///{path}"
 
 
 # Clean errors

@@ -12,14 +12,13 @@ from pathlib import Path
 import pytest
 import torch
 from sqlalchemy.exc import IntegrityError
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.storage import CheckpointError, Database, EvaluationRow, NewRun
 from ppdac_core.trainer import EvalResult, Interrupted, train_group
+from tests.conftest import runner
 
-runner = CliRunner()
 OVERRIDES = {"steps": 1500, "eval_every": 500, "eval_episodes": 4}
 
 

@@ -13,7 +13,6 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 pytest.importorskip("lbforaging")
 
@@ -23,6 +22,7 @@ from envs import make_vec_env  # noqa: E402
 from envs.lbf import LBFVecEnv, copy_seeds, foraging_kwargs  # noqa: E402
 from envs.lbf_native import NativeLBFVecEnv  # noqa: E402
 from ppdac_cli.main import app  # noqa: E402
+from tests.conftest import runner  # noqa: E402
 from ppdac_core.config import ConfigError, LBFEnvConfig, RunConfig, load_experiments  # noqa: E402
 
 PRESETS = {
@@ -305,5 +305,5 @@ def test_backend_is_a_setting_and_stored_runs_keep_the_package() -> None:
     assert RunConfig.from_json(json.dumps(stored)).env.backend == "lbforaging"
     with pytest.raises(ConfigError, match="backend.*native.*lbforaging"):
         exps.resolve("iac", "lbf2", {"env.backend": "jax"})
-    listed = CliRunner().invoke(app, ["envs"])
+    listed = runner.invoke(app, ["envs"])
     assert listed.exit_code == 0 and listed.output.count("native") == len(PRESETS)

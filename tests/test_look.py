@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 from PIL import Image
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core import storage
@@ -17,8 +16,8 @@ from ppdac_core.config import Experiments
 from ppdac_core.policy import load_policy, play
 from ppdac_core.storage import Database, Evaluation, NewRun, Sweep
 from ppdac_core.trainer import Interrupted, eval_seed, train_group
+from tests.conftest import runner
 
-runner = CliRunner()
 TINY = {"steps": 1500, "eval_every": 500, "eval_episodes": 20, "seed": 4}
 
 

@@ -6,20 +6,14 @@ import re
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.privacy import composed_epsilon, epsilon
 from ppdac_core.storage import Database, NewRun, Run, Sweep
 from ppdac_core.trainer import train
+from tests.conftest import invoke
 
-runner = CliRunner()
 TINY = {"eval_every": 500, "eval_episodes": 5}
-
-
-def invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args))
 
 
 @pytest.fixture(scope="module")

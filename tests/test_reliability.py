@@ -13,15 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
 from ppdac_core.trainer import Interrupted, train, train_group
+from tests.conftest import runner
 
-runner = CliRunner()
 RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
 OVERRIDES = {"steps": 4000, "eval_every": 500, "seed": 3, "eval_episodes": 10}
 

@@ -6,13 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure_runs
+from tests.conftest import runner
 
-runner = CliRunner()
 
 
 def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import invoke, refused
+from tests.conftest import invoke, refused
 from reference import PlainMLP, log_policy, normalised, returns
 from ppdac_core.config import ADDED_LATER, ConfigError, Experiments, RunConfig, group_key, load_experiments
 from envs import make_vec_env

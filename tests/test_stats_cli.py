@@ -6,19 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from ppdac_cli.main import app
 from ppdac_core.stats import Estimator, compare, iqm
 from ppdac_core.storage import Database, Evaluation, Run
+from tests.conftest import invoke
 
-runner = CliRunner()
 FINAL = {"ppdac": (30.0, 31.0, 0.0, 29.0), "iac": (15.0, 16.0, 14.0)}
 """Each seed's flat return: PPDAC has one seed in a zero-reward basin."""
-
-
-def invoke(*args: str):  # type: ignore[no-untyped-def]
-    return runner.invoke(app, list(args))
 
 
 def record(url: str, curves: dict[tuple[str, str], tuple[float, ...]]) -> None:

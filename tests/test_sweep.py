@@ -4,7 +4,6 @@ import sqlite3
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments, RunConfig, SweepConfig
@@ -12,8 +11,8 @@ from ppdac_core.storage import Database
 from ppdac_core.reproduce import FIGURES, figure_runs, hours_left
 from ppdac_core.sweep import job_cost, pack, plan_runs, plan_sweep, run_cost, run_local
 from ppdac_core.trainer import Interrupted, train_group
+from tests.conftest import runner
 
-runner = CliRunner()
 TINY = {"steps": 1200, "eval_every": 400}
 
 

@@ -13,16 +13,14 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import update
-from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.signals import StopRequest, stop_when_orphaned
 from ppdac_core.sweep import find_or_create, pack, run_job
-from tests.conftest import REPO
+from tests.conftest import REPO, runner
 
-runner = CliRunner()
 
 
 def sweep_args(db_url: str, *extra: str) -> list[str]:
@@ -47,10 +45,11 @@ def test_a_sweep_with_another_configuration_reuses_no_run(db_url: str, tmp_path:
     assert "sweep 2:" in same.output and "2/2 runs already finished" in flat(same.output)
 
 
-def test_many_small_sweeps_in_a_row_never_hang(db_url: str) -> None:
+def test_many_small_sweeps_in_a_row_never_hang(db_url: str, tmp_path: Path) -> None:
+    config = small_evaluations(tmp_path)
     for seeds in range(1, 4):  # a worker forked from the polling parent used to deadlock about 1 in 9
         args = ["sweep", "rho", "--values", "0,1", "--seeds", str(seeds), "--steps", "1000", "--eval-every", "1000",
-                "--workers", "2", "--db", db_url]
+                "--workers", "2", "--db", db_url, "--config", str(config)]
         result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output
 
