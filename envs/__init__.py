@@ -36,6 +36,11 @@ class VecEnv(Protocol):
 
 def make_vec_env(config: EnvConfig, num_envs: int) -> VecEnv:
     """Build `num_envs` synchronous copies of the environment `config` describes."""
+    env = _build(config, num_envs)
+    return TimeLimitEnds(env) if config.time_limit == "termination" else env
+
+
+def _build(config: EnvConfig, num_envs: int) -> VecEnv:
     if isinstance(config, CoinEnvConfig):
         from envs.coin import CoinGatheringVecEnv
 
@@ -47,3 +52,22 @@ def make_vec_env(config: EnvConfig, num_envs: int) -> VecEnv:
     from envs.lbf import LBFVecEnv
 
     return LBFVecEnv(config, num_envs)
+
+
+class TimeLimitEnds:
+    """An env whose time-limit truncations are reported as terminations (`time_limit = "termination"`).
+
+    The authors' envs end an episode at its step limit with done and no
+    truncation flag, so their critics never bootstrap there (docs/settings.md).
+    Everything but `step` is the wrapped env's.
+    """
+
+    def __init__(self, env: VecEnv) -> None:
+        self.env = env
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        obs, rewards, terminated, truncated, infos = self.env.step(actions)
+        return obs, rewards, terminated | truncated, np.zeros_like(truncated), infos

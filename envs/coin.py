@@ -190,9 +190,7 @@ class CoinGatheringVecEnv:
         """Advance every copy one step with `actions` (B, N) of ints.
 
         Returns observations (B, N, obs_dim), rewards (B, N), terminated (B,),
-        truncated (B,) and infos; copies that ended are already reset. The time
-        limit is the only end: a truncation, or a termination under
-        `time_limit = "termination"` (the authors' env, docs/settings.md).
+        truncated (B,) and infos; copies that ended are already reset.
         """
         actions = np.asarray(actions, dtype=np.int64)
         pulled = (actions >= 4).any()
@@ -229,8 +227,6 @@ class CoinGatheringVecEnv:
                 self._rooms[truncated] = tables.start
                 self._t[truncated] = 0
                 obs[truncated] = tables.obs[self._rooms[truncated]]
-        if self.config.time_limit == "termination":
-            terminated, truncated = truncated, terminated  # the same ends, reported as true ends
         return obs, rewards, terminated, truncated, infos
 
     def observe(self) -> np.ndarray:

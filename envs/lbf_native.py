@@ -319,6 +319,8 @@ class NativeLBFVecEnv:
         low, high = PLAYER_LEVELS
         level = low + (draws[:, n : 2 * n] * (high - low + 1)).astype(np.int64)
         top = np.sort(level)[:, :3].sum(1)
+        if self.config.rules == "1.1.1" and not self.config.coop:
+            top = np.maximum(top - 1, 1)  # 1.1.1 drew randint(1, S): S itself only when S is 1
         bottom = top if self.config.coop else 1
         span = top - bottom + 1
         blocked = (taken > 0) | self._outer

@@ -111,7 +111,8 @@ class CoinEnvConfig:
     every run stored before this key existed was trained under."""
     time_limit: TimeLimit = "truncation"
     """How the episode's last step is reported: `truncation` (the critics bootstrap from the last
-    observation, the paper's reading) or `termination` (no bootstrap: the authors' coin env)."""
+    observation, the paper's reading) or `termination` (no bootstrap: the authors' coin env).
+    Applied by envs.make_vec_env for every kind."""
 
     kind: typing.ClassVar[str] = "coin"
 
@@ -143,7 +144,13 @@ class LBFEnvConfig:
     coop: bool = False
     """Whether every food needs all players to load it together."""
     episode_length: int = field(default=25, metadata=check(positive, "an integer >= 1"))
-    """Steps before ppdac's time limit truncates an episode."""
+    """Steps before ppdac's time limit ends an episode."""
+    time_limit: TimeLimit = "truncation"
+    """How an episode cut by the limit is reported: `truncation` (the critics bootstrap) or `termination`
+    (no bootstrap: the authors' env, whose own step limit of 25 sets done)."""
+    rules: Literal["2.0.0", "1.1.1"] = "2.0.0"
+    """The lbforaging version whose reset draws the food levels: 2.0.0 from 1 to S, 1.1.1 (the authors'
+    runs) from 1 to S - 1, S the sum of the three lowest player levels; a coop food is S in both."""
     sight: int = field(default=0, metadata=check(non_negative, "an integer >= 0"))
     """Cells each agent sees in every direction; 0 is the whole grid (the presets; lbforaging's -2s ids use 2)."""
     penalty: float = field(default=0.0, metadata=check(non_negative, "a number >= 0"))
@@ -156,6 +163,9 @@ class LBFEnvConfig:
 
     def __post_init__(self) -> None:
         where = f"lbf {self.size}x{self.size} with {self.players} players and {self.foods} foods"
+        if self.rules != "2.0.0" and self.backend != "native":
+            raise ConfigError(f"{where}: rules = {self.rules!r} with backend = {self.backend!r}; allowed: backend = "
+                              "\"native\" (the package backend runs the installed lbforaging 2.0.0)")
         problem = lbf_layout.layout_problem(self.size, self.players, self.foods)
         if problem:
             raise ConfigError(f"{where}: {problem}")
@@ -310,7 +320,7 @@ ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": 
 
 
 ADDED_LATER: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
-    "env": {"time_limit": "truncation"},
+    "env": {"time_limit": "truncation", "rules": "2.0.0"},
     "train": {"value_targets": "matched"},
     "params": {"importance": "ratio", "shared_bootstrap": "learner", "estimate_rewards": "at_update",
                "pairing": "trajectories"},

@@ -172,16 +172,43 @@ def test_the_trajectory_server_is_unchanged_by_the_rows_option_being_off() -> No
     assert server.histogram().tolist() == [0, 4]
 
 
+@pytest.mark.parametrize("env_name", ["coin2", "lbf2"])
 @pytest.mark.parametrize("limit", ["truncation", "termination"])
-def test_the_coin_time_limit_is_reported_as_its_setting_says(experiments: Experiments, limit: str) -> None:
-    config = experiments.resolve("iac", "coin2", {"env.time_limit": limit})
+def test_the_time_limit_is_reported_as_its_setting_says(experiments: Experiments, env_name: str, limit: str) -> None:
+    config = experiments.resolve("iac", env_name, {"env.time_limit": limit})
     env = make_vec_env(config.env, 3)
     env.reset(seed=[0, 1, 2])
-    for t in range(100):
-        _, _, terminated, truncated, infos = env.step(np.zeros((3, 2), np.int64))
-        ended = (terminated if limit == "termination" else truncated)
-        assert ended.all() == (t == 99) and not (terminated if limit == "truncation" else truncated).any()
+    length = config.env.episode_length
+    for t in range(length):  # doing nothing ends no LBF episode early, and no coin episode
+        _, _, terminated, truncated, infos = env.step(np.zeros((3, config.env.agents), np.int64))
+        ended, other = (terminated, truncated) if limit == "termination" else (truncated, terminated)
+        assert ended.all() == (t == length - 1) and not ended.any() == (t < length - 1) and not other.any()
     assert "final_obs" in infos
+
+
+@pytest.mark.parametrize(("rules", "coop", "levels"), [
+    ("2.0.0", False, {1, 2}), ("1.1.1", False, {1}), ("2.0.0", True, {2}), ("1.1.1", True, {2}),
+])
+def test_lbf_food_levels_follow_the_lbforaging_version(
+    experiments: Experiments, rules: str, coop: bool, levels: set[int]
+) -> None:
+    """Two level-1 players (S = 2): 2.0.0 draws foods of level 1 or 2, 1.1.1 only 1; a coop food is S in both."""
+    config = experiments.resolve("iac", "lbf2", {"env.rules": rules, "env.coop": coop})
+    env = make_vec_env(config.env, 4096)
+    env.reset(seed=3)
+    state = env.state
+    both_one = (state.level == 1).all(1)
+    drawn = state.food_level[both_one]
+    assert set(np.unique(drawn[drawn > 0]).tolist()) == levels
+    if not coop:  # over all level draws, a food never reaches S under 1.1.1
+        top = np.sort(state.level, 1)[:, :3].sum(1)
+        reaches = (state.food_level == top[:, None]).any(1)
+        assert reaches.any() == (rules == "2.0.0")
+
+
+def test_the_authors_lbf_rules_need_the_native_backend(experiments: Experiments) -> None:
+    with pytest.raises(ConfigError, match="rules = '1.1.1' with backend = 'lbforaging'; allowed: backend = \"native\""):
+        experiments.resolve("iac", "lbf2", {"env.rules": "1.1.1", "env.backend": "lbforaging"})
 
 
 AUTHORS = {  # algo, env: lr, n_steps, warmup, adam_eps, and the algorithm's own values
@@ -204,8 +231,8 @@ def test_the_authors_settings_hold_their_controller_configs(experiments: Experim
     assert config.train.value_targets == "broadcast" and config.settings == "authors"
     for key, value in params.items():
         assert getattr(config.params, key) == value
-    if config.env.kind == "coin":
-        assert config.env.time_limit == "termination"
+    assert config.env.time_limit == "termination"
+    assert getattr(config.env, "rules", "1.1.1") == "1.1.1"
     assert RunConfig.from_json(config.to_json()) == config
     assert group_key(config) != group_key(experiments.resolve(algo, env, {"seed": 2, **params}))
 
