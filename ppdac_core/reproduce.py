@@ -32,10 +32,10 @@ class Figure:
     env: str
     quick_steps: int
     """The documented smaller budget of `--budget quick`."""
-    sweep: str | None = None
-    """For Figure 4: the swept parameter; otherwise the figure compares `comparison(settings)`."""
     settings: str = PAPER
     """The named settings `reproduce` uses unless told: those whose runs match the paper's curve."""
+    sweep: str | None = None
+    """For Figure 4: the swept parameter; otherwise the figure compares `comparison(settings)`."""
     seeds: Mapping[str, int] = dataclasses.field(default_factory=dict)
     """Seeds per curve under named settings where the authors ran other than 3."""
     zetas: Mapping[str, tuple[float, ...]] = dataclasses.field(default_factory=dict)
@@ -49,23 +49,29 @@ class Figure:
         return (("iac", {}), ("seac", {}), *(("ppdac", {"zeta": z}) for z in self.zetas.get(settings, ZETAS)))
 
 
+AUTHORS = "authors"
+"""The settings of the authors' code, which drew the paper's figures (docs/settings.md)."""
+
 FIGURES = {
     f.name: f
     for f in (
-        Figure("fig3a", "coin2", 1_000_000, seeds={"authors": 5}, zetas={"authors": (*ZETAS, 1.0)}),
-        Figure("fig3b", "coin3", 1_000_000),
+        Figure("fig3a", "coin2", 1_000_000, AUTHORS, seeds={AUTHORS: 5}, zetas={AUTHORS: (*ZETAS, 1.0)}),
+        Figure("fig3b", "coin3", 1_000_000, AUTHORS),
         Figure("fig3a-penalty", "coin2_penalty", 1_000_000),
         Figure("fig3b-penalty", "coin3_penalty", 1_000_000),
-        Figure("fig3c", "lbf2", 1_000_000),
-        Figure("fig3d", "lbf3", 2_000_000),
-        Figure("fig3e", "lbf3_4", 2_000_000),
-        Figure("fig3f", "lbf2_coop", 2_000_000),
-        Figure("fig4-lambda", "coin2", 200_000, sweep="lambda"),
-        Figure("fig4-trajectory", "coin2", 200_000, sweep="trajectory-length"),
-        Figure("fig4-rho", "coin2", 200_000, sweep="rho"),
-        Figure("privacy-utility", "coin2", 200_000, sweep="zeta"),
+        Figure("fig3c", "lbf2", 1_000_000, AUTHORS),
+        Figure("fig3d", "lbf3", 2_000_000, AUTHORS),
+        Figure("fig3e", "lbf3_4", 2_000_000, AUTHORS),
+        Figure("fig3f", "lbf2_coop", 2_000_000, AUTHORS),
+        Figure("fig4-lambda", "coin2", 200_000, AUTHORS, sweep="lambda"),
+        Figure("fig4-trajectory", "coin2", 200_000, AUTHORS, sweep="trajectory-length"),
+        Figure("fig4-rho", "coin2", 200_000, AUTHORS, sweep="rho"),
+        Figure("privacy-utility", "coin2", 200_000, AUTHORS, sweep="zeta"),
     )
 }
+"""The paper's figures. Each runs by default under the settings of the code that drew it: the authors'
+(on coin2 their settings learn at their code's pace, REPRODUCTION.md); the penalty twins play the text's
+game under the text's settings."""
 
 def figure(name: str) -> Figure:
     if name not in FIGURES:

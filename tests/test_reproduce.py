@@ -1,6 +1,7 @@
 """`ppdac reproduce`: a figure's runs, resumed by configuration, and the figure drawn."""
 
 import csv
+import json
 import sqlite3
 from pathlib import Path
 
@@ -19,10 +20,13 @@ def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path)
     args = ["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--workers", "2", "--out", str(tmp_path), "--db", db_url]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
-    assert "6 runs on coin2 at 1,100 steps each" in " ".join(first.output.split())
+    said = " ".join(first.output.split())  # the authors' settings by default: their ζ = 1.0 curve too
+    assert "7 runs on coin2 at 1,100 steps each" in said
+    assert "authors settings (the settings that match this figure; --settings to change)" in said
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
         rows = raw.execute("select algo, status from runs order by id").fetchall()
-    assert sorted(a for a, _ in rows) == ["iac", "ppdac", "ppdac", "ppdac", "ppdac", "seac"]
+        assert {json.loads(c).get("settings") for (c,) in raw.execute("select config from runs")} == {"authors"}
+    assert sorted(a for a, _ in rows) == ["iac", "ppdac", "ppdac", "ppdac", "ppdac", "ppdac", "seac"]
     assert {s for _, s in rows} == {"finished"}
     png = tmp_path / "fig3a" / "coin2.png"
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -38,9 +42,9 @@ def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path)
     table = " ".join(first.output.split())
     assert "last 20 evaluations" in table and all(row["group"] in table for row in summary)
     again = runner.invoke(app, args)
-    assert again.exit_code == 0 and "6/6 runs already finished, 0 to resume, 0 to start" in " ".join(again.output.split())
+    assert again.exit_code == 0 and "7/7 runs already finished, 0 to resume, 0 to start" in " ".join(again.output.split())
     with sqlite3.connect(db_url.removeprefix("sqlite:///")) as raw:
-        assert raw.execute("select count(*) from runs").fetchone() == (6,)
+        assert raw.execute("select count(*) from runs").fetchone() == (7,)
         # Run 1 finished a second time (its configuration reproduced again): a copy, every return 1000 higher.
         columns = ", ".join(c for (_, c, *_) in raw.execute("pragma table_info(runs)") if c not in ("id", "policy"))
         copy = raw.execute(f"insert into runs ({columns}) select {columns} from runs where id = 1").lastrowid
