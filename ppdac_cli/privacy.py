@@ -14,7 +14,7 @@ import typer
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
-from ppdac_core.accounting import DEFAULT_DELTA, MOST_ANSWERS, NEIGHBOURING, basic_epsilon, pld_bound, pld_epsilon, rdp_epsilon
+from ppdac_core.accounting import DEFAULT_DELTA, MOST_ANSWERS, NEIGHBOURING, pld_bound, pld_epsilon, rdp_epsilon
 from ppdac_core.config import load_experiments
 from ppdac_core.privacy import SMALLEST_ZETA, composed_epsilon, epsilon, truthful_probability
 from ppdac_core.storage import Database, Run
@@ -64,7 +64,7 @@ def _print_composed(zetas: list[float], times: int, delta: float) -> None:
     for column in ("ζ", "ε per answer", f"basic: {times}·ε", "tight PLD ε(δ)", "RDP ε(δ)"):
         table.add_column(column, justify="right")
     for z in zetas:
-        basic = basic_epsilon(z, times)
+        basic = composed_epsilon(z, times)
         marked = [eps_text(value) + ("*" if basic <= raw and basic < math.inf and value == basic else "")
                   for value, raw in ((pld_epsilon(z, times, delta), pld_bound(z, times, delta)),
                                      (rdp_epsilon(z, times, delta), math.inf))]

@@ -22,7 +22,7 @@ import functools
 import logging
 import math
 
-from ppdac_core.privacy import epsilon
+from ppdac_core.privacy import composed_epsilon
 
 NEIGHBOURING = "replace one: an agent's data on one trajectory changed"
 DEFAULT_DELTA = 1e-6
@@ -48,18 +48,13 @@ def _trivial(zeta: float, times: int, delta: float) -> float | None:
     return math.inf if zeta == 0.0 else None
 
 
-def basic_epsilon(zeta: float, times: int) -> float:
-    """k·ε: what `times` answers cost by basic sequential composition (∞ at ζ = 0)."""
-    return 0.0 if times == 0 else times * epsilon(zeta)
-
-
 def pld_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     """The tight ε(δ) of `times` answers, from the privacy-loss distribution of randomized response.
 
     The smaller of it and basic composition's k·ε: both bound the true ε, and where one answer's ε is tiny the
     PLD's discretisation (1e-4 per answer) lies above k·ε.
     """
-    return min(pld_bound(zeta, times, delta), basic_epsilon(zeta, times))
+    return min(pld_bound(zeta, times, delta), composed_epsilon(zeta, times))
 
 
 @functools.lru_cache(maxsize=4096)
@@ -76,7 +71,7 @@ def pld_bound(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
             pld.get_epsilon_for_delta(delta)
         )
     except (ValueError, OverflowError):  # log(ζ / 3) underflows: the loss is beyond any float discretisation
-        return basic_epsilon(zeta, times)
+        return composed_epsilon(zeta, times)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -97,13 +92,13 @@ def rdp_epsilon(zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
         bound = float(accountant.get_epsilon(delta))
     except (ValueError, OverflowError):
         bound = math.inf
-    return min(bound, basic_epsilon(zeta, times))
+    return min(bound, composed_epsilon(zeta, times))
 
 
 def spent(accountant: str, zeta: float, times: int, delta: float = DEFAULT_DELTA) -> float:
     """ε that `times` answers cost under `accountant`: "pld" (tight), "rdp" or "basic" (k·ε, no δ)."""
     if accountant == "basic":
-        return basic_epsilon(zeta, times)
+        return composed_epsilon(zeta, times)
     return (pld_epsilon if accountant == "pld" else rdp_epsilon)(zeta, times, delta)
 
 
@@ -122,7 +117,7 @@ def most_answers_within(
         return math.inf
     if zeta == 0.0:
         return 0
-    if basic_epsilon(zeta, MOST_ANSWERS) <= budget:
+    if composed_epsilon(zeta, MOST_ANSWERS) <= budget:
         return math.inf
     low, high = 0, 1
     while spent(accountant, zeta, high, delta) <= budget:

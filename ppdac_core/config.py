@@ -24,7 +24,6 @@ from typing import Any, Literal
 from ppdac_core import lbf_layout
 from ppdac_core.privacy import SMALLEST_ZETA
 
-ALGORITHMS = ("iac", "seac", "ppdac")
 EFFECTS = ("coin", "bomb", "star", "nothing")
 INT64 = (-(2**63), 2**63 - 1)
 """The integers a database column stores (SQLite's INTEGER and BIGINT elsewhere); no config integer goes beyond."""
@@ -264,10 +263,14 @@ class TrainConfig:
 class IACConfig:
     """IAC has nothing beyond the shared hyperparameters."""
 
+    title: typing.ClassVar[str] = "IAC"
+
 
 @dataclass(frozen=True)
 class SEACConfig:
     """SEAC's shared-experience weight (docs/algorithms.md)."""
+
+    title: typing.ClassVar[str] = "SEAC"
 
     shared_coef: float = field(default=1.0, metadata=check(non_negative, "a number >= 0"))
     """Weight of the losses on the other agents' experience."""
@@ -282,6 +285,8 @@ class SEACConfig:
 @dataclass(frozen=True)
 class PPDACConfig:
     """PPDAC's own hyperparameters (docs/algorithms.md)."""
+
+    title: typing.ClassVar[str] = "PPDAC"
 
     lam: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
     """Cooperation factor λ weighting the cooperation advantage."""
@@ -317,6 +322,9 @@ class PPDACConfig:
 
 AlgoConfig = IACConfig | SEACConfig | PPDACConfig
 ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
+"""Every algorithm's name, its own values and the name plots give it: the one list of algorithms
+(`ppdac_core.algos.ALGORITHMS` registers a learner under each name)."""
+ALGORITHMS = tuple(ALGO_CONFIGS)
 
 
 ADDED_LATER: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({

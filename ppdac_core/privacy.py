@@ -36,9 +36,8 @@ def truthful_probability(zeta: float) -> float:
 
 
 def composed_epsilon(zeta: float, times: int) -> float:
-    """ε spent on data ranked `times` times, by basic sequential composition."""
-    eps = epsilon(zeta)
-    return 0.0 if times == 0 else times * eps
+    """k·ε: what data ranked `times` times cost by basic sequential composition (∞ at ζ = 0, 0 if never ranked)."""
+    return 0.0 if times == 0 else times * epsilon(zeta)
 
 
 def randomized_response(answers: torch.Tensor, zeta: float, generator: torch.Generator) -> torch.Tensor:

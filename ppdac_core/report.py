@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ppdac_core.config import PAPER, ConfigError, RunConfig, load_experiments
+from ppdac_core.config import ALGO_CONFIGS, PAPER, ConfigError, RunConfig, load_experiments
 from ppdac_core.stats import CURVE_RESAMPLES, Estimator, profile
 from ppdac_core.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
 from ppdac_core.storage import Run
@@ -36,7 +36,8 @@ MEAN_T = Estimator()
 LAST_EVALUATIONS = 20
 """Appendix B scores a setting by the mean of each seed's last 20 evaluations."""
 
-ALGO_NAMES = {"ppdac": "PPDAC", "iac": "IAC", "seac": "SEAC"}
+ALGO_NAMES = {name: cls.title for name, cls in sorted(ALGO_CONFIGS.items(), key=lambda item: item[0] != "ppdac")}
+"""Each algorithm's name in labels, in the order curves are listed: the paper's method, then the baselines."""
 SYMBOLS = {"zeta": "ζ", "lambda": "λ", "lam": "λ", "rho": "ρ", "trajectory-length": "m", "trajectory_length": "m"}
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#000000", "#F0E442")
 """Colour-blind-safe palette (Okabe & Ito), yellow last: it is faint on white."""

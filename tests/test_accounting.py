@@ -10,10 +10,10 @@ from hypothesis import strategies as st
 
 from ppdac_cli.main import app
 from ppdac_core import algos
-from ppdac_core.accounting import MOST_ANSWERS, basic_epsilon, most_answers_within, pld_bound, pld_epsilon, rdp_epsilon
+from ppdac_core.accounting import MOST_ANSWERS, most_answers_within, pld_bound, pld_epsilon, rdp_epsilon
 from ppdac_core.audit import audit, clopper_pearson
 from ppdac_core.config import ConfigError, Experiments, group_key
-from ppdac_core.privacy import SMALLEST_ZETA, epsilon
+from ppdac_core.privacy import SMALLEST_ZETA, composed_epsilon, epsilon
 from ppdac_core.server import TrajectoryServer
 from ppdac_core.storage import Database
 from ppdac_core.trainer import train_group
@@ -41,7 +41,7 @@ def test_tight_figures_and_where_they_gain_nothing(zeta: float, times: int, tigh
     assert pld_epsilon(zeta, times) == pytest.approx(tight, abs=2e-3)
     # the PLD is discretised pessimistically (by ~1e-3 here), so it may sit a hair above RDP where both are tight
     assert pld_epsilon(zeta, times) <= rdp_epsilon(zeta, times) + 1e-2
-    assert rdp_epsilon(zeta, times) <= basic_epsilon(zeta, times) + 1e-6
+    assert rdp_epsilon(zeta, times) <= composed_epsilon(zeta, times) + 1e-6
 
 
 def test_edges_of_the_accountants() -> None:
@@ -191,9 +191,9 @@ def test_the_smallest_zeta_still_has_a_finite_epsilon() -> None:
 def test_no_accountant_prints_more_than_basic_composition() -> None:
     """Near ζ = 1 one answer's ε is 3e-10 and the PLD's discretisation alone gave 0.15 for 4,096 of them."""
     raw = pld_bound(0.9999999999, MOST_ANSWERS)
-    basic = basic_epsilon(0.9999999999, MOST_ANSWERS)
+    basic = composed_epsilon(0.9999999999, MOST_ANSWERS)
     assert raw > basic and pld_epsilon(0.9999999999, MOST_ANSWERS) == basic
-    assert pld_epsilon(0.4, 100) == pld_bound(0.4, 100) < basic_epsilon(0.4, 100)
+    assert pld_epsilon(0.4, 100) == pld_bound(0.4, 100) < composed_epsilon(0.4, 100)
 
 
 def test_a_huge_budget_is_settled_without_composing_thousands_of_answers() -> None:

@@ -176,7 +176,7 @@ def test_a_job_trains_around_a_run_another_process_started_after_planning(experi
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command, runs", [
-    (["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--out", "plots"], 7),
+    (["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--settings", "paper", "--out", "plots"], 6),
     (["sweep", "lambda", "--values", "0,0.5,1", "--seeds", "2", "--steps", "1100", "--eval-every", "550"], 6),
 ])
 def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[str], runs: int, tmp_path: Path) -> None:
