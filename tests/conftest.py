@@ -19,12 +19,6 @@ REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The tests marked slow first: pytest-xdist hands tests out in order, so the workers end together
-    instead of one finishing a last long test while the other waits."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
-
-
 @pytest.fixture(scope="session", autouse=True)
 def few_evaluation_episodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """Commands the tests run read experiments.toml with 4 evaluation episodes instead of 100.

@@ -62,7 +62,6 @@ def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: st
             assert raw.execute("select count(*) from runs").fetchone() == (0,)
 
 
-@pytest.mark.slow
 def test_bench_reports_training_and_evaluation_speed() -> None:
     """One fresh process trains and evaluates; every figure the table shows is a measured, positive number."""
     result = runner.invoke(app, ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--json"])
@@ -86,7 +85,6 @@ print(json.dumps(loaded))
 """
 
 
-@pytest.mark.slow
 def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path) -> None:
     """Importing torch is most of a command's start-up; listing, plotting and accounting never need it.
 

@@ -13,7 +13,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, event, given, note, settings
 from hypothesis import strategies as st
 
@@ -138,7 +137,6 @@ def test_room_tables_step_exactly_like_the_array_code(roll: Rollout) -> None:
             np.testing.assert_array_equal(a, b, err_msg=f"state after step {step}")
 
 
-@pytest.mark.slow
 @settings(max_examples=50, **SETTINGS)
 @given(roll=rollouts())
 def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:

@@ -584,7 +584,6 @@ levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] }]
 
 
 
-@pytest.mark.slow
 @settings(max_examples=250, **SETTINGS)
 @given(case=documents())
 def test_random_experiments_files_load_exactly_or_give_one_line_errors(tmp_dir: Path, case: Case) -> None:

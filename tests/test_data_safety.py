@@ -335,7 +335,6 @@ except CheckpointError as err:
 """
 
 
-@pytest.mark.slow
 def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: Path) -> None:
     path = tmp_path / "r.db"
     out = subprocess.run([sys.executable, "-c", FULL_DISK, str(REPO / "experiments.toml"), url(path)],
@@ -352,7 +351,6 @@ def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: 
         assert raw.execute("select step from evaluations order by step").fetchall() == [(500,), (1000,), (1500,)]
 
 
-@pytest.mark.slow
 def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tmp_path: Path) -> None:
     """The run's log grows past a real file size limit mid-run: one line, the file whole, the run resumable."""
     path = tmp_path / "r.db"

@@ -54,7 +54,6 @@ def digests(folder: Path) -> dict[str, str]:
             if p.is_file() and not p.name.endswith(("-wal", "-shm"))}
 
 
-@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(slot=st.sampled_from(sorted(SLOTS)), value=ODD)
 def test_adversarial_option_values(slot: str, value: str, recorded: Path, tmp_path_factory: pytest.TempPathFactory,

@@ -74,7 +74,6 @@ def test_a_grid_resumes_where_it_stopped(experiments: Experiments, db_url: str) 
     assert [v for job in again.jobs for v in job.values] == [3.0]
 
 
-@pytest.mark.slow
 def test_sweep_grid_end_to_end_resumes_and_plots_per_parameter(db_url: str, tmp_path) -> None:
     args = ["sweep", "grid", "--param", "lam=0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "500",
             "--workers", "1", "--db", db_url]

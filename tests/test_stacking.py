@@ -90,7 +90,6 @@ def member_state(trainer: Trainer, run: int) -> list[torch.Tensor]:
     return [t[run * t.shape[0] // algo.runs:(run + 1) * t.shape[0] // algo.runs].clone() for t in tensors]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("env", ["coin2", "lbf2"])
 @pytest.mark.parametrize("algo", sorted(VARIANTS))
 def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(

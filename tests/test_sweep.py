@@ -47,7 +47,6 @@ def test_packing_spreads_the_costliest_group_over_the_workers(experiments: Exper
     assert sorted(text for job in jobs for text in job.configs) == sorted(c.to_json() for c in fig3a)
 
 
-@pytest.mark.slow
 def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiments: Experiments, db_url: str) -> None:
     db = Database(db_url)
     plan = plan_sweep(experiments, db, tiny_sweep(values=(0.0, 0.5, 1.0), seeds=2), workers=2, stack=False)
@@ -59,7 +58,6 @@ def test_parallel_workers_write_every_evaluation_into_one_sqlite_file(experiment
     assert {(v, s) for v, s, _ in rows} == {(v, s) for v in (0.0, 0.5, 1.0) for s in (1, 2)}
 
 
-@pytest.mark.slow
 def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: str) -> None:
     args = ["sweep", "lambda", "--values", "0,1", "--seeds", "2", "--steps", "1200", "--eval-every", "400", "--workers", "1",
             "--db", db_url]
@@ -95,7 +93,6 @@ def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: 
     assert expected in result.output and "Traceback" not in result.output
 
 
-@pytest.mark.slow
 def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "500", "--backend", "ray", "--db", db_url]

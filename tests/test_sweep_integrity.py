@@ -32,7 +32,6 @@ def flat(text: str) -> str:
     return " ".join(text.split())
 
 
-@pytest.mark.slow
 def test_a_sweep_with_another_configuration_reuses_no_run(db_url: str, tmp_path: Path) -> None:
     assert runner.invoke(app, sweep_args(db_url)).exit_code == 0
     changed = tmp_path / "experiments.toml"
@@ -46,7 +45,6 @@ def test_a_sweep_with_another_configuration_reuses_no_run(db_url: str, tmp_path:
     assert "sweep 2:" in same.output and "2/2 runs already finished" in flat(same.output)
 
 
-@pytest.mark.slow
 def test_many_small_sweeps_in_a_row_never_hang(db_url: str, tmp_path: Path) -> None:
     config = small_evaluations(tmp_path)
     for seeds in range(1, 4):  # a worker forked from the polling parent used to deadlock about 1 in 9
@@ -89,7 +87,6 @@ def small_evaluations(tmp_path: Path) -> Path:
     return config
 
 
-@pytest.mark.slow
 def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_url: str, tmp_path: Path) -> None:
     path = db_url.removeprefix("sqlite:///")
     config = small_evaluations(tmp_path)
@@ -113,7 +110,6 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     assert steps == [(1, 12, 12), (2, 12, 12)]  # one evaluation per 1,000 steps, none twice
 
 
-@pytest.mark.slow
 def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path: Path) -> None:
     path = db_url.removeprefix("sqlite:///")
     process = start_sweep(db_url, tmp_path, small_evaluations(tmp_path))
@@ -174,7 +170,6 @@ def test_a_job_trains_around_a_run_another_process_started_after_planning(experi
     assert rows == [(other, 2, "running"), (other + 1, 1, "finished")]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("command, runs", [
     (["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--settings", "paper", "--out", "plots"], 6),
     (["sweep", "lambda", "--values", "0,0.5,1", "--seeds", "2", "--steps", "1100", "--eval-every", "550"], 6),
@@ -197,7 +192,6 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
     assert query(path, "select count(*) from sweeps") == [(int(command[0] == "sweep"),)]
 
 
-@pytest.mark.slow
 def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
     code = ("import sys, time; from ppdac_core.storage import Database; "
             "time.sleep(max(0, float(sys.argv[2]) - time.time())); Database(sys.argv[1])")
