@@ -632,7 +632,9 @@ class Experiments:
             for key, value in values.items():
                 section, name = _override_target(key, train, params, env_table, algo)
                 sections[section][name] = value
-        where = "command line" if overrides else str(self.path) if settings == PAPER else f"{self.path} ({settings})"
+        where = "command line" if overrides else str(self.path)
+        if settings != PAPER:
+            where = f"{'command line or ' if overrides else ''}{self.path}, settings.{settings}"
         config = RunConfig(
             algo=algo,
             env_name=env,

@@ -304,3 +304,12 @@ def test_rows_pairing_needs_pairs_of_every_copy_and_no_budget(experiments: Exper
         experiments.resolve("ppdac", "coin2", {"pairing": "rows", "pairs_per_update": 30})
     with pytest.raises(ConfigError, match="the rows server keeps no budget"):
         experiments.resolve("ppdac", "coin2", {"pairing": "rows", "zeta": 0.4, "max_epsilon": 50.0})
+
+
+def test_a_bad_value_in_a_rule_names_the_settings_it_came_from(tmp_path: Path, db_url: str) -> None:
+    path = tmp_path / "experiments.toml"
+    path.write_text((Path(__file__).resolve().parents[1] / "experiments.toml").read_text()
+                    + '\n[[settings.mine]]\nset = { lr = "fast" }\n')
+    refused(invoke("run", "--algo", "iac", "--env", "coin2", "--settings", "mine", "--config", str(path), "--db", db_url),
+            f"{path}, settings.mine: lr = 'fast'; allowed: a finite number")
+    assert not Path(db_url.removeprefix("sqlite:///")).exists()
