@@ -21,7 +21,7 @@ runner = CliRunner()
 
 @pytest.fixture(scope="session", autouse=True)
 def few_evaluation_episodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Commands the tests run read experiments.toml with 4 evaluation episodes instead of 100.
+    """Commands the tests run, and the `experiments` fixture, read experiments.toml with 4 evaluation episodes.
 
     An evaluation of 100 episodes of 100 steps costs more than the training
     between two of a test's evaluations; 4 show every behaviour the tests check.
@@ -37,8 +37,9 @@ def few_evaluation_episodes(tmp_path_factory: pytest.TempPathFactory) -> Iterato
 
 
 @pytest.fixture(scope="session")
-def experiments() -> Experiments:
-    return load_experiments(REPO / "experiments.toml")
+def experiments(few_evaluation_episodes: None) -> Experiments:
+    """The repository's experiments.toml, with the tests' 4 evaluation episodes."""
+    return load_experiments()
 
 
 @pytest.fixture
