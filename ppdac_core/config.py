@@ -323,8 +323,7 @@ class PPDACConfig:
 AlgoConfig = IACConfig | SEACConfig | PPDACConfig
 ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
 """Every algorithm's name, its own values and the name plots give it: the one list of algorithms
-(`ppdac_core.algos.ALGORITHMS` registers a learner under each name)."""
-ALGORITHMS = tuple(ALGO_CONFIGS)
+(`ppdac_core.algos.ALGORITHMS` holds a learner under each name; `ppdac_core.algos.register` adds one)."""
 
 
 ADDED_LATER: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
@@ -788,7 +787,7 @@ def load_experiments(path: Path | None = None) -> Experiments:
     train = build(TrainConfig, tables["train"], where, "train.")
     for name in tables["algos"]:
         if name not in ALGO_CONFIGS:
-            raise ConfigError(f"{where}: unknown algorithm [algos.{name}]; allowed: {', '.join(ALGORITHMS)}")
+            raise ConfigError(f"{where}: unknown algorithm [algos.{name}]; allowed: {', '.join(ALGO_CONFIGS)}")
     algos = {
         name: build(cls, _table(tables["algos"].get(name, {}), f"algos.{name}", where), where, f"algos.{name}.")
         for name, cls in ALGO_CONFIGS.items()
@@ -830,7 +829,7 @@ def _settings(name: str, rules: Any, experiments: Experiments, where: str) -> tu
         envs = _convert(table.get("envs", []), tuple[str, ...], f"{at}.envs", where)
         for algo in algos:
             if algo not in ALGO_CONFIGS:
-                raise ConfigError(f"{where}: {at}.algos: {algo!r}; allowed: {', '.join(ALGORITHMS)}")
+                raise ConfigError(f"{where}: {at}.algos: {algo!r}; allowed: {', '.join(ALGO_CONFIGS)}")
         for env in envs:
             if env not in experiments.envs and env not in kinds:
                 raise ConfigError(f"{where}: {at}.envs: {env!r}; allowed: a preset ({', '.join(experiments.envs)}) "
@@ -838,7 +837,7 @@ def _settings(name: str, rules: Any, experiments: Experiments, where: str) -> tu
         values = _flat_keys(_table(table.get("set", {}), f"{at}.set", where))
         rule = SettingRule(values=types.MappingProxyType(values), algos=algos, envs=envs,
                            source=_convert(table.get("source", ""), str, f"{at}.source", where))
-        for algo in algos or ALGORITHMS:
+        for algo in algos or tuple(ALGO_CONFIGS):
             for preset in experiments.envs.values():
                 if rule.applies(algo, preset):
                     train, params = dataclasses.asdict(experiments.train), dataclasses.asdict(experiments.algos[algo])

@@ -10,3 +10,15 @@ from ppdac_core.algos.seac import SEAC
 
 ALGORITHMS: dict[str, type[ActorCritic]] = {cls.name: cls for cls in (IAC, SEAC, PPDAC)}
 assert set(ALGORITHMS) == set(ALGO_CONFIGS), "every algorithm of the configuration has a learner, and no other"
+
+
+def register(learner: type[ActorCritic], values: type) -> None:
+    """Make `learner` an algorithm under its `name`, with `values` (a frozen dataclass) as its own settings.
+
+    Call it before experiments.toml is loaded: loading gives every registered
+    algorithm its defaults and an `[algos.NAME]` table (docs/development.md).
+    """
+    if learner.name in ALGO_CONFIGS:
+        raise ValueError(f"an algorithm named {learner.name!r} exists already")
+    ALGO_CONFIGS[learner.name] = values
+    ALGORITHMS[learner.name] = learner
