@@ -82,11 +82,11 @@ def filter_runs(
 
 def differences(rows: Sequence[Run]) -> dict[int, list[tuple[str, Any]]]:
     """Each run's values of the settings (seed aside) that differ between the listed runs of its algorithm."""
-    flats = {run.id: {k: v for k, v in settings(run).items() if k not in IGNORED_SETTINGS} for run in rows}
+    flats = {run.id: settings(run) for run in rows}
     out: dict[int, list[tuple[str, Any]]] = {}
     for algo in {run.algo for run in rows}:
         ids = [run.id for run in rows if run.algo == algo]
-        keys = varying_keys([flats[i] for i in ids], ())
+        keys = [k for k in varying_keys([flats[i] for i in ids], ()) if k not in IGNORED_SETTINGS]
         out |= {i: [(setting_name(k, keys), flats[i].get(k, "—")) for k in keys] for i in ids}
     return out
 

@@ -263,6 +263,8 @@ def test_set_overrides_a_setting_and_the_label_names_the_settings(db_url: str) -
     summary = (Path(db_url.removeprefix("sqlite:///")).parent / "p" / "coin2-summary.csv").read_text()
     assert '"PPDAC (settings=authors, λ=0.3, ζ=0)"' in summary
     assert '"PPDAC (settings=paper, λ=0.5, ζ=0)"' in summary
+    listing = " ".join(invoke("runs", "--db", db_url).stdout.split())
+    assert "settings=authors λ=0.3" in listing and "settings=paper λ=0.5" in listing and "pairing" not in listing
 
 
 def test_unknown_settings_are_refused_by_every_command(db_url: str) -> None:
