@@ -11,6 +11,7 @@ All but the `render_*` functions are pure; they read Run objects as
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import json
 import math
@@ -89,10 +90,18 @@ def settings(run: Run) -> dict[str, Any]:
     `bombs=penalty`); a configuration that no longer parses is shown as stored.
     """
     try:
-        text = RunConfig.from_json(run.config).to_json()
+        text = _full_json(RunConfig.from_json(run.config))
     except ConfigError:
         text = run.config
     return _flat(text)
+
+
+def _full_json(config: RunConfig) -> str:
+    """The stored form with every key, those a stored form leaves out at their old value too (ADDED_LATER)."""
+    data = json.loads(config.to_json())
+    for section, part in (("env", config.env), ("train", config.train), ("params", config.params)):
+        data[section] = dataclasses.asdict(part) | data[section]
+    return json.dumps(data, sort_keys=True)
 
 
 def _flat(text: str) -> dict[str, Any]:
@@ -198,7 +207,7 @@ def _resolved_flat(algo: str, env: str, name: str) -> dict[str, Any] | None:
         config = load_experiments().resolve(algo, env, {}, name)
     except ConfigError:
         return None
-    return _flat(config.to_json())
+    return _flat(_full_json(config))
 
 
 def _settings_default(flat: Mapping[str, Any]) -> dict[str, Any] | None:
