@@ -837,10 +837,11 @@ def _settings(name: str, rules: Any, experiments: Experiments, where: str) -> tu
         values = _flat_keys(_table(table.get("set", {}), f"{at}.set", where))
         rule = SettingRule(values=types.MappingProxyType(values), algos=algos, envs=envs,
                            source=_convert(table.get("source", ""), str, f"{at}.source", where))
+        train = dataclasses.asdict(experiments.train)
         for algo in algos or tuple(ALGO_CONFIGS):
+            params = dataclasses.asdict(experiments.algos[algo])
             for preset in experiments.envs.values():
                 if rule.applies(algo, preset):
-                    train, params = dataclasses.asdict(experiments.train), dataclasses.asdict(experiments.algos[algo])
                     env_table = _env_table(dataclasses.asdict(preset.env))
                     for key in values:
                         try:

@@ -47,6 +47,17 @@ def db_url(tmp_path: Path) -> str:
     return f"sqlite:///{tmp_path / 'results' / 'ppdac.db'}"
 
 
+MINIMAL_TOML = """
+[envs.tiny]
+kind = "coin"
+agents = 2
+width = 2
+height = 5
+levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] }]
+"""
+"""The smallest valid experiments.toml: one coin preset, everything else at its default."""
+
+
 def url(path: Path) -> str:
     """The SQLAlchemy URL of a SQLite file."""
     return f"sqlite:///{path}"

@@ -12,6 +12,7 @@ from ppdac_core.config import (
     load_experiments,
     parse_assignment,
 )
+from tests.conftest import MINIMAL_TOML
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -22,14 +23,7 @@ def write(tmp_path: Path, text: str) -> Path:
     return path
 
 
-MINIMAL = """
-[envs.tiny]
-kind = "coin"
-agents = 2
-width = 2
-height = 5
-levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] }]
-"""
+MINIMAL = MINIMAL_TOML
 
 
 def test_presets_resolve_with_table1_values() -> None:

@@ -41,6 +41,7 @@ from ppdac_core.config import (
     load_experiments,
     parse_assignment,
 )
+from tests.conftest import MINIMAL_TOML
 
 SETTINGS = dict(deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 RIGHT = 0
@@ -572,14 +573,7 @@ def tmp_dir():
 
 # =========================================================================== property 1a: files
 
-TINY = """
-[envs.tiny]
-kind = "coin"
-agents = 2
-width = 2
-height = 5
-levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] }]
-"""
+TINY = MINIMAL_TOML
 """A minimal valid file (and the base of the known-bug tests)."""
 
 
@@ -934,7 +928,11 @@ def test_not_toml_values_really_are_not_toml() -> None:
     ],
 )
 def test_non_table_values_are_config_errors(tmp_dir: Path, text: str, key: str) -> None:
-    path = tmp_dir / "bug1.toml"
+    assert_file_refused(tmp_dir / "bug1.toml", text, key)
+
+
+def assert_file_refused(path: Path, text: str, key: str) -> None:
+    """`text` as an experiments.toml is a one-line ConfigError naming the file and `key`."""
     path.write_text(text)
     with pytest.raises(ConfigError) as err:
         load_experiments(path)
@@ -943,11 +941,7 @@ def test_non_table_values_are_config_errors(tmp_dir: Path, text: str, key: str) 
 
 @pytest.mark.parametrize("kind", ["[]", '["coin"]', "{ a = 1 }"])
 def test_unhashable_kinds_are_config_errors(tmp_dir: Path, kind: str) -> None:
-    path = tmp_dir / "bug2.toml"
-    path.write_text(TINY.replace('kind = "coin"', f"kind = {kind}"))
-    with pytest.raises(ConfigError) as err:
-        load_experiments(path)
-    assert_one_line_error(err.value, str(path), [key_pattern("envs.tiny.kind")])
+    assert_file_refused(tmp_dir / "bug2.toml", TINY.replace('kind = "coin"', f"kind = {kind}"), "envs.tiny.kind")
 
 
 HUGE = "1" + "0" * 400
@@ -962,11 +956,7 @@ HUGE = "1" + "0" * 400
     ],
 )
 def test_integers_beyond_the_float_range_are_config_errors(tmp_dir: Path, text: str, key: str) -> None:
-    path = tmp_dir / "bug3.toml"
-    path.write_text(text)
-    with pytest.raises(ConfigError) as err:
-        load_experiments(path)
-    assert_one_line_error(err.value, str(path), [key_pattern(key)])
+    assert_file_refused(tmp_dir / "bug3.toml", text, key)
 
 
 def test_integers_beyond_the_float_range_through_set(tmp_dir: Path) -> None:
