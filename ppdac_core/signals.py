@@ -50,18 +50,34 @@ def stop_on_signals(request: StopRequest | None = None) -> Iterator[StopRequest]
             signal.signal(sig, handler)
 
 
+def process_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this host (a zombie counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
 def stop_when_orphaned(request: StopRequest, then: Callable[[], None], parent: int, every_s: float = 0.5) -> None:
-    """Once this process's parent (`parent`, as the parent itself said) is gone, ask `request` to stop and call
+    """Once the process `parent` (its id as the parent itself said) is gone, ask `request` to stop and call
     `then`, from a daemon thread.
 
     A sweep's workers must not train on for hours when the command that
     started them was killed: this makes them checkpoint, close their runs and
-    exit. The parent's id comes from the parent: read here, a parent killed
-    while the worker started would already have been replaced by init's.
+    exit. The watch is on the command's own process, not on this process's
+    parent: workers fork from a server process, and a command killed while a
+    worker started would already be gone when the worker first looked.
     """
 
     def watch() -> None:
-        while os.getppid() == parent:
+        while process_alive(parent):
             time.sleep(every_s)
         request.request(signal.SIGTERM)
         then()

@@ -223,9 +223,11 @@ WORKER_BUSY = threading.Lock()
 """Held while a worker trains, so an orphaned worker exits only once its runs are closed."""
 
 
-def init_worker(parent: int) -> None:
+def init_worker(parent: int, environ: dict[str, str]) -> None:
     """Make this worker process stop cleanly (checkpoint, close its runs) when signalled, and exit when orphaned
-    from `parent`, the process that started it."""
+    from `parent`, the process that started it; `environ` is that process's environment as the pool started."""
+    os.environ.clear()
+    os.environ.update(environ)
     for sig in STOP_SIGNALS:
         signal.signal(sig, WORKER_STOP._handle)
     stop_when_orphaned(WORKER_STOP, then=_exit_when_idle, parent=parent)
@@ -292,14 +294,19 @@ def run_local(
 ) -> None:
     """Run the plan's jobs in `workers` fresh processes; when `stop()` turns true, stop them cleanly.
 
-    Workers are spawned, not forked: a fork of this threaded process could
-    inherit a lock (SQLite's, the allocator's) held by another thread and hang
-    forever. Stopping cancels the jobs not yet started and asks the running
-    ones to checkpoint and close their runs; it returns when they have.
+    Workers fork from multiprocessing's server process, never from this one:
+    a fork of this threaded process could inherit a lock (SQLite's, the
+    allocator's) held by another thread and hang forever. The server has
+    imported the trainer (and torch) once, so each worker starts in
+    milliseconds rather than seconds; it is handed this process's environment,
+    which the server would otherwise have frozen when it started. Stopping
+    cancels the jobs not yet started and asks the running ones to checkpoint
+    and close their runs; it returns when they have.
     """
-    context = multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["ppdac_core.trainer"])
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker,
-                               initargs=(os.getpid(),))
+                               initargs=(os.getpid(), dict(os.environ)))
     futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
     pending = set(futures)
 

@@ -355,10 +355,10 @@ def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tm
     """The run's log grows past a real file size limit mid-run: one line, the file whole, the run resumable."""
     path = tmp_path / "r.db"
     code = "from ppdac_cli.entry import main; main()"
-    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "20000", "--eval-every", "100", "--set", "eval_episodes=2",
+    args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "4000", "--eval-every", "100", "--set", "eval_episodes=2",
             "--db", url(path)]
 
-    def small_files() -> None:  # the checkpoint (about 250 kB) fits, the log outgrows the limit within a few dozen evaluations
+    def small_files() -> None:  # the checkpoint (about 250 kB) fits, the log outgrows the limit within about 20 evaluations
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))
 
@@ -370,8 +370,8 @@ def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tm
     with sqlite3.connect(path) as raw:
         assert raw.execute("pragma integrity_check").fetchone() == ("ok",)
         steps = [row[0] for row in raw.execute("select step from evaluations order by step")]
-    assert 0 < len(steps) < 200 and steps == list(range(100, 100 * len(steps) + 1, 100))
+    assert 0 < len(steps) < 40 and steps == list(range(100, 100 * len(steps) + 1, 100))
     assert invoke("resume", "1", "--db", url(path)).exit_code == 0  # its process is gone: stale at once
     with sqlite3.connect(path) as raw:
         assert raw.execute("select status, count(*) from runs join evaluations on run_id = runs.id").fetchone() == (
-            "finished", 200)
+            "finished", 40)

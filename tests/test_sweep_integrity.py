@@ -33,9 +33,10 @@ def flat(text: str) -> str:
 
 
 def test_a_sweep_with_another_configuration_reuses_no_run(db_url: str, tmp_path: Path) -> None:
-    assert runner.invoke(app, sweep_args(db_url)).exit_code == 0
-    changed = tmp_path / "experiments.toml"
-    changed.write_text((REPO / "experiments.toml").read_text().replace("train = { lr = 1e-4 }", "train = { lr = 3e-3 }", 1))
+    base = small_evaluations(tmp_path)
+    assert runner.invoke(app, sweep_args(db_url, "--config", str(base))).exit_code == 0
+    changed = tmp_path / "changed.toml"
+    changed.write_text(base.read_text().replace("train = { lr = 1e-4 }", "train = { lr = 3e-3 }", 1))
     again = runner.invoke(app, sweep_args(db_url, "--config", str(changed)))
     assert again.exit_code == 0, again.output
     assert "sweep 2:" in again.output and "0/2 runs already finished" in flat(again.output)
@@ -56,7 +57,7 @@ def test_many_small_sweeps_in_a_row_never_hang(db_url: str, tmp_path: Path) -> N
 
 def start_sweep(db_url: str, cwd: Path, config: Path) -> subprocess.Popen:
     code = "from ppdac_cli.main import main; main()"
-    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
+    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "6000", "--eval-every", "1000",
             "--workers", "1", "--db", db_url, "--config", str(config)]
     return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -100,14 +101,14 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1), ("interrupted", 1)]
     wait_until(lambda: not any(process_alive(pid) for _, pid, _ in rows), 30, "the worker to exit")
     rerun = subprocess.run([sys.executable, "-c", "from ppdac_cli.main import main; main()", "sweep", "lambda",
-                            "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
+                            "--values", "0,1", "--seeds", "1", "--steps", "6000", "--eval-every", "1000",
                             "--workers", "1", "--db", db_url, "--config", str(config)],
                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stdout + rerun.stderr
     assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.stdout)
-    assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 12000), (2, "finished", 12000)]
+    assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 6000), (2, "finished", 6000)]
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
-    assert steps == [(1, 12, 12), (2, 12, 12)]  # one evaluation per 1,000 steps, none twice
+    assert steps == [(1, 6, 6), (2, 6, 6)]  # one evaluation per 1,000 steps, none twice
 
 
 def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path: Path) -> None:
@@ -121,7 +122,7 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path:
     assert query(path, "select status, checkpoint is not null from runs") == [("interrupted", 1)] * 2
     resumed = runner.invoke(app, ["resume", "2", "--db", db_url])  # a sweep run resumes like any run, with its group
     assert resumed.exit_code == 0, resumed.output
-    assert query(path, "select status, steps_done from runs") == [("finished", 12000)] * 2
+    assert query(path, "select status, steps_done from runs") == [("finished", 6000)] * 2
 
 
 def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finished_runs(db_url: str) -> None:
@@ -193,40 +194,52 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
 
 
 def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
-    code = ("import sys, time; from ppdac_core.storage import Database; "
-            "time.sleep(max(0, float(sys.argv[2]) - time.time())); Database(sys.argv[1])")
-    for attempt in range(2):  # all six wait for one moment after starting, then open the file together
-        url, start = f"sqlite:///{tmp_path}/new{attempt}.db", time.time() + 5
-        processes = [subprocess.Popen([sys.executable, "-c", code, url, str(start)], stderr=subprocess.PIPE, text=True)
-                     for _ in range(6)]
+    code = ("import sys, time; from pathlib import Path; from ppdac_core.storage import Database; "
+            "Path(sys.argv[2] + sys.argv[3]).touch(); "
+            "exec('while not Path(sys.argv[2]).exists(): time.sleep(0.001)'); Database(sys.argv[1])")
+    for attempt in range(2):  # all six import, say so, wait for one signal, then open the file together
+        url, go = f"sqlite:///{tmp_path}/new{attempt}.db", tmp_path / f"go{attempt}"
+        processes = [subprocess.Popen([sys.executable, "-c", code, url, str(go), f".{i}"], stderr=subprocess.PIPE, text=True)
+                     for i in range(6)]
+        wait_until(lambda go=go: all(Path(f"{go}.{i}").exists() for i in range(6)), 60, "six processes ready to open")
+        go.touch()
         errors = [p.communicate(timeout=60)[1] for p in processes]
         assert [p.returncode for p in processes] == [0] * 6, errors
     assert query(f"{tmp_path}/new0.db", "select value from meta where key = 'schema_version'") == [(str(SCHEMA_VERSION),)]
 
 
-def children(pid: int) -> list[int]:
-    """The processes whose parent is `pid`, from /proc."""
-    found = []
+def descendants(pid: int) -> list[int]:
+    """The processes below `pid` (its children, theirs, and so on), from /proc."""
+    parents: dict[int, int] = {}
     for entry in Path("/proc").iterdir():
         try:
-            if entry.name.isdigit() and int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                found.append(int(entry.name))
+            if entry.name.isdigit():
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
         except (OSError, ValueError, IndexError):
             continue
+    found, frontier = [], [pid]
+    while frontier:
+        below = [child for child, parent in parents.items() if parent in frontier]
+        found += below
+        frontier = below
     return found
 
 
 def test_workers_of_a_sweep_killed_while_they_start_exit_too(db_url: str, tmp_path: Path) -> None:
-    """The parent's id once came from the worker, which a parent dead before the worker's start read as init's."""
+    """The parent's id once came from the worker, which a parent dead before the worker's start read as init's.
+
+    Workers fork from multiprocessing's server, so they are the command's grandchildren: the resource tracker,
+    the server and the worker make three processes below it.
+    """
     process = start_sweep(db_url, tmp_path, small_evaluations(tmp_path))
     workers: list[int] = []
 
     def spawned() -> bool:
-        workers[:] = children(process.pid)
-        return bool(workers)
+        workers[:] = descendants(process.pid)
+        return len(workers) >= 3
 
     try:
-        wait_until(spawned, 60, "a worker to be spawned")
+        wait_until(spawned, 60, "a worker to be forked")
         process.kill()
         process.wait(timeout=30)
         wait_until(lambda: not any(process_alive(pid) for pid in workers), 60, "the orphaned workers to exit")
