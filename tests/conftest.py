@@ -1,5 +1,6 @@
 """Shared fixtures: the repository's experiments.toml and a real SQLite file per test."""
 
+import functools
 import os
 import shutil
 import subprocess
@@ -8,14 +9,16 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+import typer.main
+import typer.testing
 from click.testing import Result
 from typer.testing import CliRunner
 
 from ppdac_cli.main import app
-
 from ppdac_core.config import Experiments, load_experiments
 
 REPO = Path(__file__).resolve().parents[1]
+typer.testing._get_command = functools.cache(typer.main.get_command)  # built once per app: 0.1 s a call otherwise
 runner = CliRunner()
 
 

@@ -55,11 +55,15 @@ def test_many_small_sweeps_in_a_row_never_hang(db_url: str, tmp_path: Path) -> N
         assert result.exit_code == 0, result.output
 
 
+def sweep_command(db_url: str, config: Path) -> list[str]:
+    """A two-run sweep long enough to be stopped mid-way, evaluating every 1,000 steps."""
+    return ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "6000", "--eval-every", "1000",
+            "--workers", "1", "--db", db_url, "--config", str(config)]
+
+
 def start_sweep(db_url: str, cwd: Path, config: Path) -> subprocess.Popen:
     code = "from ppdac_cli.main import main; main()"
-    args = ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "6000", "--eval-every", "1000",
-            "--workers", "1", "--db", db_url, "--config", str(config)]
-    return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-c", code, *sweep_command(db_url, config)], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
 
@@ -100,12 +104,9 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     rows = query(path, "select status, pid, checkpoint is not null from runs")
     assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1), ("interrupted", 1)]
     wait_until(lambda: not any(process_alive(pid) for _, pid, _ in rows), 30, "the worker to exit")
-    rerun = subprocess.run([sys.executable, "-c", "from ppdac_cli.main import main; main()", "sweep", "lambda",
-                            "--values", "0,1", "--seeds", "1", "--steps", "6000", "--eval-every", "1000",
-                            "--workers", "1", "--db", db_url, "--config", str(config)],
-                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
-    assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.stdout)
+    rerun = runner.invoke(app, sweep_command(db_url, config))
+    assert rerun.exit_code == 0, rerun.output
+    assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.output)
     assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 6000), (2, "finished", 6000)]
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
     assert steps == [(1, 6, 6), (2, 6, 6)]  # one evaluation per 1,000 steps, none twice
