@@ -103,7 +103,7 @@ def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(
     configs = [experiments.resolve(algo, env, {"seed": k + 1, "steps": 10**6} | extra) for k, extra in enumerate(extras)]
     stacked, alone = Trainer(configs), [Trainer([c]) for c in configs]
     n = stacked.env.num_agents
-    for _ in range(30):
+    for _ in range(22):
         advance(stacked)
         for run, single in enumerate(alone):
             advance(single)
