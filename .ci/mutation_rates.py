@@ -14,7 +14,7 @@ KILLED = {"killed", "timeout"}
 
 
 def module_file(mutant: str) -> str:
-    """ppdac_core.server.xǁTrajectoryServerǁcollect__mutmut_3 -> ppdac_core/server.py."""
+    """ppdac_core.maths.server.xǁTrajectoryServerǁcollect__mutmut_3 -> ppdac_core/maths/server.py."""
     return mutant.split(".x", 1)[0].replace(".", "/") + ".py"
 
 

@@ -16,7 +16,7 @@ import time
 from multiprocessing import get_context
 from pathlib import Path
 
-from ppdac_core.storage import Database, EvalResult, EvaluationRow, NewRun
+from ppdac_core.records.storage import Database, EvalResult, EvaluationRow, NewRun
 
 
 def writer(url: str, worker: int, seconds: float) -> int:

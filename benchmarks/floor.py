@@ -35,7 +35,7 @@ from envs import make_vec_env
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import load_experiments
-from ppdac_core.trainer import Trainer
+from ppdac_core.running.trainer import Trainer
 
 
 def product_calls(algo: PPDAC, x: torch.Tensor, chunk: int) -> tuple[Callable[[], None], float]:

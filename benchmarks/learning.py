@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 
 from ppdac_core.config import load_experiments
-from ppdac_core.storage import Database
-from ppdac_core.trainer import train
+from ppdac_core.records.storage import Database
+from ppdac_core.running.trainer import train
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from ppdac_core.bench import bench
+from ppdac_core.running.bench import bench
 
 CASES = [  # algo, env, stacked runs, processes they are split over
     ("ppdac", "coin2", 1, 1),

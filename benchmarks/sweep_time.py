@@ -20,7 +20,7 @@ import tempfile
 import time
 
 from ppdac_core.config import ConfigError, load_experiments
-from ppdac_core.reproduce import budget_steps, figure
+from ppdac_core.running.reproduce import budget_steps, figure
 
 
 def timed(command: list[str]) -> float:

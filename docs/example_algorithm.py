@@ -15,7 +15,7 @@ import torch
 from ppdac_core.algos import register
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import check, non_negative
-from ppdac_core.rollout import Rollout, sample_mean
+from ppdac_core.maths.rollout import Rollout, sample_mean
 
 
 @dataclass(frozen=True)

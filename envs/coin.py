@@ -25,7 +25,7 @@ import numpy as np
 if TYPE_CHECKING:
     from gymnasium import spaces
 
-from ppdac_core import rng
+from ppdac_core.maths import rng
 from ppdac_core.config import CoinEnvConfig
 
 COIN, BOMB, STAR, NOTHING = range(4)
@@ -80,7 +80,7 @@ class CoinState:
 class CoinGatheringVecEnv:
     """B synchronous copies of a coin-gathering setting.
 
-    Randomness is counter-based (ppdac_core.rng): copy b's draws depend only on
+    Randomness is counter-based (ppdac_core.maths.rng): copy b's draws depend only on
     its key, its own step count and the draw site, so a batch of several runs'
     copies (seeded with one seed per run) behaves exactly like the runs alone.
     """

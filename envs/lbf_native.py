@@ -42,7 +42,7 @@ Placement is sequential by its definition, so `_spawn` loops over the players
 and the foods, each pass for every copy being reset at once; `step` has no
 loop.
 
-Randomness is counter-based (ppdac_core.rng): a copy's reset draws depend only
+Randomness is counter-based (ppdac_core.maths.rng): a copy's reset draws depend only
 on its key and how many episodes it has started, so stacked runs see exactly
 what they would alone.
 """
@@ -56,7 +56,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ppdac_core import rng
+from ppdac_core.maths import rng
 from ppdac_core.config import LBFEnvConfig
 
 if TYPE_CHECKING:

@@ -9,7 +9,7 @@ from rich.table import Table
 
 from ppdac_cli.common import ConfigOption, DeviceOption, check_count, check_device, console, fail, user_errors
 from ppdac_core.config import MOST_PROCESSES, default_experiments_path, load_experiments
-from ppdac_core.resources import check_memory
+from ppdac_core.running.resources import check_memory
 
 
 def bench(
@@ -26,7 +26,7 @@ def bench(
 ) -> None:
     """Measure env steps/s of training (paper configuration, no evaluation) and of evaluation, CPU s per
     1,000 steps, peak memory, time to first step, and the bare env's steps/s."""
-    from ppdac_core.bench import bench as run_bench
+    from ppdac_core.running.bench import bench as run_bench
 
     with user_errors():
         for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):

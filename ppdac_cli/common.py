@@ -22,11 +22,11 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 
 from ppdac_core.config import ConfigError
-from ppdac_core.report import ReportError
-from ppdac_core.storage import (
+from ppdac_core.records.report import ReportError
+from ppdac_core.records.storage import (
     DEFAULT_URL, CheckpointError, Database, DatabaseError, Meta, Run, Sweep, busy_timeout_s, display_url, first_line,
 )
-from ppdac_core.tensorboard import require_tensorboard
+from ppdac_core.records.tensorboard import require_tensorboard
 
 console = Console()
 err_console = Console(stderr=True)
@@ -72,7 +72,7 @@ def listing(title: str) -> Table:
 
 def check_device(name: str) -> None:
     """Fail now on a `--device` this machine lacks. It loads torch, as the training that follows will."""
-    from ppdac_core.trainer import resolve_device
+    from ppdac_core.running.trainer import resolve_device
 
     resolve_device(name)
 

@@ -20,8 +20,8 @@ from rich.table import Table
 from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail
 from ppdac_cli.plot import EnvOption, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, span
-from ppdac_core.report import LAST_EVALUATIONS, METRICS, Group, seed_scores, settings
-from ppdac_core.stats import Comparison, Estimator, compare as compare_scores
+from ppdac_core.records.report import LAST_EVALUATIONS, METRICS, Group, seed_scores, settings
+from ppdac_core.maths.stats import Comparison, Estimator, compare as compare_scores
 
 SELECTORS = ("algo", "env", "sweep", "run")
 

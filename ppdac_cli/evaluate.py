@@ -11,8 +11,8 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, DeviceOption, check_count, check_device, console, user_errors
 from ppdac_core.config import ConfigError
-from ppdac_core.protect import refuse_protected
-from ppdac_core.storage import Database
+from ppdac_core.records.protect import refuse_protected
+from ppdac_core.records.storage import Database
 
 RunArgument = Annotated[int, typer.Argument(metavar="RUN", help="Run id (see `ppdac runs`).")]
 SeedOption = Annotated[int, typer.Option(help="Seed of the episodes (their starts and the action noise).")]
@@ -30,7 +30,7 @@ def eval_(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Re-evaluate a run's stored policy (finished, interrupted or stale) and record it apart from its curve."""
-    from ppdac_core.policy import evaluate_policy
+    from ppdac_core.running.policy import evaluate_policy
 
     with user_errors():
         check_count("episodes", episodes, MAX_EPISODES)
@@ -61,8 +61,8 @@ def render(
     db: DbOption = DEFAULT_DB,
 ) -> None:
     """Draw episodes of a run's stored policy as an animation: rooms or field, step and returns so far."""
-    from ppdac_core.policy import load_policy
-    from ppdac_core.render import check_format, record, write_animation
+    from ppdac_core.running.policy import load_policy
+    from ppdac_core.running.render import check_format, record, write_animation
 
     with user_errors():
         check_count("episodes", episodes, MAX_RENDERED)

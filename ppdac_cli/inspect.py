@@ -11,8 +11,8 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, listing, user_errors, warn
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
-from ppdac_core.report import setting_name, settings, symbol, varying_keys
-from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale
+from ppdac_core.records.report import setting_name, settings, symbol, varying_keys
+from ppdac_core.records.storage import Database, Run, Sweep, display_url, is_stale
 
 
 STATUSES = ("running", "stale", "finished", "failed", "interrupted")

@@ -22,9 +22,9 @@ from ppdac_cli.common import (
     DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, tensorboard_dir, user_errors,
 )
 from ppdac_core.config import ALGO_CONFIGS
-from ppdac_core.grid import GRID, stored_points
+from ppdac_core.running.grid import GRID, stored_points
 from ppdac_cli.statistics import IntervalOption, SeedLinesOption, StatOption, estimator
-from ppdac_core.report import (
+from ppdac_core.records.report import (
     Group,
     Summary,
     curve,
@@ -38,10 +38,10 @@ from ppdac_core.report import (
     write_curves_csv,
     write_summary_csv,
 )
-from ppdac_core.protect import refuse_protected
-from ppdac_core.stats import Estimator
-from ppdac_core.storage import Database, Run, Sweep, display_url, is_stale
-from ppdac_core.tensorboard import export_runs
+from ppdac_core.records.protect import refuse_protected
+from ppdac_core.maths.stats import Estimator
+from ppdac_core.records.storage import Database, Run, Sweep, display_url, is_stale
+from ppdac_core.records.tensorboard import export_runs
 
 FORMATS = {"png": ("png",), "svg": ("svg",), "csv": ("csv",), "all": ("png", "svg", "csv")}
 DEFAULT_FORMATS = ("png", "svg")

@@ -14,10 +14,10 @@ import typer
 from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, fail, user_errors
-from ppdac_core.accounting import DEFAULT_DELTA, MOST_ANSWERS, NEIGHBOURING, pld_bound, pld_epsilon, rdp_epsilon
+from ppdac_core.maths.accounting import DEFAULT_DELTA, MOST_ANSWERS, NEIGHBOURING, pld_bound, pld_epsilon, rdp_epsilon
 from ppdac_core.config import load_experiments
-from ppdac_core.privacy import SMALLEST_ZETA, composed_epsilon, epsilon, truthful_probability
-from ppdac_core.storage import Database, Run
+from ppdac_core.maths.privacy import SMALLEST_ZETA, composed_epsilon, epsilon, truthful_probability
+from ppdac_core.records.storage import Database, Run
 
 NO_ACCOUNT = {
     "iac": "shares nothing between agents: no privacy cost",
@@ -150,7 +150,7 @@ def privacy_audit(
     config: ConfigOption = None,
 ) -> None:
     """Audit the answering path from outside: a lower confidence bound on its real ε; exit 1 if above the claim."""
-    from ppdac_core.audit import audit
+    from ppdac_core.running.audit import audit
 
     if not 0.0 <= zeta <= 1.0:
         raise fail(f"--zeta {zeta:g}; allowed: a number in [0, 1]")

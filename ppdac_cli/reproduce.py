@@ -26,12 +26,12 @@ from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_cli.sweep import Backend, describe_plan, execute_plan
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, load_experiments
-from ppdac_core.report import group_runs, render_privacy_utility, summarize
-from ppdac_core.reproduce import (
+from ppdac_core.records.report import group_runs, render_privacy_utility, summarize
+from ppdac_core.running.reproduce import (
     FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, hours_left, plan_figure,
 )
-from ppdac_core.resources import check_memory
-from ppdac_core.storage import Database
+from ppdac_core.running.resources import check_memory
+from ppdac_core.records.storage import Database
 
 FIT_HOURS = 4.0
 """The default budget is the paper's when that fits in this many hours on 2 cores."""

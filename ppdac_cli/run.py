@@ -25,13 +25,13 @@ from ppdac_cli.common import (
     user_errors,
 )
 from ppdac_core.config import PAPER, ConfigError, RunConfig, load_experiments, parse_assignment
-from ppdac_core.resources import check_memory
-from ppdac_core.signals import stop_on_signals
-from ppdac_core.storage import Database, display_url, is_stale
+from ppdac_core.running.resources import check_memory
+from ppdac_core.running.signals import stop_on_signals
+from ppdac_core.records.storage import Database, display_url, is_stale
 
 if TYPE_CHECKING:
-    from ppdac_core.trainer import Progress as TrainProgress
-    from ppdac_core.trainer import TrainResult
+    from ppdac_core.running.trainer import Progress as TrainProgress
+    from ppdac_core.running.trainer import TrainResult
 
 
 def run(
@@ -108,7 +108,7 @@ def resume(
         group = [r for r in database.runs(evaluations=False) if r.checkpoint == run.checkpoint]
         group.sort(key=lambda r: r.member or 0)
         configs = [RunConfig.from_json(r.config) for r in group]
-        from ppdac_core.trainer import verify_checkpoint
+        from ppdac_core.running.trainer import verify_checkpoint
 
         verify_checkpoint(database, [r.id for r in group], configs)
     check_can_record(database)
@@ -126,7 +126,7 @@ def train_with_progress(
     tensorboard: Path | None = None,
 ) -> list[TrainResult]:
     """Train (or resume) with a progress bar; Ctrl-C or SIGTERM checkpoints and exits non-zero."""
-    from ppdac_core.trainer import Interrupted, train_group
+    from ppdac_core.running.trainer import Interrupted, train_group
 
     bar = Progress(
         TextColumn("[progress.description]{task.description}"),

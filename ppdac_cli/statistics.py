@@ -9,8 +9,8 @@ import typer
 from rich.table import Table
 
 from ppdac_cli.common import fail
-from ppdac_core.report import LAST_EVALUATIONS, Summary
-from ppdac_core.stats import INTERVALS, STATS, Estimator
+from ppdac_core.records.report import LAST_EVALUATIONS, Summary
+from ppdac_core.maths.stats import INTERVALS, STATS, Estimator
 
 StatOption = Annotated[
     str, typer.Option("--stat", help=f"Statistic over seeds: {', '.join(STATS)} (the paper's: mean).")

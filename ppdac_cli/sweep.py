@@ -37,12 +37,12 @@ from ppdac_core.config import (
     PAPER,
     MOST_PROCESSES, MOST_RUNS, MOST_SEEDS, SWEEP_PARAMS, ConfigError, Experiments, SweepConfig, load_experiments,
 )
-from ppdac_core.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label, show
-from ppdac_core.report import summarize
-from ppdac_core.signals import StopRequest, stop_on_signals
-from ppdac_core.storage import Database, Run, Sweep, display_url
-from ppdac_core.resources import check_memory
-from ppdac_core.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs, sweep_progress
+from ppdac_core.running.grid import GRID, GridConfig, grid_configs, parse_axes, plan_grid, point_label, show
+from ppdac_core.records.report import summarize
+from ppdac_core.running.signals import StopRequest, stop_on_signals
+from ppdac_core.records.storage import Database, Run, Sweep, display_url
+from ppdac_core.running.resources import check_memory
+from ppdac_core.running.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs, sweep_progress
 
 
 class Backend(StrEnum):

@@ -12,8 +12,8 @@ from collections.abc import Sequence
 
 import torch
 
-from ppdac_core.nets import StackedLinear, StackedMLP
-from ppdac_core.rollout import Rollout
+from ppdac_core.maths.nets import StackedLinear, StackedMLP
+from ppdac_core.maths.rollout import Rollout
 
 
 class PlainMLP:

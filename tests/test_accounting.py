@@ -10,13 +10,13 @@ from hypothesis import strategies as st
 
 from ppdac_cli.main import app
 from ppdac_core import algos
-from ppdac_core.accounting import MOST_ANSWERS, most_answers_within, pld_bound, pld_epsilon, rdp_epsilon
-from ppdac_core.audit import audit, clopper_pearson
+from ppdac_core.maths.accounting import MOST_ANSWERS, most_answers_within, pld_bound, pld_epsilon, rdp_epsilon
+from ppdac_core.running.audit import audit, clopper_pearson
 from ppdac_core.config import ConfigError, Experiments, group_key
-from ppdac_core.privacy import SMALLEST_ZETA, composed_epsilon, epsilon
-from ppdac_core.server import TrajectoryServer
-from ppdac_core.storage import Database
-from ppdac_core.trainer import train_group
+from ppdac_core.maths.privacy import SMALLEST_ZETA, composed_epsilon, epsilon
+from ppdac_core.maths.server import TrajectoryServer
+from ppdac_core.records.storage import Database
+from ppdac_core.running.trainer import train_group
 from tests.conftest import invoke, refused, runner
 
 dp_accounting = pytest.importorskip("dp_accounting")
@@ -152,8 +152,8 @@ def test_a_budget_that_allows_no_answer_is_refused(experiments: Experiments) -> 
 
 
 def test_privacy_spent_reads_the_recorded_tight_epsilon() -> None:
-    from ppdac_core.report import privacy_spent
-    from ppdac_core.storage import PrivacyAccount, Run
+    from ppdac_core.records.report import privacy_spent
+    from ppdac_core.records.storage import PrivacyAccount, Run
 
     def run(zeta: float, tight: float | None) -> Run:
         return Run(privacy=[PrivacyAccount(agent=0, zeta=zeta, rankings=1, most_ranked=1, tight_epsilon=tight)])

@@ -7,7 +7,7 @@ import torch
 from envs.coin import CoinGatheringVecEnv
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.config import Experiments
-from ppdac_core.rollout import Rollout
+from ppdac_core.maths.rollout import Rollout
 from reference import random_rollout
 
 OBS, ACTIONS, STEPS, ENVS, AGENTS = 4, 3, 4, 2, 2

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from ppdac_core.config import MOST_STACK, ConfigError, Experiments
-from ppdac_core.sweep import pack
+from ppdac_core.running.sweep import pack
 from tests.conftest import REPO, invoke, refused
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "100"]
@@ -61,7 +61,7 @@ def test_no_job_stacks_more_than_its_limit(experiments: Experiments) -> None:
 
 
 def test_the_memory_check_counts_a_whole_stack(experiments: Experiments, monkeypatch: pytest.MonkeyPatch) -> None:
-    import ppdac_core.resources as resources
+    import ppdac_core.running.resources as resources
 
     configs = [experiments.resolve("ppdac", "coin2", {"seed": seed}) for seed in range(1, 41)]
     one = sum(resources.memory_parts(configs[:1]).values())

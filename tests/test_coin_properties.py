@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, event, given, note, settings
 from hypothesis import strategies as st
 
 from envs.coin import TABLE_ENTRIES, CoinGatheringVecEnv, room_states
-from ppdac_core import rng
+from ppdac_core.maths import rng
 from ppdac_core.config import (
     CoinEnvConfig,
     Lever,
@@ -316,7 +316,7 @@ def assert_matches_model(env: CoinGatheringVecEnv, rooms: list[list[Room]], wher
 @settings(max_examples=50, **SETTINGS)
 @given(roll=rollouts(max_envs=3, max_steps=80))
 def test_coin_env_matches_a_reference_model_of_the_documented_rules(roll: Rollout) -> None:
-    """The env's own uniform draws (ppdac_core.rng, site = puller, 2 + N numbers: own effect,
+    """The env's own uniform draws (ppdac_core.maths.rng, site = puller, 2 + N numbers: own effect,
     shared other effect, one cell draw per room) fed to a plain re-implementation of the rules."""
     cfg, B, N = roll.config, roll.num_envs, roll.config.agents
     note(f"{cfg}, B={B}, seed={roll.seed}")

@@ -32,7 +32,7 @@ from hypothesis import HealthCheck, event, given, note, settings
 from hypothesis import strategies as st
 
 from envs.coin import CoinGatheringVecEnv
-from ppdac_core import rng
+from ppdac_core.maths import rng
 from ppdac_core.config import (
     CoinEnvConfig,
     ConfigError,

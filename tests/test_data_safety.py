@@ -23,8 +23,8 @@ import pytest
 import torch
 
 from ppdac_core.config import Experiments
-from ppdac_core.storage import Database, NewRun, Run, is_stale, process_started, utcnow
-from ppdac_core.trainer import Interrupted, Trainer, train_group
+from ppdac_core.records.storage import Database, NewRun, Run, is_stale, process_started, utcnow
+from ppdac_core.running.trainer import Interrupted, Trainer, train_group
 from tests.conftest import REPO, frozen, invoke, refused, url
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
@@ -208,7 +208,7 @@ def started_run(path: Path, pid: int, heartbeat_age_s: float) -> None:
 
 def test_a_live_process_with_an_old_heartbeat_is_not_stale(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A long evaluation is no death: on its own host a run is stale only when its process is gone."""
-    import ppdac_core.storage as storage
+    import ppdac_core.records.storage as storage
 
     monkeypatch.setattr(storage, "STALE_AFTER_S", 0.5)
     started = process_started(os.getpid())
@@ -315,8 +315,8 @@ FULL_DISK = """
 import resource, signal, sys
 from pathlib import Path
 from ppdac_core.config import load_experiments
-from ppdac_core.storage import CheckpointError, Database
-import ppdac_core.trainer as trainer
+from ppdac_core.records.storage import CheckpointError, Database
+import ppdac_core.running.trainer as trainer
 
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
 trainer.CHECKPOINT_EVERY_S = 0.0

@@ -14,7 +14,7 @@ import torch
 from ppdac_cli.main import app
 from tests.conftest import runner
 from ppdac_core.config import ConfigError, Experiments
-from ppdac_core.trainer import Trainer, resolve_device
+from ppdac_core.running.trainer import Trainer, resolve_device
 
 
 def _trainer(experiments: Experiments, algo: str, **overrides: object) -> Trainer:

@@ -4,8 +4,8 @@ import pytest
 
 from ppdac_cli.main import app
 from ppdac_core.config import ConfigError, Experiments, RunConfig
-from ppdac_core.grid import GridConfig, grid_configs, parse_axes, parse_axis, plan_grid, point_label
-from ppdac_core.storage import Database, NewRun
+from ppdac_core.running.grid import GridConfig, grid_configs, parse_axes, parse_axis, plan_grid, point_label
+from ppdac_core.records.storage import Database, NewRun
 from tests.conftest import runner
 
 TINY = {"steps": 1200, "eval_every": 400}

@@ -453,7 +453,7 @@ def test_a_cell_two_later_players_ended_on_stays_taken_until_both_are_placed() -
 
 @pytest.mark.parametrize(("size", "players", "foods", "copies"), [(30, 4, 6, 512), (12, 2, 2, 1024), (20, 6, 4, 64)])
 def test_the_memory_estimate_is_within_a_factor_of_three_of_the_real_peak(size: int, players: int, foods: int, copies: int) -> None:
-    """ppdac refuses a setting before training by this estimate (ppdac_core/resources.py), so it must
+    """ppdac refuses a setting before training by this estimate (ppdac_core/running/resources.py), so it must
     follow the tables that grow with the grid and the state that grows with the copies."""
     config = LBFEnvConfig(size=size, players=players, foods=foods)
     rng = np.random.default_rng(0)

@@ -11,11 +11,11 @@ import pytest
 from PIL import Image
 
 from ppdac_cli.main import app
-from ppdac_core import storage
+from ppdac_core.records import storage
 from ppdac_core.config import Experiments
-from ppdac_core.policy import load_policy, play
-from ppdac_core.storage import Database, Evaluation, NewRun, Sweep
-from ppdac_core.trainer import Interrupted, eval_seed, train_group
+from ppdac_core.running.policy import load_policy, play
+from ppdac_core.records.storage import Database, Evaluation, NewRun, Sweep
+from ppdac_core.running.trainer import Interrupted, eval_seed, train_group
 from tests.conftest import runner
 
 TINY = {"steps": 1500, "eval_every": 500, "eval_episodes": 20, "seed": 4}

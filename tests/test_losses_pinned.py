@@ -14,7 +14,7 @@ from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import ConfigError, Experiments, RunConfig
-from ppdac_core.rollout import Rollout
+from ppdac_core.maths.rollout import Rollout
 from reference import (
     assert_grads_close, clipped, critic_terms, grads, log_policy, members, random_rollout, stacked_grads,
 )

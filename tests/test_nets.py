@@ -5,8 +5,8 @@ import pytest
 import torch
 from torch import nn
 
-from ppdac_core.nets import TORCH_BATCH, StackedMLP
-from ppdac_core.optim import Adam, FlatParameters
+from ppdac_core.maths.nets import TORCH_BATCH, StackedMLP
+from ppdac_core.maths.optim import Adam, FlatParameters
 
 
 def test_stacked_mlp_matches_each_member_as_a_plain_mlp() -> None:

@@ -4,8 +4,8 @@ import pytest
 import torch
 from torch import nn
 
-from ppdac_core.nets import StackedMLP
-from ppdac_core.optim import ROW_ALIGN, Adam
+from ppdac_core.maths.nets import StackedMLP
+from ppdac_core.maths.optim import ROW_ALIGN, Adam
 
 
 def test_matches_torch_adam_over_several_steps() -> None:

@@ -9,10 +9,10 @@ import torch
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.ppdac import PPDAC, preference_loss
 from ppdac_core.config import ConfigError, Experiments, RunConfig
-from ppdac_core.rollout import Rollout
-from ppdac_core.server import TrajectoryServer
-from ppdac_core.storage import Database
-from ppdac_core.trainer import Trainer, build_algorithm, train
+from ppdac_core.maths.rollout import Rollout
+from ppdac_core.maths.server import TrajectoryServer
+from ppdac_core.records.storage import Database
+from ppdac_core.running.trainer import Trainer, build_algorithm, train
 
 
 def test_preference_loss_on_two_pairs_by_hand() -> None:

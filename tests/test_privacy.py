@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from ppdac_core.privacy import composed_epsilon, epsilon, randomized_response, truthful_probability
+from ppdac_core.maths.privacy import composed_epsilon, epsilon, randomized_response, truthful_probability
 
 
 def frequencies(zeta: float, truth: float, n: int = 60_000) -> dict[float, float]:

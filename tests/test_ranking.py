@@ -9,10 +9,10 @@ import torch
 
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import Experiments
-from ppdac_core.nets import StackedLinear
-from ppdac_core.privacy import composed_epsilon
-from ppdac_core.rollout import Rollout
-from ppdac_core.server import TrajectoryServer
+from ppdac_core.maths.nets import StackedLinear
+from ppdac_core.maths.privacy import composed_epsilon
+from ppdac_core.maths.rollout import Rollout
+from ppdac_core.maths.server import TrajectoryServer
 from reference import members
 
 OBS, ACTIONS, STEPS, ENVS = 3, 3, 4, 2

@@ -17,8 +17,8 @@ import pytest
 from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
-from ppdac_core.trainer import Interrupted, train, train_group
+from ppdac_core.records.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
+from ppdac_core.running.trainer import Interrupted, train, train_group
 from tests.conftest import runner
 
 RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
@@ -208,7 +208,7 @@ def test_checkpoints_are_written_at_the_first_evaluation_then_once_a_minute(
 ) -> None:
     """A checkpoint at every evaluation cost sweeps evaluating every 10 updates about 4% of their time; none
     is written after the last evaluation (the run is finished, its policy kept)."""
-    import ppdac_core.trainer as trainer
+    import ppdac_core.running.trainer as trainer
 
     steps: list[int] = []
     real = trainer.save_checkpoint

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from ppdac_core.report import (
+from ppdac_core.records.report import (
     Group,
     ReportError,
     curve,
@@ -19,7 +19,7 @@ from ppdac_core.report import (
     write_summary_csv,
 )
 from ppdac_core.config import Experiments
-from ppdac_core.storage import Evaluation, Run
+from ppdac_core.records.storage import Evaluation, Run
 
 
 SEEDS = itertools.count(1)

@@ -10,7 +10,7 @@ import pytest
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.reproduce import FIGURES, budget_steps, estimate_hours, figure_runs
+from ppdac_core.running.reproduce import FIGURES, budget_steps, estimate_hours, figure_runs
 from tests.conftest import runner
 
 
@@ -85,7 +85,7 @@ def test_fig3_coin_figures_run_the_block_presets_and_their_penalty_variants(expe
 
 def test_estimates_scale_with_steps_agents_and_the_lbf_backend(experiments: Experiments) -> None:
     """A run's cost is steps times agents (every agent is a member of every network); the package backend is slower."""
-    from ppdac_core.sweep import run_cost
+    from ppdac_core.running.sweep import run_cost
 
     coin2, coin3 = (experiments.resolve("ppdac", env, {"steps": 10**6}) for env in ("coin2", "coin3"))
     assert run_cost(coin3) == pytest.approx(1.5 * run_cost(coin2))

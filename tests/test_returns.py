@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from ppdac_core.rollout import member_major, normalise, nstep_returns, time_major
+from ppdac_core.maths.rollout import member_major, normalise, nstep_returns, time_major
 
 GAMMA = 0.5
 REWARDS = torch.tensor([1.0, 2.0, 3.0]).view(3, 1, 1)

@@ -3,7 +3,7 @@
 import torch
 
 from ppdac_core.config import Experiments
-from ppdac_core.trainer import Trainer
+from ppdac_core.running.trainer import Trainer
 
 
 def test_importance_weight_is_one_when_behaviour_equals_learner(experiments: Experiments) -> None:

@@ -16,10 +16,10 @@ from tests.conftest import invoke, refused
 from reference import PlainMLP, log_policy, normalised, returns
 from ppdac_core.config import ADDED_LATER, ConfigError, Experiments, RunConfig, group_key, load_experiments
 from envs import make_vec_env
-from ppdac_core.rollout import broadcast_advantages, broadcast_value_loss, nstep_returns, sample_mean
-from ppdac_core.server import TrajectoryServer
-from ppdac_core.storage import Database
-from ppdac_core.trainer import Trainer
+from ppdac_core.maths.rollout import broadcast_advantages, broadcast_value_loss, nstep_returns, sample_mean
+from ppdac_core.maths.server import TrajectoryServer
+from ppdac_core.records.storage import Database
+from ppdac_core.running.trainer import Trainer
 
 
 def column(*values: float) -> torch.Tensor:

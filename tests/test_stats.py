@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats as sp
 
-from ppdac_core.report import Group, ReportError, curve, seed_scores, summarize
-from ppdac_core.stats import (
+from ppdac_core.records.report import Group, ReportError, curve, seed_scores, summarize
+from ppdac_core.maths.stats import (
     BOOTSTRAP_SEED,
     RESAMPLES,
     T_975,

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ppdac_core.stats import Estimator, compare, iqm
-from ppdac_core.storage import Database, Evaluation, Run
+from ppdac_core.maths.stats import Estimator, compare, iqm
+from ppdac_core.records.storage import Database, Evaluation, Run
 from tests.conftest import invoke
 
 FINAL = {"ppdac": (30.0, 31.0, 0.0, 29.0), "iac": (15.0, 16.0, 14.0)}

@@ -16,9 +16,9 @@ from sqlalchemy import update
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
-from ppdac_core.signals import StopRequest, stop_when_orphaned
-from ppdac_core.sweep import find_or_create, pack, run_job
+from ppdac_core.records.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
+from ppdac_core.running.signals import StopRequest, stop_when_orphaned
+from ppdac_core.running.sweep import find_or_create, pack, run_job
 from tests.conftest import REPO, runner
 
 
@@ -195,7 +195,7 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
 
 
 def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
-    code = ("import sys, time; from pathlib import Path; from ppdac_core.storage import Database; "
+    code = ("import sys, time; from pathlib import Path; from ppdac_core.records.storage import Database; "
             "Path(sys.argv[2] + sys.argv[3]).touch(); "
             "exec('while not Path(sys.argv[2]).exists(): time.sleep(0.001)'); Database(sys.argv[1])")
     for attempt in range(2):  # all six import, say so, wait for one signal, then open the file together

@@ -20,9 +20,9 @@ import torch
 from torch import nn
 
 from ppdac_core.config import RunConfig
-from ppdac_core.nets import StackedMLP
-from ppdac_core.optim import Adam
-from ppdac_core.rollout import (
+from ppdac_core.maths.nets import StackedMLP
+from ppdac_core.maths.optim import Adam
+from ppdac_core.maths.rollout import (
     Rollout,
     broadcast_advantages,
     broadcast_value_loss,

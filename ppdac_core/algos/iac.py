@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from ppdac_core.algos.base import ActorCritic, Metrics
-from ppdac_core.rollout import Rollout, sample_mean
+from ppdac_core.maths.rollout import Rollout, sample_mean
 
 
 class IAC(ActorCritic):

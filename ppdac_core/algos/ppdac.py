@@ -28,14 +28,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from ppdac_core.accounting import most_answers_within, pld_epsilon
+from ppdac_core.maths.accounting import most_answers_within, pld_epsilon
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
-from ppdac_core.nets import StackedMLP
-from ppdac_core.optim import Adam
-from ppdac_core.privacy import composed_epsilon, epsilon, randomized_response
-from ppdac_core.rollout import Rollout, member_major, sample_mean, time_major
-from ppdac_core.server import TrajectoryServer
+from ppdac_core.maths.nets import StackedMLP
+from ppdac_core.maths.optim import Adam
+from ppdac_core.maths.privacy import composed_epsilon, epsilon, randomized_response
+from ppdac_core.maths.rollout import Rollout, member_major, sample_mean, time_major
+from ppdac_core.maths.server import TrajectoryServer
 
 
 def preference_loss(sums: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

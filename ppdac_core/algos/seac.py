@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from ppdac_core.algos.base import ActorCritic, Metrics
-from ppdac_core.rollout import (
+from ppdac_core.maths.rollout import (
     Rollout,
     broadcast_advantages,
     broadcast_value_loss,

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ppdac_core.config import ConfigError, RunConfig
-from ppdac_core.storage import EvalResult, Run
+from ppdac_core.records.storage import EvalResult, Run
 
 INSTALL = 'pip install -c constraints.txt -e ".[tensorboard]"'
 

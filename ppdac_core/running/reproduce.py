@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 
 from ppdac_core.config import PAPER, ConfigError, Experiments, RunConfig, SweepConfig
-from ppdac_core.storage import Database
-from ppdac_core.sweep import Plan, job_cost, plan_runs, plan_sweep, run_cost, sweep_configs
+from ppdac_core.records.storage import Database
+from ppdac_core.running.sweep import Plan, job_cost, plan_runs, plan_sweep, run_cost, sweep_configs
 
 ZETAS = (0.0, 0.2, 0.4, 0.8)
 """PPDAC's privacy levels in Figure 3."""

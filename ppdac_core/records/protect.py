@@ -13,7 +13,7 @@ from pathlib import Path
 
 from sqlalchemy.exc import ArgumentError
 
-from ppdac_core.storage import DatabaseError, checkpoint_dir_for, display_url, sqlite_file
+from ppdac_core.records.storage import DatabaseError, checkpoint_dir_for, display_url, sqlite_file
 
 JOURNAL_SUFFIXES = ("-wal", "-shm", "-journal")
 

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from ppdac_core import lbf_layout
-from ppdac_core.privacy import SMALLEST_ZETA
+from ppdac_core.config import lbf_layout
+from ppdac_core.maths.privacy import SMALLEST_ZETA
 
 EFFECTS = ("coin", "bomb", "star", "nothing")
 INT64 = (-(2**63), 2**63 - 1)
@@ -656,7 +656,7 @@ def _answers_within_budget(p: PPDACConfig) -> float:
     """How many rankings a trajectory may receive under the run's budget (the accountant is imported only then)."""
     if p.max_epsilon == 0:
         return math.inf
-    from ppdac_core.accounting import most_answers_within
+    from ppdac_core.maths.accounting import most_answers_within
 
     return most_answers_within(p.zeta, p.max_epsilon, p.delta, p.accountant)
 
@@ -682,7 +682,7 @@ def _check_protocol_can_run(config: RunConfig, where: str) -> None:
             "allowed: max_epsilon = 0, or pairing = \"trajectories\""
         )
     if p.max_epsilon > 0 and _answers_within_budget(p) < 1:
-        from ppdac_core.accounting import spent
+        from ppdac_core.maths.accounting import spent
 
         allowed = "zeta > 0, or max_epsilon = 0 (no budget)" if p.zeta == 0 else (
             f"max_epsilon >= {spent(p.accountant, p.zeta, 1, p.delta):.4g}, the ε of one answer at zeta = {p.zeta:g} "

@@ -2,7 +2,7 @@
 
 Settings have few seeds (three), so the paper's interval is Student-t with the
 sample standard deviation: 1.96·σ/√n would be about 2.7 times too narrow at
-n = 3. An Estimator (ppdac_core.stats) picks another statistic over seeds
+n = 3. An Estimator (ppdac_core.maths.stats) picks another statistic over seeds
 (median, IQM) or a bootstrap interval; t_interval and t_quantile live there too.
 All but the `render_*` functions are pure; they read Run objects as
 `Database.runs()` loads them (with their evaluations).
@@ -23,9 +23,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ppdac_core.config import ALGO_CONFIGS, PAPER, ConfigError, RunConfig, load_experiments
-from ppdac_core.stats import CURVE_RESAMPLES, Estimator, profile
-from ppdac_core.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
-from ppdac_core.storage import Run
+from ppdac_core.maths.stats import CURVE_RESAMPLES, Estimator, profile
+from ppdac_core.maths.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
+from ppdac_core.records.storage import Run
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -1,6 +1,6 @@
 """Speed and memory measurements behind `ppdac bench` (never timed unit tests).
 
-Each repeat trains in a fresh child process (`python -m ppdac_core.bench`), so
+Each repeat trains in a fresh child process (`python -m ppdac_core.running.bench`), so
 start-up is measured as a user sees it: from launching the process to its first
 environment step. Training speed is counted from the first step to the last,
 with evaluation switched off, in the paper's configuration (4 copies, 25-step
@@ -89,7 +89,7 @@ def child(
     """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml)
     sets them; measure it."""
     from ppdac_core.config import load_experiments
-    from ppdac_core.trainer import Trainer, act, action_noise, eval_seed, play_episodes
+    from ppdac_core.running.trainer import Trainer, act, action_noise, eval_seed, play_episodes
 
     experiments = load_experiments(config)
     configs = [
@@ -158,7 +158,7 @@ def bench(
         shares = [runs // processes + (p < runs % processes) for p in range(processes)]
         children = [
             subprocess.Popen(
-                [sys.executable, "-m", "ppdac_core.bench", algo, env, str(share), str(steps), repr(launched), str(threads),
+                [sys.executable, "-m", "ppdac_core.running.bench", algo, env, str(share), str(steps), repr(launched), str(threads),
                  device, str(config.resolve()) if config is not None else ""],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             )

@@ -22,7 +22,7 @@ import functools
 import logging
 import math
 
-from ppdac_core.privacy import composed_epsilon
+from ppdac_core.maths.privacy import composed_epsilon
 
 NEIGHBOURING = "replace one: an agent's data on one trajectory changed"
 DEFAULT_DELTA = 1e-6

@@ -30,13 +30,13 @@ import torch
 from sqlalchemy import select
 
 from envs import VecEnv, make_vec_env
-from ppdac_core import rng
+from ppdac_core.maths import rng
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, Metrics, gumbel
 from ppdac_core.config import ConfigError, RunConfig, TrainConfig, group_key
-from ppdac_core.rollout import Rollout, RolloutBuffer
-from ppdac_core.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun, Run
-from ppdac_core.tensorboard import TensorBoardLog, run_name
+from ppdac_core.maths.rollout import Rollout, RolloutBuffer
+from ppdac_core.records.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun, Run
+from ppdac_core.records.tensorboard import TensorBoardLog, run_name
 
 ACTION_NOISE = 1
 """Purpose id of the action-noise streams (the environment's own are purpose 0)."""

@@ -46,7 +46,6 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, rela
 
 from ppdac_core import __version__
 from ppdac_core.config import INT64
-from ppdac_core.signals import process_alive
 
 DEFAULT_URL = "sqlite:///results/ppdac.db"
 SCHEMA_VERSION = 3
@@ -97,6 +96,21 @@ def utcnow() -> datetime:
 
 
 HOST = socket.gethostname()
+
+
+def process_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this host (a zombie counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
 
 
 def process_started(pid: int) -> datetime | None:

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from ppdac_core.config import PAPER, SWEEP_PARAMS, ConfigError, Experiments, RunConfig, parse_assignment
-from ppdac_core.storage import Database, Sweep
-from ppdac_core.sweep import Plan, find_or_create, plan_runs
+from ppdac_core.records.storage import Database, Sweep
+from ppdac_core.running.sweep import Plan, find_or_create, plan_runs
 
 GRID = "grid"
 """The name a grid goes by where a sweep has its parameter (`ppdac sweep grid`, the sweeps table)."""

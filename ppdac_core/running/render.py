@@ -17,7 +17,7 @@ import numpy as np
 from envs import VecEnv
 from envs.draw import draw_state
 from ppdac_core.config import ConfigError
-from ppdac_core.policy import StoredPolicy, play
+from ppdac_core.running.policy import StoredPolicy, play
 
 FORMATS = (".gif", ".mp4")
 FRAME_MS = 200

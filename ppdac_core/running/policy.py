@@ -19,9 +19,9 @@ from sqlalchemy import select
 from envs import VecEnv, make_vec_env
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.config import RunConfig
-from ppdac_core.report import t_interval
-from ppdac_core.storage import CheckpointError, Database, PolicyEvaluation, Run
-from ppdac_core.trainer import (
+from ppdac_core.records.report import t_interval
+from ppdac_core.records.storage import CheckpointError, Database, PolicyEvaluation, Run
+from ppdac_core.running.trainer import (
     POLICY_FORMAT,
     RunLayout,
     build_algorithm,

@@ -23,8 +23,8 @@ import torch
 from envs import make_vec_env
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import Experiments
-from ppdac_core.privacy import ANSWERS, epsilon
-from ppdac_core.trainer import build_algorithm
+from ppdac_core.maths.privacy import ANSWERS, epsilon
+from ppdac_core.running.trainer import build_algorithm
 
 CHUNK = 4096
 """Queries asked in one batch."""
