@@ -9,6 +9,7 @@ from ppdac_core.config import (
     CoinEnvConfig,
     ConfigError,
     RunConfig,
+    default_experiments_path,
     load_experiments,
     parse_assignment,
 )
@@ -111,3 +112,14 @@ def test_parse_assignment_reads_toml_literals() -> None:
     assert parse_assignment("hidden=[32, 32]") == ("hidden", [32, 32])
     with pytest.raises(ConfigError):
         parse_assignment("lr")
+
+
+def test_without_a_local_file_the_experiments_beside_the_package_are_read(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """Where the module file lies moved once (the config package), and the bundled file was looked for inside it."""
+    monkeypatch.delenv("PPDAC_EXPERIMENTS")
+    monkeypatch.chdir(tmp_path)
+    assert default_experiments_path() == REPO / "experiments.toml"
+    (tmp_path / "experiments.toml").write_text(MINIMAL_TOML)
+    assert default_experiments_path() == Path("experiments.toml")
+    monkeypatch.setenv("PPDAC_EXPERIMENTS", str(tmp_path / "other.toml"))
+    assert default_experiments_path() == tmp_path / "other.toml"

@@ -20,7 +20,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
+
+
+def window_steps(num_envs: int, capacity: int, trajectory_length: int, rows: bool = False) -> int:
+    """Steps of each copy the server keeps: its share of `capacity`, at least one trajectory, and under `rows` a
+    whole number of rows. The configuration's feasibility check asks this too, so the two never disagree."""
+    window = max(capacity // num_envs, trajectory_length)
+    return window - window % trajectory_length if rows else window
 
 
 class TrajectoryServer:
@@ -36,9 +42,7 @@ class TrajectoryServer:
         self.length = trajectory_length
         self.pairs = pairs
         self.rows = rows
-        self.window = max(capacity // num_envs, trajectory_length)
-        if rows:
-            self.window -= self.window % trajectory_length
+        self.window = window_steps(num_envs, capacity, trajectory_length, rows)
         self.ids = np.zeros((num_envs, self.window), np.int64)
         self.steps = 0
         """Steps registered per env copy."""
@@ -112,7 +116,13 @@ class TrajectoryServer:
         return (answers.sum(0) - answers) / (answers.shape[0] - 1)
 
     def state_dict(self) -> dict:
-        """Everything the server holds, for checkpoints: ids, counts and its generator's state."""
+        """Everything the server holds, for checkpoints: ids, counts and its generator's state.
+
+        torch is imported here: configuration checks read `window_steps` from this module, and the commands
+        that only list or plot must start without torch.
+        """
+        import torch
+
         return {
             "ids": torch.from_numpy(self.ids.copy()),
             "times_ranked": torch.from_numpy(self.times_ranked.copy()),

@@ -1,0 +1,319 @@
+"""What a run is made of: every section of a configuration as a frozen dataclass, each value with the check it must pass.
+
+The checks are data (`field(metadata=check(...))`) that `config.build` applies when a table is read, so a
+value's bounds are stated once, beside the value.
+"""
+
+from __future__ import annotations
+
+import re
+import typing
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from ppdac_core.config import lbf_layout
+from ppdac_core.maths.privacy import SMALLEST_ZETA
+
+
+EFFECTS = ("coin", "bomb", "star", "nothing")
+INT64 = (-(2**63), 2**63 - 1)
+"""The integers a database column stores (SQLite's INTEGER and BIGINT elsewhere); no config integer goes beyond."""
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+"""Preset names: they become file names (figures, CSVs), so no separators, no leading dot."""
+MOST_SEEDS = 1000
+"""Seeds per value of a sweep or curve of a figure: each is a run, resolved before the first write."""
+MOST_RUNS = 2000
+"""Runs one sweep, grid or figure may plan: each is resolved, checked and recorded before the first trains
+(a grid of 10^4 points x 3 seeds planned for minutes), and at most MOST_STACK of them share a job."""
+MOST_STACK = 16
+"""Runs stacked into one job: a stack's memory and checkpoint grow with it (1,000 stacked runs made 1.9 GB
+checkpoints), and two processes of 8 are where a sweep's speed levels off."""
+MOST_PROCESSES = 1024
+"""Workers, processes or threads one command starts: beyond any machine, and a pool must be able to hold them."""
+BombRule = Literal["block", "penalty"]
+"""How a bomb cell treats an agent moving into it (docs/environments.md, docs/paper-vs-code.md)."""
+LBFBackend = Literal["native", "lbforaging"]
+"""Which implementation of lbforaging 2.0.0's rules steps an LBF setting."""
+TimeLimit = Literal["truncation", "termination"]
+"""What the end of a coin episode is to the critics: a cut they bootstrap over, or a true end."""
+ValueTargets = Literal["matched", "broadcast"]
+"""How values meet n-step targets in the critic loss and the advantages (docs/settings.md)."""
+PAPER = "paper"
+"""The settings of Table 1, which every run stored before named settings existed was trained under."""
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; its message is one line meant for the user."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message.replace("\r", "\\r").replace("\n", "\\n"))
+
+
+def check(predicate: Callable[[Any], bool], allowed: str) -> dict[str, Any]:
+    """Field metadata: `predicate` must hold for the value, `allowed` says what may be given."""
+    return {"check": predicate, "allowed": allowed}
+
+
+def positive(value: Any) -> bool:
+    return value > 0
+
+
+def non_negative(value: Any) -> bool:
+    return value >= 0
+
+
+def unit_interval(value: Any) -> bool:
+    return 0.0 <= value <= 1.0
+
+
+def zeta_value(value: Any) -> bool:
+    """0 (no noise) or a probability the accountants can represent (see privacy.SMALLEST_ZETA)."""
+    return value == 0.0 or SMALLEST_ZETA <= value <= 1.0
+
+
+@dataclass(frozen=True)
+class Lever:
+    """One lever: effect distributions over (coin, bomb, star, nothing)."""
+
+    own: tuple[float, ...]
+    """Distribution of the effect on the puller's own room (`self` in TOML)."""
+    other: tuple[float, ...]
+    """Distribution of the single effect applied to every other room."""
+
+
+@dataclass(frozen=True)
+class CoinEnvConfig:
+    """The coin-gathering game of docs/environments.md: one room per agent, shared levers."""
+
+    agents: int = field(metadata=check(positive, "an integer >= 1"))
+    """Number of agents, one room each."""
+    width: int = field(metadata=check(positive, "an integer >= 1"))
+    """Room width in cells."""
+    height: int = field(metadata=check(lambda h: h >= 3, "an integer >= 3"))
+    """Room height in cells; the middle row is height // 2."""
+    levers: tuple[Lever, ...] = ()
+    """The levers, each pulled by its own action 4 + k."""
+    episode_length: int = field(default=100, metadata=check(positive, "an integer >= 1"))
+    """Steps before the time limit truncates an episode."""
+    bombs: BombRule = "penalty"
+    """`block`: a bomb cell cannot be entered (the reference code, which made the paper's figures);
+    `penalty`: entering one pays -0.5 and removes it (the paper's text). The default is the rule
+    every run stored before this key existed was trained under."""
+    time_limit: TimeLimit = "truncation"
+    """How the episode's last step is reported: `truncation` (the critics bootstrap from the last
+    observation, the paper's reading) or `termination` (no bootstrap: the authors' coin env).
+    Applied by envs.make_vec_env for every kind."""
+
+    kind: typing.ClassVar[str] = "coin"
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.levers) <= self.height // 2:
+            raise ConfigError(
+                f"levers: {len(self.levers)} given; allowed: 1 to height // 2 = {self.height // 2}"
+            )
+
+    @property
+    def obs_dim(self) -> int:
+        return 8 + self.width
+
+    @property
+    def num_actions(self) -> int:
+        return 4 + len(self.levers)
+
+
+@dataclass(frozen=True)
+class LBFEnvConfig:
+    """Level-based foraging (docs/environments.md): lbforaging 2.0.0's rules, natively or through the package."""
+
+    size: int = field(metadata=check(lambda s: s >= 5, "an integer >= 5"))
+    """Side of the square grid."""
+    players: int = field(metadata=check(positive, "an integer >= 1"))
+    """Number of agents."""
+    foods: int = field(metadata=check(positive, "an integer >= 1"))
+    """Number of food items."""
+    coop: bool = False
+    """Whether every food needs all players to load it together."""
+    episode_length: int = field(default=25, metadata=check(positive, "an integer >= 1"))
+    """Steps before ppdac's time limit ends an episode."""
+    time_limit: TimeLimit = "truncation"
+    """How an episode cut by the limit is reported: `truncation` (the critics bootstrap) or `termination`
+    (no bootstrap: the authors' env, whose own step limit of 25 sets done)."""
+    rules: Literal["2.0.0", "1.1.1"] = "2.0.0"
+    """The lbforaging version whose reset draws the food levels: 2.0.0 from 1 to S, 1.1.1 (the authors'
+    runs) from 1 to S - 1, S the sum of the three lowest player levels; a coop food is S in both."""
+    sight: int = field(default=0, metadata=check(non_negative, "an integer >= 0"))
+    """Cells each agent sees in every direction; 0 is the whole grid (the presets; lbforaging's -2s ids use 2)."""
+    penalty: float = field(default=0.0, metadata=check(non_negative, "a number >= 0"))
+    """Taken from each loader's reward when a load fails (the presets: 0; lbforaging's -pen ids: 0.1)."""
+    backend: LBFBackend = "native"
+    """`native`: ppdac's vectorised env (envs/lbf_native.py); `lbforaging`: the package itself, the reference.
+    Stored runs that predate this key ran on the package and decode to it."""
+
+    kind: typing.ClassVar[str] = "lbf"
+
+    def __post_init__(self) -> None:
+        where = f"lbf {self.size}x{self.size} with {self.players} players and {self.foods} foods"
+        if self.rules != "2.0.0" and self.backend != "native":
+            raise ConfigError(f"{where}: rules = {self.rules!r} with backend = {self.backend!r}; allowed: backend = "
+                              "\"native\" (the package backend runs the installed lbforaging 2.0.0)")
+        problem = lbf_layout.layout_problem(self.size, self.players, self.foods)
+        if problem:
+            raise ConfigError(f"{where}: {problem}")
+        if lbf_layout.may_start_short(self.size, self.players, self.foods):
+            warnings.warn(
+                f"{where}: the random food placement can get stuck and start some episodes with fewer foods; "
+                "a larger grid avoids it",
+                stacklevel=2,
+            )
+
+    @property
+    def gym_id(self) -> str:
+        """lbforaging's registered id of the full-sight, no-penalty setting."""
+        coop = "-coop" if self.coop else ""
+        return f"Foraging-{self.size}x{self.size}-{self.players}p-{self.foods}f{coop}-v3"
+
+    @property
+    def agents(self) -> int:
+        return self.players
+
+    @property
+    def obs_dim(self) -> int:
+        """(y, x, level) per food slot, then per player."""
+        return 3 * (self.foods + self.players)
+
+    @property
+    def num_actions(self) -> int:
+        """none, north, south, west, east, load."""
+        return 6
+
+
+EnvConfig = CoinEnvConfig | LBFEnvConfig
+ENV_KINDS: dict[str, type] = {"coin": CoinEnvConfig, "lbf": LBFEnvConfig}
+
+
+@dataclass(frozen=True)
+class EnvPreset:
+    """A named environment with its paper budget, evaluation interval and tuned values."""
+
+    name: str
+    env: EnvConfig
+    budget: int
+    """Default training steps (the paper's budget)."""
+    eval_every: int
+    """Default steps between evaluations."""
+    train: Mapping[str, Any]
+    """Training values this preset changes (e.g. lr 1e-4 on coin2)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters shared by every algorithm (docs/algorithms.md, Table 1)."""
+
+    num_envs: int = field(default=4, metadata=check(positive, "an integer >= 1"))
+    """Parallel environment copies collecting experience."""
+    n_steps: int = field(default=25, metadata=check(positive, "an integer >= 1"))
+    """Steps per copy per update; also the n of the n-step return."""
+    gamma: float = field(default=0.99, metadata=check(unit_interval, "a number in [0, 1]"))
+    """Discount factor."""
+    lr: float = field(default=3e-4, metadata=check(positive, "a number > 0"))
+    """Adam learning rate of every network."""
+    adam_eps: float = field(default=1e-4, metadata=check(positive, "a number > 0"))
+    """Adam epsilon."""
+    max_grad_norm: float = field(default=0.5, metadata=check(positive, "a number > 0"))
+    """Gradient-norm clip, applied per network and per agent."""
+    value_coef: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the critic loss on local rewards (PPDAC's local critic too)."""
+    entropy_coef: float = field(default=0.01, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the entropy bonus."""
+    hidden: tuple[int, ...] = field(
+        default=(64, 64), metadata=check(lambda h: len(h) > 0 and min(h) > 0, "a list of sizes >= 1")
+    )
+    """Hidden layer sizes of every MLP."""
+    warmup_steps: int = field(default=1000, metadata=check(non_negative, "an integer >= 0"))
+    """Environment steps collected before the first update."""
+    steps: int = field(default=10_000_000, metadata=check(positive, "an integer >= 1"))
+    """Total environment steps (all copies together)."""
+    eval_every: int = field(default=10_000, metadata=check(positive, "an integer >= 1"))
+    """Environment steps between evaluations."""
+    eval_episodes: int = field(default=100, metadata=check(positive, "an integer >= 1"))
+    """Episodes per evaluation, run in parallel copies."""
+    seed: int = field(default=0, metadata=check(non_negative, "an integer >= 0"))
+    """Seed of every random number generator of the run."""
+    value_targets: ValueTargets = "matched"
+    """`matched`: each value V(o_t) regresses on its own target Y_t, and A_t = Y_t - V(o_t);
+    `broadcast`: every value meets every target of the batch, as the authors' (batch, 1) values
+    minus (batch,) targets did, so the critic learns the batch's mean and A_t = Y_t - mean(Y)."""
+
+    @property
+    def batch_steps(self) -> int:
+        """Environment steps per update."""
+        return self.num_envs * self.n_steps
+
+
+@dataclass(frozen=True)
+class IACConfig:
+    """IAC has nothing beyond the shared hyperparameters."""
+
+    title: typing.ClassVar[str] = "IAC"
+
+
+@dataclass(frozen=True)
+class SEACConfig:
+    """SEAC's shared-experience weight (docs/algorithms.md)."""
+
+    title: typing.ClassVar[str] = "SEAC"
+
+    shared_coef: float = field(default=1.0, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the losses on the other agents' experience."""
+    importance: Literal["ratio", "target"] = "ratio"
+    """Weight of agent k's sample in agent i's losses: `ratio` π_i(a|o) / π_k(a|o) (SEAC's), or `target`
+    π_i(a|o) alone (the authors' code never stored π_k's probability, so its denominator was 1)."""
+    shared_bootstrap: Literal["learner", "owner"] = "learner"
+    """Whose critic bootstraps agent k's n-step targets in agent i's losses: the learner i's, or the
+    owner k's (the authors' code computed them in k's buffer with k's values)."""
+
+
+@dataclass(frozen=True)
+class PPDACConfig:
+    """PPDAC's own hyperparameters (docs/algorithms.md)."""
+
+    title: typing.ClassVar[str] = "PPDAC"
+
+    lam: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
+    """Cooperation factor λ weighting the cooperation advantage."""
+    zeta: float = field(default=0.0, metadata=check(zeta_value, f"0, or a number from {SMALLEST_ZETA:g} to 1"))
+    """Randomized-response probability ζ."""
+    rho: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
+    """Similarity threshold ρ below which two trajectories tie."""
+    trajectory_length: int = field(default=10, metadata=check(positive, "an integer >= 1"))
+    """Consecutive steps m of one env copy per trajectory."""
+    server_capacity: int = field(default=10_000, metadata=check(positive, "an integer >= 1"))
+    """Most recent environment steps whose ids the trajectory server keeps."""
+    pairs_per_update: int = field(default=32, metadata=check(positive, "an integer >= 1"))
+    """Disjoint trajectory pairs ranked per update."""
+    ensemble_size: int = field(default=3, metadata=check(positive, "an integer >= 1"))
+    """Reward estimators per agent."""
+    coop_critic_coef: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
+    """Weight of the cooperation critic loss."""
+    delta: float = field(default=1e-6, metadata=check(lambda d: 0 < d < 1, "a number in (0, 1)"))
+    """δ of the tight ε(δ) the run records for its most-ranked trajectory (privacy accounting only)."""
+    max_epsilon: float = field(default=0.0, metadata=check(non_negative, "a number >= 0 (0: no budget)"))
+    """Privacy budget per trajectory: ε(δ) a trajectory may spend before the server retires it; 0: none."""
+    accountant: Literal["pld", "rdp", "basic"] = "pld"
+    """How the budget is charged: the tight PLD accountant, Rényi DP, or basic composition k·ε."""
+    estimate_rewards: Literal["at_update", "at_collection"] = "at_update"
+    """When r̂ of a rollout's steps is computed: after the update's estimator step, or with the
+    estimators the steps were collected under (the authors stored r̂ with each sample)."""
+    pairing: Literal["trajectories", "rows"] = "trajectories"
+    """`trajectories`: distinct trajectories of any copies are paired; `rows`: the server keeps rows
+    of m ids shared by every copy and pairs pairs_per_update / num_envs rows against as many, each
+    row over every copy, so a pair is one copy in two windows, and the row being overwritten can be
+    drawn (the authors' server)."""
+
+
+AlgoConfig = IACConfig | SEACConfig | PPDACConfig
+ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
+"""Every algorithm's name, its own values and the name plots give it: the one list of algorithms
+(`ppdac_core.algos.ALGORITHMS` holds a learner under each name; `ppdac_core.algos.register` adds one)."""
