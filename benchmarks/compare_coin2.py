@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 from ppdac_core.config import load_experiments
 from ppdac_core.records.report import t_interval
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import train_group
+from ppdac_core.running.group import train_group
 
 ALGOS = {"iac": {}, "seac": {}, "ppdac": {"zeta": 0.0}}
 

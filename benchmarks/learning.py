@@ -13,7 +13,7 @@ import argparse
 
 from ppdac_core.config import load_experiments
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import train
+from ppdac_core.running.group import train
 
 
 def main() -> None:

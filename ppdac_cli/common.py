@@ -18,13 +18,12 @@ from rich import box
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
-from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 
 from ppdac_core.config import ConfigError
 from ppdac_core.records.report import ReportError
 from ppdac_core.records.storage import (
-    DEFAULT_URL, CheckpointError, Database, DatabaseError, Meta, Run, Sweep, busy_timeout_s, display_url, first_line,
+    DEFAULT_URL, CheckpointError, Database, DatabaseError, busy_timeout_s, display_url, first_line,
 )
 from ppdac_core.records.tensorboard import require_tensorboard
 
@@ -154,20 +153,6 @@ def stored_value_error(err: ValueError) -> bool:
     )
 
 
-def check_writable(database: Database) -> None:
-    """Fail before training if the database cannot take a write: a read-only file, a write lock held too long,
-    a damaged table.
-
-    The probe reads the tables training appends to, rewrites one row unchanged
-    and rolls back, so it leaves nothing behind.
-    """
-    with database.engine.connect() as conn:
-        for table in (Run, Sweep):
-            conn.execute(select(func.max(table.id)))
-        conn.execute(update(Meta).where(Meta.key == "schema_version").values(value=Meta.value))
-        conn.rollback()
-
-
 def check_folder_writable(path: Path, what: str) -> None:
     """Fail now if `path` cannot become a folder this user writes in, so training fails before it starts, not at
     its first evaluation. Nothing is created: the probe file goes in the nearest folder that exists, and is removed.
@@ -186,6 +171,6 @@ def check_folder_writable(path: Path, what: str) -> None:
 
 def check_can_record(database: Database) -> None:
     """Everything a training command writes, checked before the first run row: the database and its folders."""
-    check_writable(database)
+    database.check_writable()
     check_folder_writable(database.checkpoint_dir, "checkpoint folder")
     check_folder_writable(database.policy_dir, "policy folder")

@@ -12,7 +12,7 @@ from rich.table import Table
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, listing, user_errors, warn
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
 from ppdac_core.records.report import setting_name, settings, symbol, varying_keys
-from ppdac_core.records.storage import Database, Run, Sweep, display_url, is_stale
+from ppdac_core.records.storage import Database, Run, display_url, is_stale
 
 
 STATUSES = ("running", "stale", "finished", "failed", "interrupted")
@@ -205,7 +205,7 @@ def delete(
         every = database.runs(evaluations=False)
         known = {r.id: r for r in every}
         if sweep is not None:
-            if not _sweep_exists(database, sweep):
+            if sweep not in {s.id for s in database.sweeps()}:
                 raise ConfigError(f"no sweep {sweep} in {display_url(db)}")
             run_ids = [r.id for r in every if r.sweep_id == sweep]
         chosen = list(dict.fromkeys(run_ids or []))
@@ -230,8 +230,3 @@ def delete(
     for path in removed:
         path.unlink(missing_ok=True)
     console.print(f"deleted {what} and {len(removed)} file(s)")
-
-
-def _sweep_exists(database: Database, sweep_id: int) -> bool:
-    with database.session() as session:
-        return session.get(Sweep, sweep_id) is not None

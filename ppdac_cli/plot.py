@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from sqlalchemy import select
 
 from ppdac_cli.common import (
     DEFAULT_DB, DbOption, check_folder_writable, console, err_console, fail, tensorboard_dir, user_errors,
@@ -186,8 +185,7 @@ def draw_profile(
 def _sweep_ids(db: str) -> list[int]:
     with user_errors():
         database = Database(db, create=False, readonly=True)
-    with database.session() as session:
-        return list(session.scalars(select(Sweep.id).order_by(Sweep.id)))
+    return [sweep.id for sweep in database.sweeps()]
 
 
 def export(
@@ -260,8 +258,7 @@ def select_runs(
         database = Database(db, create=False, readonly=True)
         every = database.runs(evaluations=False)
         runs = [database.run(i) for i in dict.fromkeys(run_ids)] if run_ids else every
-    with database.session() as session:
-        sweeps = {s.id: s for s in session.scalars(select(Sweep).order_by(Sweep.id))}
+    sweeps = {s.id: s for s in database.sweeps()}
     sweep = None
     if sweep_id is not None:
         if sweep_id not in sweeps:

@@ -30,8 +30,8 @@ from ppdac_core.running.signals import stop_on_signals
 from ppdac_core.records.storage import Database, display_url, is_stale
 
 if TYPE_CHECKING:
-    from ppdac_core.running.trainer import Progress as TrainProgress
-    from ppdac_core.running.trainer import TrainResult
+    from ppdac_core.running.recorders import Progress as TrainProgress
+    from ppdac_core.running.group import TrainResult
 
 
 def run(
@@ -108,7 +108,7 @@ def resume(
         group = [r for r in database.runs(evaluations=False) if r.checkpoint == run.checkpoint]
         group.sort(key=lambda r: r.member or 0)
         configs = [RunConfig.from_json(r.config) for r in group]
-        from ppdac_core.running.trainer import verify_checkpoint
+        from ppdac_core.running.group import verify_checkpoint
 
         verify_checkpoint(database, [r.id for r in group], configs)
     check_can_record(database)
@@ -126,7 +126,7 @@ def train_with_progress(
     tensorboard: Path | None = None,
 ) -> list[TrainResult]:
     """Train (or resume) with a progress bar; Ctrl-C or SIGTERM checkpoints and exits non-zero."""
-    from ppdac_core.running.trainer import Interrupted, train_group
+    from ppdac_core.running.group import Interrupted, train_group
 
     bar = Progress(
         TextColumn("[progress.description]{task.description}"),

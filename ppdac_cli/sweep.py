@@ -13,7 +13,6 @@ from typing import Annotated, Optional
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
-from sqlalchemy import select
 
 from ppdac_cli.common import (
     DEFAULT_DB,
@@ -252,9 +251,8 @@ def sweeps(db: DbOption = DEFAULT_DB) -> None:
     """List the recorded sweeps with their progress."""
     with user_errors():
         database = Database(db, create=False, readonly=True)
-        with database.session() as session:
-            rows = session.scalars(select(Sweep).order_by(Sweep.id)).all()
-            progress = {row.id: sweep_progress(database, row.id) for row in rows}
+        rows = database.sweeps()
+        progress = {row.id: sweep_progress(database, row.id) for row in rows}
     table = listing(f"sweeps in {display_url(db)}")
     for column in ("id", "param", "env", "values", "seeds", "steps", "finished", "stopped", "created"):
         table.add_column(column, no_wrap=column in ("id", "seeds", "steps", "finished", "stopped"), overflow="fold")

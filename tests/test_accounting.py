@@ -16,7 +16,7 @@ from ppdac_core.config import ConfigError, Experiments, group_key
 from ppdac_core.maths.privacy import SMALLEST_ZETA, composed_epsilon, epsilon
 from ppdac_core.maths.server import TrajectoryServer
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import train_group
+from ppdac_core.running.group import train_group
 from tests.conftest import invoke, refused, runner
 
 dp_accounting = pytest.importorskip("dp_accounting")

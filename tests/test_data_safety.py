@@ -24,7 +24,8 @@ import torch
 
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import Database, NewRun, Run, is_stale, process_started, utcnow
-from ppdac_core.running.trainer import Interrupted, Trainer, train_group
+from ppdac_core.running.group import Interrupted, train_group
+from ppdac_core.running.trainer import Trainer
 from tests.conftest import REPO, frozen, invoke, refused, url
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
@@ -316,10 +317,10 @@ import resource, signal, sys
 from pathlib import Path
 from ppdac_core.config import load_experiments
 from ppdac_core.records.storage import CheckpointError, Database
-import ppdac_core.running.trainer as trainer
+import ppdac_core.running.group as group
 
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
-trainer.CHECKPOINT_EVERY_S = 0.0
+group.CHECKPOINT_EVERY_S = 0.0
 config = load_experiments(Path(sys.argv[1])).resolve("iac", "coin2", {"steps": 1500, "eval_every": 500, "eval_episodes": 2})
 updates = iter(range(100))
 
@@ -329,7 +330,7 @@ def full_after_seven_updates():
     return False
 
 try:
-    trainer.train_group([config], Database(sys.argv[2]), checkpoints=True, stop=full_after_seven_updates)
+    group.train_group([config], Database(sys.argv[2]), checkpoints=True, stop=full_after_seven_updates)
 except CheckpointError as err:
     print(err)
 """

@@ -11,7 +11,8 @@ import torch
 from ppdac_core.algos import ALGORITHMS
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import Trainer, train
+from ppdac_core.running.trainer import Trainer
+from ppdac_core.running.group import train
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "example_algorithm.py"
 

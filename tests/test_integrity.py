@@ -16,7 +16,8 @@ from sqlalchemy.exc import IntegrityError
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import CheckpointError, Database, EvaluationRow, NewRun
-from ppdac_core.running.trainer import EvalResult, Interrupted, train_group
+from ppdac_core.records.storage import EvalResult
+from ppdac_core.running.group import Interrupted, train_group
 from tests.conftest import runner
 
 OVERRIDES = {"steps": 1500, "eval_every": 500, "eval_episodes": 4}

@@ -15,7 +15,8 @@ from ppdac_core.records import storage
 from ppdac_core.config import Experiments
 from ppdac_core.running.policy import load_policy, play
 from ppdac_core.records.storage import Database, Evaluation, NewRun, Sweep
-from ppdac_core.running.trainer import Interrupted, eval_seed, train_group
+from ppdac_core.running.group import Interrupted, train_group
+from ppdac_core.running.trainer import eval_seed
 from tests.conftest import runner
 
 TINY = {"steps": 1500, "eval_every": 500, "eval_episodes": 20, "seed": 4}

@@ -10,7 +10,7 @@ import pytest
 from ppdac_core.config import Experiments
 from ppdac_core.maths.privacy import composed_epsilon, epsilon
 from ppdac_core.records.storage import Database, NewRun, Run, Sweep
-from ppdac_core.running.trainer import train
+from ppdac_core.running.group import train
 from tests.conftest import invoke
 
 TINY = {"eval_every": 500, "eval_episodes": 5}

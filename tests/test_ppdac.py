@@ -12,7 +12,8 @@ from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.maths.rollout import Rollout
 from ppdac_core.maths.server import TrajectoryServer
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import Trainer, build_algorithm, train
+from ppdac_core.running.trainer import Trainer, build_algorithm
+from ppdac_core.running.group import train
 
 
 def test_preference_loss_on_two_pairs_by_hand() -> None:

@@ -18,7 +18,7 @@ from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
-from ppdac_core.running.trainer import Interrupted, train, train_group
+from ppdac_core.running.group import Interrupted, train, train_group
 from tests.conftest import runner
 
 RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
@@ -208,18 +208,19 @@ def test_checkpoints_are_written_at_the_first_evaluation_then_once_a_minute(
 ) -> None:
     """A checkpoint at every evaluation cost sweeps evaluating every 10 updates about 4% of their time; none
     is written after the last evaluation (the run is finished, its policy kept)."""
-    import ppdac_core.running.trainer as trainer
+    import ppdac_core.running.checkpoints as checkpoint_io
+    import ppdac_core.running.group as group
 
     steps: list[int] = []
-    real = trainer.save_checkpoint
+    real = checkpoint_io.save_checkpoint
 
     def recording(path: Path, state: dict) -> None:
         if "trainer" in state:  # the finished run's policy goes through here too
             steps.append(state["trainer"]["steps"])
         real(path, state)
 
-    monkeypatch.setattr(trainer, "save_checkpoint", recording)
-    monkeypatch.setattr(trainer, "CHECKPOINT_EVERY_S", every_s)
+    monkeypatch.setattr(checkpoint_io, "save_checkpoint", recording)
+    monkeypatch.setattr(group, "CHECKPOINT_EVERY_S", every_s)
     config = experiments.resolve("iac", "coin2", {"steps": 2000, "eval_every": 500, "eval_episodes": 2, "seed": 1})
     db = Database(f"sqlite:///{tmp_path / 'x.db'}")
     train_group([config], db, checkpoints=True)

@@ -8,7 +8,8 @@ from ppdac_core.maths import rng
 from ppdac_core.algos.base import gumbel
 from ppdac_core.config import ConfigError, Experiments
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import ACTION_NOISE, RunLayout, Trainer, action_noise, train, train_group
+from ppdac_core.running.trainer import ACTION_NOISE, RunLayout, Trainer, action_noise
+from ppdac_core.running.group import train, train_group
 
 VARIANTS = {
     "iac": [{}, {}, {}],

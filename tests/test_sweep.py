@@ -10,7 +10,7 @@ from ppdac_core.config import Experiments, RunConfig, SweepConfig
 from ppdac_core.records.storage import Database
 from ppdac_core.running.reproduce import FIGURES, figure_runs, hours_left
 from ppdac_core.running.sweep import job_cost, pack, plan_runs, plan_sweep, run_cost, run_local
-from ppdac_core.running.trainer import Interrupted, train_group
+from ppdac_core.running.group import Interrupted, train_group
 from tests.conftest import runner
 
 TINY = {"steps": 1200, "eval_every": 400}

@@ -6,7 +6,7 @@ import pytest
 
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import Database
-from ppdac_core.running.trainer import train
+from ppdac_core.running.group import train
 
 
 def test_run_records_every_evaluation(experiments: Experiments, db_url: str) -> None:

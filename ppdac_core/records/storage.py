@@ -583,6 +583,27 @@ class Database:
         """Where the run's checkpoint file is (names are relative to the database's folder), if it has one."""
         return self.checkpoint_dir / Path(run.checkpoint).name if run.checkpoint else None
 
+    def stored_configs(self, run_ids: Sequence[int]) -> list[str]:
+        """The runs' configurations as this database holds them ("" for a run it lacks): a checkpoint's and a
+        policy's claim to be theirs is checked against these texts."""
+        with self.session() as session:
+            texts = dict(session.execute(select(Run.id, Run.config).where(Run.id.in_(run_ids))).all())
+        return [texts.get(i, "") for i in run_ids]
+
+    def sweep_of(self, run_id: int) -> tuple[int, float] | None:
+        """The sweep a run belongs to and its swept value, if it belongs to one."""
+        with self.session() as session:
+            run = session.get(Run, run_id)
+            if run is None or run.sweep_id is None or run.sweep_value is None:
+                return None
+            return run.sweep_id, run.sweep_value
+
+    def checkpoint_of(self, run_id: int) -> Path | None:
+        """Where the run's checkpoint file is, if the run exists and has one."""
+        with self.session() as session:
+            run = session.get(Run, run_id)
+            return self.checkpoint_path(run) if run is not None else None
+
     def set_policy(self, run_id: int, name: str) -> None:
         """Record the file (a name in `policy_dir`) that holds a finished run's final policy."""
         with self.session() as session:
@@ -763,6 +784,24 @@ class Database:
             raise DatabaseError(f"database {display_url(self.url)!r}: run {damaged[0]}'s latest evaluation holds "
                                 f"mean_return = {str(damaged[1])[:40]!r}, not a number; it is damaged")
         return returns
+
+    def sweeps(self) -> list[Sweep]:
+        """Every recorded sweep and grid, oldest first."""
+        with self.session() as session:
+            return list(session.scalars(select(Sweep).order_by(Sweep.id)))
+
+    def check_writable(self) -> None:
+        """Fail before training if the database cannot take a write: a read-only file, a write lock held too long,
+        a damaged table.
+
+        The probe reads the tables training appends to, rewrites one row unchanged
+        and rolls back, so it leaves nothing behind.
+        """
+        with self.engine.connect() as conn:
+            for table in (Run, Sweep):
+                conn.execute(select(func.max(table.id)))
+            conn.execute(update(Meta).where(Meta.key == "schema_version").values(value=Meta.value))
+            conn.rollback()
 
     def run(self, run_id: int) -> Run:
         """A run with its evaluations loaded; a one-line DatabaseError if there is none."""

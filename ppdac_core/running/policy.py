@@ -21,14 +21,8 @@ from ppdac_core.algos.base import ActorCritic
 from ppdac_core.config import RunConfig
 from ppdac_core.records.report import t_interval
 from ppdac_core.records.storage import CheckpointError, Database, PolicyEvaluation, Run
-from ppdac_core.running.trainer import (
-    POLICY_FORMAT,
-    RunLayout,
-    build_algorithm,
-    check_identity,
-    load_checkpoint,
-    play_episodes,
-)
+from ppdac_core.running.checkpoints import POLICY_FORMAT, check_identity, load_checkpoint
+from ppdac_core.running.trainer import RunLayout, build_algorithm, play_episodes
 
 FINAL = "final policy"
 

@@ -30,7 +30,7 @@ from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_when_orph
 from ppdac_core.records.storage import CheckpointError, Database, Run, RunsTaken, Sweep, lock
 
 if TYPE_CHECKING:
-    from ppdac_core.running.trainer import TrainResult
+    from ppdac_core.running.group import TrainResult
 
 
 @dataclass(frozen=True)
@@ -249,7 +249,7 @@ def run_job(
     checkpoint turns out unusable is started again as new runs (the old
     attempt stays as it was).
     """
-    from ppdac_core.running.trainer import Interrupted, train_group  # here, not above: planning and listing need no torch
+    from ppdac_core.running.group import Interrupted, train_group  # here, not above: planning and listing need no torch
 
     db = Database(db_url)
     options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
@@ -304,7 +304,7 @@ def run_local(
     and close their runs; it returns when they have.
     """
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["ppdac_core.running.trainer"])
+    context.set_forkserver_preload(["ppdac_core.running.group"])
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker,
                                initargs=(os.getpid(), dict(os.environ)))
     futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
