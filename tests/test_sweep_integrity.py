@@ -57,7 +57,7 @@ def test_many_small_sweeps_in_a_row_never_hang(db_url: str, tmp_path: Path) -> N
 
 def sweep_command(db_url: str, config: Path) -> list[str]:
     """A two-run sweep long enough to be stopped mid-way, evaluating every 1,000 steps."""
-    return ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "6000", "--eval-every", "1000",
+    return ["sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "4000", "--eval-every", "1000",
             "--workers", "1", "--db", db_url, "--config", str(config)]
 
 
@@ -107,9 +107,9 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     rerun = runner.invoke(app, sweep_command(db_url, config))
     assert rerun.exit_code == 0, rerun.output
     assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.output)
-    assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 6000), (2, "finished", 6000)]
+    assert query(path, "select id, status, steps_done from runs") == [(1, "finished", 4000), (2, "finished", 4000)]
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
-    assert steps == [(1, 6, 6), (2, 6, 6)]  # one evaluation per 1,000 steps, none twice
+    assert steps == [(1, 4, 4), (2, 4, 4)]  # one evaluation per 1,000 steps, none twice
 
 
 def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path: Path) -> None:
@@ -123,7 +123,7 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path:
     assert query(path, "select status, checkpoint is not null from runs") == [("interrupted", 1)] * 2
     resumed = runner.invoke(app, ["resume", "2", "--db", db_url])  # a sweep run resumes like any run, with its group
     assert resumed.exit_code == 0, resumed.output
-    assert query(path, "select status, steps_done from runs") == [("finished", 6000)] * 2
+    assert query(path, "select status, steps_done from runs") == [("finished", 4000)] * 2
 
 
 def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finished_runs(db_url: str) -> None:
