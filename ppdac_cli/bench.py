@@ -7,8 +7,17 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ppdac_cli.common import ConfigOption, DeviceOption, check_count, check_device, console, fail, user_errors
-from ppdac_core.config import MOST_PROCESSES, default_experiments_path, load_experiments
+from ppdac_cli.common import (
+    ConfigOption,
+    DeviceOption,
+    SettingsOption,
+    check_count,
+    check_device,
+    console,
+    fail,
+    user_errors,
+)
+from ppdac_core.config import MOST_PROCESSES, PAPER, default_experiments_path, load_experiments
 from ppdac_core.running.resources import check_memory
 
 
@@ -20,33 +29,36 @@ def bench(
     repeats: Annotated[int, typer.Option(help="Fresh processes measured; medians are reported.")] = 3,
     threads: Annotated[int, typer.Option(help="Intra-op threads of torch (1 suits single runs).")] = 1,
     processes: Annotated[int, typer.Option(help="Split the runs over this many concurrent processes.")] = 1,
+    settings: SettingsOption = PAPER,
     device: DeviceOption = "cpu",
     json_: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
     config: ConfigOption = None,
 ) -> None:
-    """Measure env steps/s of training (paper configuration, no evaluation) and of evaluation, CPU s per
-    1,000 steps, peak memory, time to first step, and the bare env's steps/s."""
+    """Measure env steps/s of training (no evaluation) and of evaluation, CPU s per 1,000 steps, peak memory,
+    time to first step, the updates made, and the bare env's steps/s, under the named settings."""
     from ppdac_core.running.bench import bench as run_bench
 
     with user_errors():
         for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):
             check_count(name, value, MOST_PROCESSES)
-        check_memory([load_experiments(config).resolve(algo, env, {"steps": steps})] * runs, processes)
+        check_memory([load_experiments(config).resolve(algo, env, {"steps": steps}, settings)] * runs, processes)
         check_device(device)
     try:
-        result = run_bench(algo, env, runs, steps, repeats, threads, processes, device, config or default_experiments_path())
+        result = run_bench(algo, env, runs, steps, repeats, threads, processes, device,
+                           config or default_experiments_path(), settings)
     except RuntimeError as err:  # a measuring process failed: its last line says why
         raise fail(str(err)) from None
     if json_:
         typer.echo(result.to_json())
         return
-    table = Table(title=f"{algo} on {env}: {runs} run(s) in {processes} process(es), {threads} thread(s) on {device}, "
-                        f"{steps:,} steps, median of {repeats}")
+    table = Table(title=f"{algo} on {env} ({settings} settings): {runs} run(s) in {processes} process(es), "
+                        f"{threads} thread(s) on {device}, {steps:,} steps, median of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")
     table.add_row("training env steps/s (all runs)", f"{result.steps_per_second:,.0f}")
     table.add_row("CPU s per 1,000 steps", f"{result.cpu_s_per_1000:.3f}")
     table.add_row("evaluation env steps/s (all runs' episodes at once)", f"{result.eval_steps_per_second:,.0f}")
+    table.add_row("learning updates per process", f"{result.updates:,}")
     table.add_row("peak memory (MB)", f"{result.peak_rss_mb:,.0f}")
     table.add_row("time to first step (s)", f"{result.first_step_s:.2f}")
     table.add_row("bare env steps/s (training copies)", f"{result.bare_env_steps_per_second:,.0f}")

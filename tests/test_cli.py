@@ -102,3 +102,19 @@ def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path
     assert done.returncode == 0, done.stderr[-2000:]
     loaded = json.loads(done.stdout)
     assert [name for name, torch_loaded in loaded.items() if torch_loaded] == ["run --algo"]
+
+
+def test_bench_measures_under_the_named_settings() -> None:
+    """The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000: the count of
+    updates shows that the measuring process trained under the settings asked for."""
+    counts = {}
+    for settings in ("paper", "authors"):
+        args = ["bench", "--algo", "seac", "--steps", "1500", "--repeats", "1", "--settings", settings, "--json"]
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+        report = json.loads(result.output)
+        assert report["settings"] == settings
+        counts[settings] = report["updates"]
+    assert counts == {"paper": 6, "authors": 74}
+    refused = runner.invoke(app, ["bench", "--settings", "nope", "--steps", "1500"])
+    assert refused.exit_code == 2 and "unknown settings 'nope'; allowed: paper, authors" in refused.output

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ppdac_core.config import PAPER
+
 
 @dataclass(frozen=True)
 class TrainSample:
@@ -37,6 +39,8 @@ class TrainSample:
     """Peak resident memory of the process."""
     eval_steps_per_second: float
     """Episode steps per second played by evaluations of all runs together (3 evaluations, after training)."""
+    updates: int = 0
+    """Learning updates made: the named settings can change how many steps each takes."""
 
 
 @dataclass(frozen=True)
@@ -49,11 +53,14 @@ class BenchResult:
     device: str
     steps: int
     repeats: int
+    settings: str
     first_step_s: float
     steps_per_second: float
     cpu_s_per_1000: float
     peak_rss_mb: float
     eval_steps_per_second: float
+    updates: int
+    """Learning updates each process made (the same in every repeat)."""
     bare_env_steps_per_second: float
     """The bare vectorised env with `num_envs` copies (random actions)."""
     bare_env_1024_steps_per_second: float
@@ -84,16 +91,16 @@ def bare_env_speed(env_name: str, copies: int, steps: int, config: Path | None =
 
 def child(
     algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1, device: str = "cpu",
-    config: Path | None = None,
+    config: Path | None = None, settings: str = PAPER,
 ) -> TrainSample:
     """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml)
-    sets them; measure it."""
+    and the named `settings` set them; measure it."""
     from ppdac_core.config import load_experiments
     from ppdac_core.running.trainer import Trainer, act, action_noise, eval_seed, play_episodes
 
     experiments = load_experiments(config)
     configs = [
-        experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps})
+        experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps}, settings)
         for seed in range(1, runs + 1)
     ]
     trainer = Trainer(configs, threads, device)
@@ -102,12 +109,14 @@ def child(
     trainer.env.step(act(trainer.algo, trainer.layout, trainer.obs, noise))
     first_step = time.time() - launched
     cpu0, wall0 = _cpu(), time.perf_counter()
+    updates = 0
     while trainer.steps < steps:
         trainer.collect()
         rollout = trainer.rollout()
         trainer.algo.observe(rollout)
         if trainer.steps >= train.warmup_steps:
             trainer.algo.update(rollout)
+            updates += 1
     wall, cpu = time.perf_counter() - wall0, _cpu() - cpu0
     total = runs * trainer.steps
     played = 0
@@ -127,6 +136,7 @@ def child(
         steps_per_second=total / wall,
         cpu_s_per_1000=1000 * cpu / total,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        updates=updates,
     )
 
 
@@ -145,8 +155,9 @@ def bench(
     processes: int = 1,
     device: str = "cpu",
     config: Path | None = None,
+    settings: str = PAPER,
 ) -> BenchResult:
-    """Medians over `repeats` fresh measurements, plus the bare env's speed, all under `config`.
+    """Medians over `repeats` fresh measurements, plus the bare env's speed, all under `config` and `settings`.
 
     With `processes` > 1 the runs are split over that many concurrent processes
     (as `ppdac sweep --workers` does): speeds add up, CPU time and memory are
@@ -159,7 +170,7 @@ def bench(
         children = [
             subprocess.Popen(
                 [sys.executable, "-m", "ppdac_core.running.bench", algo, env, str(share), str(steps), repr(launched), str(threads),
-                 device, str(config.resolve()) if config is not None else ""],
+                 device, str(config.resolve()) if config is not None else "", settings],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             )
             for share in shares if share > 0
@@ -178,18 +189,19 @@ def bench(
                 cpu_s_per_1000=statistics.mean(p.cpu_s_per_1000 for p in parts),
                 peak_rss_mb=max(p.peak_rss_mb for p in parts),
                 eval_steps_per_second=sum(p.eval_steps_per_second for p in parts),
+                updates=max(p.updates for p in parts),
             )
         )
     from ppdac_core.config import load_experiments
 
-    copies = load_experiments(config).resolve(algo, env).train.num_envs
+    copies = load_experiments(config).resolve(algo, env, settings=settings).train.num_envs
 
     def median(field: str) -> float:
         return statistics.median(getattr(s, field) for s in samples)
 
     return BenchResult(
         algo=algo, env=env, runs=runs, processes=processes, threads=threads, device=device, steps=steps, repeats=repeats,
-        first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
+        settings=settings, updates=samples[0].updates, first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         eval_steps_per_second=median("eval_steps_per_second"),
         bare_env_steps_per_second=bare_env_speed(env, copies, 5000, config),
@@ -199,7 +211,7 @@ def bench(
 
 
 if __name__ == "__main__":
-    algo_, env_, runs_, steps_, launched_, threads_, device_, config_ = sys.argv[1:9]
+    algo_, env_, runs_, steps_, launched_, threads_, device_, config_, settings_ = sys.argv[1:10]
     sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_), device_,
-                   Path(config_) if config_ else None)
+                   Path(config_) if config_ else None, settings_)
     print(json.dumps(asdict(sample)))
