@@ -64,7 +64,7 @@ def sweep_command(db_url: str, config: Path) -> list[str]:
 def start_sweep(db_url: str, cwd: Path, config: Path) -> subprocess.Popen:
     code = "from ppdac_cli.main import main; main()"
     return subprocess.Popen([sys.executable, "-c", code, *sweep_command(db_url, config)], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
 
 
 def query(path: str, sql: str) -> list[tuple]:
@@ -112,15 +112,24 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     assert steps == [(1, 4, 4), (2, 4, 4)]  # one evaluation per 1,000 steps, none twice
 
 
-def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(db_url: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("whom", ["command", "group"])
+def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(whom: str, db_url: str, tmp_path: Path) -> None:
+    """SIGTERM to the command, or to its whole process group as a closed terminal sends it (the workers' fork
+    server included, whose death once made the pool give its workers up for dead: the command returned while they
+    were still closing their runs, and its last table said they were running)."""
     path = db_url.removeprefix("sqlite:///")
     process = start_sweep(db_url, tmp_path, small_evaluations(tmp_path))
     wait_until(lambda: query(path, "select count(*) from evaluations") >= [(2,)], 120, "first evaluations")
-    process.send_signal(signal.SIGTERM)
+    if whom == "group":
+        os.killpg(process.pid, signal.SIGTERM)
+    else:
+        process.send_signal(signal.SIGTERM)
     output = process.communicate(timeout=60)[0]
     assert process.returncode == 143, output
     assert "run the same command again to resume" in flat(output)
     assert query(path, "select status, checkpoint is not null from runs") == [("interrupted", 1)] * 2
+    last_table = flat(output).rsplit("local", 1)[-1]
+    assert "interrupted" in last_table and "running" not in last_table, output
     resumed = runner.invoke(app, ["resume", "2", "--db", db_url])  # a sweep run resumes like any run, with its group
     assert resumed.exit_code == 0, resumed.output
     assert query(path, "select status, steps_done from runs") == [("finished", 4000)] * 2

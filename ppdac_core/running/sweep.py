@@ -296,15 +296,16 @@ def run_local(
 
     Workers fork from multiprocessing's server process, never from this one:
     a fork of this threaded process could inherit a lock (SQLite's, the
-    allocator's) held by another thread and hang forever. The server has
-    imported the trainer (and torch) once, so each worker starts in
-    milliseconds rather than seconds; it is handed this process's environment,
+    allocator's) held by another thread and hang forever. The server
+    (`pool_server`) has imported the trainer (and torch) once, so each worker
+    starts in milliseconds rather than seconds, and ignores a stop signal sent
+    to the whole process group; a worker is handed this process's environment,
     which the server would otherwise have frozen when it started. Stopping
     cancels the jobs not yet started and asks the running ones to checkpoint
     and close their runs; it returns when they have.
     """
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["ppdac_core.running.group"])
+    context.set_forkserver_preload(["ppdac_core.running.pool_server"])
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=init_worker,
                                initargs=(os.getpid(), dict(os.environ)))
     futures = {pool.submit(run_job, job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
