@@ -12,7 +12,7 @@ from ppdac_core.config import Experiments
 from ppdac_core.maths.nets import StackedLinear
 from ppdac_core.maths.privacy import composed_epsilon
 from ppdac_core.maths.rollout import Rollout
-from ppdac_core.maths.server import TrajectoryServer
+from ppdac_core.maths.server import TrajectoryServer, window_steps
 from reference import members
 
 OBS, ACTIONS, STEPS, ENVS = 3, 3, 4, 2
@@ -190,3 +190,13 @@ def test_composed_epsilon_of_k_rankings(zeta: float) -> None:
     assert composed_epsilon(zeta, 0) == 0.0  # never ranked: nothing revealed, even without noise
     assert composed_epsilon(zeta, 1) == pytest.approx(eps)
     assert composed_epsilon(zeta, 3) == pytest.approx(3 * eps)
+
+
+def test_the_window_is_each_copys_share_of_the_capacity_and_whole_rows_under_rows() -> None:
+    """1,030 ids over 4 copies: 257 steps each, 250 when the window is a ring of 10-step rows; never less than one
+    trajectory. The server and the configuration's feasibility check both read it here."""
+    assert window_steps(4, 1030, 10) == 257
+    assert window_steps(4, 1030, 10, rows=True) == 250
+    assert window_steps(4, 12, 10) == window_steps(4, 12, 10, rows=True) == 10
+    assert TrajectoryServer(4, 1030, 10, pairs=2, seed=0, rows=True).window == 250
+    assert TrajectoryServer(4, 1030, 10, pairs=2, seed=0).window == 257

@@ -315,3 +315,21 @@ def test_a_bad_value_in_a_rule_names_the_settings_it_came_from(tmp_path: Path, d
     refused(invoke("run", "--algo", "iac", "--env", "coin2", "--settings", "mine", "--config", str(path), "--db", db_url),
             f"{path}, settings.mine: lr = 'fast'; allowed: a finite number")
     assert not Path(db_url.removeprefix("sqlite:///")).exists()
+
+
+def test_the_rows_server_draws_only_rows_of_its_ring_waits_for_enough_and_counts_each_ranking() -> None:
+    """Past the first round the ring still has 2 rows (not steps // m of them); 2 rows a side need 4 rows; a chunk
+    drawn in two updates is counted twice."""
+    server = TrajectoryServer(2, 12, 3, 2, seed=0, rows=True)
+    ids = np.arange(2)[None] + 2 * np.arange(12)[:, None]
+    server.register(ids)  # 12 steps: two rounds of the 2-row ring
+    for _ in range(2):
+        pairs = server.draw_pairs()
+        assert pairs.shape == (2, 2, 3) and set(pairs.ravel().tolist()) == set(range(12, 24))  # the last round
+    assert server.times_ranked.sum() == 2 * 2 * 2  # 2 draws x 2 rows x 2 copies, each row one chunk
+    assert server.times_ranked.max() == 2
+    wide = TrajectoryServer(2, 24, 3, 4, seed=0, rows=True)  # 2 rows a side: 4 rows of the ring of 4
+    wide.register(ids[:9])
+    assert wide.draw_pairs() is None  # 3 rows
+    wide.register(ids[9:])
+    assert wide.draw_pairs().shape == (4, 2, 3)
