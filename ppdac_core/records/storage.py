@@ -598,6 +598,11 @@ class Database:
                 return None
             return run.sweep_id, run.sweep_value
 
+    def checkpoint_group(self, name: str) -> list[Run]:
+        """The runs that share the checkpoint file `name`, in their stacking order (member index)."""
+        with self.session() as session:
+            return list(session.scalars(select(Run).where(Run.checkpoint == name).order_by(Run.member)))
+
     def checkpoint_of(self, run_id: int) -> Path | None:
         """Where the run's checkpoint file is, if the run exists and has one."""
         with self.session() as session:

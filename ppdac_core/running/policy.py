@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from sqlalchemy import select
 
 from envs import VecEnv, make_vec_env
 from ppdac_core.algos.base import ActorCritic
@@ -57,8 +56,7 @@ def load_policy(db: Database, run: Run) -> StoredPolicy:
             f"run {run.id} ({run.status}) has no stored policy: it stopped before its first evaluation, "
             f"or finished before ppdac kept final policies"
         )
-    with db.session() as session:
-        group = session.scalars(select(Run).where(Run.checkpoint == run.checkpoint).order_by(Run.member)).all()
+    group = db.checkpoint_group(run.checkpoint)
     state = load_checkpoint(path)
     check_identity(state, path, db.db_id, [r.id for r in group], [r.config for r in group])
     try:

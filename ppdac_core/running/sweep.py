@@ -142,7 +142,7 @@ def plan_runs(
         covered = finished | live
         resumes: list[Job] = []
         for name in dict.fromkeys(r.checkpoint for r in attempts if r.checkpoint and r.config not in covered):
-            group = session.scalars(select(Run).where(Run.checkpoint == name).order_by(Run.member)).all()
+            group = db.checkpoint_group(name)
             if any(r.config not in texts or r.config in covered or r.status in ("running", "finished") for r in group):
                 continue
             if not (db.checkpoint_dir / name).exists():
