@@ -71,7 +71,8 @@ def sweep(
     env: Annotated[Optional[str], typer.Option(help="Environment preset.")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Steps per run.")] = None,
     eval_every: Annotated[Optional[int], typer.Option(help="Steps between evaluations.")] = None,
-    workers: Annotated[int, typer.Option(help="Parallel worker processes (default: the number of cores).")] = os.cpu_count() or 1,
+    workers: Annotated[int, typer.Option(
+        help="Parallel worker processes, or CPUs of a local Ray (default: the number of cores).")] = os.cpu_count() or 1,
     stack: Annotated[bool, typer.Option("--stack/--no-stack", help="Train runs that can share an env as one batched computation.")] = True,
     backend: Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")] = Backend.local,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (with --backend ray; default: a local Ray).")] = None,
@@ -196,7 +197,7 @@ def execute_plan(
     def execute() -> None:
         try:
             if backend is Backend.ray:
-                run_ray(plan, db, address, on_done, device, logs)
+                run_ray(plan, db, address, on_done, device, logs, workers)
             else:
                 run_local(plan, db, workers, on_done, device, stop, logs)
         except BaseException as err:  # reported by the main thread below

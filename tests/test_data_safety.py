@@ -23,6 +23,7 @@ import pytest
 import torch
 
 from ppdac_core.config import Experiments
+from ppdac_core.records import storage
 from ppdac_core.records.storage import Database, NewRun, Run, is_stale, process_started, utcnow
 from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.trainer import Trainer
@@ -104,6 +105,10 @@ def test_plot_never_writes_through_a_hard_link_to_the_database(folder: Path) -> 
     assert digests(folder) == before
 
 
+def no_wait(seconds: float) -> None:
+    raise AssertionError(f"waited {seconds} s for another process to finish creating a database that is not ppdac's")
+
+
 FOREIGN = {
     "its own runs table": ["create table runs (id integer primary key, name text)"],
     "its own meta table": ["create table meta (key text primary key, value text)", "insert into meta values ('owner', 'app')"],
@@ -115,8 +120,11 @@ FOREIGN = {
 
 @pytest.mark.parametrize("schema", FOREIGN)
 @pytest.mark.parametrize("command", [RUN, ["runs"], ["plot"], ["sweeps"]], ids=lambda c: c[0])
-def test_a_database_that_is_not_ppdacs_is_refused_byte_identical(schema: str, command: list[str], tmp_path: Path) -> None:
-    """Decided from a read-only look: no table added, no column, no switch to WAL, nothing."""
+def test_a_database_that_is_not_ppdacs_is_refused_byte_identical(
+    schema: str, command: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Decided from a read-only look, at once: no table added, no column, no switch to WAL, no wait for a creator."""
+    monkeypatch.setattr(storage.time, "sleep", no_wait)
     path = tmp_path / "theirs.db"
     with sqlite3.connect(path) as raw:
         for statement in FOREIGN[schema]:
@@ -352,6 +360,7 @@ def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: 
         assert raw.execute("select step from evaluations order by step").fetchall() == [(500,), (1000,), (1500,)]
 
 
+@pytest.mark.slow
 def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tmp_path: Path) -> None:
     """The run's log grows past a real file size limit mid-run: one line, the file whole, the run resumable."""
     path = tmp_path / "r.db"

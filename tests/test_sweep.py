@@ -93,9 +93,11 @@ def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: 
     assert expected in result.output and "Traceback" not in result.output
 
 
+@pytest.mark.slow
 def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path: Path) -> None:
     pytest.importorskip("ray")
-    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "500", "--backend", "ray", "--db", db_url]
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "500", "--backend", "ray",
+            "--workers", "1", "--db", db_url]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert len(evaluations(db_url)) == 4

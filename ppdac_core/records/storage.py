@@ -327,6 +327,15 @@ class Found:
     tables: dict[str, set[str]]
     version: int | None
     db_id: str | None
+    meta_rows: int = 0
+
+    def being_created(self) -> bool:
+        """Whether this is the one moment of ppdac creating a database: `meta` made, its first rows not yet committed.
+
+        ppdac creates `meta` alone and commits the schema version and id before any other table,
+        so tables of any other name, or a `meta` with rows but no version, are someone else's.
+        """
+        return self.tables.keys() == {"meta"} and self.meta_rows == 0 and self.version is None
 
     def lacking(self) -> bool:
         """Whether a table or column of today's schema is missing (a migration has something to add)."""
@@ -427,8 +436,8 @@ class Database:
         if not found.tables and not self.create:
             raise DatabaseError(f"--db {shown!r} is empty, not a ppdac database; allowed: an existing ppdac database "
                                 "(run, sweep and reproduce create one)")
-        if found.tables and found.version is None and found.tables.keys() <= Base.metadata.tables.keys() and not last:
-            raise _BeingCreated("ppdac's tables without their schema version: another process is creating them")
+        if found.being_created() and not last:
+            raise _BeingCreated("ppdac's meta table without its schema version: another process is creating it")
         if found.tables and found.version is None:
             raise DatabaseError(
                 f"database {shown!r} holds other tables ({', '.join(sorted(found.tables)[:5])}) and is not a ppdac "
@@ -479,10 +488,13 @@ class Database:
             inspector = inspect(engine)
             tables = {name: {c["name"] for c in inspector.get_columns(name)} for name in inspector.get_table_names()}
             facts: dict[str, str] = {}
-            if {"key", "value"} <= tables.get("meta", set()):
+            rows = 0
+            if "meta" in tables:
                 with engine.connect() as conn:
-                    facts = {str(k): str(v) for k, v in conn.execute(
-                        select(Meta.key, Meta.value).where(Meta.key.in_(("schema_version", "db_id"))))}
+                    rows = conn.execute(select(func.count()).select_from(text("meta"))).scalar_one()
+                    if {"key", "value"} <= tables["meta"]:
+                        facts = {str(k): str(v) for k, v in conn.execute(
+                            select(Meta.key, Meta.value).where(Meta.key.in_(("schema_version", "db_id"))))}
         finally:
             if engine is not self.engine:
                 engine.dispose()
@@ -490,7 +502,7 @@ class Database:
         if raw is not None and not raw.isdigit():
             raise DatabaseError(f"database {display_url(self.url)!r}: its meta table is damaged (schema version "
                                 f"{raw[:40]!r}, not a number)")
-        return Found(tables, int(raw) if raw is not None else None, facts.get("db_id"))
+        return Found(tables, int(raw) if raw is not None else None, facts.get("db_id"), rows)
 
     def _check_writers(self) -> list[str]:
         """Warnings about the write-ahead log, from the marks writers leave in meta until they close.

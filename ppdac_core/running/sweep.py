@@ -340,15 +340,19 @@ def run_ray(
     on_done: Callable[[Job, list[str]], None],
     device: str = "cpu",
     tensorboard: str | None = None,
+    workers: int = 1,
 ) -> None:
-    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance).
+    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance of `workers` CPUs).
 
+    A local instance gets exactly `workers` CPUs and no dashboard, as the local pool would: Ray's default
+    (every core, one idle worker process each) only adds processes competing with the jobs.
     With a CUDA `device` each task asks Ray for a GPU, so the cluster places it on a node with one.
     The driver disconnects at the end (a local instance it started stops with it).
     """
     import ray
 
-    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    local = {"num_cpus": workers, "include_dashboard": False} if address is None else {}
+    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, **local)
     try:
         remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0)(run_job)
         pending = {remote.remote(job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
