@@ -22,6 +22,11 @@ typer.testing._get_command = functools.cache(typer.main.get_command)  # built on
 runner = CliRunner()
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests marked slow (real processes, whole sweeps) start first, so the suite ends on short tests on every worker."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def few_evaluation_episodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     """Commands the tests run, and the `experiments` fixture, read experiments.toml with 4 evaluation episodes.

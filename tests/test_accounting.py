@@ -162,6 +162,7 @@ def test_privacy_spent_reads_the_recorded_tight_epsilon() -> None:
     assert math.isnan(privacy_spent(Run(privacy=[]))) and math.isnan(privacy_spent(run(0.4, None)))
 
 
+@pytest.mark.slow
 def test_reproduce_privacy_utility_draws_score_against_epsilon(db_url: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
     args = ["reproduce", "privacy-utility", "--steps", "1100", "--seeds", "1", "--workers", "2",
             "--out", str(tmp_path), "--db", db_url]

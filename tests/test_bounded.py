@@ -92,6 +92,7 @@ def test_malformed_urls_are_one_line(url: str, expected: str) -> None:
     refused(invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "100", "--db", url), expected)
 
 
+@pytest.mark.slow
 def test_bench_measures_an_environment_that_only_its_config_file_has(tmp_path: Path) -> None:
     """The measuring processes reloaded the default experiments.toml: an environment of --config was unknown to
     them, a traceback, and its network and env sizes were the default's."""

@@ -62,6 +62,7 @@ def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: st
             assert raw.execute("select count(*) from runs").fetchone() == (0,)
 
 
+@pytest.mark.slow
 def test_bench_reports_training_and_evaluation_speed() -> None:
     """One fresh process trains and evaluates; every figure the table shows is a measured, positive number."""
     result = runner.invoke(app, ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--json"])
@@ -85,6 +86,7 @@ print(json.dumps(loaded))
 """
 
 
+@pytest.mark.slow
 def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path) -> None:
     """Importing torch is most of a command's start-up; listing, plotting and accounting never need it.
 
@@ -104,6 +106,7 @@ def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path
     assert [name for name, torch_loaded in loaded.items() if torch_loaded] == ["run --algo"]
 
 
+@pytest.mark.slow
 def test_bench_measures_under_the_named_settings() -> None:
     """The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000: the count of
     updates shows that the measuring process trained under the settings asked for."""

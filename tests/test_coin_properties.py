@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, event, given, note, settings
 from hypothesis import strategies as st
 
@@ -139,6 +140,7 @@ def test_room_tables_step_exactly_like_the_array_code(roll: Rollout) -> None:
 
 @settings(max_examples=50, **SETTINGS)
 @given(roll=rollouts())
+@pytest.mark.slow
 def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
     cfg, B = roll.config, roll.num_envs
     N, W, H, mid = cfg.agents, cfg.width, cfg.height, cfg.height // 2

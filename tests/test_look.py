@@ -97,6 +97,7 @@ def short(experiments: Experiments, tmp_path_factory: pytest.TempPathFactory) ->
     return url
 
 
+@pytest.mark.slow
 def test_render_writes_a_gif_of_whole_episodes(short: str, tmp_path: Path) -> None:
     out = tmp_path / "episode.gif"
     result = runner.invoke(app, ["render", "1", "--out", str(out), "--episodes", "2", "--db", short])
@@ -278,6 +279,7 @@ def test_the_pettingzoo_adapter_renders_and_refuses_unknown_modes() -> None:
         CoinParallelEnv(render_mode="human")
 
 
+@pytest.mark.slow
 def test_render_draws_the_native_lbf_field(experiments: Experiments, db_url: str, tmp_path: Path) -> None:
     db = Database(db_url)
     train_group([experiments.resolve("iac", "lbf2", {"steps": 500, "eval_every": 500, "eval_episodes": 4})], db)

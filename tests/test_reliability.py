@@ -59,6 +59,7 @@ def straight(experiments: Experiments, tmp_path: Path) -> list[tuple]:
     return evaluations(str(tmp_path / "straight.db"), run_id)
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_resume_matches_a_straight_run(experiments: Experiments, db_url: str, tmp_path: Path) -> None:
     path = db_url.removeprefix("sqlite:///")
     process = start_run(db_url, tmp_path)
@@ -76,6 +77,7 @@ def test_sigterm_checkpoints_and_resume_matches_a_straight_run(experiments: Expe
         assert raw.execute("select status, steps_done from runs").fetchone() == ("finished", 4000)
 
 
+@pytest.mark.slow
 def test_after_sigkill_the_run_is_stale_and_resumes_from_its_checkpoint(
     experiments: Experiments, db_url: str, tmp_path: Path
 ) -> None:
@@ -174,6 +176,7 @@ def test_an_unwritable_database_path_is_a_one_line_error() -> None:
     assert "cannot create /proc/ppdac" in result.output and len(result.output.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_concurrent_writers_lose_no_evaluation() -> None:
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "db_concurrency.py"
     out = subprocess.run([sys.executable, str(script), "--processes", "4", "--seconds", "3"],
@@ -228,6 +231,7 @@ def test_checkpoints_are_written_at_the_first_evaluation_then_once_a_minute(
     assert [row[0] for row in evaluations(str(tmp_path / "x.db"), 1)] == [500, 1000, 1500, 2000]
 
 
+@pytest.mark.slow
 def test_sigkill_at_seeded_random_moments_then_resume_matches_a_straight_run(
     experiments: Experiments, db_url: str, tmp_path: Path
 ) -> None:

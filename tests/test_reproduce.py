@@ -15,6 +15,7 @@ from tests.conftest import runner
 
 
 
+@pytest.mark.slow
 def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path) -> None:
     args = ["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--workers", "2", "--out", str(tmp_path), "--db", db_url]
     first = runner.invoke(app, args)

@@ -92,6 +92,7 @@ def small_evaluations(tmp_path: Path) -> Path:
     return config
 
 
+@pytest.mark.slow
 def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_url: str, tmp_path: Path) -> None:
     path = db_url.removeprefix("sqlite:///")
     config = small_evaluations(tmp_path)
@@ -113,6 +114,7 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
 
 
 @pytest.mark.parametrize("whom", ["command", "group"])
+@pytest.mark.slow
 def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(whom: str, db_url: str, tmp_path: Path) -> None:
     """SIGTERM to the command, or to its whole process group as a closed terminal sends it (the workers' fork
     server included, whose death once made the pool give its workers up for dead: the command returned while they
@@ -185,6 +187,7 @@ def test_a_job_trains_around_a_run_another_process_started_after_planning(experi
     (["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--settings", "paper", "--out", "plots"], 6),
     (["sweep", "lambda", "--values", "0,0.5,1", "--seeds", "2", "--steps", "1100", "--eval-every", "550"], 6),
 ])
+@pytest.mark.slow
 def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[str], runs: int, tmp_path: Path) -> None:
     db_url = f"sqlite:///{tmp_path}/r.db"
     config = small_evaluations(tmp_path)
@@ -203,6 +206,7 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
     assert query(path, "select count(*) from sweeps") == [(int(command[0] == "sweep"),)]
 
 
+@pytest.mark.slow
 def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
     code = ("import sys, time; from pathlib import Path; from ppdac_core.records.storage import Database; "
             "Path(sys.argv[2] + sys.argv[3]).touch(); "
@@ -235,6 +239,7 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
+@pytest.mark.slow
 def test_workers_of_a_sweep_killed_while_they_start_exit_too(db_url: str, tmp_path: Path) -> None:
     """The parent's id once came from the worker, which a parent dead before the worker's start read as init's.
 
