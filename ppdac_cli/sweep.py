@@ -41,7 +41,7 @@ from ppdac_core.records.report import summarize
 from ppdac_core.running.signals import StopRequest, stop_on_signals
 from ppdac_core.records.storage import Database, Run, Sweep, display_url
 from ppdac_core.running.resources import check_memory
-from ppdac_core.running.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs, sweep_progress
+from ppdac_core.running.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs
 
 
 class Backend(StrEnum):
@@ -125,7 +125,7 @@ def sweep(
     )
     if plan.jobs:
         failed = execute_plan(
-            plan, database, db, workers, backend, address, lambda: sweep_progress(database, plan.sweep_id), label,
+            plan, database, db, workers, backend, address, lambda: database.sweep_runs(plan.sweep_id), label,
             device, logs,
         )
         if failed:
@@ -253,7 +253,7 @@ def sweeps(db: DbOption = DEFAULT_DB) -> None:
     with user_errors():
         database = Database(db, create=False, readonly=True)
         rows = database.sweeps()
-        progress = {row.id: sweep_progress(database, row.id) for row in rows}
+        progress = {row.id: database.sweep_runs(row.id) for row in rows}
     table = listing(f"sweeps in {display_url(db)}")
     for column in ("id", "param", "env", "values", "seeds", "steps", "finished", "stopped", "created"):
         table.add_column(column, no_wrap=column in ("id", "seeds", "steps", "finished", "stopped"), overflow="fold")

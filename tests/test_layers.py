@@ -72,3 +72,22 @@ def test_an_upward_import_is_found_however_it_is_written() -> None:
         "ppdac_core.config.x (ppdac_core.config) imports ppdac_cli.main (ppdac_cli)",
         "ppdac_core.config.x (ppdac_core.config) imports ppdac_core.running (ppdac_core.running)",
     ]
+
+
+def sql_imports(source: str) -> set[str]:
+    """The SQLAlchemy modules `source` imports, other than its exceptions (which the CLI turns into one-line errors)."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return {name for name in names if name.split(".")[0] == "sqlalchemy" and name != "sqlalchemy.exc"}
+
+
+def test_only_the_records_layer_writes_queries() -> None:
+    """Running experiments and the CLI ask the run repository; SQL lives in one layer."""
+    outside = {name: sorted(sql_imports(path.read_text())) for name, path in modules().items()
+               if layer(name) != "ppdac_core.records"}
+    assert {name: found for name, found in outside.items() if found} == {}
+    assert sql_imports("from sqlalchemy import select\nimport sqlalchemy.exc") == {"sqlalchemy"}

@@ -18,7 +18,7 @@ from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
-from ppdac_core.running.sweep import find_or_create, pack, run_job
+from ppdac_core.running.sweep import pack, run_job
 from tests.conftest import REPO, runner
 
 
@@ -155,7 +155,7 @@ def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finishe
     with pytest.raises(RunsTaken):
         db.start_runs([a], exclusive=True)
     assert len(db.start_runs([a])) == 1  # not exclusive: `ppdac run` may repeat a run on purpose
-    sweep = find_or_create(db, Sweep(param="lambda", key="lam", algo="iac", env="coin2", values=[0.0], seeds=[1], steps=100))
+    sweep = db.sweep_id(Sweep(param="lambda", key="lam", algo="iac", env="coin2", values=[0.0], seeds=[1], steps=100))
     [in_sweep] = db.start_runs([dataclasses.replace(a, sweep_id=sweep)], exclusive=True)  # a sweep's runs are its own
     with pytest.raises(RunsTaken) as taken:
         db.start_runs([dataclasses.replace(a, sweep_id=sweep)], exclusive=True)

@@ -807,6 +807,35 @@ class Database:
         with self.session() as session:
             return list(session.scalars(select(Sweep).order_by(Sweep.id)))
 
+    def sweep_id(self, wanted: Sweep) -> int:
+        """The id of the recorded sweep (or grid) with `wanted`'s settings, values, seeds and axes; else `wanted`'s,
+        added now. Under the write lock: two processes planning one sweep at once find one row, not make two."""
+        with self.session() as session:
+            lock(session)
+            query = select(Sweep).where(
+                Sweep.param == wanted.param, Sweep.algo == wanted.algo, Sweep.env == wanted.env,
+                Sweep.steps == wanted.steps, Sweep.fingerprint == wanted.fingerprint,
+            )
+            for row in session.scalars(query):
+                if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
+                    return row.id
+            session.add(wanted)
+            session.commit()
+            return wanted.id
+
+    def sweep_runs(self, sweep_id: int) -> list[Run]:
+        """A sweep's runs, oldest attempt first."""
+        with self.session() as session:
+            return list(session.scalars(select(Run).where(Run.sweep_id == sweep_id).order_by(Run.id)))
+
+    def attempts(self, configs: Iterable[str], sweep_id: int | None = None) -> list[Run]:
+        """Every recorded run of these configurations (within the sweep, if one is named), the furthest first."""
+        with self.session() as session:
+            query = select(Run).where(Run.config.in_(set(configs)))
+            if sweep_id is not None:
+                query = query.where(Run.sweep_id == sweep_id)
+            return list(session.scalars(query.order_by(Run.steps_done.desc(), Run.id)))
+
     def check_writable(self) -> None:
         """Fail before training if the database cannot take a write: a read-only file, a write lock held too long,
         a damaged table.

@@ -21,7 +21,7 @@ from typing import Any
 
 from ppdac_core.config import PAPER, SWEEP_PARAMS, ConfigError, Experiments, RunConfig, parse_assignment
 from ppdac_core.records.storage import Database, Sweep
-from ppdac_core.running.sweep import Plan, find_or_create, plan_runs
+from ppdac_core.running.sweep import Plan, plan_runs
 
 GRID = "grid"
 """The name a grid goes by where a sweep has its parameter (`ppdac sweep grid`, the sweeps table)."""
@@ -138,7 +138,7 @@ def plan_grid(experiments: Experiments, db: Database, grid: GridConfig, workers:
     """Find or create the grid's sweep row and plan its unfinished runs (resuming checkpointed ones) for `workers`."""
     wanted = grid_configs(experiments, grid)
     first = wanted[0][1]
-    sweep_id = find_or_create(db, Sweep(
+    sweep_id = db.sweep_id(Sweep(
         param=GRID, key=GRID, algo=grid.algo, env=grid.env, values=[float(i) for i in range(len(grid.points))],
         seeds=list(range(1, grid.seeds + 1)), steps=first.train.steps,
         fingerprint=fingerprint(first, [key for key, _ in grid.axes]),

@@ -23,11 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sqlalchemy import select
 
 from ppdac_core.config import MOST_STACK, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
 from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.records.storage import CheckpointError, Database, Run, RunsTaken, Sweep, lock
+from ppdac_core.records.storage import CheckpointError, Database, RunsTaken, Sweep
 
 if TYPE_CHECKING:
     from ppdac_core.running.group import TrainResult
@@ -87,26 +86,10 @@ def fingerprint(config: RunConfig, key: str) -> str:
 
 def find_or_create_sweep(db: Database, sweep: SweepConfig, digest: str, algo: str = "ppdac") -> int:
     """The id of the sweep with exactly these settings and shared configuration, created if there is none yet."""
-    return find_or_create(db, Sweep(
+    return db.sweep_id(Sweep(
         param=sweep.param, key=sweep.key, algo=algo, env=sweep.env, values=list(sweep.values),
         seeds=list(range(1, sweep.seeds + 1)), steps=sweep.steps, fingerprint=digest,
     ))
-
-
-def find_or_create(db: Database, wanted: Sweep) -> int:
-    """The id of the recorded sweep (or grid) with `wanted`'s settings, values, seeds and axes; else `wanted`'s, added now."""
-    with db.session() as session:
-        lock(session)  # two processes planning the same sweep at once must find one row, not make two
-        query = select(Sweep).where(
-            Sweep.param == wanted.param, Sweep.algo == wanted.algo, Sweep.env == wanted.env,
-            Sweep.steps == wanted.steps, Sweep.fingerprint == wanted.fingerprint,
-        )
-        for row in session.scalars(query):
-            if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
-                return row.id
-        session.add(wanted)
-        session.commit()
-        return wanted.id
 
 
 def plan_sweep(
@@ -132,26 +115,22 @@ def plan_runs(
     wanted_texts = [config.to_json() for _, config in wanted]
     texts = set(wanted_texts)
     db.close_dead_runs()
-    with db.session() as session:
-        query = select(Run).where(Run.config.in_(texts))
-        if sweep_id is not None:
-            query = query.where(Run.sweep_id == sweep_id)
-        attempts = session.scalars(query.order_by(Run.steps_done.desc(), Run.id)).all()
-        finished = {r.config for r in attempts if r.status == "finished"}
-        live = {r.config for r in attempts if r.status == "running"}
-        covered = finished | live
-        resumes: list[Job] = []
-        for name in dict.fromkeys(r.checkpoint for r in attempts if r.checkpoint and r.config not in covered):
-            group = db.checkpoint_group(name)
-            if any(r.config not in texts or r.config in covered or r.status in ("running", "finished") for r in group):
-                continue
-            if not (db.checkpoint_dir / name).exists():
-                continue
-            resumes.append(Job(
-                configs=tuple(r.config for r in group), values=tuple(r.sweep_value or 0.0 for r in group),
-                resume=tuple(r.id for r in group), steps_done=min(r.steps_done for r in group),
-            ))
-            covered |= {r.config for r in group}
+    attempts = db.attempts(texts, sweep_id)
+    finished = {r.config for r in attempts if r.status == "finished"}
+    live = {r.config for r in attempts if r.status == "running"}
+    covered = finished | live
+    resumes: list[Job] = []
+    for name in dict.fromkeys(r.checkpoint for r in attempts if r.checkpoint and r.config not in covered):
+        group = db.checkpoint_group(name)
+        if any(r.config not in texts or r.config in covered or r.status in ("running", "finished") for r in group):
+            continue
+        if not (db.checkpoint_dir / name).exists():
+            continue
+        resumes.append(Job(
+            configs=tuple(r.config for r in group), values=tuple(r.sweep_value or 0.0 for r in group),
+            resume=tuple(r.id for r in group), steps_done=min(r.steps_done for r in group),
+        ))
+        covered |= {r.config for r in group}
     pending = [item for item, text in zip(wanted, wanted_texts, strict=True) if text not in covered]
     jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
     done = sum(1 for text in wanted_texts if text in finished)
@@ -362,9 +341,3 @@ def run_ray(
                 on_done(pending.pop(ref), ray.get(ref))
     finally:
         ray.shutdown()
-
-
-def sweep_progress(db: Database, sweep_id: int) -> Sequence[Run]:
-    """The sweep's runs, newest attempt last, for progress displays."""
-    with db.session() as session:
-        return session.scalars(select(Run).where(Run.sweep_id == sweep_id).order_by(Run.id)).all()
