@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ppdac_core.algos import register
 from ppdac_core.algos.base import ActorCritic, Metrics
-from ppdac_core.config import check, non_negative
+from ppdac_core.algos.learners import register
+from ppdac_core.config import AlgoSettings, check, non_negative
 from ppdac_core.maths.rollout import Rollout, sample_mean
 
 
 @dataclass(frozen=True)
-class TeamIACConfig:
+class TeamIACConfig(AlgoSettings):
     """How much of the other agents' reward each agent adds to its own (0: IAC)."""
 
     title = "Team IAC"

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from envs.coin import CoinGatheringVecEnv
-from ppdac_core.algos import ALGORITHMS
+from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.config import Experiments
 from ppdac_core.maths.rollout import Rollout
 from reference import random_rollout

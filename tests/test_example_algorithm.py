@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ppdac_core.algos import ALGORITHMS
+from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
 from ppdac_core.records.storage import Database
 from ppdac_core.running.trainer import Trainer

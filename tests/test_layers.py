@@ -18,7 +18,13 @@ LAYERS = {
 
 
 def layer(module: str) -> str | None:
-    """The layer a dotted module name belongs to (None for a module outside the project)."""
+    """The layer a dotted module name belongs to (None for a module outside the project).
+
+    An algorithm's settings (`ppdac_core/algos/NAME_settings.py`) are configuration, as is the torch-free
+    package that holds them: they sit beside the learner they describe, a layer below it.
+    """
+    if module == "ppdac_core.algos" or (module.startswith("ppdac_core.algos.") and module.endswith("_settings")):
+        return "ppdac_core.config"
     return next((name for name in LAYERS if module == name or module.startswith(f"{name}.")), None)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from ppdac_core.algos import ALGORITHMS
+from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import ConfigError, Experiments, RunConfig

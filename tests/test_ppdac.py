@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ppdac_core.algos import ALGORITHMS
+from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.algos.ppdac import PPDAC, preference_loss
 from ppdac_core.config import ConfigError, Experiments, RunConfig
 from ppdac_core.maths.rollout import Rollout

@@ -1,24 +1,6 @@
-"""The algorithm registry: a plain dict from name to class."""
+"""The algorithms, each one place: `NAME.py` its learner (losses and updates, on torch) and `NAME_settings.py`
+its own settings and the runs they refuse (configuration, free of torch). `learners` is the registry of
+learners; `ppdac_core.config.algorithms` is the one list of names and settings (docs/development.md).
 
-from __future__ import annotations
-
-from ppdac_core.algos.base import ActorCritic
-from ppdac_core.config import ALGO_CONFIGS
-from ppdac_core.algos.iac import IAC
-from ppdac_core.algos.ppdac import PPDAC
-from ppdac_core.algos.seac import SEAC
-
-ALGORITHMS: dict[str, type[ActorCritic]] = {cls.name: cls for cls in (IAC, SEAC, PPDAC)}
-assert set(ALGORITHMS) == set(ALGO_CONFIGS), "every algorithm of the configuration has a learner, and no other"
-
-
-def register(learner: type[ActorCritic], values: type) -> None:
-    """Make `learner` an algorithm under its `name`, with `values` (a frozen dataclass) as its own settings.
-
-    Call it before experiments.toml is loaded: loading gives every registered
-    algorithm its defaults and an `[algos.NAME]` table (docs/development.md).
-    """
-    if learner.name in ALGO_CONFIGS:
-        raise ValueError(f"an algorithm named {learner.name!r} exists already")
-    ALGO_CONFIGS[learner.name] = values
-    ALGORITHMS[learner.name] = learner
+Importing this package imports nothing else, so configuration can read the settings without torch.
+"""

@@ -1,6 +1,7 @@
-"""Typed, validated, frozen configuration: what a run is (`schema`), how a table becomes one (`build`), how
-it is stored and read back (`stored`), experiments.toml and its resolution into runs (`experiments`), and
-the PPDAC runs refused because they could never rank (`protocol`).
+"""Typed, validated, frozen configuration: what a run is (`schema`), the algorithms and their own settings
+(`algorithms`, whose classes live beside each learner in `ppdac_core/algos/`), how a table becomes one
+(`build`), how it is stored and read back (`stored`), and experiments.toml and its resolution into runs
+(`experiments`).
 
 Every value a run uses is resolved once, so a run's full configuration can be
 stored as JSON and re-created exactly. Validation happens at load time and
@@ -8,6 +9,7 @@ raises `ConfigError` with one line naming the file, the key and what is allowed.
 The names below are the package's interface; the rest of ppdac imports them from here.
 """
 
+from ppdac_core.config.algorithms import ALGO_CONFIGS, AlgoConfig
 from ppdac_core.config.build import build
 from ppdac_core.config.experiments import (
     SWEEP_PARAMS,
@@ -19,8 +21,10 @@ from ppdac_core.config.experiments import (
     load_experiments,
     parse_assignment,
 )
+from ppdac_core.algos.iac_settings import IACConfig
+from ppdac_core.algos.ppdac_settings import PPDACConfig
+from ppdac_core.algos.seac_settings import SEACConfig
 from ppdac_core.config.schema import (
-    ALGO_CONFIGS,
     ENV_KINDS,
     INT64,
     MOST_PROCESSES,
@@ -28,16 +32,13 @@ from ppdac_core.config.schema import (
     MOST_SEEDS,
     MOST_STACK,
     PAPER,
-    AlgoConfig,
+    AlgoSettings,
     CoinEnvConfig,
     ConfigError,
     EnvConfig,
     EnvPreset,
-    IACConfig,
     LBFEnvConfig,
     Lever,
-    PPDACConfig,
-    SEACConfig,
     TrainConfig,
     check,
     non_negative,
@@ -46,7 +47,7 @@ from ppdac_core.config.stored import ADDED_LATER, PER_RUN_PARAMS, RunConfig, gro
 
 __all__ = [
     "ADDED_LATER", "ALGO_CONFIGS", "ENV_KINDS", "INT64", "MOST_PROCESSES", "MOST_RUNS", "MOST_SEEDS", "MOST_STACK",
-    "PAPER", "PER_RUN_PARAMS", "SWEEP_PARAMS", "AlgoConfig", "CoinEnvConfig", "ConfigError", "EnvConfig", "EnvPreset",
+    "PAPER", "PER_RUN_PARAMS", "SWEEP_PARAMS", "AlgoConfig", "AlgoSettings", "CoinEnvConfig", "ConfigError", "EnvConfig", "EnvPreset",
     "Experiments", "IACConfig", "LBFEnvConfig", "Lever", "PPDACConfig", "RunConfig", "SEACConfig", "SettingRule",
     "SweepConfig", "TensorBoardConfig", "TrainConfig", "build", "check", "default_experiments_path", "group_key",
     "load_experiments", "non_negative", "parse_assignment",

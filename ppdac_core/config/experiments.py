@@ -14,14 +14,12 @@ from pathlib import Path
 from typing import Any
 
 from ppdac_core.config.build import convert, short, as_table, build
-from ppdac_core.config.protocol import check_protocol_can_run
+from ppdac_core.config.algorithms import ALGO_CONFIGS, AlgoConfig
 from ppdac_core.config.schema import (
-    ALGO_CONFIGS,
     ENV_KINDS,
     MOST_SEEDS,
     NAME_PATTERN,
     PAPER,
-    AlgoConfig,
     ConfigError,
     EnvPreset,
     TrainConfig,
@@ -135,13 +133,7 @@ class Experiments:
             params=build(ALGO_CONFIGS[algo], params, where),
             settings=settings,
         )
-        if algo == "ppdac" and config.env.agents < 2:
-            raise ConfigError(
-                f"{where}: ppdac on {env} with {config.env.agents} agent; allowed: an environment with >= 2 agents "
-                "(each agent ranks the others' trajectories)"
-            )
-        if algo == "ppdac":
-            check_protocol_can_run(config, where)
+        config.params.check_run(config.train, env, config.env.agents, where)
         return config
 
 

@@ -252,68 +252,14 @@ class TrainConfig:
         return self.num_envs * self.n_steps
 
 
-@dataclass(frozen=True)
-class IACConfig:
-    """IAC has nothing beyond the shared hyperparameters."""
+class AlgoSettings:
+    """What every algorithm's own settings offer the configuration: a plot title and a check of a whole run.
 
-    title: typing.ClassVar[str] = "IAC"
+    An algorithm's settings live beside its learner (`ppdac_core/algos/NAME_settings.py`). They are
+    configuration, free of torch, so the commands that only read never import it.
+    """
 
+    title: typing.ClassVar[str]
 
-@dataclass(frozen=True)
-class SEACConfig:
-    """SEAC's shared-experience weight (docs/algorithms.md)."""
-
-    title: typing.ClassVar[str] = "SEAC"
-
-    shared_coef: float = field(default=1.0, metadata=check(non_negative, "a number >= 0"))
-    """Weight of the losses on the other agents' experience."""
-    importance: Literal["ratio", "target"] = "ratio"
-    """Weight of agent k's sample in agent i's losses: `ratio` π_i(a|o) / π_k(a|o) (SEAC's), or `target`
-    π_i(a|o) alone (the authors' code never stored π_k's probability, so its denominator was 1)."""
-    shared_bootstrap: Literal["learner", "owner"] = "learner"
-    """Whose critic bootstraps agent k's n-step targets in agent i's losses: the learner i's, or the
-    owner k's (the authors' code computed them in k's buffer with k's values)."""
-
-
-@dataclass(frozen=True)
-class PPDACConfig:
-    """PPDAC's own hyperparameters (docs/algorithms.md)."""
-
-    title: typing.ClassVar[str] = "PPDAC"
-
-    lam: float = field(default=0.5, metadata=check(non_negative, "a number >= 0"))
-    """Cooperation factor λ weighting the cooperation advantage."""
-    zeta: float = field(default=0.0, metadata=check(zeta_value, f"0, or a number from {SMALLEST_ZETA:g} to 1"))
-    """Randomized-response probability ζ."""
-    rho: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
-    """Similarity threshold ρ below which two trajectories tie."""
-    trajectory_length: int = field(default=10, metadata=check(positive, "an integer >= 1"))
-    """Consecutive steps m of one env copy per trajectory."""
-    server_capacity: int = field(default=10_000, metadata=check(positive, "an integer >= 1"))
-    """Most recent environment steps whose ids the trajectory server keeps."""
-    pairs_per_update: int = field(default=32, metadata=check(positive, "an integer >= 1"))
-    """Disjoint trajectory pairs ranked per update."""
-    ensemble_size: int = field(default=3, metadata=check(positive, "an integer >= 1"))
-    """Reward estimators per agent."""
-    coop_critic_coef: float = field(default=0.25, metadata=check(non_negative, "a number >= 0"))
-    """Weight of the cooperation critic loss."""
-    delta: float = field(default=1e-6, metadata=check(lambda d: 0 < d < 1, "a number in (0, 1)"))
-    """δ of the tight ε(δ) the run records for its most-ranked trajectory (privacy accounting only)."""
-    max_epsilon: float = field(default=0.0, metadata=check(non_negative, "a number >= 0 (0: no budget)"))
-    """Privacy budget per trajectory: ε(δ) a trajectory may spend before the server retires it; 0: none."""
-    accountant: Literal["pld", "rdp", "basic"] = "pld"
-    """How the budget is charged: the tight PLD accountant, Rényi DP, or basic composition k·ε."""
-    estimate_rewards: Literal["at_update", "at_collection"] = "at_update"
-    """When r̂ of a rollout's steps is computed: after the update's estimator step, or with the
-    estimators the steps were collected under (the authors stored r̂ with each sample)."""
-    pairing: Literal["trajectories", "rows"] = "trajectories"
-    """`trajectories`: distinct trajectories of any copies are paired; `rows`: the server keeps rows
-    of m ids shared by every copy and pairs pairs_per_update / num_envs rows against as many, each
-    row over every copy, so a pair is one copy in two windows, and the row being overwritten can be
-    drawn (the authors' server)."""
-
-
-AlgoConfig = IACConfig | SEACConfig | PPDACConfig
-ALGO_CONFIGS: dict[str, type] = {"iac": IACConfig, "seac": SEACConfig, "ppdac": PPDACConfig}
-"""Every algorithm's name, its own values and the name plots give it: the one list of algorithms
-(`ppdac_core.algos.ALGORITHMS` holds a learner under each name; `ppdac_core.algos.register` adds one)."""
+    def check_run(self, train: TrainConfig, env_name: str, agents: int, where: str) -> None:
+        """Refuse, with a ConfigError naming `where`, a run these settings could never train as they claim."""

@@ -14,12 +14,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from ppdac_core.config.build import convert, short, as_table, build
+from ppdac_core.config.algorithms import ALGO_CONFIGS, AlgoConfig
 from ppdac_core.config.schema import (
-    ALGO_CONFIGS,
     ENV_KINDS,
     NAME_PATTERN,
     PAPER,
-    AlgoConfig,
     ConfigError,
     EnvConfig,
     TrainConfig,

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from envs import VecEnv, make_vec_env
-from ppdac_core.algos import ALGORITHMS
+from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, gumbel
 from ppdac_core.config import ConfigError, RunConfig, TrainConfig, group_key
 from ppdac_core.maths import rng
