@@ -70,7 +70,10 @@ def listing(title: str) -> Table:
 
 
 def check_device(name: str) -> None:
-    """Fail now on a `--device` this machine lacks. It loads torch, as the training that follows will."""
+    """Fail now on a `--device` this machine lacks. Any but the CPU loads torch to ask it; the CPU is always
+    there, so a sweep's command, whose workers train, starts without torch."""
+    if name == "cpu":
+        return
     from ppdac_core.running.trainer import resolve_device
 
     resolve_device(name)

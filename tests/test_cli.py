@@ -62,17 +62,6 @@ def test_bad_input_is_one_line_and_changes_nothing(args: list[str], expected: st
             assert raw.execute("select count(*) from runs").fetchone() == (0,)
 
 
-@pytest.mark.slow
-def test_bench_reports_training_and_evaluation_speed() -> None:
-    """One fresh process trains and evaluates; every figure the table shows is a measured, positive number."""
-    result = runner.invoke(app, ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--json"])
-    assert result.exit_code == 0, result.output
-    report = json.loads(result.output)
-    assert report["steps"] == 1500 and len(report["samples"]) == 1
-    for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
-        assert report[key] > 0, key
-
-
 PROBE = """
 import json, sys
 from typer.testing import CliRunner
@@ -88,9 +77,10 @@ print(json.dumps(loaded))
 
 @pytest.mark.slow
 def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path) -> None:
-    """Importing torch is most of a command's start-up; listing, plotting and accounting never need it.
+    """Importing torch is most of a command's start-up; listing, plotting and accounting never need it, nor does a
+    sweep's command, whose workers train (they fork from a server that has torch loaded).
 
-    The last command trains, which must load torch: the probe sees a loaded module.
+    The last command trains in-process, which must load torch: the probe sees a loaded module.
     """
     assert invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "500", "--db", db_url).exit_code == 0
     db = ["--db", db_url]
@@ -98,6 +88,7 @@ def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path
         ["--help"], ["envs"], ["privacy-eps", "--zeta", "0.4"], ["runs", *db], ["show", "1", *db], ["sweeps", *db],
         ["plot", "--out", str(tmp_path / "plots"), *db], ["export", "--out", str(tmp_path / "runs.csv"), *db],
         ["compare", "run=1", "run=1", *db],
+        ["sweep", "rho", "--values", "0", "--seeds", "1", "--steps", "1200", "--eval-every", "1200", "--workers", "1", *db],
         ["run", "--algo", "iac", "--env", "coin2", "--steps", "500", *db],
     ]
     done = subprocess.run([sys.executable, "-c", PROBE, json.dumps(commands)], capture_output=True, text=True)
@@ -108,7 +99,8 @@ def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path
 
 @pytest.mark.slow
 def test_bench_measures_under_the_named_settings() -> None:
-    """The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000: the count of
+    """One fresh process trains and evaluates, and every figure the table shows is a measured, positive number.
+    The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000: the count of
     updates shows that the measuring process trained under the settings asked for."""
     counts = {}
     for settings in ("paper", "authors"):
@@ -117,6 +109,9 @@ def test_bench_measures_under_the_named_settings() -> None:
         assert result.exit_code == 0, result.output
         report = json.loads(result.output)
         assert report["settings"] == settings
+        assert report["steps"] == 1500 and len(report["samples"]) == 1
+        for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
+            assert report[key] > 0, key
         counts[settings] = report["updates"]
     assert counts == {"paper": 6, "authors": 74}
     refused = runner.invoke(app, ["bench", "--settings", "nope", "--steps", "1500"])
