@@ -147,8 +147,13 @@ def test_a_budgeted_run_records_what_it_retired_and_stacks_with_no_other(
 
 
 def test_a_budget_that_allows_no_answer_is_refused(experiments: Experiments) -> None:
+    """By the run's own accountant: with a large δ one answer fits the tight budget but not basic composition's."""
     with pytest.raises(ConfigError, match="max_epsilon = 1 allows no answer; allowed: max_epsilon >= 1.705"):
         experiments.resolve("ppdac", "coin2", {"zeta": 0.4, "max_epsilon": 1.0})
+    at_half = {"zeta": 0.4, "max_epsilon": 1.0, "delta": 0.5}  # ε(0.5) of one answer is 0.56 tight, 1.70 basic
+    assert experiments.resolve("ppdac", "coin2", at_half).params.max_epsilon == 1.0
+    with pytest.raises(ConfigError, match="allowed: max_epsilon >= 1.705, the ε of one answer at zeta = 0.4 .basic"):
+        experiments.resolve("ppdac", "coin2", {**at_half, "accountant": "basic"})
 
 
 def test_privacy_spent_reads_the_recorded_tight_epsilon() -> None:

@@ -1011,3 +1011,10 @@ def test_lever_draw_above_a_distribution_that_sums_just_below_one_does_not_crash
 def test_an_effect_of_probability_zero_is_never_drawn(tmp_dir: Path) -> None:
     env = pull_with_draw_above_the_sum(tmp_dir, "[0.9999991, 0, 0, 0]")
     assert env.state.coin[0, 0], "the only effect with probability > 0 is spawn coin, and a cell is free"
+
+
+def test_ppdac_with_one_agent_is_refused_with_the_reason(experiments: Experiments) -> None:
+    expected = (r"ppdac on coin1_selfish with 1 agent; allowed: an environment with >= 2 agents "
+                r"\(each agent ranks the others' trajectories\)$")
+    with pytest.raises(ConfigError, match=expected):
+        experiments.resolve("ppdac", "coin1_selfish", {})
