@@ -1018,3 +1018,28 @@ def test_ppdac_with_one_agent_is_refused_with_the_reason(experiments: Experiment
                 r"\(each agent ranks the others' trajectories\)$")
     with pytest.raises(ConfigError, match=expected):
         experiments.resolve("ppdac", "coin1_selfish", {})
+
+
+@pytest.mark.parametrize(("values", "message"), [
+    ({"server_capacity": 160, "pairs_per_update": 8}, None),
+    ({"server_capacity": 160, "pairs_per_update": 9},
+     "with trajectory_length = 10, server_capacity = 160 and num_envs = 4 the server holds 16 trajectories, and "
+     "pairs_per_update = 9 needs 18; allowed: server_capacity >= 200, or pairs_per_update <= 8"),
+    ({"steps": 1000, "pairs_per_update": 50}, None),
+    ({"steps": 1000, "pairs_per_update": 51},
+     "steps = 1000 gives each of 4 copies 250 steps, 100 trajectories of 10, and pairs_per_update = 51 needs 102; "
+     "allowed: steps >= 1040"),
+    ({"zeta": 0.0, "max_epsilon": 1.0}, "max_epsilon = 1 allows no answer; allowed: zeta > 0, or max_epsilon = 0 (no budget)"),
+    ({"zeta": 0.4, "max_epsilon": 1.0, "delta": 0.3},
+     "max_epsilon = 1 allows no answer; allowed: max_epsilon >= 1.179, the ε of one answer at zeta = 0.4 (pld accountant)"),
+])
+def test_ppdac_runs_that_could_never_rank_are_refused_at_the_exact_boundary(
+    experiments: Experiments, values: dict[str, float], message: str | None
+) -> None:
+    """A trajectory pair is two distinct trajectories: the server must hold, and the run collect, 2 x pairs_per_update;
+    the budget's smallest ε is one answer's at the run's own δ."""
+    if message is None:
+        assert experiments.resolve("ppdac", "coin2", values).params.pairs_per_update == values["pairs_per_update"]
+    else:
+        with pytest.raises(ConfigError, match=f"^command line: ppdac would never rank: {re.escape(message)}$"):
+            experiments.resolve("ppdac", "coin2", values)

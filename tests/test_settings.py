@@ -304,8 +304,10 @@ def test_paper_cannot_be_redefined(tmp_path: Path) -> None:
 def test_rows_pairing_needs_pairs_of_every_copy_and_no_budget(experiments: Experiments) -> None:
     with pytest.raises(ConfigError, match="pairs_per_update = 30 cannot be met; allowed: a multiple of num_envs = 4"):
         experiments.resolve("ppdac", "coin2", {"pairing": "rows", "pairs_per_update": 30})
-    with pytest.raises(ConfigError, match="the rows server keeps no budget"):
-        experiments.resolve("ppdac", "coin2", {"pairing": "rows", "zeta": 0.4, "max_epsilon": 50.0})
+    expected = ('pairing = "rows" with max_epsilon = 0.5: the rows server keeps no budget; '
+                'allowed: max_epsilon = 0, or pairing = "trajectories"$')
+    with pytest.raises(ConfigError, match=expected):
+        experiments.resolve("ppdac", "coin2", {"pairing": "rows", "zeta": 0.4, "max_epsilon": 0.5})
 
 
 def test_a_bad_value_in_a_rule_names_the_settings_it_came_from(tmp_path: Path, db_url: str) -> None:
