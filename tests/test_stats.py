@@ -8,14 +8,17 @@ import numpy as np
 import pytest
 from scipy import stats as sp
 
+from ppdac_core.maths import stats
 from ppdac_core.records.report import Group, ReportError, curve, seed_scores, summarize
 from ppdac_core.maths.stats import (
     BOOTSTRAP_SEED,
+    DRAWN_SPLITS,
     RESAMPLES,
     T_975,
     Estimator,
     compare,
     iqm,
+    permutation_p_value,
     probability_of_improvement,
     profile,
     t_interval,
@@ -103,6 +106,29 @@ def test_compare_gives_each_side_the_difference_and_p_improvement_as_scipy_does(
         (np.array(a), np.array(b)), lambda x, y, axis: iqm(x, axis) - iqm(y, axis)))
     assert result.improvement[0] == pytest.approx(9 / 12)  # the seed at 0 loses to all three of B
     assert result.improvement[1:] == pytest.approx(scipy_bounds((np.array(a), np.array(b)), probability_of_improvement))
+
+
+def test_the_permutation_p_value_counts_the_splits_of_the_pooled_seeds() -> None:
+    """Hand-counted: pooled 3, 5, 1, 4 rank 2, 4, 1, 3; A = {3, 5} has rank sum 6, and of the 6 two-seed sides
+    {1,2} 3, {1,3} 4, {1,4} 5, {2,3} 5, {2,4} 6, {3,4} 7, two reach 6."""
+    assert permutation_p_value(np.array([3.0, 5.0]), np.array([1.0, 4.0])) == (pytest.approx(2 / 6), 6, True)
+    apart = compare([10.0, 11.0, 12.0], [1.0, 2.0, 3.0], Estimator())
+    assert (apart.p_value, apart.splits, apart.exact) == (pytest.approx(1 / 20), 20, True)  # the least 3 vs 3 allow
+    assert compare([1.0, 2.0, 3.0], [10.0, 11.0, 12.0], Estimator()).p_value == 1.0
+    assert compare([1.0, 1.0], [1.0, 1.0], Estimator()).p_value == 1.0  # ties: every split is as extreme
+    assert permutation_p_value(np.array([2.0, 1.0]), np.array([1.0, 0.0]))[0] == pytest.approx(2 / 6)  # mid-ranks
+    drawn = permutation_p_value(np.arange(12.0, 24.0), np.arange(12.0))  # C(24, 12) > MOST_SPLITS: sampled
+    assert drawn[1:] == (DRAWN_SPLITS, False) and drawn[0] < 1e-4  # exactly 1 / C(24, 12) = 3.7e-7
+
+
+
+def test_a_sampled_permutation_p_value_is_near_the_exact_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    a, b = np.array([3.0, 5.0, 8.0, 2.0, 9.0]), np.array([1.0, 4.0, 6.0, 0.5, 7.5])
+    exact, splits, is_exact = permutation_p_value(a, b)
+    assert (splits, is_exact) == (252, True) and 0.1 < exact < 0.5
+    monkeypatch.setattr(stats, "MOST_SPLITS", 100)
+    drawn, splits, is_exact = permutation_p_value(a, b)
+    assert (splits, is_exact) == (DRAWN_SPLITS, False) and drawn == pytest.approx(exact, abs=0.005)
 
 
 def test_compare_with_t_uses_welchs_interval_for_the_difference() -> None:

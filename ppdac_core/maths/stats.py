@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from itertools import combinations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -39,6 +40,10 @@ CURVE_RESAMPLES = 2_000
 """Bootstrap resamples at each step of a curve: a band drawn at a thousand steps needs less, and costs 5 times less."""
 BOOTSTRAP_SEED = 0
 """Fixed, so that a table or figure drawn twice from the same runs is the same."""
+MOST_SPLITS = 200_000
+"""Splits of the pooled seeds a permutation test enumerates (10 seeds against 10 have 184,756)."""
+DRAWN_SPLITS = 100_000
+"""Splits it draws where there are more: the p-value is then within about 0.003 of the exact one."""
 
 STATS = ("mean", "median", "iqm")
 INTERVALS = ("t", "bootstrap", "bca")
@@ -175,6 +180,11 @@ class Comparison:
     """Statistic of A minus statistic of B, with a bootstrap interval (Welch's t-interval for the mean with t)."""
     improvement: tuple[float, float, float]
     """P(A > B) with its percentile bootstrap interval (rliable's choice, whatever the sides' interval)."""
+    p_value: float
+    """One-sided permutation p-value of P(A > B) (`permutation_p_value`)."""
+    splits: int
+    """How many splits of the pooled seeds the p-value counts over: all of them when `exact`, else a sample."""
+    exact: bool
 
 
 def compare(a: Sequence[float], b: Sequence[float], estimator: Estimator) -> Comparison:
@@ -200,9 +210,35 @@ def compare(a: Sequence[float], b: Sequence[float], estimator: Estimator) -> Com
 
             diff_bounds = _bounds(bootstrap((xa, xb), difference_of, estimator.interval))
         poi_bounds = _bounds(bootstrap((xa, xb), probability_of_improvement, "bootstrap"))
+    p_value, splits, exact = permutation_p_value(xa, xb)
     return Comparison(
-        sides[0], sides[1], (difference, *diff_bounds), (improvement, *poi_bounds)  # type: ignore[arg-type]
+        sides[0], sides[1], (difference, *diff_bounds), (improvement, *poi_bounds),  # type: ignore[arg-type]
+        p_value, splits, exact,
     )
+
+
+def permutation_p_value(a: np.ndarray, b: np.ndarray) -> tuple[float, int, bool]:
+    """How likely a P(A > B) at least this large is when the seeds' side does not matter: the share of the ways
+    of splitting the pooled scores into sides of len(a) and len(b) whose P(A > B) is at least the observed one.
+
+    Exact over every split up to MOST_SPLITS of them (3 seeds against 3 have 20, so p is never below 0.05);
+    beyond, over DRAWN_SPLITS drawn with a fixed seed. P(A > B) of a split is its Mann-Whitney U / (n m),
+    with ties counting half, i.e. A's sum of mid-ranks less n(n+1)/2: splits are compared by that rank sum.
+    Returns the p-value, the number of splits and whether they were all of them.
+    """
+    n, pooled = len(a), np.concatenate([a, b])
+    ranks = _scipy_stats().rankdata(pooled)
+    observed = ranks[:n].sum()
+    total = math.comb(len(pooled), n)
+    if total <= MOST_SPLITS:
+        chosen = np.fromiter((i for split in combinations(range(len(pooled)), n) for i in split), dtype=np.intp,
+                             count=total * n).reshape(total, n)
+    else:
+        draws = np.random.default_rng(BOOTSTRAP_SEED).random((DRAWN_SPLITS, len(pooled)))
+        chosen = np.argsort(draws, axis=1)[:, :n]
+    sums = ranks[chosen].sum(axis=1)
+    at_least = np.count_nonzero(sums >= observed - 1e-9 * max(1.0, abs(observed)))
+    return float(at_least / len(sums)), len(sums), total <= MOST_SPLITS
 
 
 def _bounds(bounds: tuple[np.ndarray, np.ndarray]) -> tuple[float, float]:
