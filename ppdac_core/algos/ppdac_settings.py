@@ -85,7 +85,7 @@ class PPDACConfig(AlgoSettings):
             )
             raise ConfigError(f"{where}: ppdac would never rank: max_epsilon = {self.max_epsilon:g} allows no answer; "
                               f"allowed: {allowed}")
-        held = window_steps(copies, self.server_capacity, m, self.pairing == "rows") // m * copies
+        held = window_steps(copies, self.server_capacity, m) // m * copies  # whole trajectories: rows or not
         if held < needed:
             raise ConfigError(
                 f"{where}: ppdac would never rank: with trajectory_length = {m}, server_capacity = {self.server_capacity} "
