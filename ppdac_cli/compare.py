@@ -19,7 +19,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail
 from ppdac_cli.plot import EnvOption, select_runs
-from ppdac_cli.statistics import IntervalOption, StatOption, estimator, span
+from ppdac_cli.statistics import IntervalOption, StatOption, estimator, interval_cell, span
 from ppdac_core.records.report import LAST_EVALUATIONS, METRICS, Group, seed_scores, settings
 from ppdac_core.maths.stats import Comparison, Estimator, compare as compare_scores
 
@@ -143,12 +143,12 @@ def comparison_table(
     what = "each seed's average return over training"
     if metric == "final":
         what = f"the mean of each seed's last {LAST_EVALUATIONS} evaluations"
-    table = Table(title=f"{est.name} over seeds of {what}, {est.band}")
-    for column in ("side", "curve", "seeds", est.name, "95% interval", "per seed"):
+    table = Table(title=f"{est.name} over seeds of {what}, {est.band_for(min(len(v) for v in scores))}")
+    for column in ("side", "curve", "seeds", est.name, "interval", "per seed"):
         table.add_column(column, justify="left" if column in ("side", "curve") else "right")
     for name, side, values, stat in zip("AB", sides, scores, (result.a, result.b), strict=True):
         per_seed = " ".join(f"{v:.2f}" for v in values)
-        table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", span(*stat[1:]), per_seed)
+        table.add_row(name, side.label, str(len(values)), f"{stat[0]:.2f}", interval_cell(est, *stat[1:], len(values)), per_seed)
     return table
 
 

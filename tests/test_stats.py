@@ -66,10 +66,24 @@ def test_bootstrap_bounds_are_scipys(stat: str, method: str) -> None:
 
 
 def test_each_column_is_its_own_sample() -> None:
-    values = np.array([[0.0, 5.0], [30.0, 5.0], [31.0, 6.0]])
+    values = np.array([[0.0, 5.0], [30.0, 5.0], [31.0, 6.0], [12.0, 7.0], [16.0, 2.0]])
     center, low, high = Estimator("iqm", "bootstrap")(values)
     for j in range(2):
         assert (low[j], high[j]) == pytest.approx(scipy_bounds((values[:, j],), iqm))
+
+
+def test_a_bootstrap_of_fewer_than_five_seeds_is_said_to_be_their_range() -> None:
+    """With 3 seeds every resample of a single seed has probability 1/27 > 2.5%: the percentile bounds are the lowest
+    and highest seed, so the range is given, and named, for what it is; the t interval is unaffected."""
+    four = column([1.0, 9.0, 4.0, 6.0])
+    for estimator in (Estimator("iqm", "bootstrap"), Estimator("mean", "bca")):
+        assert [float(v[0]) for v in estimator(four)[1:]] == [1.0, 9.0]
+        assert estimator.interval_for(4) == "range" and estimator.interval_for(5) == estimator.interval
+        assert estimator.band_for(4).startswith("seed range where fewer than 5 seeds, else 95% ")
+        assert estimator.band_for(5) == estimator.band
+    assert Estimator().interval_for(3) == "t" and Estimator().band_for(3) == "95% Student-t interval"
+    mean, half = t_interval([1.0, 9.0, 4.0, 6.0])
+    assert float(Estimator()(four)[1][0]) == pytest.approx(mean - half) and mean - half < 1.0
 
 
 @pytest.mark.parametrize("estimator", [Estimator(), Estimator("iqm", "bootstrap"), Estimator("median", "bca")])
@@ -161,11 +175,13 @@ def test_an_estimator_takes_seeds_by_points_with_at_least_one_seed(values: np.nd
 
 
 def test_profile_is_the_fraction_above_each_threshold_with_scipys_band() -> None:
-    scores = [0.0, 10.0, 10.0, 20.0]
-    fraction, low, high = profile(scores, [-1.0, 5.0, 10.0, 25.0])
-    assert fraction.tolist() == [1.0, 0.75, 0.25, 0.0]  # a score at the threshold is not above it
+    scores = [0.0, 10.0, 10.0, 20.0, 30.0]
+    fraction, low, high = profile(scores, [-1.0, 5.0, 10.0, 35.0])
+    assert fraction.tolist() == [1.0, 0.8, 0.4, 0.0]  # a score at the threshold is not above it
     assert (low[0], high[0], low[3], high[3]) == (1.0, 1.0, 0.0, 0.0)
-    assert (low[1], high[1]) == pytest.approx(scipy_bounds((np.array([0.0, 1.0, 1.0, 1.0]),), np.mean))
+    assert (low[1], high[1]) == pytest.approx(scipy_bounds((np.array([0.0, 1.0, 1.0, 1.0, 1.0]),), np.mean))
+    few = profile(scores[:4], [5.0])  # four runs: the band is their range
+    assert [float(v[0]) for v in few] == [0.75, 0.0, 1.0]
 
 
 def test_auc_is_the_average_return_over_the_steps_and_final_the_last_evaluations() -> None:

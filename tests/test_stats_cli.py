@@ -51,10 +51,11 @@ def test_plot_iqm_with_seed_lines_and_profile(url: str, tmp_path: Path) -> None:
     ]
     with (tmp_path / "coin2-summary.csv").open(encoding="utf-8") as f:
         rows = {r["algo"]: r for r in csv.DictReader(f)}
-    assert rows["ppdac"]["interval"] == "bootstrap"
+    assert rows["ppdac"]["interval"] == "range"  # 4 seeds: a bootstrap's bounds would be the seed range in all but name
     # Each seed's last 20 evaluations alternate value and value + 1, starting at + 1: mean value + 0.5.
     scores = np.array(FINAL["ppdac"]) + 0.5
     center, low, high = Estimator("iqm", "bootstrap")(scores[:, None])
+    assert (low[0], high[0]) == (scores.min(), scores.max())
     assert float(rows["ppdac"]["iqm"]) == pytest.approx(iqm(scores)) == pytest.approx(center[0])
     assert (float(rows["ppdac"]["ci_low"]), float(rows["ppdac"]["ci_high"])) == pytest.approx((low[0], high[0]))
     assert (tmp_path / "coin2-profile.png").stat().st_size > 20_000

@@ -40,6 +40,10 @@ CURVE_RESAMPLES = 2_000
 """Bootstrap resamples at each step of a curve: a band drawn at a thousand steps needs less, and costs 5 times less."""
 BOOTSTRAP_SEED = 0
 """Fixed, so that a table or figure drawn twice from the same runs is the same."""
+FEWEST_BOOTSTRAP_SEEDS = 5
+"""Below this a bootstrap's "95%" interval is the seed range in all but name (3 seeds: every resample of one seed
+has probability 1/27 > 2.5%, so the percentile bounds are the lowest and highest seed), so the range is reported
+as what it is."""
 MOST_SPLITS = 200_000
 """Splits of the pooled seeds a permutation test enumerates (10 seeds against 10 have 184,756)."""
 DRAWN_SPLITS = 100_000
@@ -124,12 +128,27 @@ class Estimator:
         """How the interval is named in titles: "95% Student-t interval"."""
         return f"{CONFIDENCE:.0%} {INTERVAL_NAMES[self.interval]}"
 
+    def range_only(self, seeds: int) -> bool:
+        """Whether `seeds` are too few for this interval, which then reports the seeds' range instead."""
+        return self.interval != "t" and seeds < FEWEST_BOOTSTRAP_SEEDS
+
+    def band_for(self, seeds: int) -> str:
+        """The interval's name where the fewest seeds of a figure or table are `seeds`."""
+        if self.range_only(seeds):
+            return f"seed range where fewer than {FEWEST_BOOTSTRAP_SEEDS} seeds, else {self.band}"
+        return self.band
+
+    def interval_for(self, seeds: int) -> str:
+        """The interval a row of `seeds` seeds has, as a CSV names it: t, bootstrap, bca, or range."""
+        return "range" if self.range_only(seeds) else self.interval
+
     def __call__(self, values: np.ndarray, resamples: int = RESAMPLES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Statistic, lower and upper bound of each column of a (seeds, points) array.
 
         One seed has nan bounds (nothing is known of the spread); a column
         whose seeds all agree has its value as both bounds (every resample,
-        and the t-interval, agree).
+        and the t-interval, agree). A bootstrap of fewer than
+        FEWEST_BOOTSTRAP_SEEDS seeds gives the lowest and highest seed.
         """
         values = np.asarray(values, dtype=float)
         if values.ndim != 2 or values.shape[0] == 0:
@@ -141,6 +160,8 @@ class Estimator:
         if self.interval == "t":
             half = t_quantile(values.shape[0] - 1) * values.std(axis=0, ddof=1) / math.sqrt(values.shape[0])
             return center, center - half, center + half
+        if self.range_only(values.shape[0]):
+            return center, values.min(axis=0), values.max(axis=0)
         same = np.all(values == values[:1], axis=0)
         low[same], high[same] = center[same], center[same]
         if not same.all():

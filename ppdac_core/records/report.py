@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ppdac_core.config import ALGO_CONFIGS, PAPER, ConfigError, RunConfig, load_experiments
-from ppdac_core.maths.stats import CURVE_RESAMPLES, Estimator, profile
+from ppdac_core.maths.stats import CURVE_RESAMPLES, FEWEST_BOOTSTRAP_SEEDS, Estimator, profile
 from ppdac_core.maths.stats import t_interval as t_interval, t_quantile as t_quantile  # re-exported: callers import them from here
 from ppdac_core.records.storage import Run
 
@@ -325,11 +325,20 @@ def _estimator(items: Sequence[Curve] | Sequence[Summary]) -> Estimator:
     return estimators.pop() if estimators else Estimator()
 
 
+def _seeds(item: Curve | Summary) -> int:
+    return len(item.group.runs)
+
+
+def _band(items: Sequence[Curve] | Sequence[Summary]) -> str:
+    """The interval's name for a figure of these rows: a seed range where the fewest seeds are too few to bootstrap."""
+    return _estimator(items).band_for(min((_seeds(item) for item in items), default=FEWEST_BOOTSTRAP_SEEDS))
+
+
 def write_curves_csv(curves: Sequence[Curve], path: Path) -> Path:
     """One row per curve and step: the statistic over seeds (a column named after it) and its 95% interval."""
     est = _estimator(curves)
     return _write_csv(path, (*CURVE_COLUMNS[:5], est.stat, "ci_low", "ci_high", "interval"), (
-        [c.group.label, c.group.algo, c.group.env, step, c.n_seeds, center, low, high, est.interval]
+        [c.group.label, c.group.algo, c.group.env, step, c.n_seeds, center, low, high, est.interval_for(c.n_seeds)]
         for c in curves
         for step, center, low, high in zip(c.steps, c.center, c.low, c.high, strict=True)
     ))
@@ -340,7 +349,7 @@ def write_summary_csv(summaries: Sequence[Summary], path: Path) -> Path:
     est = _estimator(summaries)
     return _write_csv(path, (*SUMMARY_COLUMNS[:7], est.stat, "ci_low", "ci_high", "interval"), (
         [s.group.label, s.group.algo, s.group.env, s.group.param or "", "" if s.group.value is None else s.group.value,
-         len(s.group.runs), s.last, s.center, s.low, s.high, est.interval]
+         len(s.group.runs), s.last, s.center, s.low, s.high, est.interval_for(len(s.group.runs))]
         for s in summaries
     ))
 
@@ -352,8 +361,7 @@ def render_curves(
     fig = _figure((8.0, 4.5))
     ax = fig.add_subplot()
     _draw_curves(ax, curves, seed_lines)
-    est = _estimator(curves)
-    ax.set_title(f"{env}: {est.name} over seeds, {est.band}")
+    ax.set_title(f"{env}: {_estimator(curves).name} over seeds, {_band(curves)}")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 
@@ -376,10 +384,10 @@ def render_sweep(
     last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
     est = _estimator(summaries)
     score.set_ylabel(f"{est.name} of each seed's last {last} evaluations")
-    score.set_title(f"final return, {est.band}")
+    score.set_title(f"final return, {_band(summaries)}")
     score.grid(alpha=0.3)
     _draw_curves(curves_ax, curves, seed_lines)
-    curves_ax.set_title(f"learning curves, shaded {_estimator(curves).band}")
+    curves_ax.set_title(f"learning curves, shaded {_band(curves)}")
     fig.suptitle(title)
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
@@ -415,7 +423,7 @@ def render_grid(
     est = _estimator(summaries)
     last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
     ax.set_ylabel(f"{est.name} of each seed's last {last} evaluations")
-    ax.set_title(f"{title}: final return over {symbol(key)}, {est.band}")
+    ax.set_title(f"{title}: final return over {symbol(key)}, {_band(summaries)}")
     ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
@@ -504,7 +512,7 @@ def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: It
                   f"(log scale)")
     ax.set_ylabel(f"final return (mean of last {LAST_EVALUATIONS} evaluations)")
     ax.set_title(f"privacy against utility: {summaries[0].group.env if summaries else ''}, "
-                 f"{summaries[0].estimator.name if summaries else ''}, {summaries[0].estimator.band if summaries else ''}")
+                 f"{summaries[0].estimator.name if summaries else ''}, {_band(summaries) if summaries else ''}")
     ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
