@@ -76,7 +76,7 @@ class PPDACConfig(AlgoSettings):
                 f"{where}: pairing = \"rows\" with max_epsilon = {self.max_epsilon:g}: the rows server keeps no budget; "
                 "allowed: max_epsilon = 0, or pairing = \"trajectories\""
             )
-        if self.max_epsilon > 0 and answers_within_budget(self) < 1:
+        if answers_within_budget(self) < 1:  # no budget (max_epsilon = 0) allows every answer
             from ppdac_core.maths.accounting import spent
 
             allowed = "zeta > 0, or max_epsilon = 0 (no budget)" if self.zeta == 0 else (
