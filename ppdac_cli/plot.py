@@ -72,7 +72,7 @@ def plot(
     db: DbOption = DEFAULT_DB,
     stat: StatOption = "mean",
     interval: IntervalOption = None,
-    seeds_lines: SeedLinesOption = False,
+    seeds_lines: SeedLinesOption = None,
     profile: Annotated[
         bool, typer.Option("--profile", help="Also draw each figure's performance profile (runs above each score).")
     ] = False,
@@ -125,7 +125,7 @@ def output_stem(out: Path, name: str, db: str) -> Path:
 
 def draw(
     selection: Selection, out: Path, formats: Sequence[str], db: str, est: Estimator = Estimator(),
-    seed_lines: bool = False, profile: bool = False,
+    seed_lines: bool | None = None, profile: bool = False,
 ) -> list[tuple[Path, str]]:
     """Write one selection's figures (and CSV, and a performance profile if asked) into `out`; (path, what) per file."""
     images = [f for f in formats if f != "csv"]

@@ -20,7 +20,8 @@ IntervalOption = Annotated[
         "--interval", help=f"95% interval: {', '.join(INTERVALS)} (default: t for the mean, else bootstrap)."
     ),
 ]
-SeedLinesOption = Annotated[bool, typer.Option("--seeds-lines", help="Draw each seed thinly under the aggregate.")]
+SeedLinesOption = Annotated[Optional[bool], typer.Option(
+    "--seeds-lines/--no-seeds-lines", help="Draw each seed thinly under the aggregate (default: when no curve has over 5 seeds).")]
 
 
 def estimator(stat: str, interval: str | None) -> Estimator:

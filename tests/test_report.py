@@ -169,3 +169,55 @@ def test_curves_of_two_games_of_one_env_say_which_game_each_is(experiments: Expe
     ]
     assert [g.label for g in group_runs(runs)] == ["PPDAC (ζ=0, bombs=block)", "IAC (bombs=penalty)"]
     assert [g.label for g in group_runs(runs[1:])] == ["PPDAC (ζ=0)"]
+
+
+@pytest.mark.parametrize(("env", "finals", "bounds"), [
+    ("lbf2", (0.95, 1.0, 0.6), (0.0, 1.0)),  # a share of the foods: at most 1
+    ("coin2", (0.0, 0.2, 0.0), (0.0, math.inf)),  # block: nothing pays less than 0
+    ("coin2_penalty", (0.0, 0.2, 0.0), (-math.inf, math.inf)),  # a bomb entered pays -0.5
+])
+def test_bands_stay_within_what_returns_can_be(
+    experiments: Experiments, env: str, finals: tuple[float, ...], bounds: tuple[float, float]
+) -> None:
+    runs = [Run(id=seed, algo="iac", env=env, seed=seed, status="finished",
+                config=experiments.resolve("iac", env, {"seed": seed}).to_json(),
+                evaluations=[Evaluation(step=step, mean_return=final) for step in (10, 20)])
+            for seed, final in enumerate(finals, 1)]
+    [group] = group_runs(runs)
+    assert group.bounds == bounds
+    mean, half = t_interval(finals)
+    expected = (max(mean - half, bounds[0]), min(mean + half, bounds[1]))
+    assert expected != (mean - half, mean + half) or bounds == (-math.inf, math.inf)
+    s, c = summarize(group), curve(group)
+    assert (s.low, s.high) == pytest.approx(expected) and (c.low[-1], c.high[-1]) == pytest.approx(expected)
+    assert s.center == c.center[-1] == pytest.approx(mean)
+
+
+@pytest.mark.parametrize(("seeds", "asked", "lines"), [(3, None, 2 * (1 + 3)), (6, None, 2), (6, True, 2 * (1 + 6)),
+                                                       (3, False, 2)])
+def test_each_seed_is_drawn_under_its_curve_by_default_up_to_five_seeds(seeds: int, asked: bool | None, lines: int) -> None:
+    from matplotlib.figure import Figure
+
+    from ppdac_core.records.report import _draw_curves
+
+    curves = [curve(Group(algo, "coin2", None, None, tuple(make_run(algo, {10: s, 20: s + 1.0}) for s in range(seeds))))
+              for algo in ("iac", "seac")]
+    ax = Figure().add_subplot()
+    _draw_curves(ax, curves, asked)
+    assert len(ax.get_lines()) == lines
+
+
+def test_a_figure_names_the_game_settings_budget_and_seeds_of_its_curves(experiments: Experiments) -> None:
+    from ppdac_core.records.report import facts
+
+    def group(algo: str, env: str, seeds: int, settings: str = "paper", steps: int = 10**7) -> Group:
+        runs = tuple(Run(id=seed, algo=algo, env=env, seed=seed, status="finished",
+                         config=experiments.resolve(algo, env, {"seed": seed, "steps": steps}, settings).to_json(),
+                         evaluations=[Evaluation(step=10, mean_return=0.5)]) for seed in range(1, seeds + 1))
+        return Group(algo, env, None, None, runs)
+
+    coin = [curve(group("iac", "coin2", 5, "authors")), curve(group("seac", "coin2", 3, "authors"))]
+    assert facts(coin) == "bombs block, authors settings, 10M steps per run, 3–5 seeds"
+    lbf = [summarize(group("iac", "lbf2", 3, "authors", 250_000)), summarize(group("iac", "lbf2", 3))]
+    assert facts(lbf) == "lbforaging 1.1.1/2.0.0 rules, authors/paper settings, 250k/10M steps per run, 3 seeds"
+    assert facts([curve(group("iac", "coin2_penalty", 1, steps=500))]) == "bombs penalty, paper settings, 500 steps per run, 1 seed"

@@ -6,6 +6,7 @@ value's bounds are stated once, beside the value.
 
 from __future__ import annotations
 
+import math
 import re
 import typing
 import warnings
@@ -119,6 +120,12 @@ class CoinEnvConfig:
         return 8 + self.width
 
     @property
+    def return_bounds(self) -> tuple[float, float]:
+        """The least and most total return an episode can score: coins pay +1, and only a bomb entered under
+        `penalty` pays less than nothing. Bands over seeds are drawn within these."""
+        return (0.0 if self.bombs == "block" else -math.inf), math.inf
+
+    @property
     def num_actions(self) -> int:
         return 4 + len(self.levers)
 
@@ -187,6 +194,12 @@ class LBFEnvConfig:
     def num_actions(self) -> int:
         """none, north, south, west, east, load."""
         return 6
+
+    @property
+    def return_bounds(self) -> tuple[float, float]:
+        """The least and most total return an episode can score: the foods' levels, normalised, share out at most
+        1 between the players, and only a failed load's `penalty` pays less than nothing."""
+        return (0.0 if self.penalty == 0 else -math.inf), 1.0
 
 
 EnvConfig = CoinEnvConfig | LBFEnvConfig

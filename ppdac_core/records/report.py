@@ -62,6 +62,8 @@ class Group:
     runs: tuple[Run, ...]
     differs: tuple[tuple[str, Any], ...] = ()
     """(name, value) of every setting in which this curve differs from the others of its algorithm."""
+    bounds: tuple[float, float] = (-math.inf, math.inf)
+    """The least and most total return the runs' environment allows (`return_bounds`): a band stays within."""
 
     @property
     def label(self) -> str:
@@ -94,6 +96,19 @@ def settings(run: Run) -> dict[str, Any]:
     except ConfigError:
         text = run.config
     return _flat(text)
+
+
+def _return_bounds(run: Run) -> tuple[float, float]:
+    """What the run's environment lets an episode's total return be; unbounded for a configuration that no longer parses."""
+    try:
+        return RunConfig.from_json(run.config).env.return_bounds
+    except ConfigError:
+        return -math.inf, math.inf
+
+
+def _within(bounds: tuple[float, float], low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An interval cut to what returns can be: a symmetric t band of seeds near 0 would reach below a return of 0."""
+    return np.clip(low, *bounds), np.clip(high, *bounds)
 
 
 def _full_json(config: RunConfig) -> str:
@@ -174,7 +189,7 @@ def group_runs(runs: Iterable[Run], sweep_params: Mapping[int, str] | None = Non
                 param, value = differs[0][0], float(differs[0][1])
             else:
                 param, value = None, None
-            groups.append(Group(algo, env, param, value, group, differs))
+            groups.append(Group(algo, env, param, value, group, differs, _return_bounds(first)))
 
     def sort_key(g: Group) -> tuple[Any, ...]:
         rank = order.index(g.algo) if g.algo in order else len(order)
@@ -252,6 +267,7 @@ def curve(group: Group, estimator: Estimator = MEAN_T) -> Curve:
     steps = sorted(set.intersection(*(set(r) for r in returns)))
     values = np.array([[r[step] for step in steps] for r in returns], dtype=float).reshape(len(returns), len(steps))
     center, low, high = estimator(values, CURVE_RESAMPLES) if steps else (np.zeros(0),) * 3
+    low, high = _within(group.bounds, low, high)
     return Curve(group, steps, center.tolist(), low.tolist(), high.tolist(), tuple(map(tuple, values.tolist())), estimator)
 
 
@@ -301,6 +317,7 @@ def summarize(group: Group, last: int = LAST_EVALUATIONS, estimator: Estimator =
     """Appendix B's score: each seed's mean of its last `last` evaluations, then the statistic over seeds."""
     per_seed = seed_scores(group, "final", last)
     center, low, high = (float(v[0]) for v in estimator(np.array(per_seed)[:, None]))
+    low, high = (float(v) for v in _within(group.bounds, np.array(low), np.array(high)))
     return Summary(group, center, low, high, min(last, max(len(run.evaluations) for run in group.runs)), per_seed, estimator)
 
 
@@ -355,20 +372,20 @@ def write_summary_csv(summaries: Sequence[Summary], path: Path) -> Path:
 
 
 def render_curves(
-    curves: Sequence[Curve], env: str, stem: Path, formats: Iterable[str] = ("png", "svg"), seed_lines: bool = False,
+    curves: Sequence[Curve], env: str, stem: Path, formats: Iterable[str] = ("png", "svg"), seed_lines: bool | None = None,
 ) -> list[Path]:
     """Draw one environment's learning curves with shaded 95% bands; returns the files written."""
     fig = _figure((8.0, 4.5))
     ax = fig.add_subplot()
     _draw_curves(ax, curves, seed_lines)
-    ax.set_title(f"{env}: {_estimator(curves).name} over seeds, {_band(curves)}")
+    ax.set_title(f"{env}: {_estimator(curves).name} over seeds, {_band(curves)}\n{facts(curves)}", fontsize="medium")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 
 
 def render_sweep(
     curves: Sequence[Curve], summaries: Sequence[Summary], param: str, title: str, stem: Path,
-    formats: Iterable[str] = ("png", "svg"), seed_lines: bool = False,
+    formats: Iterable[str] = ("png", "svg"), seed_lines: bool | None = None,
 ) -> list[Path]:
     """Draw a sweep over `param`: each value's final score with its 95% interval, next to each value's curves."""
     fig = _figure((12.0, 4.5))
@@ -376,7 +393,7 @@ def render_sweep(
     colours = _colours(len(summaries))
     for x, (s, colour) in enumerate(zip(summaries, colours, strict=True)):
         score.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=5, markersize=7, elinewidth=2)
-        if seed_lines:
+        if _show_seeds(seed_lines, summaries):
             _seed_points(score, x, s.per_seed, colour)
     score.set_xticks(range(len(summaries)), ["" if s.group.value is None else f"{s.group.value:g}" for s in summaries])
     score.set_xlim(-0.5, len(summaries) - 0.5)
@@ -388,14 +405,14 @@ def render_sweep(
     score.grid(alpha=0.3)
     _draw_curves(curves_ax, curves, seed_lines)
     curves_ax.set_title(f"learning curves, shaded {_band(curves)}")
-    fig.suptitle(title)
+    fig.suptitle(f"{title}\n{facts(summaries)}")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
 
 
 def render_grid(
     summaries: Sequence[Summary], points: Sequence[Mapping[str, Any]], key: str, title: str, stem: Path,
-    formats: Iterable[str] = ("png", "svg"), seed_lines: bool = False,
+    formats: Iterable[str] = ("png", "svg"), seed_lines: bool | None = None,
 ) -> list[Path]:
     """Draw a grid's final scores against one of its parameters, `key`: one line per combination of the others.
 
@@ -415,7 +432,7 @@ def render_grid(
         ax.plot(xs, [s.center for _, s in items], color=colour, linewidth=1.0, alpha=0.6, label=name)
         for x, (_, s) in zip(xs, items, strict=True):
             ax.errorbar([x], [s.center], yerr=_yerr(s), fmt="o", color=colour, capsize=4, markersize=6, elinewidth=1.6)
-            if seed_lines:
+            if _show_seeds(seed_lines, summaries):
                 _seed_points(ax, x, s.per_seed, colour)
     ax.set_xticks(range(len(values)), [_show(v) for v in values])
     ax.set_xlim(-0.5, len(values) - 0.5)
@@ -423,7 +440,7 @@ def render_grid(
     est = _estimator(summaries)
     last = max((s.last for s in summaries), default=LAST_EVALUATIONS)
     ax.set_ylabel(f"{est.name} of each seed's last {last} evaluations")
-    ax.set_title(f"{title}: final return over {symbol(key)}, {_band(summaries)}")
+    ax.set_title(f"{title}: final return over {symbol(key)}, {_band(summaries)}\n{facts(summaries)}", fontsize="medium")
     ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
@@ -458,6 +475,42 @@ def render_profile(
     ax.set_title(f"{title}: performance profile, shaded 95% percentile bootstrap")
     fig.legend(loc="outside right upper", frameon=False)
     return _save(fig, stem, formats)
+
+
+FACTS = (("env.bombs", "bombs {}"), ("env.rules", "lbforaging {} rules"), ("settings", "{} settings"))
+"""What a figure's runs were trained under that its title names: the game's rule, the named settings."""
+
+
+def _steps(n: float) -> str:
+    return f"{n / 1e6:g}M" if n >= 1e6 else f"{n / 1e3:g}k" if n >= 1e3 else f"{n:g}"
+
+
+def facts(items: Sequence[Curve] | Sequence[Summary]) -> str:
+    """The line under a figure's title: bomb rule or LBF rules, settings, budget and seeds of the curves drawn,
+    each value once (a figure of several says them all), so no figure is read for another game or budget."""
+    flats = [settings(item.group.runs[0]) for item in items]
+    parts = []
+    for key, form in FACTS:
+        values = list(dict.fromkeys(str(f[key]) for f in flats if key in f))
+        if values:
+            parts.append(form.format("/".join(values)))
+    budgets = sorted({int(f["train.steps"]) for f in flats if "train.steps" in f})
+    if budgets:
+        parts.append("/".join(_steps(b) for b in budgets) + " steps per run")
+    seeds = sorted({_seeds(item) for item in items})
+    if seeds:
+        parts.append(f"{seeds[0]}{f'–{seeds[-1]}' if len(seeds) > 1 else ''} seed{'s' if seeds[-1] > 1 else ''}")
+    return ", ".join(parts)
+
+
+SEEDS_SHOWN_UP_TO = 5
+"""Each seed is drawn (faintly) under its aggregate by default when no curve of a figure has more seeds than this:
+with so few, the seeds themselves say more than any band over them."""
+
+
+def _show_seeds(asked: bool | None, items: Sequence[Curve] | Sequence[Summary]) -> bool:
+    """`--seeds-lines`, or where it was not given, whether every curve has at most SEEDS_SHOWN_UP_TO seeds."""
+    return asked if asked is not None else all(_seeds(item) <= SEEDS_SHOWN_UP_TO for item in items)
 
 
 def _seed_points(ax: Axes, x: float, values: Sequence[float], colour: str) -> None:
@@ -532,9 +585,10 @@ def _colours(n: int) -> list[str]:
     return [OKABE_ITO[i % len(OKABE_ITO)] for i in range(n)]
 
 
-def _draw_curves(ax: Axes, curves: Sequence[Curve], seed_lines: bool = False) -> None:
+def _draw_curves(ax: Axes, curves: Sequence[Curve], seed_lines: bool | None = None) -> None:
     from matplotlib.ticker import EngFormatter
 
+    seed_lines = _show_seeds(seed_lines, curves)
     for c, colour in zip(curves, _colours(len(curves)), strict=True):
         steps = np.asarray(c.steps)
         if seed_lines:
