@@ -53,6 +53,8 @@ class _ReluChain(torch.autograd.Function):
 
     Saves each layer's input (the previous layer's relu output, which is zero
     exactly where relu's gradient is zero) and the weights; nothing else.
+    Equals autograd through plain `h @ W + b` and `relu` layers: tests/test_nets.py
+    `test_written_out_backward_equals_autograd_of_the_layers` and `..._passes_gradcheck`.
     """
 
     @staticmethod
@@ -118,7 +120,10 @@ same stacked or alone.
 
 
 class StackedMLP(nn.Module):
-    """G MLPs with ReLU hidden layers; every layer orthogonal with gain sqrt 2 and zero bias (docs/algorithms.md)."""
+    """G MLPs with ReLU hidden layers; every layer orthogonal with gain sqrt 2 and zero bias (docs/algorithms.md).
+
+    Equals G separate plain MLPs, member by member: tests/test_nets.py `test_stacked_mlp_matches_each_member_as_a_plain_mlp`.
+    """
 
     def __init__(
         self,
@@ -162,6 +167,7 @@ class StackedMLP(nn.Module):
         fraction of torch's; the views share memory with the parameters, so they
         always see the latest update. They are made once per parameter memory
         (making them cost more than the products). Not for an output activation or gradients.
+        Equals `forward` without gradients: tests/test_nets.py `test_numpy_forward_matches_torch_and_follows_updates`.
         Batches of TORCH_BATCH samples or more go through torch's bmm instead.
         """
         if x.shape[1] >= TORCH_BATCH:

@@ -90,7 +90,8 @@ class FlatParameters:
 class Adam:
     """Adam (Kingma and Ba) with bias correction, eps added outside the square root as torch does.
 
-    Each of `networks` is one flat buffer and is clipped on its own.
+    Each of `networks` is one flat buffer and is clipped on its own. Equals torch.optim.Adam on the separate
+    parameters, step for step: tests/test_optim.py `test_matches_torch_adam_over_several_steps`.
     """
 
     def __init__(

@@ -144,6 +144,7 @@ def broadcast_value_loss(
     (batch,), so the difference broadcasts to (batch, batch). Expanded,
     mean_j(w_j Y_j²) − 2 mean_j(w_j Y_j) mean_i(V_i) + mean_j(w_j) mean_i(V_i²),
     without the batch² matrix; each V_i is pulled towards the batch's mean target.
+    Equals the (batch, batch) form: tests/test_settings.py `test_broadcast_terms_equal_the_authors_batch_by_batch_forms`.
     """
     w = torch.ones_like(returns) if weights is None else weights
     return (
@@ -160,6 +161,7 @@ def broadcast_advantages(returns: torch.Tensor, values: torch.Tensor) -> torch.T
     and multiply log π_j along j; the mean over i of the normalised A_ij is
     (Y_j − mean Y) / s, with s² the unbiased variance of all batch² entries:
     n² (var Y + var V) / (n² − 1), population variances over the n samples.
+    Equals their batch² form: tests/test_settings.py `test_broadcast_terms_equal_the_authors_batch_by_batch_forms`.
     """
     y, v = over_samples(returns), over_samples(values)
     n2 = y.shape[-1] ** 2
