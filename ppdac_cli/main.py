@@ -14,7 +14,7 @@ import typer
 
 from ppdac_core import __version__
 
-from ppdac_cli import bench, compare, evaluate, inspect, plot, privacy, reproduce, run, sweep
+from ppdac_cli import bench, compare, evaluate, inspect, merge, plot, privacy, reproduce, run, sweep
 from ppdac_cli.common import guarded
 
 app = typer.Typer(
@@ -39,6 +39,7 @@ COMMANDS = {
     "reproduce": reproduce.reproduce,
     "compare": compare.compare,
     "delete": inspect.delete,
+    "merge": merge.merge,
     "eval": evaluate.eval_,
     "render": evaluate.render,
 }

@@ -14,7 +14,7 @@ import socket
 import sqlite3
 import time
 import uuid
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta, UTC
 from pathlib import Path
@@ -388,6 +388,22 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
 
 MIGRATE_ATTEMPTS = 10
 """Tries at creating or updating the schema: processes that open one new database at once race to create it."""
+
+MERGED_MARK = "merged:"
+"""Meta key prefix under which a database records each database merged into it (by that database's id)."""
+
+
+def _columns(model: type[Base], own: Iterable[str]) -> tuple[str, ...]:
+    """The columns of `model` a merge copies: all but those that are the receiving database's `own`."""
+    return tuple(c.key for c in model.__table__.columns if c.key not in set(own))
+
+
+RUN_COPIED = _columns(Run, ("id", "status", "sweep_id", "checkpoint", "member", "policy", "pid", "error"))
+"""A run's columns a merge copies; its id, sweep, checkpoint, policy file and process are the receiver's own."""
+EVALUATION_COPIED = _columns(Evaluation, ("id", "run_id"))
+PRIVACY_COPIED = _columns(PrivacyAccount, ("run_id",))
+POLICY_EVALUATION_COPIED = _columns(PolicyEvaluation, ("id", "run_id"))
+SWEEP_COPIED = _columns(Sweep, ("id",))
 
 IDS_PER_QUERY = 900
 """Run ids bound in one IN list: under SQLite's oldest limit of 999 variables a statement."""
@@ -835,6 +851,96 @@ class Database:
             if sweep_id is not None:
                 query = query.where(Run.sweep_id == sweep_id)
             return list(session.scalars(query.order_by(Run.steps_done.desc(), Run.id)))
+
+    def finished_runs(self) -> list[Run]:
+        """Every finished run with all that is recorded of it (evaluations, privacy accounts, policy evaluations
+        and its sweep), oldest first: what `ppdac merge` copies."""
+        query = select(Run).where(Run.status == "finished").order_by(Run.id).options(
+            selectinload(Run.evaluations), selectinload(Run.privacy), selectinload(Run.policy_evaluations),
+            selectinload(Run.sweep),
+        )
+        with self.session() as session:
+            found = list(session.scalars(query))
+        self._check_numbers(found)
+        return found
+
+    def unfinished_count(self) -> int:
+        """Runs not finished (running, failed, interrupted): a merge leaves them to finish where they ran."""
+        with self.session() as session:
+            return session.scalar(select(func.count()).select_from(Run).where(Run.status != "finished")) or 0
+
+    def merged_from(self, db_id: str) -> str | None:
+        """When the database of id `db_id` was merged into this one (`ppdac merge`), if it was."""
+        with self.session() as session:
+            row = session.get(Meta, MERGED_MARK + db_id)
+            return row.value if row is not None else None
+
+    def merge(
+        self, source_id: str, runs: Sequence[Run], write_files: Callable[[Mapping[int, int]], list[Path]]
+    ) -> dict[int, int]:
+        """Copy another database's finished `runs` (loaded with their evaluations, privacy accounts and policy
+        evaluations) into this one in one transaction, with their sweeps; returns source id -> new id.
+
+        Under the write lock it first refuses, writing nothing, a run whose configuration (seed included)
+        already finished here: a seed may count once. `write_files(ids)` writes the runs' files (their
+        policies under their new ids) after the rows have ids and before the commit; if anything fails, the
+        files it wrote are removed and nothing is committed, so the database is as it was. The source's id
+        is recorded, so it is never merged twice.
+        """
+        written: list[Path] = []
+        with self.session() as session:
+            lock(session)
+            if session.get(Meta, MERGED_MARK + source_id) is not None:
+                raise DatabaseError(f"database {source_id[:12]} was merged into {display_url(self.url)!r} already")
+            configs = {r.config: r for r in runs}
+            twice = session.scalars(select(Run).where(Run.config.in_(configs), Run.status == "finished")).first()
+            if twice is not None:
+                theirs = configs[twice.config]
+                raise DatabaseError(
+                    f"run {theirs.id} of database {source_id[:12]} and run {twice.id} of {display_url(self.url)!r} are "
+                    f"seed {twice.seed} of one {twice.algo} configuration on {twice.env}; a seed may count once: "
+                    "delete one of them first (ppdac delete)"
+                )
+            sweeps: dict[int, Sweep] = {}
+            copies: list[tuple[Run, Run]] = []
+            for run in runs:
+                sweep = None
+                if run.sweep is not None:
+                    sweep = sweeps.get(run.sweep.id) or self._same_sweep(session, run.sweep)
+                    sweeps[run.sweep.id] = sweep
+                copy = Run(**{c: getattr(run, c) for c in RUN_COPIED}, sweep=sweep, status="finished")
+                copy.evaluations = [Evaluation(**{c: getattr(e, c) for c in EVALUATION_COPIED}) for e in run.evaluations]
+                copy.privacy = [PrivacyAccount(**{c: getattr(a, c) for c in PRIVACY_COPIED}) for a in run.privacy]
+                copy.policy_evaluations = [PolicyEvaluation(**{c: getattr(e, c) for c in POLICY_EVALUATION_COPIED})
+                                           for e in run.policy_evaluations]
+                session.add(copy)
+                copies.append((run, copy))
+            session.merge(Meta(key=MERGED_MARK + source_id, value=utcnow().isoformat(" ", "seconds")))
+            session.flush()
+            ids = {run.id: copy.id for run, copy in copies}
+            try:
+                written = write_files(ids)
+                for run, copy in copies:
+                    copy.policy = f"{self.file_stem(copy.id)}-policy.pt" if run.policy else None
+                session.commit()
+            except BaseException:
+                for path in written:
+                    path.unlink(missing_ok=True)
+                raise
+        self.checkpoint_wal()
+        return ids
+
+    @staticmethod
+    def _same_sweep(session: Session, sweep: Sweep) -> Sweep:
+        """This database's sweep with `sweep`'s settings, values, seeds and axes; a new one if there is none."""
+        query = select(Sweep).where(
+            Sweep.param == sweep.param, Sweep.key == sweep.key, Sweep.algo == sweep.algo, Sweep.env == sweep.env,
+            Sweep.steps == sweep.steps, Sweep.fingerprint == sweep.fingerprint,
+        )
+        for row in session.scalars(query):
+            if list(row.values) == list(sweep.values) and list(row.seeds) == list(sweep.seeds) and row.axes == sweep.axes:
+                return row
+        return Sweep(**{c: getattr(sweep, c) for c in SWEEP_COPIED})
 
     def check_writable(self) -> None:
         """Fail before training if the database cannot take a write: a read-only file, a write lock held too long,

@@ -1,0 +1,33 @@
+"""`ppdac merge SRC... --into DST`: gather the finished runs that separate machines recorded into one database."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ppdac_cli.common import check_can_record, console, user_errors
+from ppdac_core.records.storage import display_url
+from ppdac_core.running.merge import merge as merge_databases
+
+
+def as_url(text: str) -> str:
+    """A database given as a SQLAlchemy URL, or as the path of an SQLite file."""
+    return text if "://" in text else f"sqlite:///{text}"
+
+
+def merge(
+    sources: Annotated[list[str], typer.Argument(metavar="SRC...", help="Databases to merge (URLs or SQLite files).")],
+    into: Annotated[str, typer.Option("--into", help="The database to merge into (URL or SQLite file; made if new).")],
+) -> None:
+    """Copy the finished runs of other databases, with everything recorded of them, into one; each source once."""
+    with user_errors():
+        results = merge_databases([as_url(s) for s in sources], as_url(into), check_can_record)
+    table = Table(title=f"merged into {display_url(as_url(into))}")
+    for column in ("source", "runs merged", "left unfinished", "note"):
+        table.add_column(column, justify="left" if column in ("source", "note") else "right")
+    for r in results:
+        note = f"merged before, on {r.before} UTC: skipped" if r.before else ("finish them there, then merge again" if r.left else "")
+        table.add_row(r.source, str(r.merged), str(r.left), note)
+    console.print(table)
