@@ -9,7 +9,6 @@ from rich.table import Table
 
 from ppdac_cli.common import check_can_record, console, user_errors
 from ppdac_core.records.storage import display_url
-from ppdac_core.running.merge import merge as merge_databases
 
 
 def as_url(text: str) -> str:
@@ -22,6 +21,8 @@ def merge(
     into: Annotated[str, typer.Option("--into", help="The database to merge into (URL or SQLite file; made if new).")],
 ) -> None:
     """Copy the finished runs of other databases, with everything recorded of them, into one; each source once."""
+    from ppdac_core.running.merge import merge as merge_databases  # policies are torch files: loaded only here
+
     with user_errors():
         results = merge_databases([as_url(s) for s in sources], as_url(into), check_can_record)
     table = Table(title=f"merged into {display_url(as_url(into))}")
