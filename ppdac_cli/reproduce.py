@@ -47,6 +47,8 @@ def reproduce(
         "--settings", help="paper (Table 1) or authors (the figures' runs); default: the one that matches the figure.")
     ] = None,
     steps: Annotated[Optional[int], typer.Option(help="Steps per run, instead of a named budget.")] = None,
+    algos: Annotated[Optional[str], typer.Option(
+        help="Only these algorithms' curves, e.g. iac,seac (Figure 3 panels; default: all).")] = None,
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = os.cpu_count() or 1,
     out: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("results/plots"),
     device: DeviceOption = "cpu",
@@ -60,7 +62,7 @@ def reproduce(
     est = estimator(stat, interval)
     with user_errors():
         experiments = load_experiments(config)
-        fig = figure(name)
+        fig = figure(name).only(algos)
         chosen = "given" if settings is not None else "the settings that match this figure; --settings to change"
         settings = settings or fig.settings
         if settings not in experiments.settings:

@@ -56,6 +56,21 @@ def test_fig3a_runs_every_variant_resumes_and_draws(db_url: str, tmp_path: Path)
     assert third.exit_code == 0, third.output
     with (tmp_path / "fig3a" / "coin2-summary.csv").open() as f:
         assert sorted(float(row["mean"]) for row in csv.DictReader(f)) == pytest.approx(sorted(m for _, m in finals))
+    baselines = runner.invoke(app, [*args, "--algos", "seac,iac"])  # only some curves of the panel
+    assert baselines.exit_code == 0 and "2/2 runs already finished" in " ".join(baselines.output.split())
+    with (tmp_path / "fig3a" / "coin2-summary.csv").open() as f:
+        assert sorted(row["algo"] for row in csv.DictReader(f)) == ["iac", "seac"]
+
+
+@pytest.mark.parametrize(("figure", "algos", "message"), [
+    ("fig3a", "iac,dqn", "--algos 'iac,dqn'; allowed: a comma-separated list of iac, seac, ppdac"),
+    ("fig3a", ",", "--algos ','; allowed: a comma-separated list"),
+    ("fig4-lambda", "iac", "--algos with fig4-lambda: it is a PPDAC sweep; allowed: --algos with a Figure 3 panel"),
+])
+def test_bad_algos_are_one_line_errors(figure: str, algos: str, message: str, db_url: str) -> None:
+    result = runner.invoke(app, ["reproduce", figure, "--algos", algos, "--steps", "1100", "--db", db_url])
+    assert result.exit_code == 2 and message in " ".join(result.output.split()), result.output
+    assert not Path(db_url.removeprefix("sqlite:///")).exists()
 
 
 def test_budgets_follow_spec(experiments: Experiments) -> None:

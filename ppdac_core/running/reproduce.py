@@ -40,13 +40,28 @@ class Figure:
     """Seeds per curve under named settings where the authors ran other than 3."""
     zetas: Mapping[str, tuple[float, ...]] = dataclasses.field(default_factory=dict)
     """PPDAC's ζ values under named settings where the authors ran other than ZETAS."""
+    algos: tuple[str, ...] | None = None
+    """Only these algorithms' curves (`--algos`); None: all of the panel's."""
 
     def default_seeds(self, settings: str) -> int:
         return self.seeds.get(settings, 3)
 
     def comparison(self, settings: str) -> tuple[tuple[str, Mapping[str, float]], ...]:
-        """The curves of a Figure-3 panel: IAC, SEAC and PPDAC at each ζ."""
-        return (("iac", {}), ("seac", {}), *(("ppdac", {"zeta": z}) for z in self.zetas.get(settings, ZETAS)))
+        """The curves of a Figure-3 panel: IAC, SEAC and PPDAC at each ζ (those of `algos` only, if it is set)."""
+        curves = (("iac", {}), ("seac", {}), *(("ppdac", {"zeta": z}) for z in self.zetas.get(settings, ZETAS)))
+        return tuple(c for c in curves if self.algos is None or c[0] in self.algos)
+
+    def only(self, algos: str | None) -> Figure:
+        """This panel restricted to the comma-separated `algos`; a ConfigError for a name it has no curve of."""
+        if algos is None:
+            return self
+        if self.sweep is not None:
+            raise ConfigError(f"--algos with {self.name}: it is a PPDAC sweep; allowed: --algos with a Figure 3 panel")
+        names = tuple(dict.fromkeys(a.strip() for a in algos.split(",")))
+        bad = [a for a in names if a not in ("iac", "seac", "ppdac")]
+        if bad or not names:
+            raise ConfigError(f"--algos {algos!r}; allowed: a comma-separated list of iac, seac, ppdac")
+        return dataclasses.replace(self, algos=names)
 
 
 AUTHORS = "authors"
