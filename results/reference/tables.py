@@ -1,0 +1,132 @@
+"""The result tables of REPRODUCTION.md, computed from the shipped database, so the document cannot drift from it.
+
+    python results/reference/tables.py            # print every table
+    python results/reference/tables.py --update   # rewrite them in REPRODUCTION.md, between their markers
+
+Each table sits in REPRODUCTION.md between `<!-- table NAME -->` and `<!-- end table -->`;
+tests/test_reproduction_tables.py holds every marked table to what this prints. A panel's
+runs are named by id, as results/reference/redraw.sh draws them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ppdac_core.maths.stats import Estimator, compare, t_interval
+from ppdac_core.records.report import Group, group_runs, seed_scores, summarize
+from ppdac_core.records.storage import Database
+
+REPO = Path(__file__).resolve().parents[2]
+DOCUMENT = REPO / "REPRODUCTION.md"
+PANELS = {
+    "fig3a": ((97, 108), (115, 120)),
+    "fig3a-penalty": ((1, 6), (19, 30)),
+    "fig3b": ((121, 138),),
+    "fig3b-penalty": ((79, 96),),
+    "fig3c": ((139, 156),),
+    "fig3d": ((157, 174),),
+    "fig3e": ((193, 210),),
+    "fig3f": ((175, 192),),
+}
+"""Each Figure 3 panel's runs in the shipped database, as id ranges."""
+SWEEPS = {"fig4-lambda": (1, "λ", True), "fig4-rho": (2, "ρ", False), "fig4-trajectory": (3, "m", False)}
+"""Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and whether each value is
+set against the first (λ = 0: no cooperation)."""
+CHECKPOINTS = (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000)
+"""The steps at which the along-the-way tables give each curve."""
+MARKER = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
+
+
+def _groups(db: Database, ranges: Sequence[tuple[int, int]]) -> list[Group]:
+    ids = [i for lo, hi in ranges for i in range(lo, hi + 1)]
+    return group_runs(db.runs(ids=ids))
+
+
+def _span(low: float, high: float) -> str:
+    return "—" if np.isnan(low) else f"{low:.2f} to {high:.2f}"
+
+
+def summary(groups: Sequence[Group], first: str = "curve", baseline: Group | None = None, name: str = "IAC") -> str:
+    """Each curve's final score (mean of each seed's last 20 evaluations): the mean with its t interval, the IQM
+    with the seeds' range, and, against `baseline`, P(curve > baseline) with its exact one-sided permutation
+    p-value. Rows are named by `first`: the curve's label, or the swept parameter's value."""
+    against = seed_scores(baseline) if baseline is not None else None
+    head = f"| {first} | seeds | final score (mean of last 20 evaluations) | 95% t interval | IQM | seed range |"
+    if against is not None:
+        head += f" P(> {name}) | permutation p |"
+    lines = [head + " per seed |", "|---" * head.count("|") + "|"]
+    for g in groups:
+        mean, iqm = summarize(g), summarize(g, estimator=Estimator("iqm", "bootstrap"))
+        scores = seed_scores(g)
+        row = (f"| {g.label if first == 'curve' else f'{g.value:g}'} | {len(scores)} | {mean.center:.2f} | "
+               f"{_span(mean.low, mean.high)} | {iqm.center:.2f} | {_span(iqm.low, iqm.high)} |")
+        if against is not None:
+            c = compare(scores, against, Estimator())
+            row += " — | — |" if g is baseline else f" {c.improvement[0]:.2f} | {c.p_value:.2f} |"
+        lines.append(row + f" {' / '.join(f'{v:.2f}' for v in scores)} |")
+    return "\n".join(lines) + "\n"
+
+
+def along(groups: Sequence[Group]) -> str:
+    """The mean over seeds ± the t interval's half-width at each checkpoint the runs reached."""
+    last = min(max(e.step for e in run.evaluations) for g in groups for run in g.runs)
+    steps = [s for s in CHECKPOINTS if s <= last]
+    lines = ["| steps | " + " | ".join(g.label for g in groups) + " |", "|---" * (len(groups) + 1) + "|"]
+    for step in steps:
+        cells = []
+        for g in groups:
+            values = [next(e.mean_return for e in run.evaluations if e.step == step) for run in g.runs]
+            mean, half = t_interval(values)
+            cells.append(f"{mean:.2f} ± {half:.2f}")
+        lines.append(f"| {step:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def tables(db: Database) -> dict[str, str]:
+    """Every table by its marker name: PANEL for a panel's summary, PANEL-along for its curves along the way."""
+    out = {}
+    for panel, ranges in PANELS.items():
+        groups = _groups(db, ranges)
+        out[panel] = summary(groups, baseline=next(g for g in groups if g.algo == "iac"))
+        out[f"{panel}-along"] = along(groups)
+    for figure, (sweep, symbol, against_first) in SWEEPS.items():
+        finished = [r.id for r in db.sweep_runs(sweep) if r.status == "finished"]
+        param = next(row.param for row in db.sweeps() if row.id == sweep)
+        groups = sorted(group_runs(db.runs(ids=finished), {sweep: param}), key=lambda g: g.value or 0.0)
+        first = groups[0] if against_first else None
+        out[figure] = summary(groups, symbol, first, f"{symbol} = {groups[0].value:g}")
+    return out
+
+
+def update(text: str, made: dict[str, str]) -> str:
+    """`text` with each marked table replaced by the one made for its name; a marker of no table is an error."""
+    def replace(match: re.Match[str]) -> str:
+        name = match.group("name")
+        if name not in made:
+            raise SystemExit(f"REPRODUCTION.md marks a table {name!r}; allowed: {', '.join(made)}")
+        return match.group(1) + made[name] + match.group(4)
+
+    return MARKER.sub(replace, text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--db", default=f"sqlite:///{REPO / 'results/reference/ppdac.db'}")
+    parser.add_argument("--update", action="store_true", help="rewrite the marked tables of REPRODUCTION.md")
+    args = parser.parse_args()
+    made = tables(Database(args.db, create=False, readonly=True))
+    if args.update:
+        DOCUMENT.write_text(update(DOCUMENT.read_text(encoding="utf-8"), made), encoding="utf-8")
+    else:
+        for name, table in made.items():
+            sys.stdout.write(f"<!-- table {name} -->\n{table}<!-- end table -->\n\n")
+
+
+if __name__ == "__main__":
+    main()
