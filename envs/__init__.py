@@ -6,7 +6,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ppdac_core.config import CoinEnvConfig, EnvConfig
+from ppdac_core.config import CoinEnvConfig, EnvConfig, PettingZooEnvConfig
 
 
 class VecEnv(Protocol):
@@ -45,6 +45,10 @@ def _build(config: EnvConfig, num_envs: int) -> VecEnv:
         from envs.coin import CoinGatheringVecEnv
 
         return CoinGatheringVecEnv(config, num_envs)
+    if isinstance(config, PettingZooEnvConfig):
+        from envs.pettingzoo import PettingZooVecEnv
+
+        return PettingZooVecEnv(config, num_envs)
     if config.backend == "native":
         from envs.lbf_native import NativeLBFVecEnv
 

@@ -182,12 +182,20 @@ def envs(config: ConfigOption = None) -> None:
         table.add_column(column)
     for name, preset in experiments.envs.items():
         e = preset.env
-        setting = (
-            f"{e.width}x{e.height}, {len(e.levers)} levers" if e.kind == "coin"
-            else f"{e.size}x{e.size}, {e.foods} foods{', coop' if e.coop else ''}"
-            f"{f', sight {e.sight}' if e.sight else ''}, {e.backend} backend"
-        )
-        table.add_row(name, e.kind, str(e.agents), setting, f"{preset.budget:,}", f"{preset.eval_every:,}")
+        if e.kind == "pettingzoo":
+            setting = f"{e.entry} ({e.version}), {e.rewards} rewards"
+            try:
+                agents = str(e.agents)
+            except ConfigError as err:  # the game cannot be made here: say why in its row, list the others
+                agents, setting = "?", f"{setting}: {err}"
+        else:
+            agents = str(e.agents)
+            setting = (
+                f"{e.width}x{e.height}, {len(e.levers)} levers" if e.kind == "coin"
+                else f"{e.size}x{e.size}, {e.foods} foods{', coop' if e.coop else ''}"
+                f"{f', sight {e.sight}' if e.sight else ''}, {e.backend} backend"
+            )
+        table.add_row(name, e.kind, agents, setting, f"{preset.budget:,}", f"{preset.eval_every:,}")
     console.print(table)
 
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from ppdac_core.config.schema import (
-    AlgoSettings, ConfigError, TrainConfig, check, non_negative, positive, zeta_value,
+    AlgoSettings, ConfigError, EnvConfig, TrainConfig, check, non_negative, positive, zeta_value,
 )
 from ppdac_core.maths.privacy import SMALLEST_ZETA
 from ppdac_core.maths.server import window_steps
@@ -52,7 +52,7 @@ class PPDACConfig(AlgoSettings):
     row over every copy, so a pair is one copy in two windows, and the row being overwritten can be
     drawn (the authors' server)."""
 
-    def check_run(self, train: TrainConfig, env_name: str, agents: int, where: str) -> None:
+    def check_run(self, train: TrainConfig, env_name: str, env: EnvConfig, where: str) -> None:
         """Refuse a run whose trajectory server could never draw its pairs: it would train as IAC, silently.
 
         Every agent ranks the others' trajectories, so there must be two. The server cuts each copy's
@@ -60,9 +60,14 @@ class PPDACConfig(AlgoSettings):
         the run must also collect that many before its budget ends. The window is the server's own
         (`maths.server.window_steps`), so this check and the server cannot disagree.
         """
-        if agents < 2:
+        if getattr(env, "rewards", "individual") == "team":
             raise ConfigError(
-                f"{where}: ppdac on {env_name} with {agents} agent; allowed: an environment with >= 2 agents "
+                f"{where}: ppdac on {env_name}, whose agents share one team reward; allowed: a game with each "
+                "agent's own reward (PPDAC's agents rank trajectories by their private rewards), or iac and seac"
+            )
+        if env.agents < 2:
+            raise ConfigError(
+                f"{where}: ppdac on {env_name} with {env.agents} agent; allowed: an environment with >= 2 agents "
                 "(each agent ranks the others' trajectories)"
             )
         copies, m, needed = train.num_envs, self.trajectory_length, 2 * self.pairs_per_update

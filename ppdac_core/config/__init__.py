@@ -39,6 +39,7 @@ from ppdac_core.config.schema import (
     EnvPreset,
     LBFEnvConfig,
     Lever,
+    PettingZooEnvConfig,
     TrainConfig,
     check,
     non_negative,
@@ -48,7 +49,7 @@ from ppdac_core.config.stored import ADDED_LATER, PER_RUN_PARAMS, RunConfig, gro
 __all__ = [
     "ADDED_LATER", "ALGO_CONFIGS", "ENV_KINDS", "INT64", "MOST_PROCESSES", "MOST_RUNS", "MOST_SEEDS", "MOST_STACK",
     "PAPER", "PER_RUN_PARAMS", "SWEEP_PARAMS", "AlgoConfig", "AlgoSettings", "CoinEnvConfig", "ConfigError", "EnvConfig", "EnvPreset",
-    "Experiments", "IACConfig", "LBFEnvConfig", "Lever", "PPDACConfig", "RunConfig", "SEACConfig", "SettingRule",
+    "Experiments", "IACConfig", "LBFEnvConfig", "Lever", "PPDACConfig", "PettingZooEnvConfig", "RunConfig", "SEACConfig", "SettingRule",
     "SweepConfig", "TensorBoardConfig", "TrainConfig", "build", "check", "default_experiments_path", "group_key",
     "load_experiments", "non_negative", "parse_assignment",
 ]

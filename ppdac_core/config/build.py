@@ -14,7 +14,7 @@ import typing
 from collections.abc import Mapping
 from typing import Any, Literal
 
-from ppdac_core.config.schema import EFFECTS, INT64, ConfigError, Lever
+from ppdac_core.config.schema import EFFECTS, INT64, ConfigError, JSONTable, Lever
 
 
 def convert(value: Any, annotation: Any, key: str, where: str) -> Any:
@@ -42,6 +42,19 @@ def convert(value: Any, annotation: Any, key: str, where: str) -> Any:
             if math.isfinite(number):
                 return number
         raise ConfigError(f"{where}: {key} = {short(value)}; allowed: a finite number")
+    if annotation is JSONTable:
+        table = value
+        if isinstance(value, str):  # as stored
+            try:
+                table = json.loads(value)
+            except json.JSONDecodeError:
+                table = None
+        if isinstance(table, dict):
+            try:
+                return JSONTable(json.dumps(table, sort_keys=True, allow_nan=False))
+            except (TypeError, ValueError):
+                pass
+        raise ConfigError(f"{where}: {key} = {short(value)}; allowed: a table of strings, numbers, booleans and lists")
     if annotation is str:
         if isinstance(value, str):
             return value

@@ -133,7 +133,7 @@ class Experiments:
             params=build(ALGO_CONFIGS[algo], params, where),
             settings=settings,
         )
-        config.params.check_run(config.train, env, config.env.agents, where)
+        config.params.check_run(config.train, env, config.env, where)
         return config
 
 

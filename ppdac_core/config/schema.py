@@ -202,8 +202,66 @@ class LBFEnvConfig:
         return (0.0 if self.penalty == 0 else -math.inf), 1.0
 
 
-EnvConfig = CoinEnvConfig | LBFEnvConfig
-ENV_KINDS: dict[str, type] = {"coin": CoinEnvConfig, "lbf": LBFEnvConfig}
+JSONTable = typing.NewType("JSONTable", str)
+"""A TOML table of keyword arguments, held as its canonical JSON text: a configuration stays hashable and is
+stored exactly as it reads."""
+ENTRY_PATTERN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
+
+
+@dataclass(frozen=True)
+class PettingZooEnvConfig:
+    """Any PettingZoo `ParallelEnv` (docs/environments.md): `entry` names the callable that makes one, `kwargs`
+    its arguments. Its spaces are read from one instance (`ppdac_core/config/pettingzoo.py`)."""
+
+    entry: str = field(metadata=check(ENTRY_PATTERN.fullmatch, "module.path:callable, e.g. mpe2.simple_spread_v3:parallel_env"))
+    """The import path of the game's constructor."""
+    kwargs: JSONTable = field(default=JSONTable("{}"))
+    """Its keyword arguments, a table."""
+    rewards: Literal["individual", "team"] = "individual"
+    """`individual`: each agent's own reward (what PPDAC needs); `team`: one reward shared by all, for IAC and SEAC."""
+    episode_length: int = field(default=0, metadata=check(non_negative, "an integer >= 0 (0: the game's own limit)"))
+    """Steps after which ppdac cuts an episode as a truncation, if the game's own limit is longer or absent."""
+    time_limit: TimeLimit = "truncation"
+    """As for the native envs: how a time limit's end is reported to the critics."""
+    version: str = ""
+    """The game's package and version (`package==1.2.3`), filled in from what is installed when it is not given:
+    a run is stored with it, so runs under another version never merge and never resume here."""
+
+    kind: typing.ClassVar[str] = "pettingzoo"
+
+    def __post_init__(self) -> None:
+        if not self.version:
+            from ppdac_core.config.pettingzoo import installed
+
+            object.__setattr__(self, "version", installed(self.entry))
+
+    @property
+    def spaces(self) -> Any:
+        from ppdac_core.config.pettingzoo import probe
+
+        return probe(self.entry, self.kwargs)
+
+    @property
+    def agents(self) -> int:
+        return self.spaces.agents
+
+    @property
+    def obs_dim(self) -> int:
+        """The largest flattened observation of any agent; smaller ones are padded with zeros."""
+        return self.spaces.obs_dim
+
+    @property
+    def num_actions(self) -> int:
+        return self.spaces.num_actions
+
+    @property
+    def return_bounds(self) -> tuple[float, float]:
+        """Nothing is known of a game's returns."""
+        return -math.inf, math.inf
+
+
+EnvConfig = CoinEnvConfig | LBFEnvConfig | PettingZooEnvConfig
+ENV_KINDS: dict[str, type] = {"coin": CoinEnvConfig, "lbf": LBFEnvConfig, "pettingzoo": PettingZooEnvConfig}
 
 
 @dataclass(frozen=True)
@@ -274,5 +332,5 @@ class AlgoSettings:
 
     title: typing.ClassVar[str]
 
-    def check_run(self, train: TrainConfig, env_name: str, agents: int, where: str) -> None:
+    def check_run(self, train: TrainConfig, env_name: str, env: EnvConfig, where: str) -> None:
         """Refuse, with a ConfigError naming `where`, a run these settings could never train as they claim."""

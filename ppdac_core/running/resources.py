@@ -14,7 +14,9 @@ from itertools import pairwise
 import os
 from collections.abc import Sequence
 
-from ppdac_core.config import MOST_STACK, CoinEnvConfig, ConfigError, EnvConfig, PPDACConfig, RunConfig, group_key
+from ppdac_core.config import (
+    MOST_STACK, CoinEnvConfig, ConfigError, EnvConfig, LBFEnvConfig, PPDACConfig, RunConfig, group_key,
+)
 
 FLOAT = 4
 """Bytes of a float32 (observations, rewards, weights)."""
@@ -35,6 +37,8 @@ def env_bytes(env: EnvConfig, copies: int) -> int:
         if room_states(env) * 4 * cells <= TABLE_ENTRIES:
             tables = room_states(env) * (4 * cells + env.num_actions + 8) * INT
         return upper + copies * per_copy + tables
+    if not isinstance(env, LBFEnvConfig):  # a PettingZoo game: its own objects, of which only the arrays are known
+        return copies * env.agents * env.obs_dim * FLOAT * 4
     if env.backend == "native":
         from envs.lbf_native import memory_bytes
 
@@ -55,8 +59,7 @@ def memory_parts(configs: Sequence[RunConfig]) -> dict[str, int]:
     env, train = first.env, first.train
     agents = env.agents
     members = runs * agents
-    obs_dim = env.obs_dim if isinstance(env, CoinEnvConfig) else 3 * (env.players + env.foods)
-    actions = env.num_actions if isinstance(env, CoinEnvConfig) else 6
+    obs_dim, actions = env.obs_dim, env.num_actions
     batch = train.num_envs * train.n_steps
     parts = {
         "training envs": env_bytes(env, runs * train.num_envs),
@@ -129,7 +132,9 @@ def check_memory(configs: Sequence[RunConfig], workers: int = 1) -> None:
 def _setting(env: EnvConfig) -> str:
     if isinstance(env, CoinEnvConfig):
         return f"{env.agents} agents, width {env.width}, height {env.height}"
-    return f"{env.players} players, size {env.size}, {env.foods} foods"
+    if isinstance(env, LBFEnvConfig):
+        return f"{env.players} players, size {env.size}, {env.foods} foods"
+    return f"{env.agents} agents of {env.entry}"
 
 
 def _gib(size: int) -> str:

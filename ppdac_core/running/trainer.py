@@ -180,6 +180,9 @@ class Trainer:
         self.steps, self.evals_done = state["steps"], state["evals_done"]
         self.obs = state["obs"].numpy().copy()
         self.env.load_state_dict(state["env"])
+        restarted = getattr(self.env, "restarted", None)  # an env that cannot save a game starts its next episodes
+        if restarted is not None:
+            self.obs = restarted
         self.algo.load_state_dict(state["algo"])
 
     def rollout(self) -> Rollout:
