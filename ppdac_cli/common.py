@@ -22,8 +22,9 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from ppdac_core.config import ConfigError
 from ppdac_core.records.report import ReportError
+from ppdac_core.records.engine import busy_timeout_s
 from ppdac_core.records.storage import (
-    DEFAULT_URL, CheckpointError, Database, DatabaseError, busy_timeout_s, display_url, first_line,
+    DEFAULT_URL, CheckpointError, Database, DatabaseError, display_url, first_line,
 )
 from ppdac_core.records.tensorboard import require_tensorboard
 

@@ -1,38 +1,25 @@
-"""The results database: runs and their evaluations, through SQLAlchemy 2.0's typed ORM.
+"""The run repository: every read and write of the results database, and its creation and migration.
 
 Every evaluation is committed the moment it is measured, so a crash loses at
 most the work since the last one. The default is an SQLite file under results/;
-any SQLAlchemy URL works. SQLite connections get foreign keys, WAL and a busy
-timeout, so several processes can write one file at once.
+any SQLAlchemy URL works. The tables are `models`, connections `engine`, the
+liveness of processes `processes`; their names are re-exported here, the
+records layer's one interface.
 """
 
 from __future__ import annotations
 
 import os
-import re
-import socket
-import sqlite3
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timedelta, UTC
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote, urlparse
 
 from sqlalchemy import (
-    JSON,
-    DateTime,
-    Float,
-    ForeignKey,
-    Integer,
-    String,
-    Text,
-    UniqueConstraint,
     create_engine,
     delete,
-    event,
     func,
     insert,
     inspect,
@@ -40,29 +27,34 @@ from sqlalchemy import (
     text,
     update,
 )
-from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import ArgumentError, NoSuchModuleError, SQLAlchemyError
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship, selectinload
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, selectinload
 
 from ppdac_core import __version__
 from ppdac_core.config import INT64
+from ppdac_core.records.engine import (
+    DEFAULT_URL, CheckpointError, DatabaseError, checkpoint_dir_for, display_url, first_line, make_engine, read_only,
+    sqlite_file,
+)
+from ppdac_core.records.models import (
+    RUN_STATUSES, Base, Evaluation, Meta, NewRun, PolicyEvaluation, PrivacyAccount, Run, Sweep, utcnow,
+)
+from ppdac_core.records.processes import (
+    HOST, STALE_AFTER_S, WRITER_MARK, is_stale, mark_is_dead, process_alive, process_started, writer_mark,
+)
 
-DEFAULT_URL = "sqlite:///results/ppdac.db"
+__all__ = [
+    "DEFAULT_URL", "HOST", "MAX_ID", "RUN_STATUSES", "SCHEMA_VERSION", "STALE_AFTER_S", "CheckpointError", "Database",
+    "DatabaseError", "EvalResult", "Evaluation", "EvaluationRow", "Meta", "NewRun", "PolicyEvaluation",
+    "PrivacyAccount", "Run", "RunsTaken", "Sweep", "checkpoint_dir_for", "display_url", "first_line", "is_stale",
+    "lock", "process_alive", "process_started", "sqlite_file", "utcnow",
+]
+
 SCHEMA_VERSION = 3
 """Every schema change so far adds nullable columns (and tables), which opening a database brings forward."""
-STALE_AFTER_S = 300
-"""A running run with no heartbeat for this long is taken to be dead (killed, machine off)."""
 MAX_ID = INT64[1]
 """The largest row id a database holds; a larger one names no row."""
-RUN_STATUSES = ("running", "finished", "failed", "interrupted")
-
-
-class DatabaseError(RuntimeError):
-    """The database cannot be used; the message is one line for the user."""
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint or policy file in the database's folders cannot be written or read; one line for the user."""
 
 
 class _BeingCreated(RuntimeError):
@@ -78,246 +70,9 @@ class RunsTaken(DatabaseError):
         """The configurations (as JSON) that are taken."""
 
 
-@dataclass(frozen=True)
-class NewRun:
-    """A run to record as started: what `Database.start_runs` writes."""
-
-    algo: str
-    env: str
-    seed: int
-    config: str
-    total_steps: int
-    sweep_id: int | None = None
-    sweep_value: float | None = None
-
-
-def utcnow() -> datetime:
-    return datetime.now(UTC).replace(tzinfo=None)
-
-
-HOST = socket.gethostname()
-
-
-def process_alive(pid: int) -> bool:
-    """Whether a process with this id exists on this host (a zombie counts as gone)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return True
-
-
-def process_started(pid: int) -> datetime | None:
-    """When the process with this id started (UTC, to the clock tick), from /proc; None where that cannot be read."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            ticks = int(f.read().rsplit(")", 1)[1].split()[19])
-        with open("/proc/stat", encoding="ascii") as f:
-            boot = next(int(line.split()[1]) for line in f if line.startswith("btime "))
-    except (OSError, ValueError, IndexError, StopIteration):
-        return None
-    return datetime.fromtimestamp(boot + ticks / os.sysconf("SC_CLK_TCK"), UTC).replace(tzinfo=None)
-
-
-WRITER_MARK = "writer:"
-"""Key prefix of the meta rows by which a process says it is writing runs: writer:PID:HOST."""
-
-
-def writer_mark() -> str:
-    """This process's mark (the host cut to fit the key's 64 characters)."""
-    return f"{WRITER_MARK}{os.getpid()}:{HOST[:40]}"
-
-
-def process_gone(pid: int, seen: datetime | None) -> bool:
-    """Whether the process `pid` of this host, last seen alive at `seen`, is gone: no such process, or one that
-    started after it was seen (another that took a dead one's id)."""
-    if not process_alive(pid):
-        return True
-    started = process_started(pid)
-    return started is not None and seen is not None and started > seen + timedelta(seconds=2)
-
-
 def _mark_writer(session: Session) -> None:
     """Record, in the session's transaction, that this process writes runs from now (see `_check_writers`)."""
     session.merge(Meta(key=writer_mark(), value=utcnow().isoformat(" ", "seconds")))
-
-
-def _mark_is_dead(key: str, since: str) -> bool:
-    """Whether the writer that left this mark is gone: on this host, its process is (or was replaced)."""
-    try:
-        pid_text, host = key.removeprefix(WRITER_MARK).split(":", 1)
-        pid, started = int(pid_text), datetime.fromisoformat(since)
-    except ValueError:
-        return False
-    return host == HOST[:40] and pid > 0 and process_gone(pid, started)
-
-
-def is_stale(run: Run) -> bool:
-    """A run still marked running whose process is gone.
-
-    On the host that runs it the process decides, not the clock: a live
-    process in a long evaluation is not stale however old its heartbeat, and
-    a process that started after the run's last heartbeat is another that
-    took a dead one's id. Elsewhere (another machine of a cluster) the
-    heartbeat stopping for STALE_AFTER_S says so.
-    """
-    if run.status != "running":
-        return False
-    if run.host == HOST and run.pid is not None:
-        return process_gone(run.pid, run.heartbeat_at or run.started_at)
-    return run.heartbeat_at is None or (utcnow() - run.heartbeat_at).total_seconds() > STALE_AFTER_S
-
-
-class Base(DeclarativeBase):
-    type_annotation_map = {dict[str, Any]: JSON, list[float]: JSON}
-
-
-class Meta(Base):
-    """Key-value facts about the database itself (its schema version)."""
-
-    __tablename__ = "meta"
-    key: Mapped[str] = mapped_column(String(64), primary_key=True)
-    value: Mapped[str] = mapped_column(String(256))
-
-
-class Sweep(Base):
-    """An ablation: one hyperparameter over several values (or a grid over several), each with several seeds."""
-
-    __tablename__ = "sweeps"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    param: Mapped[str] = mapped_column(String(32))
-    """The swept parameter as the user names it: lambda, trajectory-length, rho or zeta."""
-    key: Mapped[str] = mapped_column(String(32))
-    """The configuration key it sets (lam, trajectory_length, rho, zeta)."""
-    algo: Mapped[str] = mapped_column(String(32))
-    env: Mapped[str] = mapped_column(String(64))
-    values: Mapped[list[float]] = mapped_column(JSON)
-    seeds: Mapped[list[float]] = mapped_column(JSON)
-    steps: Mapped[int] = mapped_column(Integer)
-    fingerprint: Mapped[str | None] = mapped_column(String(64))
-    """Digest of everything the sweep's runs share (the full configuration but seed and swept value)."""
-    axes: Mapped[list[list[Any]] | None] = mapped_column(JSON)
-    """A grid's axes, [[key, [values...]], ...], whose Cartesian product its points are; NULL for a one-parameter sweep."""
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id")
-
-
-class Run(Base):
-    """One training run of one algorithm on one environment with one seed."""
-
-    __tablename__ = "runs"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    algo: Mapped[str] = mapped_column(String(32), index=True)
-    env: Mapped[str] = mapped_column(String(64), index=True)
-    seed: Mapped[int] = mapped_column(Integer)
-    config: Mapped[str] = mapped_column(Text)
-    """The fully resolved RunConfig as JSON."""
-    status: Mapped[str] = mapped_column(String(16), default="running")
-    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
-    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
-    total_steps: Mapped[int] = mapped_column(Integer)
-    """Steps the run was asked for."""
-    steps_done: Mapped[int] = mapped_column(Integer, default=0)
-    wall_time: Mapped[float | None] = mapped_column(Float)
-    steps_per_second: Mapped[float | None] = mapped_column(Float)
-    ppdac_version: Mapped[str] = mapped_column(String(32), default=__version__)
-    error: Mapped[str | None] = mapped_column(Text)
-    sweep_id: Mapped[int | None] = mapped_column(ForeignKey("sweeps.id", ondelete="SET NULL"), index=True)
-    sweep_value: Mapped[float | None] = mapped_column(Float)
-    """The swept parameter's value, for runs that belong to a sweep."""
-    sweep: Mapped[Sweep | None] = relationship(back_populates="runs")
-    checkpoint: Mapped[str | None] = mapped_column(String(512))
-    """File name of the latest checkpoint of the run's (stacked) group, in the database's checkpoint folder."""
-    member: Mapped[int | None] = mapped_column(Integer)
-    """The run's index in its group's checkpoint."""
-    policy: Mapped[str | None] = mapped_column(String(512))
-    """File name of a finished run's final policy, in the database's policy folder."""
-    host: Mapped[str | None] = mapped_column(String(255))
-    pid: Mapped[int | None] = mapped_column(Integer)
-    """Host and process training the run, so a dead process is noticed at once."""
-    evaluations: Mapped[list[Evaluation]] = relationship(
-        back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
-    )
-    privacy: Mapped[list[PrivacyAccount]] = relationship(
-        back_populates="run", cascade="all, delete-orphan", order_by="PrivacyAccount.agent"
-    )
-    policy_evaluations: Mapped[list[PolicyEvaluation]] = relationship(
-        back_populates="run", cascade="all, delete-orphan", order_by="PolicyEvaluation.id"
-    )
-
-
-class Evaluation(Base):
-    """The return of the current policies over many episodes at one point of training."""
-
-    __tablename__ = "evaluations"
-    __table_args__ = (UniqueConstraint("run_id", "step"),)
-    id: Mapped[int] = mapped_column(primary_key=True)
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
-    step: Mapped[int] = mapped_column(Integer)
-    episodes: Mapped[int] = mapped_column(Integer)
-    mean_return: Mapped[float] = mapped_column(Float)
-    """Total return (summed over agents), averaged over episodes."""
-    std_return: Mapped[float] = mapped_column(Float)
-    agent_returns: Mapped[list[float]] = mapped_column(JSON)
-    """Each agent's mean return."""
-    diagnostics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    """Training diagnostics averaged since the previous evaluation."""
-    wall_time: Mapped[float] = mapped_column(Float)
-    run: Mapped[Run] = relationship(back_populates="evaluations")
-
-
-class PrivacyAccount(Base):
-    """What one agent of a PPDAC run has revealed: its answers' ε and how often data was ranked."""
-
-    __tablename__ = "privacy_accounts"
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
-    agent: Mapped[int] = mapped_column(Integer, primary_key=True)
-    zeta: Mapped[float] = mapped_column(Float)
-    epsilon: Mapped[float | None] = mapped_column(Float)
-    """Per-ranking ε; NULL means ∞ (ζ = 0, no privacy)."""
-    rankings: Mapped[int] = mapped_column(Integer)
-    """Ranking queries this agent answered."""
-    most_ranked: Mapped[int] = mapped_column(Integer)
-    """Times the most-ranked trajectory was ranked."""
-    composed_epsilon: Mapped[float | None] = mapped_column(Float)
-    """ε of the most-ranked trajectory by basic composition; NULL means ∞."""
-    histogram: Mapped[dict[str, Any] | None] = mapped_column(JSON)
-    """How often trajectories were ranked: times ranked (as a string) -> number of trajectories."""
-    delta: Mapped[float | None] = mapped_column(Float)
-    tight_epsilon: Mapped[float | None] = mapped_column(Float)
-    """ε(δ) of the most-ranked trajectory by the PLD accountant (dp-accounting); NULL means ∞."""
-    budget_retired: Mapped[int | None] = mapped_column(Integer)
-    """Trajectories the server retired because the next ranking would have taken them past max_epsilon."""
-    run: Mapped[Run] = relationship(back_populates="privacy")
-
-
-class PolicyEvaluation(Base):
-    """A stored policy re-evaluated after training (`ppdac eval`): kept apart from the training curve."""
-
-    __tablename__ = "policy_evaluations"
-    id: Mapped[int] = mapped_column(primary_key=True)
-    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
-    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    source: Mapped[str] = mapped_column(String(64))
-    """Which weights: the final policy, or a checkpoint's."""
-    policy_steps: Mapped[int] = mapped_column(Integer)
-    """Training steps behind the weights evaluated."""
-    episodes: Mapped[int] = mapped_column(Integer)
-    seed: Mapped[int] = mapped_column(Integer)
-    mean_return: Mapped[float] = mapped_column(Float)
-    """Total return (summed over agents), averaged over episodes."""
-    half_width: Mapped[float | None] = mapped_column(Float)
-    """Half-width of its 95% Student-t interval; NULL for one episode."""
-    agent_returns: Mapped[list[float]] = mapped_column(JSON)
-    agent_half_widths: Mapped[list[float]] = mapped_column(JSON)
-    run: Mapped[Run] = relationship(back_populates="policy_evaluations")
 
 
 @dataclass(frozen=True)
@@ -363,29 +118,6 @@ class EvaluationRow:
     accounts: Sequence[dict[str, float]] = ()
 
 
-BUSY_TIMEOUT_S = 30.0
-"""How long a write waits for another process's write lock before it fails; $PPDAC_DB_TIMEOUT (seconds) overrides it."""
-
-
-def busy_timeout_s() -> float:
-    """The wait for a held write lock, from $PPDAC_DB_TIMEOUT if set."""
-    raw = os.environ.get("PPDAC_DB_TIMEOUT", "")
-    try:
-        seconds = float(raw) if raw else BUSY_TIMEOUT_S
-    except ValueError:
-        seconds = -1.0
-    if not 0 <= seconds <= 86_400:
-        raise DatabaseError(f"PPDAC_DB_TIMEOUT={raw!r}; allowed: seconds from 0 to 86400")
-    return seconds
-
-
-def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
-    cursor = dbapi_connection.cursor()
-    cursor.execute(f"PRAGMA busy_timeout = {round(busy_timeout_s() * 1000)}")
-    cursor.execute("PRAGMA foreign_keys = ON")
-    cursor.close()
-
-
 MIGRATE_ATTEMPTS = 10
 """Tries at creating or updating the schema: processes that open one new database at once race to create it."""
 
@@ -423,7 +155,7 @@ class Database:
         self.readonly = readonly
         """Commands that only read open an SQLite file read-only: a reader needs no write permission and never
         folds the WAL into the main file, so a log left by a killed writer stays there to be seen."""
-        self.engine = _engine(url, create, readonly)
+        self.engine = make_engine(url, create, readonly)
         self.file = sqlite_file(url)
         wal = self.file.with_name(self.file.name + "-wal") if self.file is not None else None
         self.wal_present = wal is not None and wal.exists() and wal.stat().st_size > 0
@@ -473,7 +205,7 @@ class Database:
         if found.db_id is not None and found.version == SCHEMA_VERSION and not found.lacking():
             self.db_id = found.db_id
             return
-        engine = _engine(self.url, self.create, readonly=False) if self.readonly else self.engine
+        engine = make_engine(self.url, self.create, readonly=False) if self.readonly else self.engine
         try:
             if engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
                 with engine.connect() as conn:
@@ -499,7 +231,7 @@ class Database:
             return Found({}, None, None)
         engine = self.engine
         if path is not None and not self.readonly:
-            engine = create_engine("sqlite://", creator=_read_only(path))
+            engine = create_engine("sqlite://", creator=read_only(path))
         try:
             inspector = inspect(engine)
             tables = {name: {c["name"] for c in inspector.get_columns(name)} for name in inspector.get_table_names()}
@@ -535,7 +267,7 @@ class Database:
             marks = dict(conn.execute(select(Meta.key, Meta.value).where(
                 Meta.key.startswith(WRITER_MARK, autoescape=True) | (Meta.key == "wal_lost"))).all())
         lost = marks.pop("wal_lost", None)
-        dead = {key: since for key, since in marks.items() if _mark_is_dead(key, since)}
+        dead = {key: since for key, since in marks.items() if mark_is_dead(key, since)}
         if dead and not self.wal_present:
             key, since = min(dead.items(), key=lambda item: item[1])
             pid, host = key.removeprefix(WRITER_MARK).split(":", 1)
@@ -988,23 +720,6 @@ def _add_missing_columns(engine: Engine, url: str) -> None:
                 conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
 
 
-def checkpoint_dir_for(url: str) -> Path:
-    """Checkpoints live beside an SQLite file, else under results/checkpoints."""
-    path = sqlite_file(url)
-    return path.parent / "checkpoints" if path is not None else Path("results/checkpoints")
-
-
-def sqlite_file(url: str) -> Path | None:
-    """The file of an SQLite URL (`sqlite:///file:PATH?mode=ro&uri=true` included), None for memory or a server."""
-    parsed = make_url(url)
-    name = parsed.database
-    if parsed.get_backend_name() != "sqlite" or not name or name == ":memory:":
-        return None
-    if parsed.query.get("uri") == "true" and name.startswith("file:"):
-        name = urlparse(name).path
-    return Path(name) if name and name != ":memory:" else None
-
-
 def lock(session: Session) -> None:
     """Take the database's write lock at once, for a check and a write that no other process may come between.
 
@@ -1031,73 +746,3 @@ def _finite(value: float) -> float | None:
     return None if value == float("inf") else value
 
 
-SECRET_KEYS = re.compile(r"(?i)([?&](?:password|passwd|pwd|secret|token|sslpassword)=)[^&]*")
-
-
-def display_url(url: str) -> str:
-    """`url` as printed anywhere: the password masked, whether after the user name (even one holding `@`, up to
-    the last `@` before the host) or in the query string, also where SQLAlchemy cannot parse the URL."""
-    scheme, sep, rest = url.partition("://")
-    if not sep:
-        return SECRET_KEYS.sub(r"\1***", url)
-    authority, slash, tail = rest.partition("/")
-    user, at, host = authority.rpartition("@")
-    if at and ":" in user:
-        authority = f"{user.split(':', 1)[0]}:***@{host}"
-    return SECRET_KEYS.sub(r"\1***", f"{scheme}://{authority}{slash}{tail}")
-
-
-def _engine(url: str, create: bool, readonly: bool = False) -> Engine:
-    """An engine for the URL; a SQLite file's folder is made with `create`, else the file must exist.
-
-    `readonly` opens an existing SQLite file read-only; in a folder this user cannot write, and with no
-    write-ahead log to read, as immutable too, since SQLite could not make its shared-memory file there.
-    """
-    shown = display_url(url)
-    try:
-        parsed = make_url(url)
-    except (ArgumentError, ValueError) as err:  # ValueError: a port that is not a number
-        reason = "" if isinstance(err, ArgumentError) else f" ({first_line(err)})"
-        raise DatabaseError(f"--db {shown!r} is not a database URL{reason}; e.g. sqlite:///results/ppdac.db") from None
-    try:
-        if parsed.get_backend_name() == "sqlite":
-            path = sqlite_file(url)
-            if path is not None and (path.is_dir() or not path.name):
-                raise DatabaseError(f"--db {shown!r} names a folder; allowed: a database file in it, "
-                                    "e.g. sqlite:///results/ppdac.db")
-            if path is not None and not create and not path.exists():
-                raise DatabaseError(
-                    f"--db {shown!r}: no database at {path}; allowed: an existing ppdac database "
-                    "(run, sweep and reproduce create one)"
-                )
-            if path is not None and readonly and path.exists():
-                engine = create_engine("sqlite://", creator=_read_only(path))
-                event.listen(engine, "connect", _sqlite_pragmas)
-                return engine
-            if path is not None:
-                try:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                except OSError as err:
-                    raise DatabaseError(f"--db {shown!r}: cannot create {path.parent} ({err.strerror})") from None
-            engine = create_engine(parsed, connect_args={"timeout": busy_timeout_s()})
-            event.listen(engine, "connect", _sqlite_pragmas)
-            return engine
-        return create_engine(parsed, pool_pre_ping=True)
-    except (NoSuchModuleError, ImportError) as err:
-        raise DatabaseError(f"--db {shown!r}: no driver for it ({first_line(err)})") from None
-    except ArgumentError as err:
-        raise DatabaseError(f"--db {shown!r}: {first_line(err)}") from None
-
-
-def _read_only(path: Path) -> Callable[[], sqlite3.Connection]:
-    """A connection factory for the SQLite file at `path`, read-only."""
-    wal = path.with_name(path.name + "-wal")
-    immutable = not os.access(path.parent, os.W_OK) and not wal.exists()
-    uri = f"file:{quote(str(path.resolve()))}?mode=ro" + ("&immutable=1" if immutable else "")
-    timeout = busy_timeout_s()
-    return lambda: sqlite3.connect(uri, uri=True, timeout=timeout)
-
-
-def first_line(err: BaseException) -> str:
-    """The first line of an error's message (SQLAlchemy appends SQL and a link below it)."""
-    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__

@@ -1,0 +1,141 @@
+"""Connecting to a results database: engines, SQLite's settings, URLs as they may be shown, and its errors.
+
+SQLite connections get foreign keys and a busy timeout (WAL is set once, by the repository, when it creates
+a database), so several processes can write one file at once; a reader opens an SQLite file read-only.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sqlite3
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote, urlparse
+
+from sqlalchemy import create_engine, event
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+DEFAULT_URL = "sqlite:///results/ppdac.db"
+
+
+class DatabaseError(RuntimeError):
+    """The database cannot be used; the message is one line for the user."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or policy file in the database's folders cannot be written or read; one line for the user."""
+
+
+BUSY_TIMEOUT_S = 30.0
+"""How long a write waits for another process's write lock before it fails; $PPDAC_DB_TIMEOUT (seconds) overrides it."""
+
+
+def busy_timeout_s() -> float:
+    """The wait for a held write lock, from $PPDAC_DB_TIMEOUT if set."""
+    raw = os.environ.get("PPDAC_DB_TIMEOUT", "")
+    try:
+        seconds = float(raw) if raw else BUSY_TIMEOUT_S
+    except ValueError:
+        seconds = -1.0
+    if not 0 <= seconds <= 86_400:
+        raise DatabaseError(f"PPDAC_DB_TIMEOUT={raw!r}; allowed: seconds from 0 to 86400")
+    return seconds
+
+
+def sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute(f"PRAGMA busy_timeout = {round(busy_timeout_s() * 1000)}")
+    cursor.execute("PRAGMA foreign_keys = ON")
+    cursor.close()
+
+
+def checkpoint_dir_for(url: str) -> Path:
+    """Checkpoints live beside an SQLite file, else under results/checkpoints."""
+    path = sqlite_file(url)
+    return path.parent / "checkpoints" if path is not None else Path("results/checkpoints")
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file of an SQLite URL (`sqlite:///file:PATH?mode=ro&uri=true` included), None for memory or a server."""
+    parsed = make_url(url)
+    name = parsed.database
+    if parsed.get_backend_name() != "sqlite" or not name or name == ":memory:":
+        return None
+    if parsed.query.get("uri") == "true" and name.startswith("file:"):
+        name = urlparse(name).path
+    return Path(name) if name and name != ":memory:" else None
+
+
+SECRET_KEYS = re.compile(r"(?i)([?&](?:password|passwd|pwd|secret|token|sslpassword)=)[^&]*")
+
+
+def display_url(url: str) -> str:
+    """`url` as printed anywhere: the password masked, whether after the user name (even one holding `@`, up to
+    the last `@` before the host) or in the query string, also where SQLAlchemy cannot parse the URL."""
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        return SECRET_KEYS.sub(r"\1***", url)
+    authority, slash, tail = rest.partition("/")
+    user, at, host = authority.rpartition("@")
+    if at and ":" in user:
+        authority = f"{user.split(':', 1)[0]}:***@{host}"
+    return SECRET_KEYS.sub(r"\1***", f"{scheme}://{authority}{slash}{tail}")
+
+
+def make_engine(url: str, create: bool, readonly: bool = False) -> Engine:
+    """An engine for the URL; a SQLite file's folder is made with `create`, else the file must exist.
+
+    `readonly` opens an existing SQLite file read-only; in a folder this user cannot write, and with no
+    write-ahead log to read, as immutable too, since SQLite could not make its shared-memory file there.
+    """
+    shown = display_url(url)
+    try:
+        parsed = make_url(url)
+    except (ArgumentError, ValueError) as err:  # ValueError: a port that is not a number
+        reason = "" if isinstance(err, ArgumentError) else f" ({first_line(err)})"
+        raise DatabaseError(f"--db {shown!r} is not a database URL{reason}; e.g. sqlite:///results/ppdac.db") from None
+    try:
+        if parsed.get_backend_name() == "sqlite":
+            path = sqlite_file(url)
+            if path is not None and (path.is_dir() or not path.name):
+                raise DatabaseError(f"--db {shown!r} names a folder; allowed: a database file in it, "
+                                    "e.g. sqlite:///results/ppdac.db")
+            if path is not None and not create and not path.exists():
+                raise DatabaseError(
+                    f"--db {shown!r}: no database at {path}; allowed: an existing ppdac database "
+                    "(run, sweep and reproduce create one)"
+                )
+            if path is not None and readonly and path.exists():
+                engine = create_engine("sqlite://", creator=read_only(path))
+                event.listen(engine, "connect", sqlite_pragmas)
+                return engine
+            if path is not None:
+                try:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                except OSError as err:
+                    raise DatabaseError(f"--db {shown!r}: cannot create {path.parent} ({err.strerror})") from None
+            engine = create_engine(parsed, connect_args={"timeout": busy_timeout_s()})
+            event.listen(engine, "connect", sqlite_pragmas)
+            return engine
+        return create_engine(parsed, pool_pre_ping=True)
+    except (NoSuchModuleError, ImportError) as err:
+        raise DatabaseError(f"--db {shown!r}: no driver for it ({first_line(err)})") from None
+    except ArgumentError as err:
+        raise DatabaseError(f"--db {shown!r}: {first_line(err)}") from None
+
+
+def read_only(path: Path) -> Callable[[], sqlite3.Connection]:
+    """A connection factory for the SQLite file at `path`, read-only."""
+    wal = path.with_name(path.name + "-wal")
+    immutable = not os.access(path.parent, os.W_OK) and not wal.exists()
+    uri = f"file:{quote(str(path.resolve()))}?mode=ro" + ("&immutable=1" if immutable else "")
+    timeout = busy_timeout_s()
+    return lambda: sqlite3.connect(uri, uri=True, timeout=timeout)
+
+
+def first_line(err: BaseException) -> str:
+    """The first line of an error's message (SQLAlchemy appends SQL and a link below it)."""
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
