@@ -140,9 +140,12 @@ def test_a_sampled_permutation_p_value_is_near_the_exact_one(monkeypatch: pytest
     a, b = np.array([3.0, 5.0, 8.0, 2.0, 9.0]), np.array([1.0, 4.0, 6.0, 0.5, 7.5])
     exact, splits, is_exact = permutation_p_value(a, b)
     assert (splits, is_exact) == (252, True) and 0.1 < exact < 0.5
-    monkeypatch.setattr(stats, "MOST_SPLITS", 100)
+    monkeypatch.setattr(stats, "MOST_SPLITS", 252)
+    assert permutation_p_value(a, b) == (exact, 252, True)  # exactly as many splits as it enumerates: all of them
+    monkeypatch.setattr(stats, "MOST_SPLITS", 251)
     drawn, splits, is_exact = permutation_p_value(a, b)
     assert (splits, is_exact) == (DRAWN_SPLITS, False) and drawn == pytest.approx(exact, abs=0.005)
+    assert permutation_p_value(a, b)[0] == drawn  # drawn with a fixed seed: the same p every time
 
 
 def test_compare_with_t_uses_welchs_interval_for_the_difference() -> None:

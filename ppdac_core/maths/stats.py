@@ -252,13 +252,12 @@ def permutation_p_value(a: np.ndarray, b: np.ndarray) -> tuple[float, int, bool]
     observed = ranks[:n].sum()
     total = math.comb(len(pooled), n)
     if total <= MOST_SPLITS:
-        chosen = np.fromiter((i for split in combinations(range(len(pooled)), n) for i in split), dtype=np.intp,
-                             count=total * n).reshape(total, n)
+        chosen = np.array(list(combinations(range(len(pooled)), n)), dtype=np.intp).reshape(total, n)
     else:
         draws = np.random.default_rng(BOOTSTRAP_SEED).random((DRAWN_SPLITS, len(pooled)))
         chosen = np.argsort(draws, axis=1)[:, :n]
     sums = ranks[chosen].sum(axis=1)
-    at_least = np.count_nonzero(sums >= observed - 1e-9 * max(1.0, abs(observed)))
+    at_least = np.count_nonzero(sums >= observed)  # sums of mid-ranks are halves: exact in floating point
     return float(at_least / len(sums)), len(sums), total <= MOST_SPLITS
 
 
