@@ -70,6 +70,9 @@ def test_each_column_is_its_own_sample() -> None:
     center, low, high = Estimator("iqm", "bootstrap")(values)
     for j in range(2):
         assert (low[j], high[j]) == pytest.approx(scipy_bounds((values[:, j],), iqm))
+    agreed = np.column_stack([np.full(5, 4.0), values[:, 1]])  # five seeds that agree: no width, and no bootstrap
+    center, low, high = Estimator("iqm", "bootstrap")(agreed)
+    assert (low[0], high[0]) == (4.0, 4.0) and (low[1], high[1]) == pytest.approx(scipy_bounds((values[:, 1],), iqm))
 
 
 def test_a_bootstrap_of_fewer_than_five_seeds_is_said_to_be_their_range() -> None:
