@@ -110,3 +110,7 @@ def test_estimates_scale_with_steps_agents_and_the_lbf_backend(experiments: Expe
     package = experiments.resolve("iac", "lbf2", {"steps": 10**6, "env.backend": "lbforaging"})
     assert package.env.backend == "lbforaging" and run_cost(package) > 2 * run_cost(native)
     assert run_cost(experiments.resolve("iac", "coin2", {"steps": 10**6})) < run_cost(coin2)
+    seac = {s: run_cost(experiments.resolve("seac", "lbf2", {}, s)) for s in ("paper", "authors")}
+    assert seac["authors"] == pytest.approx(2.06 * seac["paper"], rel=1e-3)  # five times the updates, as measured
+    ppdac = {s: run_cost(experiments.resolve("ppdac", "lbf2", {}, s)) for s in ("paper", "authors")}
+    assert ppdac["authors"] == ppdac["paper"]  # the same rollouts

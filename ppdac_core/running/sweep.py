@@ -150,11 +150,21 @@ BALANCE_SLACK = 1.25
 """A job may cost this much more than an even share of the work before it is split further."""
 
 
+SPEED_BATCH_STEPS = 100
+"""Env steps per update of the runs SPEED was measured on (Table 1's 25 steps of 4 copies)."""
+UPDATE_SHARE = 0.265
+"""The share of a run's time its updates take at SPEED_BATCH_STEPS steps per update. Measured: SEAC on coin2
+trains at 7,870 env steps/s updating every 100 steps and at 3,820 every 20 (`ppdac bench --settings`,
+docs/settings.md); five times the updates cost 2.06 times the time, so updates are 0.265 of it."""
+
+
 def run_cost(config: RunConfig) -> float:
-    """Rough seconds a run takes on the 2-core machine, from SPEED."""
+    """Rough seconds a run takes on the 2-core machine, from SPEED, scaled for runs that update more or less
+    often than those SPEED was measured on (the authors' SEAC updates five times as often)."""
     env = config.env
     kind = "lbforaging" if isinstance(env, LBFEnvConfig) and env.backend == "lbforaging" else env.kind
-    return config.train.steps * env.agents / SPEED[(kind, config.algo)]
+    updates = SPEED_BATCH_STEPS / config.train.batch_steps
+    return config.train.steps * env.agents / SPEED[(kind, config.algo)] * (1 + UPDATE_SHARE * (updates - 1))
 
 
 def job_cost(job: Job) -> float:
