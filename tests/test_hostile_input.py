@@ -21,7 +21,9 @@ from sqlalchemy.dialects.sqlite.pysqlite import SQLiteDialect_pysqlite
 from sqlalchemy.engine import URL
 
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
+from ppdac_core.records import storage
 from tests.conftest import REPO, frozen, invoke, refused, url
+from tests.test_data_safety import no_wait
 
 TINY = ["--steps", "200", "--eval-every", "100"]
 RUN = ["run", "--algo", "iac", "--env", "coin2", *TINY]
@@ -163,7 +165,9 @@ def damaged(path: Path, kind: str) -> Path:
 
 @pytest.mark.parametrize("kind", ["random", "text", "pages"])
 @pytest.mark.parametrize("command", [["sweeps"], ["runs"], ["show", "1"], ["plot"], ["export"], RUN])
-def test_damaged_database_is_one_line(kind: str, command: list[str], copy: Path) -> None:
+def test_damaged_database_is_one_line(kind: str, command: list[str], copy: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Refused at once: a damaged file is no other process's half-made database, and no retry mends it."""
+    monkeypatch.setattr(storage.time, "sleep", no_wait)
     damaged(copy, kind)
     before = copy.read_bytes()
     out = ["--out", str(copy.parent / ("out.csv" if command == ["export"] else "plots"))]

@@ -163,8 +163,8 @@ class Database:
             try:
                 self._migrate(last=attempt == MIGRATE_ATTEMPTS - 1)
                 break
-            except (SQLAlchemyError, _BeingCreated) as err:  # "table meta already exists": another process made it now
-                if attempt == MIGRATE_ATTEMPTS - 1:
+            except (SQLAlchemyError, _BeingCreated) as err:
+                if attempt == MIGRATE_ATTEMPTS - 1 or not _racing(err):
                     raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
                 time.sleep(0.1)
         self.warnings = self._check_writers()
@@ -718,6 +718,16 @@ def _add_missing_columns(engine: Engine, url: str) -> None:
                                         f"required column {column.name}; it cannot be migrated")
                 kind = column.type.compile(dialect=engine.dialect)
                 conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
+
+
+RACES = ("already exists", "unique constraint", "database is locked", "database table is locked")
+"""What SQLite says when another process creates the same new database at the same moment: worth a retry."""
+
+
+def _racing(err: BaseException) -> bool:
+    """Whether opening failed because another process is creating the database now (a retry will find it made),
+    not because the file is damaged or not a database at all (which no retry mends)."""
+    return isinstance(err, _BeingCreated) or any(race in str(err).lower() for race in RACES)
 
 
 def lock(session: Session) -> None:
