@@ -184,7 +184,8 @@ def test_a_job_trains_around_a_run_another_process_started_after_planning(experi
 
 
 @pytest.mark.parametrize("command, runs", [
-    (["reproduce", "fig3a", "--steps", "1100", "--seeds", "1", "--settings", "paper", "--out", "plots"], 6),
+    (["reproduce", "fig3a", "--steps", "1100", "--seeds", "2", "--settings", "paper", "--algos", "iac,seac", "--out",
+      "plots"], 4),
     (["sweep", "lambda", "--values", "0,0.5,1", "--seeds", "2", "--steps", "1100", "--eval-every", "550"], 6),
 ])
 @pytest.mark.slow
