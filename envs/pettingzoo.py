@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces as gym_spaces
 
 from envs.lbf import copy_seeds
 from ppdac_core.config import ConfigError, PettingZooEnvConfig
@@ -50,6 +51,8 @@ class PettingZooVecEnv:
         spaces = probe(config.entry, config.kwargs)
         self.num_agents, self.obs_dim, self.num_actions = spaces.agents, spaces.obs_dim, spaces.num_actions
         self.envs = [make(config.entry, config.kwargs) for _ in range(num_envs)]
+        self.single_observation_space = gym_spaces.Box(-np.inf, np.inf, (self.num_agents, self.obs_dim), np.float32)
+        self.single_action_space = gym_spaces.MultiDiscrete([self.num_actions] * self.num_agents)
         self.agents = list(self.envs[0].possible_agents)
         self._dims = spaces.obs_dims
         self._steps = np.zeros(num_envs, np.int64)

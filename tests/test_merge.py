@@ -1,5 +1,6 @@
 """`ppdac merge`: finished runs recorded apart become one database, each source once, no seed twice, all or nothing."""
 
+import gc
 import os
 import random
 import shutil
@@ -101,6 +102,7 @@ def test_a_seed_of_one_configuration_twice_is_refused_and_nothing_is_written(
     into = tmp_path / "all.db"
     if case == "source and destination":
         assert invoke("merge", str(a), "--into", str(into)).exit_code == 0
+        gc.collect()  # the first merge's engine closes its connections: SQLite folds its log into the file now
         before = digests(tmp_path)
         refused(invoke("merge", str(twin), "--into", str(into)), "a seed may count once", "run 1 of the destination")
         assert digests(tmp_path) == before

@@ -169,3 +169,32 @@ def test_an_interrupted_run_resumes_and_finishes(tmp_path: Path) -> None:
     with sqlite3.connect(path) as raw:
         assert raw.execute("select status, steps_done from runs").fetchall() == [("finished", 1500)]
         assert [s for (s,) in raw.execute("select step from evaluations order by step")] == [500, 1000, 1500]
+
+
+@pytest.mark.slow
+def test_the_mpe_simple_spread_preset_trains_resumes_and_replays(tmp_path: Path) -> None:
+    """The bundled `spread2` preset (the `mpe` extra): PettingZoo's conformance tests on the game as configured,
+    a short run of each algorithm, an interrupted one resumed, and its final policy replayed."""
+    pytest.importorskip("mpe2", reason="the mpe extra is not installed: pip install -e '.[mpe]'")
+    from ppdac_core.config.pettingzoo import make
+    from ppdac_core.records.storage import Database
+    from ppdac_core.running.group import Interrupted, train_group
+
+    experiments = load_experiments()
+    config = experiments.envs["spread2"].env
+    assert (config.agents, config.num_actions, config.version.split("==")[0]) == (2, 5, "mpe2")
+    parallel_api_test(make(config.entry, config.kwargs), num_cycles=30)
+    db = tmp_path / "ppdac.db"
+    for algo, steps in (("iac", 500), ("seac", 500), ("ppdac", 1000)):
+        result = invoke("run", "--algo", algo, "--env", "spread2", "--steps", str(steps), "--eval-every", "500",
+                        "--db", url(db))
+        assert result.exit_code == 0, result.output
+    assert invoke("eval", "3", "--episodes", "8", "--db", url(db)).exit_code == 0
+    run = experiments.resolve("iac", "spread2", {"steps": 1000, "eval_every": 500, "seed": 4})
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group([run], Database(url(db)), checkpoints=True, stop=lambda: next(updates) >= 6)
+    assert invoke("resume", "4", "--db", url(db)).exit_code == 0
+    with sqlite3.connect(db) as raw:
+        assert raw.execute("select count(*) from runs where status = 'finished'").fetchone() == (4,)
+        assert raw.execute("select count(*) from policy_evaluations").fetchone() == (1,)

@@ -44,10 +44,17 @@ def constructor(entry: str) -> Callable[..., Any]:
 @functools.cache
 def installed(entry: str) -> str:
     """`distribution==version` of the package that provides `entry`'s top-level module ("module" when no
-    installed distribution does, as for a game defined in a local file)."""
+    installed distribution does, as for a game defined in a local file).
+
+    The distribution usually bears the module's name, which is one quick look-up; only otherwise are all
+    installed distributions mapped to their modules (a third of a second with this project's).
+    """
     top = entry.partition(":")[0].split(".")[0]
-    names = importlib.metadata.packages_distributions().get(top, [])
-    for name in names:
+    try:
+        return f"{top}=={importlib.metadata.version(top)}"
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    for name in importlib.metadata.packages_distributions().get(top, []):
         try:
             return f"{name}=={importlib.metadata.version(name)}"
         except importlib.metadata.PackageNotFoundError:
