@@ -28,15 +28,21 @@ def layer(module: str) -> str | None:
     return next((name for name in LAYERS if module == name or module.startswith(f"{name}.")), None)
 
 
-def imported(source: str) -> set[str]:
-    """Every project module `source` imports, at the top or inside a function (deferred imports count too)."""
+def modules_imported(source: str) -> set[str]:
+    """Every module `source` imports, at the top or inside a function (deferred imports count too); a name
+    imported from the `ppdac_core` package itself counts as its subpackage."""
     names: set[str] = set()
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
             names |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
             names |= {f"{node.module}.{alias.name}" for alias in node.names} if node.module == "ppdac_core" else {node.module}
-    return {name for name in names if layer(name)}
+    return names
+
+
+def imported(source: str) -> set[str]:
+    """Every project module `source` imports."""
+    return {name for name in modules_imported(source) if layer(name)}
 
 
 def upward(sources: dict[str, str]) -> list[str]:
@@ -82,13 +88,7 @@ def test_an_upward_import_is_found_however_it_is_written() -> None:
 
 def sql_imports(source: str) -> set[str]:
     """The SQLAlchemy modules `source` imports, other than its exceptions (which the CLI turns into one-line errors)."""
-    names: set[str] = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            names |= {alias.name for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-    return {name for name in names if name.split(".")[0] == "sqlalchemy" and name != "sqlalchemy.exc"}
+    return {name for name in modules_imported(source) if name.split(".")[0] == "sqlalchemy" and name != "sqlalchemy.exc"}
 
 
 def test_only_the_records_layer_writes_queries() -> None:
