@@ -560,13 +560,9 @@ class Database:
         added now. Under the write lock: two processes planning one sweep at once find one row, not make two."""
         with self.session() as session:
             lock(session)
-            query = select(Sweep).where(
-                Sweep.param == wanted.param, Sweep.algo == wanted.algo, Sweep.env == wanted.env,
-                Sweep.steps == wanted.steps, Sweep.fingerprint == wanted.fingerprint,
-            )
-            for row in session.scalars(query):
-                if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
-                    return row.id
+            found = _recorded_sweep(session, wanted)
+            if found is not None:
+                return found.id
             session.add(wanted)
             session.commit()
             return wanted.id
@@ -638,7 +634,8 @@ class Database:
             for run in runs:
                 sweep = None
                 if run.sweep is not None:
-                    sweep = sweeps.get(run.sweep.id) or self._same_sweep(session, run.sweep)
+                    sweep = sweeps.get(run.sweep.id) or _recorded_sweep(session, run.sweep) or Sweep(
+                        **{c: getattr(run.sweep, c) for c in SWEEP_COPIED})
                     sweeps[run.sweep.id] = sweep
                 copy = Run(**{c: getattr(run, c) for c in RUN_COPIED}, sweep=sweep, status="finished")
                 copy.evaluations = [Evaluation(**{c: getattr(e, c) for c in EVALUATION_COPIED}) for e in run.evaluations]
@@ -661,18 +658,6 @@ class Database:
                 raise
         self.checkpoint_wal()
         return ids
-
-    @staticmethod
-    def _same_sweep(session: Session, sweep: Sweep) -> Sweep:
-        """This database's sweep with `sweep`'s settings, values, seeds and axes; a new one if there is none."""
-        query = select(Sweep).where(
-            Sweep.param == sweep.param, Sweep.key == sweep.key, Sweep.algo == sweep.algo, Sweep.env == sweep.env,
-            Sweep.steps == sweep.steps, Sweep.fingerprint == sweep.fingerprint,
-        )
-        for row in session.scalars(query):
-            if list(row.values) == list(sweep.values) and list(row.seeds) == list(sweep.seeds) and row.axes == sweep.axes:
-                return row
-        return Sweep(**{c: getattr(sweep, c) for c in SWEEP_COPIED})
 
     def check_writable(self) -> None:
         """Fail before training if the database cannot take a write: a read-only file, a write lock held too long,
@@ -728,6 +713,18 @@ def _racing(err: BaseException) -> bool:
     """Whether opening failed because another process is creating the database now (a retry will find it made),
     not because the file is damaged or not a database at all (which no retry mends)."""
     return isinstance(err, _BeingCreated) or any(race in str(err).lower() for race in RACES)
+
+
+def _recorded_sweep(session: Session, wanted: Sweep) -> Sweep | None:
+    """The recorded sweep (or grid) with `wanted`'s settings, values, seeds and axes, if there is one."""
+    query = select(Sweep).where(
+        Sweep.param == wanted.param, Sweep.algo == wanted.algo, Sweep.env == wanted.env,
+        Sweep.steps == wanted.steps, Sweep.fingerprint == wanted.fingerprint,
+    )
+    for row in session.scalars(query):
+        if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
+            return row
+    return None
 
 
 def lock(session: Session) -> None:
