@@ -67,6 +67,13 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+def is_policy_of(state: dict, db_id: str, run: Run) -> bool:
+    """Whether a kept policy's file names run `run` of the database `db_id`, in this layout, as its own."""
+    return (state.get("format"), state.get("db_id"), state.get("run_id"), state.get("config")) == (
+        POLICY_FORMAT, db_id, run.id, run.config
+    )
+
+
 def check_identity(state: dict, path: Path, db_id: str, run_ids: Sequence[int], configs: Sequence[str]) -> None:
     """Refuse a checkpoint that is not this group's of this database, in this layout."""
     if state.get("format") != CHECKPOINT_FORMAT:

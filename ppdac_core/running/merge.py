@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ppdac_core.records.storage import Database, DatabaseError, Run, display_url
-from ppdac_core.running.checkpoints import POLICY_FORMAT, load_checkpoint, save_checkpoint
+from ppdac_core.running.checkpoints import is_policy_of, load_checkpoint, save_checkpoint
 
 
 @dataclass(frozen=True)
@@ -99,9 +99,7 @@ def _copy_policies(source: Database, runs: Sequence[Run], into: Database, ids: M
                 continue
             path = source.policy_dir / Path(run.policy).name
             state = load_checkpoint(path)
-            if (state.get("format"), state.get("db_id"), state.get("run_id"), state.get("config")) != (
-                POLICY_FORMAT, source.db_id, run.id, run.config
-            ):
+            if not is_policy_of(state, source.db_id, run):
                 raise DatabaseError(f"policy file {path} is not run {run.id}'s of {display_url(source.url)!r}; "
                                     "nothing was merged")
             target = into.policy_dir / f"{into.file_stem(ids[run.id])}-policy.pt"

@@ -20,7 +20,7 @@ from ppdac_core.algos.base import ActorCritic
 from ppdac_core.config import RunConfig
 from ppdac_core.records.report import t_interval
 from ppdac_core.records.storage import CheckpointError, Database, PolicyEvaluation, Run
-from ppdac_core.running.checkpoints import POLICY_FORMAT, check_identity, load_checkpoint
+from ppdac_core.running.checkpoints import check_identity, is_policy_of, load_checkpoint
 from ppdac_core.running.trainer import RunLayout, build_algorithm, play_episodes
 
 FINAL = "final policy"
@@ -45,9 +45,7 @@ def load_policy(db: Database, run: Run) -> StoredPolicy:
     if run.policy:
         path = db.policy_dir / Path(run.policy).name
         state = load_checkpoint(path)
-        if (state.get("format"), state.get("db_id"), state.get("run_id"), state.get("config")) != (
-            POLICY_FORMAT, db.db_id, run.id, run.config
-        ):
+        if not is_policy_of(state, db.db_id, run):
             raise CheckpointError(f"policy file {path} is not run {run.id}'s of this database")
         return StoredPolicy(run.id, config, _tensors(state.get("actor"), path), int(state["steps"]), FINAL)
     path = db.checkpoint_path(run)
