@@ -75,10 +75,13 @@ class PettingZooVecEnv:
         out = np.zeros((self.num_agents, self.obs_dim), np.float32)
         for i, (agent, dim) in enumerate(zip(self.agents, self._dims, strict=True)):
             if agent not in obs:
-                raise AgentLeft(f"{self.config.entry}: agent {agent!r} left copy {b} at step {self._steps[b]} while "
-                                "others played on; allowed: games whose agents all stay until the episode ends")
+                raise self._left(agent, b)
             out[i, :dim] = np.asarray(obs[agent], np.float32).reshape(-1)
         return out
+
+    def _left(self, agent: str, b: int) -> AgentLeft:
+        return AgentLeft(f"{self.config.entry}: agent {agent!r} left copy {b} at step {self._steps[b]} while others "
+                         "played on; allowed: games whose agents all stay until the episode ends")
 
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Start every copy afresh: one seed for all copies, or one per run for copies laid out run by run."""
@@ -106,9 +109,7 @@ class PettingZooVecEnv:
                 terminated[b], truncated[b] = not cut, cut
                 obs[b] = self._flat(nobs, b) if all(a in nobs for a in self.agents) else 0.0
             elif any(done.values()):
-                left = next(agent for agent, d in done.items() if d)
-                raise AgentLeft(f"{self.config.entry}: agent {left!r} left copy {b} at step {self._steps[b]} while "
-                                "others played on; allowed: games whose agents all stay until the episode ends")
+                raise self._left(next(agent for agent, d in done.items() if d), b)
             else:
                 obs[b] = self._flat(nobs, b)
                 if self.config.episode_length and self._steps[b] >= self.config.episode_length:
