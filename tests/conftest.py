@@ -66,6 +66,17 @@ levers = [{ self = [0, 0, 0, 1], other = [1, 0, 0, 0] }]
 """The smallest valid experiments.toml: one coin preset, everything else at its default."""
 
 
+def shipped_database(folder: Path) -> Path:
+    """A whole copy of results/reference/ppdac.db in `folder` (the live file may carry its log beside it)."""
+    import sqlite3
+
+    copy_path = folder / "ppdac.db"
+    with sqlite3.connect(f"file:{REPO / 'results/reference/ppdac.db'}?mode=ro", uri=True) as source:
+        with sqlite3.connect(copy_path) as copy:
+            source.backup(copy)
+    return copy_path
+
+
 def url(path: Path) -> str:
     """The SQLAlchemy URL of a SQLite file."""
     return f"sqlite:///{path}"

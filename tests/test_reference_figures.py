@@ -1,21 +1,17 @@
 """The shipped figures are what today's code draws from the shipped database (results/reference/redraw.sh redraws all)."""
 
-import sqlite3
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, invoke, url
+from tests.conftest import REPO, invoke, shipped_database, url
 
 
 @pytest.mark.parametrize(("folder", "stem", "first", "last"), [("fig3c", "lbf2", 139, 156), ("fig3b", "coin3", 121, 138)])
 def test_a_shipped_figure_redraws_to_the_byte_from_the_shipped_database(
     folder: str, stem: str, first: int, last: int, tmp_path: Path
 ) -> None:
-    shipped = tmp_path / "ppdac.db"
-    with sqlite3.connect(f"file:{REPO / 'results/reference/ppdac.db'}?mode=ro", uri=True) as source:
-        with sqlite3.connect(shipped) as copy:
-            source.backup(copy)  # the live file may carry its log beside it; the copy is whole
+    shipped = shipped_database(tmp_path)
     runs = [arg for i in range(first, last + 1) for arg in ("--run", str(i))]
     result = invoke("plot", *runs, "--format", "csv", "--out", str(tmp_path / "out"), "--db", url(shipped))
     assert result.exit_code == 0, result.output

@@ -1,13 +1,12 @@
 """REPRODUCTION.md's result tables are what results/reference/tables.py computes from the shipped database."""
 
 import importlib.util
-import sqlite3
 from pathlib import Path
 
 import pytest
 
 from ppdac_core.records.storage import Database
-from tests.conftest import REPO, url
+from tests.conftest import REPO, shipped_database, url
 
 
 def load_tables():  # type: ignore[no-untyped-def]
@@ -20,10 +19,7 @@ def load_tables():  # type: ignore[no-untyped-def]
 
 @pytest.mark.slow
 def test_every_marked_table_of_reproduction_md_is_the_databases(tmp_path: Path) -> None:
-    shipped = tmp_path / "ppdac.db"
-    with sqlite3.connect(f"file:{REPO / 'results/reference/ppdac.db'}?mode=ro", uri=True) as source:
-        with sqlite3.connect(shipped) as copy:
-            source.backup(copy)
+    shipped = shipped_database(tmp_path)
     tables = load_tables()
     made = tables.tables(Database(url(shipped), create=False, readonly=True))
     text = (REPO / "REPRODUCTION.md").read_text(encoding="utf-8")
