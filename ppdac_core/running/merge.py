@@ -72,14 +72,15 @@ def merge(urls: Sequence[str], into_url: str, ready: Callable[[Database], None] 
     for db in sources:
         if db.db_id == into.db_id:
             raise DatabaseError(f"{display_url(db.url)!r} is the destination itself; allowed: other databases")
-    fresh = [db for db in sources if into.merged_from(db.db_id) is None]
+    before = {db.db_id: into.merged_from(db.db_id) for db in sources}
+    fresh = [db for db in sources if before[db.db_id] is None]
     check_seeds_once([(db, runs[db.db_id]) for db in fresh],
                      {r.config: ("the destination", r.id) for r in into.finished_runs()})
     ready(into)
     results = []
     for db in sources:
         if db not in fresh:
-            results.append(Merged(display_url(db.url), 0, 0, into.merged_from(db.db_id)))
+            results.append(Merged(display_url(db.url), 0, 0, before[db.db_id]))
             continue
         mine = runs[db.db_id]
         into.merge(db.db_id, mine, lambda ids, db=db, mine=mine: _copy_policies(db, mine, into, ids))
