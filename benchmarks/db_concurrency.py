@@ -1,21 +1,24 @@
-"""Several processes write runs and evaluations into one SQLite file at full speed.
+"""Several processes write runs and evaluations into one database at full speed.
 
     python benchmarks/db_concurrency.py --processes 4 --seconds 60
+    python benchmarks/db_concurrency.py --db postgresql+psycopg://user@host/ppdac   # a new, empty server database
 
 Each process repeatedly records a run with five evaluations. Afterwards the
-evaluations in the file are counted against what the writers report; any
-"database is locked" would surface as an exception in a writer.
+evaluations in the database are counted against what the writers report; any
+"database is locked" (or a server's deadlock) would surface as an exception in a writer.
 """
 
 from __future__ import annotations
 
 import argparse
-import sqlite3
 import tempfile
 import time
 from multiprocessing import get_context
 from pathlib import Path
 
+from sqlalchemy import func, select
+
+from ppdac_core.records.models import Evaluation, Run
 from ppdac_core.records.storage import Database, EvalResult, EvaluationRow, NewRun
 
 
@@ -36,17 +39,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--processes", type=int, default=4)
     parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--db", help="a new database's URL (default: a new SQLite file in a temporary folder)")
     args = parser.parse_args()
-    path = Path(tempfile.mkdtemp()) / "concurrency.db"
-    url = f"sqlite:///{path}"
-    Database(url)
+    url = args.db or f"sqlite:///{Path(tempfile.mkdtemp()) / 'concurrency.db'}"
+    db = Database(url)
     start = time.time()
     with get_context("spawn").Pool(args.processes) as pool:
         counts = pool.starmap(writer, [(url, w, args.seconds) for w in range(args.processes)])
     elapsed = time.time() - start
-    with sqlite3.connect(path) as raw:
-        stored = raw.execute("select count(*) from evaluations").fetchone()[0]
-        runs = raw.execute("select count(*) from runs").fetchone()[0]
+    with db.session() as session:
+        stored = session.scalar(select(func.count()).select_from(Evaluation))
+        runs = session.scalar(select(func.count()).select_from(Run))
     print(f"{args.processes} processes, {elapsed:.0f} s: {sum(counts):,} evaluations written, {stored:,} stored, "
           f"{runs:,} runs; {sum(counts) / elapsed:,.0f} evaluations/s; lost {sum(counts) - stored}")
 

@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments, load_experiments
+from tests.postgres import Server
 
 REPO = Path(__file__).resolve().parents[1]
 typer.testing._get_command = functools.cache(typer.main.get_command)  # built once per app: 0.1 s a call otherwise
@@ -53,6 +54,33 @@ def experiments(few_evaluation_episodes: None) -> Experiments:
 @pytest.fixture
 def db_url(tmp_path: Path) -> str:
     return f"sqlite:///{tmp_path / 'results' / 'ppdac.db'}"
+
+
+@pytest.fixture(scope="session")
+def postgres_server() -> Iterator[Server]:
+    """A real PostgreSQL server for this test process, or a skip that names why there is none."""
+    try:
+        server = Server()
+    except (RuntimeError, OSError, subprocess.SubprocessError) as err:
+        pytest.skip(f"no PostgreSQL server: {err}")
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def postgres_url(postgres_server: Server) -> Iterator[str]:
+    """A new, empty database on the test server, dropped afterwards."""
+    url = postgres_server.new_database()
+    yield url
+    postgres_server.drop(url)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """The URL of a new database, once in an SQLite file and once on a PostgreSQL server."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'results' / 'ppdac.db'}"
+    return request.getfixturevalue("postgres_url")
 
 
 MINIMAL_TOML = """

@@ -73,7 +73,7 @@ def test_the_memory_check_counts_a_whole_stack(experiments: Experiments, monkeyp
 
 
 @pytest.mark.parametrize(("url", "shown", "hidden"), [
-    ("postgresql://u:pa@ss@localhost/db", "postgresql://u:***@localhost/db", "ss"),
+    ("postgresql://u:pa@zq@localhost/db", "postgresql://u:***@localhost/db", "zq"),
     ("postgresql://localhost/db?password=hunter2&sslmode=require", "password=***&sslmode=require", "hunter2"),
     ("mysql://u:secret@localhost:abc/db", "mysql://u:***@localhost:abc/db", "secret"),
 ])

@@ -92,6 +92,9 @@ def make_engine(url: str, create: bool, readonly: bool = False) -> Engine:
     write-ahead log to read, as immutable too, since SQLite could not make its shared-memory file there.
     """
     shown = display_url(url)
+    if url.partition("://")[2].partition("/")[0].count("@") > 1:
+        raise DatabaseError(f"--db {shown!r}: an '@' in its user name or password is ambiguous; allowed: write it "
+                            "as %40, e.g. postgresql://user:pa%40word@host/db")
     try:
         parsed = make_url(url)
     except (ArgumentError, ValueError) as err:  # ValueError: a port that is not a number

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint
+from sqlalchemy import JSON, BigInteger, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from ppdac_core import __version__
@@ -44,8 +44,8 @@ class Meta(Base):
     """Key-value facts about the database itself (its schema version)."""
 
     __tablename__ = "meta"
-    key: Mapped[str] = mapped_column(String(64), primary_key=True)
-    value: Mapped[str] = mapped_column(String(256))
+    key: Mapped[str] = mapped_column(String, primary_key=True)
+    value: Mapped[str] = mapped_column(String)
 
 
 class Sweep(Base):
@@ -53,16 +53,16 @@ class Sweep(Base):
 
     __tablename__ = "sweeps"
     id: Mapped[int] = mapped_column(primary_key=True)
-    param: Mapped[str] = mapped_column(String(32))
+    param: Mapped[str] = mapped_column(String)
     """The swept parameter as the user names it: lambda, trajectory-length, rho or zeta."""
-    key: Mapped[str] = mapped_column(String(32))
+    key: Mapped[str] = mapped_column(String)
     """The configuration key it sets (lam, trajectory_length, rho, zeta)."""
-    algo: Mapped[str] = mapped_column(String(32))
-    env: Mapped[str] = mapped_column(String(64))
+    algo: Mapped[str] = mapped_column(String)
+    env: Mapped[str] = mapped_column(String)
     values: Mapped[list[float]] = mapped_column(JSON)
     seeds: Mapped[list[float]] = mapped_column(JSON)
-    steps: Mapped[int] = mapped_column(Integer)
-    fingerprint: Mapped[str | None] = mapped_column(String(64))
+    steps: Mapped[int] = mapped_column(BigInteger)
+    fingerprint: Mapped[str | None] = mapped_column(String)
     """Digest of everything the sweep's runs share (the full configuration but seed and swept value)."""
     axes: Mapped[list[list[Any]] | None] = mapped_column(JSON)
     """A grid's axes, [[key, [values...]], ...], whose Cartesian product its points are; NULL for a one-parameter sweep."""
@@ -75,33 +75,33 @@ class Run(Base):
 
     __tablename__ = "runs"
     id: Mapped[int] = mapped_column(primary_key=True)
-    algo: Mapped[str] = mapped_column(String(32), index=True)
-    env: Mapped[str] = mapped_column(String(64), index=True)
-    seed: Mapped[int] = mapped_column(Integer)
+    algo: Mapped[str] = mapped_column(String, index=True)
+    env: Mapped[str] = mapped_column(String, index=True)
+    seed: Mapped[int] = mapped_column(BigInteger)
     config: Mapped[str] = mapped_column(Text)
     """The fully resolved RunConfig as JSON."""
-    status: Mapped[str] = mapped_column(String(16), default="running")
+    status: Mapped[str] = mapped_column(String, default="running")
     started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime)
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
-    total_steps: Mapped[int] = mapped_column(Integer)
+    total_steps: Mapped[int] = mapped_column(BigInteger)
     """Steps the run was asked for."""
-    steps_done: Mapped[int] = mapped_column(Integer, default=0)
+    steps_done: Mapped[int] = mapped_column(BigInteger, default=0)
     wall_time: Mapped[float | None] = mapped_column(Float)
     steps_per_second: Mapped[float | None] = mapped_column(Float)
-    ppdac_version: Mapped[str] = mapped_column(String(32), default=__version__)
+    ppdac_version: Mapped[str] = mapped_column(String, default=__version__)
     error: Mapped[str | None] = mapped_column(Text)
     sweep_id: Mapped[int | None] = mapped_column(ForeignKey("sweeps.id", ondelete="SET NULL"), index=True)
     sweep_value: Mapped[float | None] = mapped_column(Float)
     """The swept parameter's value, for runs that belong to a sweep."""
     sweep: Mapped[Sweep | None] = relationship(back_populates="runs")
-    checkpoint: Mapped[str | None] = mapped_column(String(512))
+    checkpoint: Mapped[str | None] = mapped_column(String)
     """File name of the latest checkpoint of the run's (stacked) group, in the database's checkpoint folder."""
     member: Mapped[int | None] = mapped_column(Integer)
     """The run's index in its group's checkpoint."""
-    policy: Mapped[str | None] = mapped_column(String(512))
+    policy: Mapped[str | None] = mapped_column(String)
     """File name of a finished run's final policy, in the database's policy folder."""
-    host: Mapped[str | None] = mapped_column(String(255))
+    host: Mapped[str | None] = mapped_column(String)
     pid: Mapped[int | None] = mapped_column(Integer)
     """Host and process training the run, so a dead process is noticed at once."""
     evaluations: Mapped[list[Evaluation]] = relationship(
@@ -122,8 +122,8 @@ class Evaluation(Base):
     __table_args__ = (UniqueConstraint("run_id", "step"),)
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
-    step: Mapped[int] = mapped_column(Integer)
-    episodes: Mapped[int] = mapped_column(Integer)
+    step: Mapped[int] = mapped_column(BigInteger)
+    episodes: Mapped[int] = mapped_column(BigInteger)
     mean_return: Mapped[float] = mapped_column(Float)
     """Total return (summed over agents), averaged over episodes."""
     std_return: Mapped[float] = mapped_column(Float)
@@ -144,9 +144,9 @@ class PrivacyAccount(Base):
     zeta: Mapped[float] = mapped_column(Float)
     epsilon: Mapped[float | None] = mapped_column(Float)
     """Per-ranking ε; NULL means ∞ (ζ = 0, no privacy)."""
-    rankings: Mapped[int] = mapped_column(Integer)
+    rankings: Mapped[int] = mapped_column(BigInteger)
     """Ranking queries this agent answered."""
-    most_ranked: Mapped[int] = mapped_column(Integer)
+    most_ranked: Mapped[int] = mapped_column(BigInteger)
     """Times the most-ranked trajectory was ranked."""
     composed_epsilon: Mapped[float | None] = mapped_column(Float)
     """ε of the most-ranked trajectory by basic composition; NULL means ∞."""
@@ -155,7 +155,7 @@ class PrivacyAccount(Base):
     delta: Mapped[float | None] = mapped_column(Float)
     tight_epsilon: Mapped[float | None] = mapped_column(Float)
     """ε(δ) of the most-ranked trajectory by the PLD accountant (dp-accounting); NULL means ∞."""
-    budget_retired: Mapped[int | None] = mapped_column(Integer)
+    budget_retired: Mapped[int | None] = mapped_column(BigInteger)
     """Trajectories the server retired because the next ranking would have taken them past max_epsilon."""
     run: Mapped[Run] = relationship(back_populates="privacy")
 
@@ -167,12 +167,12 @@ class PolicyEvaluation(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
-    source: Mapped[str] = mapped_column(String(64))
+    source: Mapped[str] = mapped_column(String)
     """Which weights: the final policy, or a checkpoint's."""
-    policy_steps: Mapped[int] = mapped_column(Integer)
+    policy_steps: Mapped[int] = mapped_column(BigInteger)
     """Training steps behind the weights evaluated."""
-    episodes: Mapped[int] = mapped_column(Integer)
-    seed: Mapped[int] = mapped_column(Integer)
+    episodes: Mapped[int] = mapped_column(BigInteger)
+    seed: Mapped[int] = mapped_column(BigInteger)
     mean_return: Mapped[float] = mapped_column(Float)
     """Total return (summed over agents), averaged over episodes."""
     half_width: Mapped[float | None] = mapped_column(Float)

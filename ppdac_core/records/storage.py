@@ -27,7 +27,7 @@ from sqlalchemy import (
     text,
     update,
 )
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, selectinload
 
@@ -165,7 +165,7 @@ class Database:
                 break
             except (SQLAlchemyError, _BeingCreated) as err:
                 if attempt == MIGRATE_ATTEMPTS - 1 or not _racing(err):
-                    raise DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}") from None
+                    raise _unusable(url, err) from None
                 time.sleep(0.1)
         self.warnings = self._check_writers()
         """What a user should know before trusting this database's contents (a lost write-ahead log)."""
@@ -489,7 +489,7 @@ class Database:
             run.finished_at = utcnow()
             run.wall_time = wall_time
             run.steps_per_second = steps_done / wall_time if wall_time > 0 else None
-            run.error = error
+            run.error = None if error is None else error.replace("\x00", "\\x00")  # a server's text holds no NUL
             session.commit()
 
     def runs(
@@ -707,6 +707,16 @@ def _add_missing_columns(engine: Engine, url: str) -> None:
 
 RACES = ("already exists", "unique constraint", "database is locked", "database table is locked")
 """What SQLite says when another process creates the same new database at the same moment: worth a retry."""
+
+
+def _unusable(url: str, err: BaseException) -> DatabaseError:
+    """The one line for a database that cannot be opened; a server's missing database is named as such, since a
+    server database is made with the server's own tools (createdb), never by ppdac."""
+    name = make_url(url).database
+    if sqlite_file(url) is None and name and f'database "{name}" does not exist' in str(err):
+        return DatabaseError(f"--db {display_url(url)!r}: the server has no database {name!r}; allowed: an existing "
+                             f"database (create it on the server first, e.g. `createdb {name}`)")
+    return DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}")
 
 
 def _racing(err: BaseException) -> bool:
