@@ -4,6 +4,7 @@ import functools
 import os
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,6 +20,10 @@ from ppdac_core.config import Experiments, load_experiments
 from tests.postgres import Server
 
 REPO = Path(__file__).resolve().parents[1]
+sys.dont_write_bytecode = False
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+"""Some machines set PYTHONDONTWRITEBYTECODE: then every process the tests start compiled ppdac from source, and
+each worker rewrote every test module's asserts anew. The compiled files go to __pycache__, which git ignores."""
 typer.testing._get_command = functools.cache(typer.main.get_command)  # built once per app: 0.1 s a call otherwise
 runner = CliRunner()
 

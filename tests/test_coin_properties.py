@@ -138,6 +138,13 @@ def test_room_tables_step_exactly_like_the_array_code(roll: Rollout) -> None:
             np.testing.assert_array_equal(a, b, err_msg=f"state after step {step}")
 
 
+def same(actual: object, expected: object, what: str = "") -> None:
+    """Exact equality, broadcasting as np.testing.assert_array_equal does, at a tenth of its cost: the invariants
+    test checks some 30 arrays a step."""
+    got, want = np.asarray(actual), np.asarray(expected)
+    assert got.shape == np.broadcast_shapes(got.shape, want.shape) and (got == want).all(), f"{what}: {got} != {want}"
+
+
 @settings(max_examples=50, **SETTINGS)
 @given(roll=rollouts())
 @pytest.mark.slow
@@ -148,7 +155,7 @@ def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
     env, twin = CoinGatheringVecEnv(cfg, B), CoinGatheringVecEnv(cfg, B)
     obs, _ = env.reset(seed=roll.seed)
     twin_obs, _ = twin.reset(seed=roll.seed)
-    np.testing.assert_array_equal(obs, 0.0)
+    same(obs, 0.0)
     space = env.single_observation_space
     prev = decode(obs, W)
     t = 0
@@ -158,26 +165,26 @@ def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
         twin_out = twin.step(actions.copy())
         # same seed, same actions: the same trajectory
         for mine, theirs in zip((obs, rewards, terminated, truncated), twin_out[:4], strict=True):
-            np.testing.assert_array_equal(mine, theirs, err_msg=f"step {step}: not reproducible")
+            same(mine, theirs, f"step {step}: not reproducible")
         t += 1
         ends = t == cfg.episode_length
         assert obs.shape == (B, N, 8 + W) and obs.dtype == np.float32
         assert rewards.shape == (B, N) and terminated.shape == truncated.shape == (B,)
         assert terminated.dtype == truncated.dtype == bool
         assert not terminated.any(), "coin-gathering never terminates"
-        np.testing.assert_array_equal(truncated, np.full(B, ends), err_msg=f"step {t} of {cfg.episode_length}")
+        same(truncated, np.full(B, ends), f"step {t} of {cfg.episode_length}")
         view = obs.copy()
         if ends:
             final = infos["final_obs"]
-            np.testing.assert_array_equal(final, twin_out[4]["final_obs"])
+            same(final, twin_out[4]["final_obs"])
             view = final.copy()
-            np.testing.assert_array_equal(obs, 0.0, err_msg="an ended copy returns its first observation")
+            same(obs, 0.0, "an ended copy returns its first observation")
             s = env.state
             assert not (s.t.any() or s.pos.any() or s.coin.any() or s.star.any() or s.bombs.any())
             t = 0
         else:
-            np.testing.assert_array_equal(obs, state_layout(env), err_msg="observation = layout of the state")
-            np.testing.assert_array_equal(env.state.t, t)
+            same(obs, state_layout(env), "observation = layout of the state")
+            same(env.state.t, t)
         for b in range(B):
             assert space.contains(obs[b]) and space.contains(view[b])
         pos, coin, coin_pos, star, star_pos, bombs = decode(view, W)
@@ -196,14 +203,14 @@ def test_coin_env_invariants_hold_after_every_step(roll: Rollout) -> None:
         target = np.clip(p_pos + delta, 0, [W - 1, H - 1])
         into_bomb = (target[..., 1] == mid) & p_bombs[b_idx, a_idx, target[..., 0]]
         block = cfg.bombs == "block"
-        np.testing.assert_array_equal(pos, np.where(into_bomb[..., None] & block, p_pos, target), err_msg="moves")
+        same(pos, np.where(into_bomb[..., None] & block, p_pos, target), "moves")
         # rewards: +1 for entering the coin's cell, -0.5 for a bomb's under penalty, else 0; never both
         got_coin = p_coin & (p_coin_pos == pos).all(-1)
         hit_bomb = into_bomb & (not block)
         got_star = p_star & (p_star_pos == pos).all(-1)
         assert not (got_coin & hit_bomb).any()
         assert set(np.unique(rewards).tolist()) <= ({0.0, 1.0} if block else {0.0, 1.0, -0.5})
-        np.testing.assert_array_equal(rewards, got_coin * 1.0 - hit_bomb * 0.5, err_msg="rewards")
+        same(rewards, got_coin * 1.0 - hit_bomb * 0.5, "rewards")
         # items vanish only when collected (a star takes the room's bombs with it)
         assert not (p_coin & ~coin & ~got_coin).any()
         assert not (p_star & ~star & ~got_star).any()
