@@ -84,7 +84,7 @@ def main() -> None:
             f"| {algo} | {env} | {runs} | {processes} | {r.steps_per_second:,.0f} | {r.eval_steps_per_second:,.0f} | "
             f"{r.cpu_s_per_1000:.3f} | "
             f"{r.peak_rss_mb:,.0f} | {r.first_step_s:.2f} | {r.bare_env_steps_per_second:,.0f} / "
-            f"{r.bare_env_1024_steps_per_second:,.0f} | {verdict} |",
+            f"{r.bare_env_1024_steps_per_second or float('nan'):,.0f} | {verdict} |",
             flush=True,
         )
     Path("results").mkdir(exist_ok=True)

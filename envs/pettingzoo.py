@@ -43,8 +43,9 @@ class PettingZooVecEnv:
     """B synchronous copies of one PettingZoo game."""
 
     def __init__(self, config: PettingZooEnvConfig, num_envs: int) -> None:
-        if config.version != installed(config.entry):
-            raise ConfigError(f"{config.entry} was recorded under {config.version} and {installed(config.entry)} is "
+        if config.version != installed(config.entry, config.kwargs):
+            raise ConfigError(f"{config.entry} was recorded under {config.version} and "
+                              f"{installed(config.entry, config.kwargs)} is "
                               "installed; allowed: the version the run was trained with")
         self.config = config
         self.num_envs = num_envs

@@ -62,5 +62,6 @@ def bench(
     table.add_row("peak memory (MB)", f"{result.peak_rss_mb:,.0f}")
     table.add_row("time to first step (s)", f"{result.first_step_s:.2f}")
     table.add_row("bare env steps/s (training copies)", f"{result.bare_env_steps_per_second:,.0f}")
-    table.add_row("bare env steps/s (1,024 copies)", f"{result.bare_env_1024_steps_per_second:,.0f}")
+    many = result.bare_env_1024_steps_per_second
+    table.add_row("bare env steps/s (1,024 copies)", "— (copies stepped in a loop)" if many is None else f"{many:,.0f}")
     console.print(table)

@@ -171,26 +171,39 @@ def test_an_interrupted_run_resumes_and_finishes(tmp_path: Path) -> None:
         assert [s for (s,) in raw.execute("select step from evaluations order by step")] == [500, 1000, 1500]
 
 
+PRESETS = [
+    # preset, its extra, the package it records, agents, actions, steps a short episode here
+    ("spread2", "mpe", "mpe2", 2, 5, 25),
+    ("rware_tiny2", "rware", "rware", 2, 5, 50),
+]
+
+
 @pytest.mark.slow
-def test_the_mpe_simple_spread_preset_trains_resumes_and_replays(tmp_path: Path) -> None:
-    """The bundled `spread2` preset (the `mpe` extra): PettingZoo's conformance tests on the game as configured,
-    a short run of each algorithm, an interrupted one resumed, and its final policy replayed."""
-    pytest.importorskip("mpe2", reason="the mpe extra is not installed: pip install -e '.[mpe]'")
+@pytest.mark.parametrize(("preset", "extra", "package", "agents", "actions", "length"), PRESETS)
+def test_a_bundled_preset_trains_resumes_and_replays(preset: str, extra: str, package: str, agents: int, actions: int,
+                                                     length: int, tmp_path: Path) -> None:
+    """Each bundled PettingZoo preset, with its extra: PettingZoo's conformance tests on the game as configured, a
+    short run of each algorithm, an interrupted one resumed, and its final policy replayed. The warehouse's
+    episodes are cut to 50 steps here (500 in the preset), so that an evaluation is cheap."""
+    pytest.importorskip(package, reason=f"the {extra} extra is not installed: pip install -e '.[{extra}]'")
     from ppdac_core.config.pettingzoo import make
     from ppdac_core.records.storage import Database
     from ppdac_core.running.group import Interrupted, train_group
 
     experiments = load_experiments()
-    config = experiments.envs["spread2"].env
-    assert (config.agents, config.num_actions, config.version.split("==")[0]) == (2, 5, "mpe2")
+    config = experiments.envs[preset].env
+    assert (config.agents, config.num_actions, config.version.split("==")[0]) == (agents, actions, package)
     parallel_api_test(make(config.entry, config.kwargs), num_cycles=30)
+    parallel_seed_test(lambda: make(config.entry, config.kwargs), num_cycles=10)
     db = tmp_path / "ppdac.db"
+    short = ["--set", f"env.episode_length={length}", "--set", "eval_episodes=4"]
     for algo, steps in (("iac", 500), ("seac", 500), ("ppdac", 1000)):
-        result = invoke("run", "--algo", algo, "--env", "spread2", "--steps", str(steps), "--eval-every", "500",
+        result = invoke("run", "--algo", algo, "--env", preset, "--steps", str(steps), "--eval-every", "500", *short,
                         "--db", url(db))
         assert result.exit_code == 0, result.output
-    assert invoke("eval", "3", "--episodes", "8", "--db", url(db)).exit_code == 0
-    run = experiments.resolve("iac", "spread2", {"steps": 1000, "eval_every": 500, "seed": 4})
+    assert invoke("eval", "3", "--episodes", "4", "--db", url(db)).exit_code == 0
+    run = experiments.resolve("iac", preset, {"steps": 1000, "eval_every": 500, "seed": 4, "env.episode_length": length,
+                                              "eval_episodes": 4})
     updates = iter(range(1000))
     with pytest.raises(Interrupted):
         train_group([run], Database(url(db)), checkpoints=True, stop=lambda: next(updates) >= 6)
@@ -198,3 +211,15 @@ def test_the_mpe_simple_spread_preset_trains_resumes_and_replays(tmp_path: Path)
     with sqlite3.connect(db) as raw:
         assert raw.execute("select count(*) from runs where status = 'finished'").fetchone() == (4,)
         assert raw.execute("select count(*) from policy_evaluations").fetchone() == (1,)
+
+
+def test_the_gymnasium_adapter_names_what_it_cannot_wrap(tmp_path: Path) -> None:
+    """A one-agent env (spaces that are not Tuples) and an id nobody registered are one line each, from the config."""
+    for kwargs, expected in (('{ id = "CartPole-v1" }', "observes Box and acts in Discrete; allowed: a Tuple"),
+                             ('{ id = "nowhere-v0" }', "allowed: a registered gymnasium id")):
+        config = tmp_path / "mine.toml"
+        config.write_text(MINIMAL_TOML + f'[envs.mine]\nkind = "pettingzoo"\nentry = "envs.gymnasium_parallel:parallel_env"\n'
+                          f"kwargs = {kwargs}\n")
+        refused(invoke("run", "--algo", "iac", "--env", "mine", "--steps", "100", "--config", str(config),
+                       "--db", url(tmp_path / "x.db")), expected)
+        assert not (tmp_path / "x.db").exists()

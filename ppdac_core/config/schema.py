@@ -233,7 +233,7 @@ class PettingZooEnvConfig:
         if not self.version:
             from ppdac_core.config.pettingzoo import installed
 
-            object.__setattr__(self, "version", installed(self.entry))
+            object.__setattr__(self, "version", installed(self.entry, self.kwargs))
 
     @property
     def spaces(self) -> Any:

@@ -63,8 +63,9 @@ class BenchResult:
     """Learning updates each process made (the same in every repeat)."""
     bare_env_steps_per_second: float
     """The bare vectorised env with `num_envs` copies (random actions)."""
-    bare_env_1024_steps_per_second: float
-    """The bare env with 1,024 copies."""
+    bare_env_1024_steps_per_second: float | None
+    """The bare env with 1,024 copies; None for a game whose copies are stepped in a loop (kind "pettingzoo"),
+    where 1,024 instances show nothing that the training copies do not, at a cost of minutes."""
     samples: list[dict]
 
     def to_json(self) -> str:
@@ -194,7 +195,8 @@ def bench(
         )
     from ppdac_core.config import load_experiments
 
-    copies = load_experiments(config).resolve(algo, env, settings=settings).train.num_envs
+    resolved = load_experiments(config).resolve(algo, env, settings=settings)
+    copies, looped = resolved.train.num_envs, resolved.env.kind == "pettingzoo"
 
     def median(field: str) -> float:
         return statistics.median(getattr(s, field) for s in samples)
@@ -205,7 +207,7 @@ def bench(
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         eval_steps_per_second=median("eval_steps_per_second"),
         bare_env_steps_per_second=bare_env_speed(env, copies, 5000, config),
-        bare_env_1024_steps_per_second=bare_env_speed(env, 1024, 200, config),
+        bare_env_1024_steps_per_second=None if looped else bare_env_speed(env, 1024, 200, config),
         samples=[asdict(s) for s in samples],
     )
 
