@@ -35,7 +35,11 @@ def _spec(env_id: str) -> gymnasium.envs.registration.EnvSpec:
 
 
 def source(id: str, **_: Any) -> str:  # noqa: A002  (gymnasium's own name for it)
-    """The import path of the game the id makes: its package's version is what a run records."""
+    """The module of the game the id makes, whose package's version a run records: the module that registers
+    the id when it is named (`rware:...`, nothing imported), else the registered entry point's."""
+    module = id.rpartition(":")[0]
+    if module:
+        return module
     entry = _spec(id).entry_point
     return entry if isinstance(entry, str) else f"{entry.__module__}:{entry.__qualname__}"
 

@@ -2,6 +2,8 @@
 
 import json
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 from envs import make_vec_env
 from envs.pettingzoo import AgentLeft
 from ppdac_core.config import ConfigError, load_experiments
-from tests.conftest import MINIMAL_TOML, invoke, refused, url
+from tests.conftest import MINIMAL_TOML, REPO, invoke, refused, url
 
 
 class Levers(ParallelEnv):
@@ -223,3 +225,12 @@ def test_the_gymnasium_adapter_names_what_it_cannot_wrap(tmp_path: Path) -> None
         refused(invoke("run", "--algo", "iac", "--env", "mine", "--steps", "100", "--config", str(config),
                        "--db", url(tmp_path / "x.db")), expected)
         assert not (tmp_path / "x.db").exists()
+
+
+def test_reading_experiments_toml_imports_no_game() -> None:
+    """Every command reads every preset and records a game's version: from package metadata, never by importing
+    the game (mpe2 alone took 0.7 s); the warehouse's version comes from the module its id names."""
+    code = ("import sys; from ppdac_core.config import load_experiments; e = load_experiments(); "
+            "print(e.envs['rware_tiny2'].env.version, sorted({'rware', 'mpe2', 'pygame'} & set(sys.modules)))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.stdout.split() == ["rware==2.0.0", "[]"], done.stderr

@@ -46,14 +46,16 @@ def installed(entry: str, kwargs: str = "{}") -> str:
     """`distribution==version` of the package that provides the game's top-level module ("module" when no
     installed distribution does, as for a game defined in a local file).
 
-    The game is `entry`'s own, unless its constructor names another with a `source(**kwargs)` attribute, as
-    an adapter does (envs/gymnasium_parallel.py: the warehouse's version, not the adapter's).
+    The game is `entry`'s own, except for an adapter in ppdac's `envs` package, whose constructor names the game
+    it wraps with a `source(**kwargs)` attribute (envs/gymnasium_parallel.py: the warehouse's version, not
+    ppdac's). Only then is anything imported: every command that reads experiments.toml asks this of every preset.
     The distribution usually bears the module's name, which is one quick look-up; only otherwise are all
     installed distributions mapped to their modules (a third of a second with this project's).
     """
-    game = getattr(constructor(entry), "source", None)
-    if callable(game):
-        entry = game(**json.loads(kwargs))
+    if entry.partition(":")[0].split(".")[0] == "envs":
+        game = getattr(constructor(entry), "source", None)
+        if callable(game):
+            entry = game(**json.loads(kwargs))
     top = entry.partition(":")[0].split(".")[0]
     try:
         return f"{top}=={importlib.metadata.version(top)}"
