@@ -18,6 +18,7 @@ from ppdac_cli.common import (
     user_errors,
 )
 from ppdac_core.config import MOST_PROCESSES, PAPER, default_experiments_path, load_experiments
+from ppdac_core.running.bench import DEFAULT_STEPS
 from ppdac_core.running.resources import check_memory
 
 
@@ -25,7 +26,7 @@ def bench(
     algo: Annotated[str, typer.Option(help="Algorithm: iac, seac or ppdac.")] = "ppdac",
     env: Annotated[str, typer.Option(help="Environment preset.")] = "coin2",
     runs: Annotated[int, typer.Option(help="Runs (seeds) stacked into one batched computation.")] = 1,
-    steps: Annotated[int, typer.Option(help="Training steps per run and repeat.")] = 20_000,
+    steps: Annotated[int, typer.Option(help="Training steps per run and repeat.")] = DEFAULT_STEPS,
     repeats: Annotated[int, typer.Option(help="Fresh processes measured; medians are reported.")] = 3,
     threads: Annotated[int, typer.Option(help="Intra-op threads of torch (1 suits single runs).")] = 1,
     processes: Annotated[int, typer.Option(help="Split the runs over this many concurrent processes.")] = 1,

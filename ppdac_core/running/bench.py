@@ -43,6 +43,10 @@ class TrainSample:
     """Learning updates made: the named settings can change how many steps each takes."""
 
 
+DEFAULT_STEPS = 20_000
+"""Training steps per run and repeat that `ppdac bench` measures unless told otherwise."""
+
+
 @dataclass(frozen=True)
 class BenchResult:
     algo: str
@@ -150,7 +154,7 @@ def bench(
     algo: str,
     env: str,
     runs: int = 1,
-    steps: int = 20_000,
+    steps: int = DEFAULT_STEPS,
     repeats: int = 3,
     threads: int = 1,
     processes: int = 1,
@@ -197,6 +201,8 @@ def bench(
 
     resolved = load_experiments(config).resolve(algo, env, settings=settings)
     copies, looped = resolved.train.num_envs, resolved.env.kind == "pettingzoo"
+    share = min(1.0, steps / DEFAULT_STEPS)
+    """A bench shorter than the default measures the bare env for proportionally fewer steps too."""
 
     def median(field: str) -> float:
         return statistics.median(getattr(s, field) for s in samples)
@@ -206,8 +212,8 @@ def bench(
         settings=settings, updates=samples[0].updates, first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         eval_steps_per_second=median("eval_steps_per_second"),
-        bare_env_steps_per_second=bare_env_speed(env, copies, 5000, config),
-        bare_env_1024_steps_per_second=None if looped else bare_env_speed(env, 1024, 200, config),
+        bare_env_steps_per_second=bare_env_speed(env, copies, max(100, round(5000 * share)), config),
+        bare_env_1024_steps_per_second=None if looped else bare_env_speed(env, 1024, max(20, round(200 * share)), config),
         samples=[asdict(s) for s in samples],
     )
 
