@@ -18,6 +18,7 @@ from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
+from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.sweep import pack, run_job
 from tests.conftest import REPO, runner
 
@@ -270,3 +271,28 @@ def test_the_orphan_watcher_fires_for_a_parent_gone_before_it_started() -> None:
     request = StopRequest()
     stop_when_orphaned(request, then=fired.set, parent=2**22 + 1, every_s=0.05)  # not this process's parent
     assert fired.wait(5) and request()
+
+
+def test_a_retried_job_resumes_the_attempt_a_lost_node_left_instead_of_starting_a_second_copy(
+    experiments: Experiments, db_url: str
+) -> None:
+    """Ray retries a task whose node died; the retry used to leave the first try's runs `running` (their process
+    gone) and train new runs of the same seeds from step 0. Here the first try stops after its first checkpoint and
+    its runs are left as a lost node leaves them: running, in a process that no longer exists."""
+    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 3000, "eval_every": 500}) for s in (1, 2)]
+    [job] = pack([(0.0, c) for c in configs], workers=1)
+    db = Database(db_url)
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group(configs, db, checkpoints=True, stop=lambda: next(updates) >= 8)
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    with db.session() as session:
+        session.execute(update(Run).values(status="running", pid=gone.pid))
+        session.commit()
+    first = [(r.id, r.steps_done) for r in db.runs(evaluations=False)]
+    assert all(steps > 0 for _, steps in first)
+    assert run_job(job, db_url, None) == ["finished", "finished"]
+    runs = db.runs()
+    assert [(r.id, r.status) for r in runs] == [(i, "finished") for i, _ in first]
+    assert [[e.step for e in r.evaluations] for r in runs] == [[500, 1000, 1500, 2000, 2500, 3000]] * 2

@@ -238,10 +238,19 @@ def run_job(
     process, and the rest of the group trains without it. A group whose
     checkpoint turns out unusable is started again as new runs (the old
     attempt stays as it was).
+
+    A job of new runs first looks again for an attempt of its own group whose process died since the plan was
+    made: a task that Ray retries after losing its node finds the first try's runs, checkpointed, and resumes
+    them rather than starting a second copy of each seed.
     """
     from ppdac_core.running.group import Interrupted, train_group  # here, not above: planning and listing need no torch
 
     db = Database(db_url)
+    if not job.resume:
+        wanted = [(value, RunConfig.from_json(text)) for value, text in zip(job.values, job.configs, strict=True)]
+        again = [j for j in plan_runs(db, wanted, sweep_id, workers=1).jobs if j.resume]
+        if len(again) == 1 and again[0].configs == job.configs:
+            job = again[0]
     options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
                "tensorboard": Path(tensorboard) if tensorboard else None, "exclusive": True}
 
