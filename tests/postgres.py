@@ -72,7 +72,9 @@ class Server:
         return self.url(name)
 
     def drop(self, url: str) -> None:
-        self.execute(f'DROP DATABASE IF EXISTS "{url.split("/")[-1].split("?")[0]}" WITH (FORCE)')
+        from sqlalchemy.engine import make_url
+
+        self.execute(f'DROP DATABASE IF EXISTS "{make_url(url).database}" WITH (FORCE)')
 
     def execute(self, sql: str) -> None:
         import psycopg
