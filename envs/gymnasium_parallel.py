@@ -50,8 +50,7 @@ class GymnasiumParallelEnv(ParallelEnv):
     metadata = {"name": "gymnasium_parallel", "render_modes": ["rgb_array"]}
 
     def __init__(self, id: str, **kwargs: Any) -> None:  # noqa: A002
-        _spec(id)
-        self.env = gymnasium.make(id.rpartition(":")[2], disable_env_checker=True, **kwargs)
+        self.env = gymnasium.make(_spec(id), disable_env_checker=True, **kwargs)
         observations, actions = self.env.observation_space, self.env.action_space
         if not (isinstance(observations, spaces.Tuple) and isinstance(actions, spaces.Tuple)
                 and len(observations.spaces) == len(actions.spaces)):

@@ -81,11 +81,9 @@ def postgres_url(postgres_server: Server) -> Iterator[str]:
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
-def store_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+def store_url(request: pytest.FixtureRequest) -> str:
     """The URL of a new database, once in an SQLite file and once on a PostgreSQL server."""
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'results' / 'ppdac.db'}"
-    return request.getfixturevalue("postgres_url")
+    return request.getfixturevalue("db_url" if request.param == "sqlite" else "postgres_url")
 
 
 MINIMAL_TOML = """

@@ -201,8 +201,7 @@ def bench(
 
     resolved = load_experiments(config).resolve(algo, env, settings=settings)
     copies, looped = resolved.train.num_envs, resolved.env.kind == "pettingzoo"
-    share = min(1.0, steps / DEFAULT_STEPS)
-    """A bench shorter than the default measures the bare env for proportionally fewer steps too."""
+    share = min(1.0, steps / DEFAULT_STEPS)  # a bench shorter than the default times the bare env shorter too
 
     def median(field: str) -> float:
         return statistics.median(getattr(s, field) for s in samples)

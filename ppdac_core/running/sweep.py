@@ -113,7 +113,18 @@ def plan_runs(
     of a seed. Runs a live process is training are left to it.
     """
     wanted_texts = [config.to_json() for _, config in wanted]
-    texts = set(wanted_texts)
+    resumes, finished, live = resumable(db, set(wanted_texts), sweep_id)
+    covered = finished | live | {text for job in resumes for text in job.configs}
+    pending = [item for item, text in zip(wanted, wanted_texts, strict=True) if text not in covered]
+    jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
+    done = sum(1 for text in wanted_texts if text in finished)
+    elsewhere = sum(1 for text in wanted_texts if text in live)
+    return Plan(sweep_id=sweep_id, total=len(wanted), done=done, jobs=tuple(jobs), elsewhere=elsewhere)
+
+
+def resumable(db: Database, texts: set[str], sweep_id: int | None) -> tuple[list[Job], set[str], set[str]]:
+    """Jobs resuming the checkpointed groups of attempts at these configurations whose process died (closed as
+    interrupted first), and the configurations that finished and that a live process trains."""
     db.close_dead_runs()
     attempts = db.attempts(texts, sweep_id)
     finished = {r.config for r in attempts if r.status == "finished"}
@@ -131,11 +142,7 @@ def plan_runs(
             resume=tuple(r.id for r in group), steps_done=min(r.steps_done for r in group),
         ))
         covered |= {r.config for r in group}
-    pending = [item for item, text in zip(wanted, wanted_texts, strict=True) if text not in covered]
-    jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
-    done = sum(1 for text in wanted_texts if text in finished)
-    elsewhere = sum(1 for text in wanted_texts if text in live)
-    return Plan(sweep_id=sweep_id, total=len(wanted), done=done, jobs=tuple(jobs), elsewhere=elsewhere)
+    return resumes, finished, live
 
 
 SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 90_000, ("coin", "ppdac"): 48_000,
@@ -247,8 +254,7 @@ def run_job(
 
     db = Database(db_url)
     if not job.resume:
-        wanted = [(value, RunConfig.from_json(text)) for value, text in zip(job.values, job.configs, strict=True)]
-        again = [j for j in plan_runs(db, wanted, sweep_id, workers=1).jobs if j.resume]
+        again = resumable(db, set(job.configs), sweep_id)[0]
         if len(again) == 1 and again[0].configs == job.configs:
             job = again[0]
     options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
