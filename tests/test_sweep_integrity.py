@@ -19,7 +19,7 @@ from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
-from ppdac_core.running.sweep import pack, run_job
+from ppdac_core.running.sweep import pack, resumable, run_job
 from tests.conftest import REPO, runner
 
 
@@ -296,3 +296,23 @@ def test_a_retried_job_resumes_the_attempt_a_lost_node_left_instead_of_starting_
     runs = db.runs()
     assert [(r.id, r.status) for r in runs] == [(i, "finished") for i, _ in first]
     assert [[e.step for e in r.evaluations] for r in runs] == [[500, 1000, 1500, 2000, 2500, 3000]] * 2
+
+
+def test_a_group_whose_checkpoint_cannot_be_used_starts_anew_and_its_old_runs_say_why(
+    experiments: Experiments, db_url: str
+) -> None:
+    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 1000, "eval_every": 500}) for s in (1, 2)]
+    db = Database(db_url)
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group(configs, db, checkpoints=True, stop=lambda: next(updates) >= 8)
+    [old] = {db.checkpoint_of(r.id) for r in db.runs(evaluations=False)}
+    old.write_bytes(b"not a checkpoint")
+    [job] = resumable(db, {c.to_json() for c in configs}, None)[0]
+    assert job.resume == (1, 2)
+    assert run_job(job, db_url, None) == ["finished", "finished"]
+    runs = db.runs(evaluations=False)
+    assert [(r.id, r.status) for r in runs] == [(1, "interrupted"), (2, "interrupted"), (3, "finished"), (4, "finished")]
+    for run in runs[:2]:
+        assert run.error.startswith(f"not resumed: checkpoint {old} cannot be read")
+        assert run.error.endswith("; its runs were started again as new runs")

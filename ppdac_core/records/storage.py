@@ -331,6 +331,15 @@ class Database:
             session.commit()
             return [run.id for run in dead]
 
+    def note_not_resumed(self, run_ids: Sequence[int], reason: str) -> None:
+        """Say on a stopped attempt why it was started again rather than resumed (`ppdac runs` shows it)."""
+        with self.session() as session:
+            session.execute(
+                update(Run).where(Run.id.in_(run_ids), Run.status.in_(("interrupted", "failed")))
+                .values(error=f"not resumed: {reason}"[:2000])
+            )
+            session.commit()
+
     def set_checkpoint(self, run_ids: Sequence[int], name: str) -> None:
         """Point the group's runs at their checkpoint file (a name in `checkpoint_dir`), each with its member index."""
         with self.session() as session:

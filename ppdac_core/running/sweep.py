@@ -273,8 +273,8 @@ def run_job(
             if job.resume:
                 try:
                     results = train(keep, job.resume)
-                except CheckpointError:
-                    pass
+                except CheckpointError as err:
+                    db.note_not_resumed(job.resume, f"{err}; its runs were started again as new runs")
             while results is None and keep:
                 try:
                     results = train(keep)
