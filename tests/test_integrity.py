@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import update
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.records.storage import CheckpointError, Database, EvaluationRow, NewRun
+from ppdac_core.records.storage import CheckpointError, Database, EvaluationRow, NewRun, Run, TakenOver
 from ppdac_core.records.storage import EvalResult
 from ppdac_core.running.group import Interrupted, train_group
 from tests.conftest import runner
@@ -270,7 +270,7 @@ def test_a_group_evaluation_is_written_whole_or_not_at_all(tmp_path: Path) -> No
     for step, rankings in ((100, 3), (200, 7)):
         db.add_evaluations(step, 1.0, [EvaluationRow(i, result, {"entropy": 1.0}, account(rankings)) for i in ids])
     assert db.run(ids[1]).heartbeat_at > started
-    with pytest.raises(IntegrityError):
+    with pytest.raises(TakenOver, match="runs 999 were taken over"):  # no such run: not this process's to write
         db.add_evaluations(300, 2.0, [EvaluationRow(i, result, {}, account(9)) for i in (ids[0], 999)])
     for run_id in ids:
         run = db.run(run_id)
@@ -282,3 +282,56 @@ def test_a_group_evaluation_is_written_whole_or_not_at_all(tmp_path: Path) -> No
         assert sorted((p.agent, p.rankings, p.epsilon, p.histogram) for p in run.privacy) == [
             (0, 7, None, {"1": 7}), (1, 7, None, {"1": 7})
         ]
+
+
+def take_over(db: Database, run_ids: list[int], pid: int) -> None:
+    """What a resume in another live process does to the rows: they are running there from now."""
+    with db.session() as session:
+        session.execute(update(Run).where(Run.id.in_(run_ids)).values(pid=pid))
+        session.commit()
+
+
+def test_a_process_whose_runs_were_taken_over_writes_nothing_more(tmp_path: Path) -> None:
+    """A node declared lost may still be alive (cut off, then back): its process must not write beside the one
+    that resumed its runs. Every write checks that this process still trains the runs, in the write's transaction."""
+    db = Database(f"sqlite:///{tmp_path}/r.db")
+    ids = db.start_runs([NewRun("iac", "coin2", seed, "{}", 1000) for seed in (1, 2)])
+    result = EvalResult(episodes=4, mean_return=1.5, std_return=0.5, agent_returns=[1.0, 0.5])
+    db.add_evaluations(100, 1.0, [EvaluationRow(i, result, {}) for i in ids])
+    other = subprocess.Popen(["sleep", "30"])
+    try:
+        take_over(db, ids[1:], other.pid)
+        with pytest.raises(TakenOver, match=f"runs {ids[1]} were taken over by another process"):
+            db.add_evaluations(200, 2.0, [EvaluationRow(i, result, {}) for i in ids])
+        with pytest.raises(TakenOver):
+            db.heartbeat(ids)
+        db.heartbeat(ids[:1])
+        db.finish_run(ids[1], "failed", 200, 2.0, "not this process's to close")
+        db.finish_run(ids[0], "finished", 100, 1.0)
+    finally:
+        other.kill()
+    runs = db.runs()
+    assert [[e.step for e in r.evaluations] for r in runs] == [[100], [100]]
+    assert [(r.status, r.pid, r.error) for r in runs] == [("finished", os.getpid(), None), ("running", other.pid, None)]
+
+
+def test_a_group_whose_runs_are_taken_over_mid_training_stops_and_leaves_them_to_the_other(
+    experiments: Experiments, tmp_path: Path
+) -> None:
+    db = Database(f"sqlite:///{tmp_path}/r.db")
+    configs = [experiments.resolve("iac", "coin2", OVERRIDES | {"seed": s}) for s in (1, 2)]
+    other = subprocess.Popen(["sleep", "30"])
+    updates = iter(range(1000))
+
+    def stop() -> bool:
+        if next(updates) == 7:  # after the first evaluation, at step 500 (100 steps an update)
+            take_over(db, [1, 2], other.pid)
+        return False
+
+    try:
+        with pytest.raises(TakenOver, match="runs 1, 2 were taken over"):
+            train_group(configs, db, checkpoints=True, stop=stop)
+    finally:
+        other.kill()
+    runs = db.runs()
+    assert [(r.status, r.pid, [e.step for e in r.evaluations]) for r in runs] == [("running", other.pid, [500])] * 2

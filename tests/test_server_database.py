@@ -41,12 +41,12 @@ def tables(url: str) -> list[str]:
         engine.dispose()
 
 
-def record(db: Database, seed: int, returns: list[float]) -> int:
-    """A finished run of `seed` with one evaluation per return, at steps 100, 200, ..."""
+def record(db: Database, seed: int, returns: list[float], steps: int | None = None, error: str | None = None) -> int:
+    """A run of `seed` with one evaluation per return, at steps 100, 200, ..., finished (failed, if given an error)."""
     [run_id] = db.start_runs([NewRun("iac", "coin2", seed, f'{{"seed": {seed}}}', 100 * len(returns))])
     for i, value in enumerate(returns, 1):
         db.add_evaluations(100 * i, 0.0, [EvaluationRow(run_id, EvalResult(1, value, 0.0, [value]), {"loss": value})])
-    db.finish_run(run_id, "finished", 100 * len(returns), 1.0)
+    db.finish_run(run_id, "finished" if error is None else "failed", steps or 100 * len(returns), 1.0, error)
     return run_id
 
 
@@ -170,8 +170,7 @@ def test_where_the_two_stores_differ_and_where_they_agree(store_url: str) -> Non
     server = "postgresql" in store_url
     db = Database(store_url)
     values = [0.1 + 0.2, 5e-324, 1.7976931348623157e308, -0.0, -1e-310]
-    run_id = record(db, 2**63 - 1, values)
-    db.finish_run(run_id, "failed", 2**63 - 1, 1.0, error="ζ = 0.4 — ✓ 日本\x00end")
+    run_id = record(db, 2**63 - 1, values, steps=2**63 - 1, error="ζ = 0.4 — ✓ 日本\x00end")
     run = db.run(run_id)
     assert [e.mean_return for e in run.evaluations] == values
     assert math.copysign(1.0, run.evaluations[3].mean_return) == (-1.0 if server else 1.0)

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import (
+    ColumnElement,
+    and_,
     create_engine,
     delete,
     func,
@@ -47,7 +49,7 @@ from ppdac_core.records.processes import (
 __all__ = [
     "DEFAULT_URL", "HOST", "MAX_ID", "RUN_STATUSES", "SCHEMA_VERSION", "STALE_AFTER_S", "CheckpointError", "Database",
     "DatabaseError", "EvalResult", "Evaluation", "EvaluationRow", "Meta", "NewRun", "PolicyEvaluation",
-    "PrivacyAccount", "Run", "RunsTaken", "Sweep", "checkpoint_dir_for", "display_url", "first_line", "is_stale",
+    "PrivacyAccount", "Run", "RunsTaken", "Sweep", "TakenOver", "checkpoint_dir_for", "display_url", "first_line", "is_stale",
     "lock", "process_alive", "process_started", "sqlite_file", "utcnow",
 ]
 
@@ -68,6 +70,29 @@ class RunsTaken(DatabaseError):
         super().__init__(f"runs {', '.join(map(str, run_ids))} are already trained by another process or finished")
         self.configs = configs
         """The configurations (as JSON) that are taken."""
+
+
+class TakenOver(DatabaseError):
+    """Runs this process trains that another process has since resumed (their node was declared lost): this
+    process must stop writing them. Nothing of the write that found it out is kept."""
+
+    def __init__(self, run_ids: Sequence[int]) -> None:
+        super().__init__(f"runs {', '.join(map(str, run_ids))} were taken over by another process; this one stopped "
+                         "without writing them further")
+        self.run_ids = list(run_ids)
+
+
+def _owned(run_ids: Sequence[int]) -> ColumnElement[bool]:
+    """Rows of `run_ids` that this process still trains: running, under its host and process id."""
+    return and_(Run.id.in_(run_ids), Run.status == "running", Run.host == HOST, Run.pid == os.getpid())
+
+
+def _fence(session: Session, run_ids: Sequence[int]) -> None:
+    """TakenOver, with the session's transaction rolled back, unless this process still trains all of `run_ids`."""
+    owned = set(session.scalars(select(Run.id).where(_owned(run_ids))))
+    if owned != set(run_ids):
+        session.rollback()
+        raise TakenOver(sorted(set(run_ids) - owned))
 
 
 def _mark_writer(session: Session) -> None:
@@ -318,6 +343,7 @@ class Database:
     def heartbeat(self, run_ids: Sequence[int]) -> None:
         """Say the runs are alive (a run whose heartbeat stops is shown as stale)."""
         with self.session() as session:
+            _fence(session, run_ids)
             session.execute(update(Run).where(Run.id.in_(run_ids)).values(heartbeat_at=utcnow()))
             session.commit()
 
@@ -479,6 +505,7 @@ class Database:
             {"run_id": row.run_id, **{k: _finite(v) for k, v in account.items()}} for row in rows for account in row.accounts
         ]
         with self.session() as session:
+            _fence(session, run_ids)
             session.execute(insert(Evaluation), evaluations)
             if accounts:
                 session.execute(delete(PrivacyAccount).where(PrivacyAccount.run_id.in_(run_ids)))
@@ -489,10 +516,12 @@ class Database:
     def finish_run(
         self, run_id: int, status: str, steps_done: int, wall_time: float, error: str | None = None
     ) -> None:
-        """Close a run with its final status and speed."""
+        """Close a run with its final status and speed; one that another process has taken over stays its."""
         assert status in RUN_STATUSES, status
         with self.session() as session:
             run = session.get_one(Run, run_id)
+            if (run.status, run.host, run.pid) != ("running", HOST, os.getpid()):
+                return
             run.status = status
             run.steps_done = steps_done
             run.finished_at = utcnow()

@@ -21,7 +21,7 @@ import torch
 
 from ppdac_core.algos.base import Metrics
 from ppdac_core.config import RunConfig
-from ppdac_core.records.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun
+from ppdac_core.records.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun, TakenOver
 from ppdac_core.records.tensorboard import run_name
 import ppdac_core.running.checkpoints as checkpoint_io
 from ppdac_core.running.checkpoints import CHECKPOINT_FORMAT, POLICY_FORMAT, check_counters, check_identity
@@ -201,7 +201,7 @@ class GroupRun:
         except (KeyboardInterrupt, Interrupted):
             self.close("interrupted")
             raise Interrupted(self.run_ids) from None
-        except CheckpointError as err:  # resumable from the last checkpoint written
+        except (CheckpointError, TakenOver) as err:  # resumable from the last checkpoint written, or another's now
             self.close("interrupted", str(err))
             raise
         except Exception as err:

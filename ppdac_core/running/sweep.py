@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 from ppdac_core.config import MOST_STACK, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
 from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.records.storage import CheckpointError, Database, RunsTaken, Sweep
+from ppdac_core.records.storage import CheckpointError, Database, RunsTaken, Sweep, TakenOver
 
 if TYPE_CHECKING:
     from ppdac_core.running.group import TrainResult
@@ -280,7 +280,7 @@ def run_job(
                     results = train(keep)
                 except RunsTaken as taken:
                     keep = [i for i in keep if job.configs[i] not in taken.configs]
-        except RunsTaken:
+        except (RunsTaken, TakenOver):
             return ["taken"] * len(job.configs)
         except Interrupted:
             return ["interrupted"] * len(job.configs)
