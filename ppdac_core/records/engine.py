@@ -33,16 +33,26 @@ BUSY_TIMEOUT_S = 30.0
 """How long a write waits for another process's write lock before it fails; $PPDAC_DB_TIMEOUT (seconds) overrides it."""
 
 
-def busy_timeout_s() -> float:
-    """The wait for a held write lock, from $PPDAC_DB_TIMEOUT if set."""
-    raw = os.environ.get("PPDAC_DB_TIMEOUT", "")
+CONNECT_TIMEOUT_S = 10
+"""How long a connection to a database server may take before it fails: a host that drops packets would
+otherwise hold a command (or a cluster task) for the system's TCP timeout, minutes."""
+
+
+def seconds_setting(name: str, default: float) -> float:
+    """A number of seconds from the environment variable `name` if set (0 to a day), else `default`."""
+    raw = os.environ.get(name, "")
     try:
-        seconds = float(raw) if raw else BUSY_TIMEOUT_S
+        seconds = float(raw) if raw else default
     except ValueError:
         seconds = -1.0
     if not 0 <= seconds <= 86_400:
-        raise DatabaseError(f"PPDAC_DB_TIMEOUT={raw!r}; allowed: seconds from 0 to 86400")
+        raise DatabaseError(f"{name}={raw!r}; allowed: seconds from 0 to 86400")
     return seconds
+
+
+def busy_timeout_s() -> float:
+    """The wait for a held write lock, from $PPDAC_DB_TIMEOUT if set."""
+    return seconds_setting("PPDAC_DB_TIMEOUT", BUSY_TIMEOUT_S)
 
 
 def sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
@@ -67,6 +77,15 @@ def sqlite_file(url: str) -> Path | None:
     if parsed.query.get("uri") == "true" and name.startswith("file:"):
         name = urlparse(name).path
     return Path(name) if name and name != ":memory:" else None
+
+
+def anywhere_url(url: str) -> str:
+    """The URL with a relative SQLite path made absolute: what a process in another working folder (a cluster
+    task) must be given to open the same file, not one of its own."""
+    path = sqlite_file(url)
+    if path is None or path.is_absolute() or make_url(url).query.get("uri") == "true":
+        return url
+    return make_url(url).set(database=str(path.resolve())).render_as_string(hide_password=False)
 
 
 SECRET_KEYS = re.compile(r"(?i)([?&](?:password|passwd|pwd|secret|token|sslpassword)=)[^&]*")
@@ -123,7 +142,8 @@ def make_engine(url: str, create: bool, readonly: bool = False) -> Engine:
             engine = create_engine(parsed, connect_args={"timeout": busy_timeout_s()})
             event.listen(engine, "connect", sqlite_pragmas)
             return engine
-        return create_engine(parsed, pool_pre_ping=True)
+        server = {"connect_timeout": CONNECT_TIMEOUT_S} if parsed.get_backend_name() == "postgresql" else {}
+        return create_engine(parsed, pool_pre_ping=True, connect_args=server)
     except (NoSuchModuleError, ImportError) as err:
         raise DatabaseError(f"--db {shown!r}: no driver for it ({first_line(err)})") from None
     except ArgumentError as err:

@@ -34,7 +34,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, selectinload
 
 from ppdac_core import __version__
-from ppdac_core.config import INT64
+from ppdac_core.config import INT64, RunConfig
 from ppdac_core.records.engine import (
     DEFAULT_URL, CheckpointError, DatabaseError, checkpoint_dir_for, display_url, first_line, make_engine, read_only,
     sqlite_file,
@@ -70,6 +70,10 @@ class RunsTaken(DatabaseError):
         super().__init__(f"runs {', '.join(map(str, run_ids))} are already trained by another process or finished")
         self.configs = configs
         """The configurations (as JSON) that are taken."""
+
+
+TASK_MARK = "task:"
+"""Key prefix of the meta rows by which a cluster task says which process runs it: task:TOKEN -> PID:HOST."""
 
 
 class TakenOver(DatabaseError):
@@ -365,6 +369,40 @@ class Database:
                 .values(error=f"not resumed: {reason}"[:2000])
             )
             session.commit()
+
+    def mark_task(self, token: str) -> None:
+        """Say that the cluster task `token` runs in this process, so that its driver can close the runs it leaves
+        behind if the task's node is lost (the driver cannot see the task's process, which may be on another host)."""
+        with self.session() as session:
+            session.merge(Meta(key=f"{TASK_MARK}{token}", value=f"{os.getpid()}:{HOST}"))
+            session.commit()
+
+    def release_task(self, token: str, reason: str | None = None) -> list[int]:
+        """Forget the task `token`; with a `reason` (its node was lost), first close as interrupted, with that reason,
+        the runs its process was training. Returns those runs' ids; their checkpoints let any node resume them, and
+        the fence on every write stops the old process, should it still be alive, from writing them again."""
+        with self.session() as session:
+            lock(session)
+            mark = session.get(Meta, f"{TASK_MARK}{token}")
+            if mark is None:
+                return []
+            pid, host = mark.value.split(":", 1)
+            left: list[Run] = []
+            if reason is not None:
+                left = list(session.scalars(select(Run).where(Run.status == "running", Run.host == host,
+                                                              Run.pid == int(pid))))
+            for run in left:
+                run.status, run.finished_at, run.error = "interrupted", utcnow(), reason
+            session.delete(mark)
+            session.commit()
+            return [run.id for run in left]
+
+    def record_failed(self, configs: Sequence[str], sweep: tuple[int, Sequence[float]] | None, reason: str) -> None:
+        """Record runs that could not even start (their node could not open this database) as failed, with the
+        reason, so that `ppdac runs` says what happened where the node itself could not."""
+        ids = self.start_runs(new_runs([RunConfig.from_json(text) for text in configs], sweep))
+        for run_id in ids:
+            self.finish_run(run_id, "failed", 0, 0.0, reason)
 
     def set_checkpoint(self, run_ids: Sequence[int], name: str) -> None:
         """Point the group's runs at their checkpoint file (a name in `checkpoint_dir`), each with its member index."""
@@ -773,6 +811,15 @@ def _recorded_sweep(session: Session, wanted: Sweep) -> Sweep | None:
         if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
             return row
     return None
+
+
+def new_runs(configs: Sequence[RunConfig], sweep: tuple[int, Sequence[float]] | None = None) -> list[NewRun]:
+    """The rows that start these runs, in a sweep (its id, and each run's value) if given."""
+    return [
+        NewRun(c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
+               sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None)
+        for r, c in enumerate(configs)
+    ]
 
 
 def lock(session: Session) -> None:

@@ -21,7 +21,8 @@ import torch
 
 from ppdac_core.algos.base import Metrics
 from ppdac_core.config import RunConfig
-from ppdac_core.records.storage import CheckpointError, Database, EvalResult, EvaluationRow, NewRun, TakenOver
+from ppdac_core.records.storage import CheckpointError, Database, EvalResult, EvaluationRow, TakenOver, new_runs
+from ppdac_core.records.engine import seconds_setting
 from ppdac_core.records.tensorboard import run_name
 import ppdac_core.running.checkpoints as checkpoint_io
 from ppdac_core.running.checkpoints import CHECKPOINT_FORMAT, POLICY_FORMAT, check_counters, check_identity
@@ -29,9 +30,9 @@ from ppdac_core.running.recorders import DatabaseRecorder, Progress, ProgressRec
 from ppdac_core.running.trainer import Trainer, crosses_evaluation
 
 CHECKPOINT_EVERY_S = 60.0
-"""Least time between two checkpoints taken at evaluations: 8 stacked PPDAC coin2 runs evaluating every 10
-updates spent about 4% of their time writing one at each; a run killed outright loses this much work, plus
-at most one evaluation interval."""
+"""Least time between two checkpoints taken at evaluations ($PPDAC_CHECKPOINT_EVERY_S overrides it): 8 stacked
+PPDAC coin2 runs evaluating every 10 updates spent about 4% of their time writing one at each; a run killed
+outright, or on a lost node, loses this much work, plus at most one evaluation interval."""
 
 
 @dataclass
@@ -82,6 +83,7 @@ class GroupRun:
         exclusive: bool = False,
     ) -> None:
         self.configs, self.db, self.train = configs, db, configs[0].train
+        self.checkpoint_every_s = seconds_setting("PPDAC_CHECKPOINT_EVERY_S", CHECKPOINT_EVERY_S)
         self.trainer = Trainer(configs, device=device)
         state = None
         if resume is not None:
@@ -91,13 +93,7 @@ class GroupRun:
             if checkpoints:
                 _check_writable(db.checkpoint_dir)
             _check_writable(db.policy_dir)
-            self.run_ids = db.start_runs([
-                NewRun(
-                    c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
-                    sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None,
-                )
-                for r, c in enumerate(configs)
-            ], exclusive=exclusive)
+            self.run_ids = db.start_runs(new_runs(configs, sweep), exclusive=exclusive)
         self.path = db.checkpoint_dir / f"{db.file_stem(self.run_ids[0])}.pt" if checkpoints or resume is not None else None
         self.results = [TrainResult(run_id=i, status="running", steps=self.trainer.steps, wall_time=0.0)
                         for i in self.run_ids]
@@ -182,7 +178,7 @@ class GroupRun:
                 self.collect_and_update()
                 if crosses_evaluation(self.train, trainer.steps) or update == updates - 1:
                     self.evaluate()
-                    if update < updates - 1 and time.perf_counter() - self.saved >= CHECKPOINT_EVERY_S:
+                    if update < updates - 1 and time.perf_counter() - self.saved >= self.checkpoint_every_s:
                         self.checkpoint()
                 for result in self.results:
                     if result.status == "running":

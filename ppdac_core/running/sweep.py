@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import signal
 import threading
+import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -26,7 +27,8 @@ from typing import TYPE_CHECKING
 
 from ppdac_core.config import MOST_STACK, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
 from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.records.storage import CheckpointError, Database, RunsTaken, Sweep, TakenOver
+from ppdac_core.records.engine import anywhere_url
+from ppdac_core.records.storage import HOST, CheckpointError, Database, DatabaseError, RunsTaken, Sweep, TakenOver
 
 if TYPE_CHECKING:
     from ppdac_core.running.group import TrainResult
@@ -214,6 +216,9 @@ def _at_most(job: list[tuple[float, RunConfig]], size: int) -> list[list[tuple[f
     return [job[len(job) * i // parts:len(job) * (i + 1) // parts] for i in range(parts)]
 
 
+LOST_TASK_RETRIES = 3
+"""How many times a job whose cluster worker or node is lost is sent again (Ray's own default for tasks)."""
+
 WORKER_STOP = StopRequest()
 """A worker process's stop request: set by SIGINT, SIGTERM, SIGHUP or its parent's death."""
 WORKER_BUSY = threading.Lock()
@@ -235,8 +240,14 @@ def _exit_when_idle() -> None:
         os._exit(0)
 
 
+class NodeCannotRecord(RuntimeError):
+    """A worker that cannot open the results database: the driver, which can, records the job's runs as failed
+    with this reason."""
+
+
 def run_job(
-    job: Job, db_url: str, sweep_id: int | None, device: str = "cpu", tensorboard: str | None = None
+    job: Job, db_url: str, sweep_id: int | None, device: str = "cpu", tensorboard: str | None = None,
+    task: str | None = None,
 ) -> list[str]:
     """Train (or resume) one job's stacked group into the database at `db_url`, with checkpoints.
 
@@ -248,11 +259,26 @@ def run_job(
 
     A job of new runs first looks again for an attempt of its own group whose process died since the plan was
     made: a task that Ray retries after losing its node finds the first try's runs, checkpointed, and resumes
-    them rather than starting a second copy of each seed.
+    them rather than starting a second copy of each seed. A cluster `task` marks itself in the database, so that
+    its driver can close the runs it trains should its node be lost (`Database.release_task`).
     """
+    try:
+        db = Database(db_url, create=False)  # the driver created it: a worker that cannot see it must not make one
+        if task is not None:
+            db.mark_task(task)
+    except DatabaseError as err:
+        raise NodeCannotRecord(f"its worker on {HOST} could not open the database: {err}") from None
+    try:
+        return _train_job(job, db, sweep_id, device, tensorboard)
+    finally:
+        if task is not None:
+            db.release_task(task)
+
+
+def _train_job(job: Job, db: Database, sweep_id: int | None, device: str, tensorboard: str | None) -> list[str]:
+    """`run_job` once its database is open."""
     from ppdac_core.running.group import Interrupted, train_group  # here, not above: planning and listing need no torch
 
-    db = Database(db_url)
     if not job.resume:
         again = resumable(db, set(job.configs), sweep_id)[0]
         if len(again) == 1 and again[0].configs == job.configs:
@@ -352,18 +378,48 @@ def run_ray(
     A local instance gets exactly `workers` CPUs and no dashboard, as the local pool would: Ray's default
     (every core, one idle worker process each) only adds processes competing with the jobs.
     With a CUDA `device` each task asks Ray for a GPU, so the cluster places it on a node with one.
-    The driver disconnects at the end (a local instance it started stops with it).
+
+    Ray does not retry a task itself: a retry of its own would find the lost task's runs still `running` under
+    a process on another host, which no one can see die. The driver closes the lost task's runs (by the process
+    the task marked in the database) and sends the job again, which resumes them from their checkpoints on
+    another node. A task whose node cannot open the database fails, and the driver records its runs as
+    failed with the reason. The driver disconnects at the end (a local instance it started stops with it).
     """
     import ray
+    from ray.exceptions import RayError, RayTaskError
 
     local = {"num_cpus": workers, "include_dashboard": False} if address is None else {}
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, **local)
+    db_url = anywhere_url(db_url)
+    db = Database(db_url)
     try:
-        remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0)(run_job)
-        pending = {remote.remote(job, db_url, plan.sweep_id, device, tensorboard): job for job in plan.jobs}
+        remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0, max_retries=0)(run_job)
+        pending: dict[object, tuple[Job, str, int]] = {}
+
+        def send(job: Job, losses: int) -> None:
+            task = uuid.uuid4().hex
+            pending[remote.remote(job, db_url, plan.sweep_id, device, tensorboard, task)] = (job, task, losses)
+
+        for job in plan.jobs:
+            send(job, 0)
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                on_done(pending.pop(ref), ray.get(ref))
+                job, task, losses = pending.pop(ref)
+                try:
+                    on_done(job, ray.get(ref))
+                except RayTaskError as err:
+                    if not isinstance(err.cause, NodeCannotRecord):
+                        raise
+                    sweep = (plan.sweep_id, job.values) if plan.sweep_id is not None else None
+                    db.record_failed(job.configs, sweep, str(err.cause))
+                    on_done(job, ["failed"] * len(job.configs))
+                except RayError as err:
+                    db.release_task(task, f"its cluster worker was lost ({type(err).__name__}); resumable from its "
+                                          "checkpoint on any node")
+                    if losses < LOST_TASK_RETRIES:
+                        send(job, losses + 1)
+                    else:
+                        on_done(job, ["interrupted"] * len(job.configs))
     finally:
         ray.shutdown()
