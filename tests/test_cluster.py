@@ -110,6 +110,8 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
     cluster = Cluster(initialize_head=True, enable_token_auth=False, head_node_args={
         "num_cpus": 0, "include_dashboard": False, "_system_config": LOSS_DETECTED_IN_1_S,
     })
+    files = tmp_path / "shared"  # a server database's checkpoints and policies: the driver hands it to every task
+    env = ENV | {"PPDAC_FILES": str(files)}
     hidden = tmp_path / "hidden"
     hidden.mkdir()
     lost = None
@@ -120,7 +122,7 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
         # A node that cannot open the database (here, a file it cannot see): its task fails at once, and the driver,
         # which can, records why.
         url = f"sqlite:///{hidden / 'ppdac.db'}"
-        refused = subprocess.run(sweep(cluster.address, url, "rho", "0", 2000), env=ENV, cwd=REPO,
+        refused = subprocess.run(sweep(cluster.address, url, "rho", "0", 2000), env=env, cwd=REPO,
                                  capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2, refused.stdout + refused.stderr
         assert "1 runs did not finish (failed)" in " ".join(refused.stderr.split())
@@ -133,8 +135,8 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
         cluster.add_node(num_cpus=1, include_dashboard=False)
         wait_for_nodes(cluster.address, 3)
         url = postgres_server.new_database()
-        driver = subprocess.Popen(sweep(cluster.address, url, "lambda", "0,1", 8000), env=ENV, cwd=REPO,
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        driver = subprocess.Popen(sweep(cluster.address, url, "lambda", "0,1", 8000), env=env,
+                                  cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         there = f"select id, steps_done from runs where host = '{LOST_HOST}' and status = 'running'"
         wait_until(lambda: any(steps >= 2000 for _, steps in rows(url, there)), "a run on the other host to evaluate")
         lose(lost)
@@ -147,17 +149,18 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
         after = evaluations(url)
         assert [[step for step, _ in after[r]] for r in (1, 2)] == [list(range(1000, 8001, 1000))] * 2
         assert after[moved][:len(before)] == before, "resumed from its checkpoint, not trained again"
+        assert len(list((files / "policies").iterdir())) == 2 and not list((files / "checkpoints").iterdir())
 
         # The driver killed mid-sweep: its task stops with it, and the same command again resumes the run.
         url = postgres_server.new_database()
         command = sweep(cluster.address, url, "rho", "0", 8000)
-        driver = subprocess.Popen(command, env=ENV, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        driver = subprocess.Popen(command, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wait_until(lambda: any(steps >= 2000 for _, steps in rows(url, "select id, steps_done from runs")), "a run")
         driver.kill()
         driver.wait()
         [(pid,)] = rows(url, "select pid from runs")
         wait_until(lambda: not process_alive(pid), "the killed driver's task to stop", 60)
-        again = subprocess.run(command, env=ENV, cwd=REPO, capture_output=True, text=True, timeout=180)
+        again = subprocess.run(command, env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
         assert again.returncode == 0, again.stdout + again.stderr
         assert "1 to resume" in " ".join(again.stdout.split())
         assert rows(url, "select id, status from runs") == [(1, "finished")]

@@ -180,3 +180,14 @@ def test_where_the_two_stores_differ_and_where_they_agree(store_url: str) -> Non
     db.delete_runs([newest])
     again = record(db, 4, [1.0])
     assert again == (newest + 1 if server else newest)
+
+
+def test_a_server_databases_files_go_where_ppdac_files_says(
+    postgres_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A server database has no folder of its own: its checkpoints and policies go under results/ of the working
+    folder, or under $PPDAC_FILES, the folder a cluster's nodes share."""
+    assert Database(postgres_url).checkpoint_dir == Path("results/checkpoints")
+    monkeypatch.setenv("PPDAC_FILES", str(tmp_path / "shared"))
+    db = Database(postgres_url)
+    assert (db.checkpoint_dir, db.policy_dir) == (tmp_path / "shared" / "checkpoints", tmp_path / "shared" / "policies")

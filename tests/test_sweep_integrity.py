@@ -16,7 +16,7 @@ from sqlalchemy import update
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.records.storage import SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
+from ppdac_core.records.storage import HOST, SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.sweep import pack, resumable, run_job
@@ -308,7 +308,7 @@ def test_a_group_whose_checkpoint_cannot_be_used_starts_anew_and_its_old_runs_sa
         train_group(configs, db, checkpoints=True, stop=lambda: next(updates) >= 8)
     [old] = {db.checkpoint_of(r.id) for r in db.runs(evaluations=False)}
     old.write_bytes(b"not a checkpoint")
-    [job] = resumable(db, {c.to_json() for c in configs}, None)[0]
+    [job], _, _, _ = resumable(db, {c.to_json() for c in configs}, None)
     assert job.resume == (1, 2)
     assert run_job(job, db_url, None) == ["finished", "finished"]
     runs = db.runs(evaluations=False)
@@ -316,3 +316,22 @@ def test_a_group_whose_checkpoint_cannot_be_used_starts_anew_and_its_old_runs_sa
     for run in runs[:2]:
         assert run.error.startswith(f"not resumed: checkpoint {old} cannot be read")
         assert run.error.endswith("; its runs were started again as new runs")
+
+
+def test_a_group_whose_checkpoint_is_on_another_nodes_disk_starts_anew_and_its_old_runs_say_where_it_looked(
+    experiments: Experiments, db_url: str
+) -> None:
+    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 1000, "eval_every": 500}) for s in (1, 2)]
+    db = Database(db_url)
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group(configs, db, checkpoints=True, stop=lambda: next(updates) >= 8)
+    [old] = {db.checkpoint_of(r.id) for r in db.runs(evaluations=False)}
+    old.unlink()  # as if written to a folder only the lost node could see
+    [job] = pack([(0.0, c) for c in configs], workers=1)
+    assert run_job(job, db_url, None) == ["finished", "finished"]
+    runs = db.runs(evaluations=False)
+    assert [(r.id, r.status) for r in runs] == [(1, "interrupted"), (2, "interrupted"), (3, "finished"), (4, "finished")]
+    for run in runs[:2]:
+        assert run.error == (f"not resumed: its checkpoint is not in {db.checkpoint_dir.resolve()} on {HOST}, where its "
+                             "runs were started again as new runs (a cluster's nodes must share that folder: PPDAC_FILES)")

@@ -62,10 +62,14 @@ def sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cursor.close()
 
 
+FILES_ENV = "PPDAC_FILES"
+"""The folder of a server database's checkpoints/ and policies/ (default results/); a cluster's nodes share it."""
+
+
 def checkpoint_dir_for(url: str) -> Path:
-    """Checkpoints live beside an SQLite file, else under results/checkpoints."""
+    """Checkpoints live beside an SQLite file, else under $PPDAC_FILES/checkpoints (default results/checkpoints)."""
     path = sqlite_file(url)
-    return path.parent / "checkpoints" if path is not None else Path("results/checkpoints")
+    return path.parent / "checkpoints" if path is not None else Path(os.environ.get(FILES_ENV) or "results") / "checkpoints"
 
 
 def sqlite_file(url: str) -> Path | None:

@@ -332,7 +332,7 @@ class Database:
 
     @property
     def checkpoint_dir(self) -> Path:
-        """Checkpoints live beside an SQLite file, else under results/checkpoints."""
+        """Checkpoints live beside an SQLite file, else under $PPDAC_FILES/checkpoints (default results/)."""
         return checkpoint_dir_for(self.url)
 
     @property

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 from ppdac_core.config import MOST_STACK, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
 from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
-from ppdac_core.records.engine import anywhere_url
+from ppdac_core.records.engine import FILES_ENV, anywhere_url, sqlite_file
 from ppdac_core.records.storage import HOST, CheckpointError, Database, DatabaseError, RunsTaken, Sweep, TakenOver
 
 if TYPE_CHECKING:
@@ -115,7 +115,7 @@ def plan_runs(
     of a seed. Runs a live process is training are left to it.
     """
     wanted_texts = [config.to_json() for _, config in wanted]
-    resumes, finished, live = resumable(db, set(wanted_texts), sweep_id)
+    resumes, finished, live, _ = resumable(db, set(wanted_texts), sweep_id)
     covered = finished | live | {text for job in resumes for text in job.configs}
     pending = [item for item, text in zip(wanted, wanted_texts, strict=True) if text not in covered]
     jobs = sorted((*resumes, *pack(pending, workers, stack)), key=job_cost, reverse=True)
@@ -124,27 +124,32 @@ def plan_runs(
     return Plan(sweep_id=sweep_id, total=len(wanted), done=done, jobs=tuple(jobs), elsewhere=elsewhere)
 
 
-def resumable(db: Database, texts: set[str], sweep_id: int | None) -> tuple[list[Job], set[str], set[str]]:
+def resumable(
+    db: Database, texts: set[str], sweep_id: int | None
+) -> tuple[list[Job], set[str], set[str], list[int]]:
     """Jobs resuming the checkpointed groups of attempts at these configurations whose process died (closed as
-    interrupted first), and the configurations that finished and that a live process trains."""
+    interrupted first); the configurations that finished and that a live process trains; and the stopped runs
+    whose checkpoint file is not in this process's checkpoint folder (on another node's disk, say)."""
     db.close_dead_runs()
     attempts = db.attempts(texts, sweep_id)
     finished = {r.config for r in attempts if r.status == "finished"}
     live = {r.config for r in attempts if r.status == "running"}
     covered = finished | live
     resumes: list[Job] = []
+    missing: list[int] = []
     for name in dict.fromkeys(r.checkpoint for r in attempts if r.checkpoint and r.config not in covered):
         group = db.checkpoint_group(name)
         if any(r.config not in texts or r.config in covered or r.status in ("running", "finished") for r in group):
             continue
         if not (db.checkpoint_dir / name).exists():
+            missing += [r.id for r in group]
             continue
         resumes.append(Job(
             configs=tuple(r.config for r in group), values=tuple(r.sweep_value or 0.0 for r in group),
             resume=tuple(r.id for r in group), steps_done=min(r.steps_done for r in group),
         ))
         covered |= {r.config for r in group}
-    return resumes, finished, live
+    return resumes, finished, live, missing
 
 
 SPEED = {("coin", "iac"): 100_000, ("coin", "seac"): 90_000, ("coin", "ppdac"): 48_000,
@@ -280,9 +285,13 @@ def _train_job(job: Job, db: Database, sweep_id: int | None, device: str, tensor
     from ppdac_core.running.group import Interrupted, train_group  # here, not above: planning and listing need no torch
 
     if not job.resume:
-        again = resumable(db, set(job.configs), sweep_id)[0]
+        again, _, _, missing = resumable(db, set(job.configs), sweep_id)
         if len(again) == 1 and again[0].configs == job.configs:
             job = again[0]
+        elif missing:
+            db.note_not_resumed(missing, f"its checkpoint is not in {db.checkpoint_dir.resolve()} on {HOST}, where "
+                                         "its runs were started again as new runs (a cluster's nodes must share "
+                                         f"that folder: {FILES_ENV})")
     options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
                "tensorboard": Path(tensorboard) if tensorboard else None, "exclusive": True}
 
@@ -388,10 +397,11 @@ def run_ray(
     import ray
     from ray.exceptions import RayError, RayTaskError
 
-    local = {"num_cpus": workers, "include_dashboard": False} if address is None else {}
-    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, **local)
     db_url = anywhere_url(db_url)
     db = Database(db_url)
+    local = {"num_cpus": workers, "include_dashboard": False} if address is None else {}
+    files = None if sqlite_file(db_url) else {"env_vars": {FILES_ENV: str(db.checkpoint_dir.parent.resolve())}}
+    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, runtime_env=files, **local)
     try:
         remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0, max_retries=0)(run_job)
         pending: dict[object, tuple[Job, str, int]] = {}
