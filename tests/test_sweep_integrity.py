@@ -15,11 +15,11 @@ import pytest
 from sqlalchemy import update
 
 from ppdac_cli.main import app
-from ppdac_core.config import Experiments
+from ppdac_core.config import Experiments, RunConfig
 from ppdac_core.records.storage import HOST, SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
-from ppdac_core.running.sweep import pack, resumable, run_job
+from ppdac_core.running.sweep import Job, pack, resumable, run_job
 from tests.conftest import REPO, runner
 
 
@@ -298,22 +298,33 @@ def test_a_retried_job_resumes_the_attempt_a_lost_node_left_instead_of_starting_
     assert [[e.step for e in r.evaluations] for r in runs] == [[500, 1000, 1500, 2000, 2500, 3000]] * 2
 
 
-def test_a_group_whose_checkpoint_cannot_be_used_starts_anew_and_its_old_runs_say_why(
-    experiments: Experiments, db_url: str
-) -> None:
+def stopped_pair(experiments: Experiments, db_url: str) -> tuple[list[RunConfig], Database, Path]:
+    """Two IAC runs stopped as one group after 8 updates, and their checkpoint."""
     configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 1000, "eval_every": 500}) for s in (1, 2)]
     db = Database(db_url)
     updates = iter(range(1000))
     with pytest.raises(Interrupted):
         train_group(configs, db, checkpoints=True, stop=lambda: next(updates) >= 8)
-    [old] = {db.checkpoint_of(r.id) for r in db.runs(evaluations=False)}
-    old.write_bytes(b"not a checkpoint")
-    [job], _, _, _ = resumable(db, {c.to_json() for c in configs}, None)
-    assert job.resume == (1, 2)
+    [checkpoint] = {db.checkpoint_of(r.id) for r in db.runs(evaluations=False)}
+    return configs, db, checkpoint
+
+
+def started_anew(job: Job, db: Database, db_url: str) -> list[Run]:
+    """The stopped pair's old runs once the job has trained the pair again as new runs 3 and 4."""
     assert run_job(job, db_url, None) == ["finished", "finished"]
     runs = db.runs(evaluations=False)
     assert [(r.id, r.status) for r in runs] == [(1, "interrupted"), (2, "interrupted"), (3, "finished"), (4, "finished")]
-    for run in runs[:2]:
+    return list(runs[:2])
+
+
+def test_a_group_whose_checkpoint_cannot_be_used_starts_anew_and_its_old_runs_say_why(
+    experiments: Experiments, db_url: str
+) -> None:
+    configs, db, old = stopped_pair(experiments, db_url)
+    old.write_bytes(b"not a checkpoint")
+    [job], _, _, _ = resumable(db, {c.to_json() for c in configs}, None)
+    assert job.resume == (1, 2)
+    for run in started_anew(job, db, db_url):
         assert run.error.startswith(f"not resumed: checkpoint {old} cannot be read")
         assert run.error.endswith("; its runs were started again as new runs")
 
@@ -321,17 +332,9 @@ def test_a_group_whose_checkpoint_cannot_be_used_starts_anew_and_its_old_runs_sa
 def test_a_group_whose_checkpoint_is_on_another_nodes_disk_starts_anew_and_its_old_runs_say_where_it_looked(
     experiments: Experiments, db_url: str
 ) -> None:
-    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 1000, "eval_every": 500}) for s in (1, 2)]
-    db = Database(db_url)
-    updates = iter(range(1000))
-    with pytest.raises(Interrupted):
-        train_group(configs, db, checkpoints=True, stop=lambda: next(updates) >= 8)
-    [old] = {db.checkpoint_of(r.id) for r in db.runs(evaluations=False)}
+    configs, db, old = stopped_pair(experiments, db_url)
     old.unlink()  # as if written to a folder only the lost node could see
     [job] = pack([(0.0, c) for c in configs], workers=1)
-    assert run_job(job, db_url, None) == ["finished", "finished"]
-    runs = db.runs(evaluations=False)
-    assert [(r.id, r.status) for r in runs] == [(1, "interrupted"), (2, "interrupted"), (3, "finished"), (4, "finished")]
-    for run in runs[:2]:
+    for run in started_anew(job, db, db_url):
         assert run.error == (f"not resumed: its checkpoint is not in {db.checkpoint_dir.resolve()} on {HOST}, where its "
                              "runs were started again as new runs (a cluster's nodes must share that folder: PPDAC_FILES)")
