@@ -16,7 +16,7 @@ from sqlalchemy import update
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments, RunConfig
-from ppdac_core.records.storage import HOST, SCHEMA_VERSION, Database, NewRun, Run, RunsTaken, Sweep, process_alive
+from ppdac_core.records.storage import HOST, SCHEMA_VERSION, Database, Meta, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.sweep import Job, pack, resumable, run_job
@@ -338,3 +338,34 @@ def test_a_group_whose_checkpoint_is_on_another_nodes_disk_starts_anew_and_its_o
     for run in started_anew(job, db, db_url):
         assert run.error == (f"not resumed: its checkpoint is not in {db.checkpoint_dir.resolve()} on {HOST}, where its "
                              "runs were started again as new runs (a cluster's nodes must share that folder: PPDAC_FILES)")
+
+
+def test_a_killed_drivers_tasks_on_other_hosts_are_closed_by_the_next_driver_on_its_host(db_url: str) -> None:
+    """Ray stops a driver's tasks with it, wherever they run; their runs' processes are on other hosts, which no one
+    here can see die, and their heartbeats are fresh. The next plan on the driver's host sees the driver gone and
+    closes exactly those tasks' runs, so the same command again resumes them at once."""
+    db = Database(db_url)
+    driver = subprocess.Popen([sys.executable, "-c", "pass"])
+    driver.wait()
+    ids = db.start_runs([NewRun("iac", "coin2", seed, f'{{"seed": {seed}}}', 1000) for seed in (1, 2, 3)])
+    with db.session() as session:  # runs 1 and 2 train on another host, in the processes of two of the driver's tasks
+        for run_id, pid in ((1, 11), (2, 12)):
+            session.execute(update(Run).where(Run.id == run_id).values(host="elsewhere", pid=pid))
+        session.commit()
+    for token, pid in (("a", 11), ("b", 12)):
+        with db.session() as session:
+            session.merge(Meta(key=f"task:{token}", value=json.dumps(
+                {"pid": pid, "host": "elsewhere", "driver": f"{driver.pid}:{HOST}", "since": "2026-01-01T00:00:00"})))
+            session.commit()
+    live = subprocess.Popen(["sleep", "30"])
+    try:
+        db.mark_task("c", f"{live.pid}:{HOST}")  # run 3's task, whose driver lives: left alone
+        resumable(db, set(), None)  # what every plan does first
+        assert db.release_orphaned_tasks() == []
+        runs = db.runs(evaluations=False)
+        assert [r.status for r in runs] == ["interrupted", "interrupted", "running"]
+        assert runs[0].error == f"its driver (process {driver.pid} on {HOST}) stopped, and Ray stopped its task with it"
+    finally:
+        live.kill()
+        live.wait()
+    assert db.release_orphaned_tasks() == [3]  # once its driver is gone too

@@ -9,11 +9,13 @@ records layer's one interface.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +45,8 @@ from ppdac_core.records.models import (
     RUN_STATUSES, Base, Evaluation, Meta, NewRun, PolicyEvaluation, PrivacyAccount, Run, Sweep, utcnow,
 )
 from ppdac_core.records.processes import (
-    HOST, STALE_AFTER_S, WRITER_MARK, is_stale, mark_is_dead, process_alive, process_started, writer_mark,
+    HOST, STALE_AFTER_S, WRITER_MARK, is_stale, mark_is_dead, process_alive, process_gone, process_started,
+    writer_mark,
 )
 
 __all__ = [
@@ -370,11 +373,14 @@ class Database:
             )
             session.commit()
 
-    def mark_task(self, token: str) -> None:
-        """Say that the cluster task `token` runs in this process, so that its driver can close the runs it leaves
-        behind if the task's node is lost (the driver cannot see the task's process, which may be on another host)."""
+    def mark_task(self, token: str, driver: str) -> None:
+        """Say that the cluster task `token`, sent by the process `driver` (PID:HOST), runs in this process, so that
+        its driver can close the runs it leaves behind if the task's node is lost, and a later driver on the
+        driver's host can close them if the driver itself was killed (the task's process may be on another host,
+        where no one here can see it die)."""
+        value = {"pid": os.getpid(), "host": HOST, "driver": driver, "since": utcnow().isoformat()}
         with self.session() as session:
-            session.merge(Meta(key=f"{TASK_MARK}{token}", value=f"{os.getpid()}:{HOST}"))
+            session.merge(Meta(key=f"{TASK_MARK}{token}", value=json.dumps(value)))
             session.commit()
 
     def release_task(self, token: str, reason: str | None = None) -> list[int]:
@@ -384,18 +390,28 @@ class Database:
         with self.session() as session:
             lock(session)
             mark = session.get(Meta, f"{TASK_MARK}{token}")
-            if mark is None:
-                return []
-            pid, host = mark.value.split(":", 1)
-            left: list[Run] = []
-            if reason is not None:
-                left = list(session.scalars(select(Run).where(Run.status == "running", Run.host == host,
-                                                              Run.pid == int(pid))))
-            for run in left:
-                run.status, run.finished_at, run.error = "interrupted", utcnow(), reason
-            session.delete(mark)
+            closed = [] if mark is None else _close_task(session, mark, reason)
             session.commit()
-            return [run.id for run in left]
+            return closed
+
+    def release_orphaned_tasks(self) -> list[int]:
+        """Close, as interrupted, the runs of cluster tasks whose driver was on this host and is gone: Ray stops a
+        driver's tasks with it, wherever they ran. Returns those runs' ids."""
+        with self.session() as session:
+            if session.scalar(select(func.count()).select_from(Meta).where(Meta.key.startswith(TASK_MARK))) == 0:
+                return []
+            lock(session)
+            closed: list[int] = []
+            for mark in list(session.scalars(select(Meta).where(Meta.key.startswith(TASK_MARK)))):
+                task = _task_of(mark)
+                if task is None:
+                    continue
+                pid, host = task["driver"].split(":", 1)
+                if host == HOST and process_gone(int(pid), datetime.fromisoformat(task["since"])):
+                    reason = f"its driver (process {pid} on {host}) stopped, and Ray stopped its task with it"
+                    closed += _close_task(session, mark, reason)
+            session.commit()
+            return closed
 
     def record_failed(self, configs: Sequence[str], sweep: tuple[int, Sequence[float]] | None, reason: str) -> None:
         """Record runs that could not even start (their node could not open this database) as failed, with the
@@ -811,6 +827,28 @@ def _recorded_sweep(session: Session, wanted: Sweep) -> Sweep | None:
         if list(row.values) == list(wanted.values) and list(row.seeds) == list(wanted.seeds) and row.axes == wanted.axes:
             return row
     return None
+
+
+def _task_of(mark: Meta) -> dict[str, Any] | None:
+    """A task mark's process, host, driver and time; None for a mark of another form (it is not closed)."""
+    try:
+        task = json.loads(mark.value)
+        return task if {"pid", "host", "driver", "since"} <= task.keys() else None
+    except (ValueError, AttributeError):
+        return None
+
+
+def _close_task(session: Session, mark: Meta, reason: str | None) -> list[int]:
+    """Delete a task's mark; with a `reason`, first close the runs its process trains as interrupted with it."""
+    task = _task_of(mark)
+    left: list[Run] = []
+    if task is not None and reason is not None:
+        left = list(session.scalars(select(Run).where(Run.status == "running", Run.host == task["host"],
+                                                      Run.pid == task["pid"])))
+    for run in left:
+        run.status, run.finished_at, run.error = "interrupted", utcnow(), reason
+    session.delete(mark)
+    return [run.id for run in left]
 
 
 def new_runs(configs: Sequence[RunConfig], sweep: tuple[int, Sequence[float]] | None = None) -> list[NewRun]:

@@ -131,6 +131,7 @@ def resumable(
     interrupted first); the configurations that finished and that a live process trains; and the stopped runs
     whose checkpoint file is not in this process's checkpoint folder (on another node's disk, say)."""
     db.close_dead_runs()
+    db.release_orphaned_tasks()
     attempts = db.attempts(texts, sweep_id)
     finished = {r.config for r in attempts if r.status == "finished"}
     live = {r.config for r in attempts if r.status == "running"}
@@ -252,7 +253,7 @@ class NodeCannotRecord(RuntimeError):
 
 def run_job(
     job: Job, db_url: str, sweep_id: int | None, device: str = "cpu", tensorboard: str | None = None,
-    task: str | None = None,
+    task: tuple[str, str] | None = None,
 ) -> list[str]:
     """Train (or resume) one job's stacked group into the database at `db_url`, with checkpoints.
 
@@ -264,20 +265,21 @@ def run_job(
 
     A job of new runs first looks again for an attempt of its own group whose process died since the plan was
     made: a task that Ray retries after losing its node finds the first try's runs, checkpointed, and resumes
-    them rather than starting a second copy of each seed. A cluster `task` marks itself in the database, so that
-    its driver can close the runs it trains should its node be lost (`Database.release_task`).
+    them rather than starting a second copy of each seed. A cluster `task` (its token, and the mark PID:HOST of
+    the driver that sent it) marks itself in the database, so that its driver can close the runs it trains
+    should its node be lost (`Database.release_task`), and a later driver should the driver be killed.
     """
     try:
         db = Database(db_url, create=False)  # the driver created it: a worker that cannot see it must not make one
         if task is not None:
-            db.mark_task(task)
+            db.mark_task(*task)
     except DatabaseError as err:
         raise NodeCannotRecord(f"its worker on {HOST} could not open the database: {err}") from None
     try:
         return _train_job(job, db, sweep_id, device, tensorboard)
     finally:
         if task is not None:
-            db.release_task(task)
+            db.release_task(task[0])
 
 
 def _train_job(job: Job, db: Database, sweep_id: int | None, device: str, tensorboard: str | None) -> list[str]:
@@ -399,16 +401,18 @@ def run_ray(
 
     db_url = anywhere_url(db_url)
     db = Database(db_url)
-    local = {"num_cpus": workers, "include_dashboard": False} if address is None else {}
+    # address "local" starts an instance of our own: None would join any cluster `ray start` left on this machine
+    local = {"address": "local", "num_cpus": workers, "include_dashboard": False} if address is None else {"address": address}
     files = None if sqlite_file(db_url) else {"env_vars": {FILES_ENV: str(db.checkpoint_dir.parent.resolve())}}
-    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, runtime_env=files, **local)
+    ray.init(ignore_reinit_error=True, log_to_driver=False, runtime_env=files, **local)
     try:
         remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0, max_retries=0)(run_job)
         pending: dict[object, tuple[Job, str, int]] = {}
+        driver = f"{os.getpid()}:{HOST}"
 
         def send(job: Job, losses: int) -> None:
             task = uuid.uuid4().hex
-            pending[remote.remote(job, db_url, plan.sweep_id, device, tensorboard, task)] = (job, task, losses)
+            pending[remote.remote(job, db_url, plan.sweep_id, device, tensorboard, (task, driver))] = (job, task, losses)
 
         for job in plan.jobs:
             send(job, 0)
