@@ -347,7 +347,7 @@ def test_a_killed_drivers_tasks_on_other_hosts_are_closed_by_the_next_driver_on_
     db = Database(db_url)
     driver = subprocess.Popen([sys.executable, "-c", "pass"])
     driver.wait()
-    ids = db.start_runs([NewRun("iac", "coin2", seed, f'{{"seed": {seed}}}', 1000) for seed in (1, 2, 3)])
+    db.start_runs([NewRun("iac", "coin2", seed, f'{{"seed": {seed}}}', 1000) for seed in (1, 2, 3)])
     with db.session() as session:  # runs 1 and 2 train on another host, in the processes of two of the driver's tasks
         for run_id, pid in ((1, 11), (2, 12)):
             session.execute(update(Run).where(Run.id == run_id).values(host="elsewhere", pid=pid))
