@@ -76,7 +76,8 @@ class RunsTaken(DatabaseError):
 
 
 TASK_MARK = "task:"
-"""Key prefix of the meta rows by which a cluster task says which process runs it: task:TOKEN -> PID:HOST."""
+"""Key prefix of the meta rows by which a cluster task says which process runs it: task:TOKEN -> JSON of its pid,
+host, driver (PID:HOST) and time."""
 
 
 class TakenOver(DatabaseError):
