@@ -21,6 +21,7 @@ from typing import Any
 
 from sqlalchemy import (
     ColumnElement,
+    String,
     and_,
     create_engine,
     delete,
@@ -29,11 +30,13 @@ from sqlalchemy import (
     inspect,
     select,
     text,
+    type_coerce,
     update,
 )
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, selectinload
+from sqlalchemy.orm.attributes import set_committed_value
 
 from ppdac_core import __version__
 from ppdac_core.config import INT64, RunConfig
@@ -52,7 +55,8 @@ from ppdac_core.records.processes import (
 __all__ = [
     "DEFAULT_URL", "HOST", "MAX_ID", "RUN_STATUSES", "SCHEMA_VERSION", "STALE_AFTER_S", "CheckpointError", "Database",
     "DatabaseError", "EvalResult", "Evaluation", "EvaluationRow", "Meta", "NewRun", "PolicyEvaluation",
-    "PrivacyAccount", "Run", "RunsTaken", "Sweep", "TakenOver", "checkpoint_dir_for", "display_url", "first_line", "is_stale",
+    "PrivacyAccount", "Run", "RunsTaken", "StoredEvaluation", "Sweep", "TakenOver", "checkpoint_dir_for", "display_url",
+    "first_line", "is_stale",
     "lock", "process_alive", "process_started", "sqlite_file", "utcnow",
 ]
 
@@ -149,6 +153,42 @@ class EvaluationRow:
     result: EvalResult
     diagnostics: dict[str, Any]
     accounts: Sequence[dict[str, float]] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class StoredEvaluation:
+    """An evaluation as `Database.runs` reads it: the row's values without the ORM's bookkeeping, and its two JSON
+    columns decoded only when read. Both made reading a campaign's 10^5 evaluations (for a plot or a table)
+    several times slower than the query itself."""
+
+    id: int
+    run_id: int
+    step: int
+    episodes: int
+    mean_return: float
+    std_return: float
+    wall_time: float
+    stored_agent_returns: str | list[float]
+    stored_diagnostics: str | dict[str, Any] | None
+
+    @property
+    def agent_returns(self) -> list[float]:
+        """Each agent's mean return."""
+        return _decoded(self.stored_agent_returns)
+
+    @property
+    def diagnostics(self) -> dict[str, Any]:
+        """Training diagnostics averaged since the previous evaluation."""
+        return _decoded(self.stored_diagnostics) or {}
+
+
+def _decoded(value: Any) -> Any:
+    """A JSON column read as text: SQLite gives the text, a server's driver may give it decoded already."""
+    return json.loads(value) if isinstance(value, str) else value
+
+
+STORED_EVALUATION_COLUMNS = ("id", "run_id", "step", "episodes", "mean_return", "std_return", "wall_time")
+"""The columns a `StoredEvaluation` takes as they are, in its fields' order; the two JSON columns follow."""
 
 
 MIGRATE_ATTEMPTS = 10
@@ -600,7 +640,7 @@ class Database:
         """
         query = select(Run).order_by(Run.id)
         if evaluations:
-            query = query.options(selectinload(Run.evaluations), selectinload(Run.privacy))
+            query = query.options(selectinload(Run.privacy))
         if algo is not None:
             query = query.where(Run.algo == algo)
         if env is not None:
@@ -614,9 +654,26 @@ class Database:
                     run for lo in range(0, len(wanted), IDS_PER_QUERY)
                     for run in session.scalars(query.where(Run.id.in_(wanted[lo:lo + IDS_PER_QUERY])))
                 ]
+            if evaluations:
+                self._attach_evaluations(session, found)
         if evaluations:
             self._check_numbers(found)
         return found
+
+    @staticmethod
+    def _attach_evaluations(session: Session, runs: Sequence[Run]) -> None:
+        """Give each run its evaluations in step order, read as plain rows (`StoredEvaluation`)."""
+        table = Evaluation.__table__
+        columns = [table.c[name] for name in STORED_EVALUATION_COLUMNS]
+        columns += [type_coerce(table.c.agent_returns, String), type_coerce(table.c.diagnostics, String)]
+        found: dict[int, list[StoredEvaluation]] = {run.id: [] for run in runs}
+        ids = sorted(found)
+        for lo in range(0, len(ids), IDS_PER_QUERY):
+            query = select(*columns).where(table.c.run_id.in_(ids[lo:lo + IDS_PER_QUERY]))
+            for row in session.execute(query.order_by(table.c.run_id, table.c.step)):
+                found[row[1]].append(StoredEvaluation(*row))
+        for run in runs:
+            set_committed_value(run, "evaluations", found[run.id])
 
     def _check_numbers(self, runs: Sequence[Run]) -> None:
         """A one-line DatabaseError for an evaluation whose numbers are not numbers (SQLite keeps any value in
