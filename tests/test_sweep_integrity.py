@@ -210,18 +210,24 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
 
 @pytest.mark.slow
 def test_processes_that_open_one_new_database_at_once_all_get_it(tmp_path: Path) -> None:
-    code = ("import sys, time; from pathlib import Path; from ppdac_core.records.storage import Database; "
-            "Path(sys.argv[2] + sys.argv[3]).touch(); "
-            "exec('while not Path(sys.argv[2]).exists(): time.sleep(0.001)'); Database(sys.argv[1])")
-    for attempt in range(2):  # all six import, say so, wait for one signal, then open the file together
-        url, go = f"sqlite:///{tmp_path}/new{attempt}.db", tmp_path / f"go{attempt}"
-        processes = [subprocess.Popen([sys.executable, "-c", code, url, str(go), f".{i}"], stderr=subprocess.PIPE, text=True)
-                     for i in range(6)]
+    """Six processes, twice: each says it is ready, waits for one signal, then all open the same new file at once."""
+    code = ("import sys, time; from pathlib import Path; from ppdac_core.records.storage import Database\n"
+            "for attempt in range(2):\n"
+            "    url, go = f'sqlite:///{sys.argv[1]}/new{attempt}.db', Path(f'{sys.argv[1]}/go{attempt}')\n"
+            "    Path(f'{go}.{sys.argv[2]}').touch()\n"
+            "    while not go.exists(): time.sleep(0.001)\n"
+            "    Database(url)")
+    processes = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path), str(i)], stderr=subprocess.PIPE, text=True)
+                 for i in range(6)]
+    for attempt in range(2):
+        go = tmp_path / f"go{attempt}"
         wait_until(lambda go=go: all(Path(f"{go}.{i}").exists() for i in range(6)), 60, "six processes ready to open")
         go.touch()
-        errors = [p.communicate(timeout=60)[1] for p in processes]
-        assert [p.returncode for p in processes] == [0] * 6, errors
-    assert query(f"{tmp_path}/new0.db", "select value from meta where key = 'schema_version'") == [(str(SCHEMA_VERSION),)]
+    errors = [p.communicate(timeout=60)[1] for p in processes]
+    assert [p.returncode for p in processes] == [0] * 6, errors
+    for attempt in range(2):
+        version = query(f"{tmp_path}/new{attempt}.db", "select value from meta where key = 'schema_version'")
+        assert version == [(str(SCHEMA_VERSION),)]
 
 
 def descendants(pid: int) -> list[int]:
