@@ -1,6 +1,6 @@
 """A real Ray cluster on this machine (a head and worker nodes, one of them under a host name of its own) training
-sweeps into a real PostgreSQL server: a node lost mid-run, the driver killed mid-sweep, and a node that cannot
-open the database. Counted from the database: every run finishes exactly once.
+sweeps into a real PostgreSQL server: a node lost mid-run, then the driver killed while the lost run goes on
+elsewhere, and a node that cannot open the database. Counted from the database: every run finishes exactly once.
 
 One test, in phases that share one cluster: a cluster's start costs about 10 s of CPU a node.
 """
@@ -135,36 +135,30 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
         cluster.add_node(num_cpus=1, include_dashboard=False)
         wait_for_nodes(cluster.address, 3)
         url = postgres_server.new_database()
-        driver = subprocess.Popen(sweep(cluster.address, url, "lambda", "0,1", 8000), env=env,
-                                  cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        command = sweep(cluster.address, url, "lambda", "0,1", 8000)
+        driver = subprocess.Popen(command, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         there = f"select id, steps_done from runs where host = '{LOST_HOST}' and status = 'running'"
         wait_until(lambda: any(steps >= 2000 for _, steps in rows(url, there)), "a run on the other host to evaluate")
         lose(lost)
         [(moved, _)] = rows(url, there)
         before = evaluations(url)[moved]
-        output, _ = driver.communicate(timeout=180)
-        assert driver.returncode == 0, output
+        here = f"select pid, steps_done from runs where id = {moved} and host = '{HOST}' and status = 'running'"
+        wait_until(lambda: any(steps > before[-1][0] for _, steps in rows(url, here)), "the lost run to go on here")
+
+        # Then the driver killed mid-sweep: its task stops with it, and the same command again resumes the run.
+        [(pid, _)] = rows(url, here)
+        driver.kill()
+        driver.wait()
+        wait_until(lambda: not process_alive(pid), "the killed driver's task to stop", 60)
+        again = subprocess.run(command, env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
+        assert again.returncode == 0, again.stdout + again.stderr
+        assert "to resume" in " ".join(again.stdout.split())
         assert rows(url, "select id, status from runs order by id") == [(1, "finished"), (2, "finished")]
         assert rows(url, f"select host from runs where id = {moved}") == [(HOST,)]
         after = evaluations(url)
         assert [[step for step, _ in after[r]] for r in (1, 2)] == [list(range(1000, 8001, 1000))] * 2
         assert after[moved][:len(before)] == before, "resumed from its checkpoint, not trained again"
         assert len(list((files / "policies").iterdir())) == 2 and not list((files / "checkpoints").iterdir())
-
-        # The driver killed mid-sweep: its task stops with it, and the same command again resumes the run.
-        url = postgres_server.new_database()
-        command = sweep(cluster.address, url, "rho", "0", 8000)
-        driver = subprocess.Popen(command, env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        wait_until(lambda: any(steps >= 2000 for _, steps in rows(url, "select id, steps_done from runs")), "a run")
-        driver.kill()
-        driver.wait()
-        [(pid,)] = rows(url, "select pid from runs")
-        wait_until(lambda: not process_alive(pid), "the killed driver's task to stop", 60)
-        again = subprocess.run(command, env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
-        assert again.returncode == 0, again.stdout + again.stderr
-        assert "1 to resume" in " ".join(again.stdout.split())
-        assert rows(url, "select id, status from runs") == [(1, "finished")]
-        assert [step for step, _ in evaluations(url)[1]] == list(range(1000, 8001, 1000))
     finally:
         if lost is not None and lost.poll() is None:
             lose(lost)
