@@ -27,6 +27,7 @@ from ppdac_core.records import storage
 from ppdac_core.records.storage import Database, NewRun, Run, is_stale, process_started, utcnow
 from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.trainer import Trainer
+from tests import launcher
 from tests.conftest import REPO, frozen, invoke, refused, url
 
 RUN = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--eval-every", "100"]
@@ -262,7 +263,7 @@ def killed_mid_run(path: Path) -> None:
     """`ppdac run` in its own process, killed with SIGKILL once it has committed two evaluations."""
     code = "from ppdac_cli.main import main; main()"
     args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "10000000", "--eval-every", "100", "--db", url(path)]
-    process = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = launcher.popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and process.poll() is None:
@@ -346,7 +347,7 @@ except CheckpointError as err:
 
 def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: Path) -> None:
     path = tmp_path / "r.db"
-    out = subprocess.run([sys.executable, "-c", FULL_DISK, str(REPO / "experiments.toml"), url(path)],
+    out = launcher.run([sys.executable, "-c", FULL_DISK, str(REPO / "experiments.toml"), url(path)],
                          capture_output=True, text=True, timeout=120, cwd=REPO)
     assert out.returncode == 0, out.stderr
     assert "the previous file stays in force" in out.stdout and "File too large" in out.stdout, out.stdout

@@ -18,6 +18,7 @@ from ppdac_core.config import Experiments
 from ppdac_core.records.storage import CheckpointError, Database, EvaluationRow, NewRun, Run, TakenOver
 from ppdac_core.records.storage import EvalResult
 from ppdac_core.running.group import Interrupted, train_group
+from tests import launcher
 from tests.conftest import runner
 
 OVERRIDES = {"steps": 1500, "eval_every": 500, "eval_episodes": 4}
@@ -212,7 +213,7 @@ def test_ppdac_at_the_smallest_budget_allowed_does_rank(experiments: Experiments
 def test_sighup_stops_a_run_like_sigterm(db_url: str, tmp_path: Path) -> None:
     args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "200000", "--eval-every", "500",
             "--set", "eval_episodes=4", "--db", db_url]
-    process = subprocess.Popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args], cwd=tmp_path,
+    process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args], cwd=tmp_path,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     path = Path(db_url.removeprefix("sqlite:///"))
     deadline = time.time() + 120

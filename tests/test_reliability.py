@@ -19,19 +19,20 @@ from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
 from ppdac_core.running.group import Interrupted, train, train_group
+from tests import launcher
 from tests.conftest import runner
 
 RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
 OVERRIDES = {"steps": 4000, "eval_every": 500, "seed": 3, "eval_episodes": 10}
 
 
-def start_run(db_url: str, cwd: Path) -> subprocess.Popen:
+def start_run(db_url: str, cwd: Path) -> launcher.Launched:
     code = "from ppdac_cli.main import main; main()"
-    return subprocess.Popen([sys.executable, "-c", code, "run", *RUN_ARGS, "--db", db_url], cwd=cwd,
+    return launcher.popen([sys.executable, "-c", code, "run", *RUN_ARGS, "--db", db_url], cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def wait_for_evaluations(path: str, count: int, process: subprocess.Popen, timeout: float = 120) -> None:
+def wait_for_evaluations(path: str, count: int, process: launcher.Launched, timeout: float = 120) -> None:
     deadline = time.time() + timeout
     while time.time() < deadline:
         assert process.poll() is None, process.stdout.read()
@@ -249,7 +250,7 @@ def test_sigkill_at_seeded_random_moments_then_resume_matches_a_straight_run(
         process.wait(timeout=30)
         with sqlite3.connect(path) as raw:
             assert raw.execute("pragma integrity_check").fetchone() == ("ok",)
-        process = subprocess.Popen([sys.executable, "-c", code, "resume", "1", "--db", db_url], cwd=tmp_path,
+        process = launcher.popen([sys.executable, "-c", code, "resume", "1", "--db", db_url], cwd=tmp_path,
                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     output = process.communicate(timeout=120)[0]
     assert process.returncode == 0, output

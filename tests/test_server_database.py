@@ -18,6 +18,7 @@ from sqlalchemy.engine import make_url
 
 from ppdac_core.records.storage import Database, EvalResult, EvaluationRow, NewRun, RunsTaken
 from ppdac_core.running.group import train
+from tests import launcher
 from tests.conftest import invoke, refused
 
 CLI = "from ppdac_cli.main import main; main()"
@@ -80,7 +81,7 @@ def test_a_plan_started_twice_at_once_trains_each_run_once_on_a_server(postgres_
     """The SQLite twin: tests/test_sweep_integrity.py, test_the_same_plan_started_twice_at_once_trains_each_run_once."""
     command = [sys.executable, "-c", CLI, "sweep", "lambda", "--values", "0,1", "--seeds", "1", "--steps", "1100",
                "--eval-every", "550", "--workers", "1", "--db", postgres_url]
-    processes = [subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    processes = [launcher.popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
                  for _ in range(2)]
     outputs = [p.communicate(timeout=240)[0] for p in processes]
     for process, output in zip(processes, outputs, strict=True):
@@ -97,7 +98,7 @@ def test_a_run_killed_on_a_server_resumes_to_the_straight_runs_evaluations(postg
     The run reads the tests' experiments.toml (4 evaluation episodes) from $PPDAC_EXPERIMENTS, as `experiments` does.
     The SQLite twin: tests/test_reliability.py, test_sigkill_at_seeded_random_moments_then_resume_matches_a_straight_run."""
     args = ["--algo", "iac", "--env", "coin2", "--steps", "3000", "--eval-every", "500", "--seed", "3"]
-    process = subprocess.Popen([sys.executable, "-c", CLI, "run", *args, "--db", postgres_url], cwd=tmp_path,
+    process = launcher.popen([sys.executable, "-c", CLI, "run", *args, "--db", postgres_url], cwd=tmp_path,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
@@ -106,7 +107,7 @@ def test_a_run_killed_on_a_server_resumes_to_the_straight_runs_evaluations(postg
         time.sleep(0.05)
     process.send_signal(signal.SIGKILL)
     process.wait(30)
-    resumed = subprocess.run([sys.executable, "-c", CLI, "resume", "1", "--db", postgres_url], cwd=tmp_path,
+    resumed = launcher.run([sys.executable, "-c", CLI, "resume", "1", "--db", postgres_url], cwd=tmp_path,
                              capture_output=True, text=True, timeout=120)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     alone = Database(f"sqlite:///{tmp_path / 'straight.db'}")

@@ -20,6 +20,7 @@ from ppdac_core.records.storage import HOST, SCHEMA_VERSION, Database, Meta, New
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.sweep import Job, pack, resumable, run_job
+from tests import launcher
 from tests.conftest import REPO, runner
 
 
@@ -62,9 +63,9 @@ def sweep_command(db_url: str, config: Path) -> list[str]:
             "--workers", "1", "--db", db_url, "--config", str(config)]
 
 
-def start_sweep(db_url: str, cwd: Path, config: Path) -> subprocess.Popen:
+def start_sweep(db_url: str, cwd: Path, config: Path) -> launcher.Launched:
     code = "from ppdac_cli.main import main; main()"
-    return subprocess.Popen([sys.executable, "-c", code, *sweep_command(db_url, config)], cwd=cwd, stdout=subprocess.PIPE,
+    return launcher.popen([sys.executable, "-c", code, *sweep_command(db_url, config)], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
 
 
@@ -195,7 +196,7 @@ def test_the_same_plan_started_twice_at_once_trains_each_run_once(command: list[
     config = small_evaluations(tmp_path)
     code = "from ppdac_cli.main import main; main()"
     processes = [
-        subprocess.Popen([sys.executable, "-c", code, *command, "--workers", "2", "--db", db_url, "--config", str(config)],
+        launcher.popen([sys.executable, "-c", code, *command, "--workers", "2", "--db", db_url, "--config", str(config)],
                          cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         for _ in range(2)
     ]
