@@ -41,7 +41,7 @@ def other_host(address: str, name: str, hidden: Path) -> subprocess.Popen:
     its own): its runs are on another host, whose process ids no process here can check, and it cannot see what
     the other nodes keep in `hidden`."""
     command = (f"mount -t tmpfs none {hidden} && hostname {name} && "
-               f"exec {RAY} start --address={address} --num-cpus=1 --block --disable-usage-stats")
+               f"exec {RAY} start --address={address} --num-cpus=1 --block --disable-usage-stats --include-log-monitor=false")
     return subprocess.Popen(["unshare", "--uts", "--mount", "sh", "-c", command], env=ENV, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -108,7 +108,7 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
     if shutil.which("unshare") is None or subprocess.run(["unshare", "--uts", "--mount", "true"]).returncode:
         pytest.skip("no namespaces for a node with a host name and folders of its own (unshare needs root)")
     cluster = Cluster(initialize_head=True, enable_token_auth=False, head_node_args={
-        "num_cpus": 0, "include_dashboard": False, "_system_config": LOSS_DETECTED_IN_1_S,
+        "num_cpus": 0, "include_dashboard": False, "include_log_monitor": False, "_system_config": LOSS_DETECTED_IN_1_S,
     })
     files = tmp_path / "shared"  # a server database's checkpoints and policies: the driver hands it to every task
     env = ENV | {"PPDAC_FILES": str(files)}
@@ -132,7 +132,7 @@ def test_a_cluster_that_loses_a_node_and_its_driver_finishes_every_run_once(
         assert f"no database at {hidden / 'ppdac.db'}" in error
 
         # A node lost while it trains: the driver closes the run its task left and resumes it on the other node.
-        cluster.add_node(num_cpus=1, include_dashboard=False)
+        cluster.add_node(num_cpus=1, include_dashboard=False, include_log_monitor=False)
         wait_for_nodes(cluster.address, 3)
         url = postgres_server.new_database()
         command = sweep(cluster.address, url, "lambda", "0,1", 8000)
