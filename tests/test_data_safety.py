@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-import resource
 import shutil
-import signal
 import sqlite3
 import subprocess
 import sys
@@ -365,16 +363,13 @@ def test_a_full_disk_during_a_checkpoint_leaves_the_last_one_in_force(tmp_path: 
 def test_a_database_write_on_a_full_disk_keeps_what_was_committed_and_resumes(tmp_path: Path) -> None:
     """The run's log grows past a real file size limit mid-run: one line, the file whole, the run resumable."""
     path = tmp_path / "r.db"
-    code = "from ppdac_cli.entry import main; main()"
+    # The checkpoint (about 250 kB) fits, the log outgrows the limit within about 20 evaluations.
+    code = ("import resource, signal; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY)); "
+            "from ppdac_cli.entry import main; main()")
     args = ["run", "--algo", "iac", "--env", "coin2", "--steps", "4000", "--eval-every", "100", "--set", "eval_episodes=2",
             "--db", url(path)]
-
-    def small_files() -> None:  # the checkpoint (about 250 kB) fits, the log outgrows the limit within about 20 evaluations
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))
-
-    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120,
-                         preexec_fn=small_files, cwd=tmp_path)
+    out = launcher.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 2, out.stderr
     assert "the disk is full or failing" in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
