@@ -6,7 +6,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ppdac_core.config import CoinEnvConfig, EnvConfig, PettingZooEnvConfig
+from ppdac_core.config import CoinEnvConfig, EnvConfig, PettingZooEnvConfig, VmasEnvConfig
 
 
 class VecEnv(Protocol):
@@ -49,6 +49,10 @@ def _build(config: EnvConfig, num_envs: int) -> VecEnv:
         from envs.pettingzoo import PettingZooVecEnv
 
         return PettingZooVecEnv(config, num_envs)
+    if isinstance(config, VmasEnvConfig):
+        from envs.vmas import VmasVecEnv
+
+        return VmasVecEnv(config, num_envs)
     if config.backend == "native":
         from envs.lbf_native import NativeLBFVecEnv
 

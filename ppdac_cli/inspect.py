@@ -182,7 +182,10 @@ def envs(config: ConfigOption = None) -> None:
         table.add_column(column)
     for name, preset in experiments.envs.items():
         e = preset.env
-        if e.kind == "pettingzoo":
+        if e.kind == "vmas":  # its agents as its arguments say: reading them from a world would load torch
+            agents = str(json.loads(e.kwargs).get("n_agents", "?"))
+            setting = f"{e.scenario} ({e.version}), {e.episode_length} steps an episode"
+        elif e.kind == "pettingzoo":
             setting = f"{e.entry} ({e.version}), {e.rewards} rewards"
             try:
                 agents = str(e.agents)

@@ -1,4 +1,4 @@
-"""The one API-conformance test every environment preset passes (coin-gathering, LBF and PettingZoo games alike)."""
+"""The one API-conformance test every environment preset passes (coin-gathering, LBF, PettingZoo and VMAS alike)."""
 
 import dataclasses
 
@@ -63,7 +63,7 @@ def test_per_run_seeds_and_checkpoint_state(name: str) -> None:
     copy = make_vec_env(config, 4)
     copy.reset(seed=0)
     copy.load_state_dict(stacked.state_dict())
-    if config.kind == "pettingzoo":  # a game's state is not saved: both take up the copies' next episodes
+    if config.kind in ("pettingzoo", "vmas"):  # a game's state is not saved: both take up the copies' next episodes
         stacked.load_state_dict(stacked.state_dict())
         np.testing.assert_array_equal(stacked.restarted, copy.restarted)
     for a in random_actions(stacked, 30, seed=3):

@@ -41,6 +41,7 @@ from ppdac_core.config.schema import (
     Lever,
     PettingZooEnvConfig,
     TrainConfig,
+    VmasEnvConfig,
     check,
     non_negative,
 )
@@ -50,6 +51,6 @@ __all__ = [
     "ADDED_LATER", "ALGO_CONFIGS", "ENV_KINDS", "INT64", "MOST_PROCESSES", "MOST_RUNS", "MOST_SEEDS", "MOST_STACK",
     "PAPER", "PER_RUN_PARAMS", "SWEEP_PARAMS", "AlgoConfig", "AlgoSettings", "CoinEnvConfig", "ConfigError", "EnvConfig", "EnvPreset",
     "Experiments", "IACConfig", "LBFEnvConfig", "Lever", "PPDACConfig", "PettingZooEnvConfig", "RunConfig", "SEACConfig", "SettingRule",
-    "SweepConfig", "TensorBoardConfig", "TrainConfig", "build", "check", "default_experiments_path", "group_key",
+    "SweepConfig", "TensorBoardConfig", "TrainConfig", "VmasEnvConfig", "build", "check", "default_experiments_path", "group_key",
     "load_experiments", "non_negative", "parse_assignment",
 ]

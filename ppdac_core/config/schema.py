@@ -208,8 +208,33 @@ stored exactly as it reads."""
 ENTRY_PATTERN = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
 
 
+class ProbedSpaces:
+    """An environment whose spaces are read from one instance of its game (`spaces`): its agents, their largest
+    flattened observation (smaller ones are padded with zeros) and their actions; nothing is known of its returns."""
+
+    @property
+    def spaces(self) -> Any:
+        raise NotImplementedError
+
+    @property
+    def agents(self) -> int:
+        return self.spaces.agents
+
+    @property
+    def obs_dim(self) -> int:
+        return self.spaces.obs_dim
+
+    @property
+    def num_actions(self) -> int:
+        return self.spaces.num_actions
+
+    @property
+    def return_bounds(self) -> tuple[float, float]:
+        return -math.inf, math.inf
+
+
 @dataclass(frozen=True)
-class PettingZooEnvConfig:
+class PettingZooEnvConfig(ProbedSpaces):
     """Any PettingZoo `ParallelEnv` (docs/environments.md): `entry` names the callable that makes one, `kwargs`
     its arguments. Its spaces are read from one instance (`ppdac_core/config/pettingzoo.py`)."""
 
@@ -241,27 +266,47 @@ class PettingZooEnvConfig:
 
         return probe(self.entry, self.kwargs)
 
-    @property
-    def agents(self) -> int:
-        return self.spaces.agents
+
+SCENARIO_PATTERN = re.compile(r"[a-z][a-z0-9_]{0,63}")
+
+
+@dataclass(frozen=True)
+class VmasEnvConfig(ProbedSpaces):
+    """A scenario of VMAS, the vectorized multi-agent simulator (docs/environments.md), with discrete actions:
+    every copy of a run is one batch of worlds stepped in torch. Its spaces are read from one world
+    (`ppdac_core/config/vmas.py`)."""
+
+    scenario: str = field(default="navigation", metadata=check(SCENARIO_PATTERN.fullmatch, "a VMAS scenario name, e.g. navigation"))
+    """The scenario's name, as `vmas.make_env` takes it."""
+    kwargs: JSONTable = field(default=JSONTable("{}"))
+    """The scenario's own keyword arguments (e.g. n_agents, shared_rew), a table."""
+    episode_length: int = field(default=100, metadata=check(positive, "an integer >= 1"))
+    """Steps after which ppdac cuts an episode as a truncation (most scenarios never end by themselves)."""
+    time_limit: TimeLimit = "truncation"
+    """As for the native envs: how a time limit's end is reported to the critics."""
+    version: str = ""
+    """`vmas==1.2.3`, filled in from what is installed when it is not given: runs under another version never
+    merge and never resume here."""
+
+    kind: typing.ClassVar[str] = "vmas"
+
+    def __post_init__(self) -> None:
+        if not self.version:
+            from ppdac_core.config.vmas import installed
+
+            object.__setattr__(self, "version", installed())
 
     @property
-    def obs_dim(self) -> int:
-        """The largest flattened observation of any agent; smaller ones are padded with zeros."""
-        return self.spaces.obs_dim
+    def spaces(self) -> Any:
+        from ppdac_core.config.vmas import probe
 
-    @property
-    def num_actions(self) -> int:
-        return self.spaces.num_actions
-
-    @property
-    def return_bounds(self) -> tuple[float, float]:
-        """Nothing is known of a game's returns."""
-        return -math.inf, math.inf
+        return probe(self.scenario, self.kwargs)
 
 
-EnvConfig = CoinEnvConfig | LBFEnvConfig | PettingZooEnvConfig
-ENV_KINDS: dict[str, type] = {"coin": CoinEnvConfig, "lbf": LBFEnvConfig, "pettingzoo": PettingZooEnvConfig}
+EnvConfig = CoinEnvConfig | LBFEnvConfig | PettingZooEnvConfig | VmasEnvConfig
+ENV_KINDS: dict[str, type] = {
+    "coin": CoinEnvConfig, "lbf": LBFEnvConfig, "pettingzoo": PettingZooEnvConfig, "vmas": VmasEnvConfig,
+}
 
 
 @dataclass(frozen=True)
