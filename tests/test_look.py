@@ -135,6 +135,8 @@ def test_tensorboard_logs_every_evaluation_live_and_export_writes_the_same(db_ur
     exported = tmp_path / "exported"
     assert runner.invoke(app, ["export", "--tensorboard", str(exported), "--db", db_url]).exit_code == 0
     assert scalars(exported / "coin2" / "ppdac" / "seed-2-run-1", "eval/mean_return") == live
+    trained = scalars(logs / "coin2" / "ppdac" / "seed-2-run-1", "train/estimator_loss")
+    assert scalars(exported / "coin2" / "ppdac" / "seed-2-run-1", "train/estimator_loss") == trained
 
 
 @pytest.fixture
