@@ -154,6 +154,10 @@ def sweep_spec(
     if grid_params:
         raise ConfigError(f"--param is for `ppdac sweep {GRID}`; allowed with {param}: --values v1,v2,...")
     base = experiments.sweeps.get(param) or SweepConfig(param=param, values=(1.0,))
+    if env is not None and env != base.env and env in experiments.envs:
+        # A sweep's budget and evaluation interval belong to its env: moved to another, it takes that one's.
+        preset = experiments.envs[env]
+        steps, eval_every = steps or preset.budget, eval_every or preset.eval_every
     changes = {"values": parse_values(values) if values is not None else None, "seeds": seeds, "env": env,
                "steps": steps, "eval_every": eval_every, "settings": settings if settings != PAPER else None}
     return dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from ppdac_cli.main import app
+from ppdac_cli.sweep import sweep_spec
 from ppdac_core.config import Experiments, RunConfig, SweepConfig
 from ppdac_core.records.storage import Database
 from ppdac_core.running.reproduce import FIGURES, figure_runs, hours_left
@@ -119,3 +120,18 @@ def test_a_resumed_group_is_costed_for_the_steps_it_has_left(experiments: Experi
     assert hours_left(plan) == pytest.approx(job_cost(job) / 3600)
     fresh = plan_runs(Database(f"{db_url}-other"), [(0.0, c) for c in configs], None, workers=1)
     assert hours_left(fresh) == pytest.approx(sum(run_cost(c) for c in configs) / 3600)
+
+
+def test_a_sweep_moved_to_another_env_takes_that_envs_budget_and_evaluation_interval(experiments: Experiments) -> None:
+    """experiments.toml's zeta sweep is coin2's (evaluations every 1,000 steps, 10^7 steps); on spread2 it would
+    evaluate twenty times as often as spread2's preset and train five times its budget, unless the options say so."""
+    own = sweep_spec(experiments, "zeta", None, None, None, None, None, None)
+    assert (own.env, own.steps, own.eval_every) == ("coin2", 10_000_000, 1000)
+    moved = sweep_spec(experiments, "zeta", None, None, None, "spread2", None, None)
+    preset = experiments.envs["spread2"]
+    assert (moved.env, moved.steps, moved.eval_every) == ("spread2", preset.budget, preset.eval_every)
+    assert (moved.steps, moved.eval_every) == (2_000_000, 20_000)
+    asked = sweep_spec(experiments, "zeta", None, None, None, "spread2", 50_000, 500)
+    assert (asked.steps, asked.eval_every) == (50_000, 500)
+    same = sweep_spec(experiments, "zeta", None, None, None, "coin2", None, None)
+    assert (same.steps, same.eval_every) == (10_000_000, 1000)
