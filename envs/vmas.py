@@ -104,7 +104,7 @@ class VmasVecEnv:
 
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Start every copy afresh: one seed for all copies, or one per run for copies laid out run by run."""
-        seeds = [0 if seed is None else seed] if seed is None or isinstance(seed, int) else list(seed)
+        seeds = list(seed) if isinstance(seed, Sequence) else [seed or 0]
         self._episodes[:] = 0
         return self._build([seeded_state(int(s)) for s in seeds]), {}
 
@@ -132,10 +132,11 @@ class VmasVecEnv:
             infos["final_obs"], infos["_final_obs"] = observations.copy(), ended
             for k, batch in enumerate(self._batches):
                 mine = ended[k * per:(k + 1) * per]
-                if mine.all():
+                if mine.all():  # one call for the whole batch, as when every copy reaches the limit together
                     observations[k * per:(k + 1) * per] = self._layout(self._within(k, batch.reset))
-                for j in ([] if mine.all() else np.flatnonzero(mine)):
-                    observations[k * per + j] = self._layout(self._within(k, batch.reset_at, int(j)))[j]
+                else:
+                    for j in np.flatnonzero(mine):
+                        observations[k * per + j] = self._layout(self._within(k, batch.reset_at, int(j)))[j]
             self._steps[ended] = 0
             self._episodes[ended] += 1
         return observations, np.concatenate(rewards).astype(np.float32), ended_by_game, truncated, infos
