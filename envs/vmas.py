@@ -57,8 +57,9 @@ class VmasVecEnv:
     """B copies of one VMAS scenario, laid out run by run, each run's copies one batch of worlds."""
 
     def __init__(self, config: VmasEnvConfig, num_envs: int) -> None:
-        if config.version != installed():
-            raise ConfigError(f"the run was recorded under {config.version} and {installed()} is installed; "
+        here = installed()
+        if config.version != here:
+            raise ConfigError(f"the run was recorded under {config.version} and {here} is installed; "
                               "allowed: the version the run was trained with")
         self.config = config
         self.num_envs = num_envs

@@ -17,6 +17,7 @@ SET_BY_PPDAC = ("num_envs", "device", "continuous_actions", "seed", "max_steps",
 """`vmas.make_env` arguments that ppdac sets itself: copies, device, discrete actions, streams and time limits."""
 
 
+@functools.cache
 def installed() -> str:
     """`vmas==version`, or "vmas" where it is not installed (experiments.toml still loads; making a world says
     which extra to install)."""
