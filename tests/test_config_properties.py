@@ -88,6 +88,7 @@ def number(ok: Callable[[float], bool], lo: float, hi: float) -> Spec:
 POSITIVE = lambda v: v > 0  # noqa: E731
 NON_NEGATIVE = lambda v: v >= 0  # noqa: E731
 UNIT = lambda v: 0 <= v <= 1  # noqa: E731
+NOISE = lambda v: v == 0 or 1e-300 <= v <= 1  # noqa: E731  (below 1e-300 the privacy accountants fail; docs/privacy.md)
 
 TRAIN_FIELDS: dict[str, Spec] = {
     "num_envs": int_at_least(1, 16),
@@ -114,7 +115,7 @@ ALGO_FIELDS: dict[str, dict[str, Spec]] = {
     "seac": {"shared_coef": number(NON_NEGATIVE, 0, 3)},
     "ppdac": {
         "lam": number(NON_NEGATIVE, 0, 3),
-        "zeta": number(UNIT, 0, 1),
+        "zeta": number(NOISE, 0, 1),
         "rho": number(NON_NEGATIVE, 0, 3),
         "trajectory_length": int_at_least(1, 50),
         "server_capacity": int_at_least(1, 10**5),
