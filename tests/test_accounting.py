@@ -207,7 +207,7 @@ def test_a_huge_budget_is_settled_without_composing_thousands_of_answers() -> No
     assert pld_bound.cache_info().currsize == 0, "basic composition settles it"
     most = most_answers_within(0.4, 30.0)
     assert pld_bound.cache_info().currsize < 12, "a doubling then a bisection of small counts"
-    assert most == max(times for times in range(1, 40) if pld_epsilon(0.4, times) <= 30.0)
+    assert pld_epsilon(0.4, most) <= 30.0 < pld_epsilon(0.4, most + 1), "the last count within it (ε grows with it)"
 
 
 @pytest.mark.parametrize(("args", "expected"), [

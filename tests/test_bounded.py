@@ -95,16 +95,18 @@ def test_malformed_urls_are_one_line(url: str, expected: str) -> None:
 @pytest.mark.slow
 def test_bench_measures_an_environment_that_only_its_config_file_has(tmp_path: Path) -> None:
     """The measuring processes reloaded the default experiments.toml: an environment of --config was unknown to
-    them, a traceback, and its network and env sizes were the default's."""
+    them, a traceback, and its network and env sizes were the default's. Under the default settings (Table 1's)
+    SEAC updates every 100 steps from step 1,000: 6 updates in 1,500 steps."""
     text = (REPO / "experiments.toml").read_text()
     start = text.index("[envs.coin2]")
     block = text[start:text.index("\n[", start + 1)].replace("[envs.coin2]", "[envs.mine]")
     config = tmp_path / "mine.toml"
     config.write_text(f"{text}\n{block}\n")
-    result = invoke("bench", "--algo", "iac", "--env", "mine", "--config", str(config), "--steps", "500",
+    result = invoke("bench", "--algo", "seac", "--env", "mine", "--config", str(config), "--steps", "1500",
                     "--repeats", "1", "--json")
     assert result.exit_code == 0, result.output
-    assert json.loads(result.stdout)["env"] == "mine"
+    report = json.loads(result.stdout)
+    assert (report["env"], report["settings"], report["updates"]) == ("mine", "paper", 6)
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here")

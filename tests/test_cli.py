@@ -100,19 +100,17 @@ def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path
 @pytest.mark.slow
 def test_bench_measures_under_the_named_settings() -> None:
     """One fresh process trains and evaluates, and every figure the table shows is a measured, positive number.
-    The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000: the count of
-    updates shows that the measuring process trained under the settings asked for."""
-    counts = {}
-    for settings in ("paper", "authors"):
-        args = ["bench", "--algo", "seac", "--steps", "1500", "--repeats", "1", "--settings", settings, "--json"]
-        result = runner.invoke(app, args)
-        assert result.exit_code == 0, result.output
-        report = json.loads(result.output)
-        assert report["settings"] == settings
-        assert report["steps"] == 1500 and len(report["samples"]) == 1
-        for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
-            assert report[key] > 0, key
-        counts[settings] = report["updates"]
-    assert counts == {"paper": 6, "authors": 74}
+    The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000 (6 updates in 1,500
+    steps, which tests/test_bounded.py's bench under the default settings counts): the count of updates shows
+    that the measuring process trained under the settings asked for."""
+    args = ["bench", "--algo", "seac", "--steps", "1500", "--repeats", "1", "--settings", "authors", "--json"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["settings"] == "authors"
+    assert report["steps"] == 1500 and len(report["samples"]) == 1
+    for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
+        assert report[key] > 0, key
+    assert report["updates"] == 74
     refused = runner.invoke(app, ["bench", "--settings", "nope", "--steps", "1500"])
     assert refused.exit_code == 2 and "unknown settings 'nope'; allowed: paper, authors" in refused.output

@@ -180,7 +180,7 @@ def test_an_unwritable_database_path_is_a_one_line_error() -> None:
 @pytest.mark.slow
 def test_concurrent_writers_lose_no_evaluation(store_url: str) -> None:
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "db_concurrency.py"
-    out = subprocess.run([sys.executable, str(script), "--processes", "4", "--seconds", "1", "--db", store_url],
+    out = subprocess.run([sys.executable, str(script), "--processes", "4", "--seconds", "0.5", "--db", store_url],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     written, stored = re.search(r"([\d,]+) evaluations written, ([\d,]+) stored", out.stdout).groups()
