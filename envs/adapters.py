@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs.coin import CoinGatheringVecEnv
-from envs.draw import draw_state
+from envs.draw import Picture
 from ppdac_core.config import CoinEnvConfig, ConfigError, load_experiments
 
 GYM_ID = "ppdac/CoinGathering-v0"
@@ -65,10 +65,24 @@ def render_mode_of(mode: str | None) -> str | None:
     return mode
 
 
-def picture(vec: CoinGatheringVecEnv, config: CoinEnvConfig, returns: np.ndarray) -> np.ndarray:
-    """The one copy's rooms as an RGB array, with each agent's return in this episode so far."""
-    state = {name: np.asarray(value[0]) for name, value in vars(vec.state).items()}
-    return draw_state(config, state, returns.tolist(), f"coin gathering · step {int(vec.state.t[0])}")
+class Rendered:
+    """`render()` of the adapters: one copy's rooms and each agent's return in this episode so far, drawn on one
+    `Picture` made at the first call (matplotlib loads only then)."""
+
+    vec: CoinGatheringVecEnv
+    config: CoinEnvConfig
+    returns: np.ndarray
+    render_mode: str | None
+    _picture: Picture | None = None
+
+    def render(self) -> np.ndarray | None:
+        """With render_mode="rgb_array", the rooms and returns so far as an RGB array; else nothing."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._picture is None:
+            self._picture = Picture(self.config, self.vec.num_agents)
+        state = {name: np.asarray(value[0]) for name, value in vars(self.vec.state).items()}
+        return self._picture.draw(state, self.returns.tolist(), f"coin gathering · step {int(self.vec.state.t[0])}")
 
 
 def coin_config(preset: str | None = "coin2", config: CoinEnvConfig | None = None) -> CoinEnvConfig:
@@ -84,7 +98,7 @@ def coin_config(preset: str | None = "coin2", config: CoinEnvConfig | None = Non
     return presets[preset].env
 
 
-class CoinParallelEnv(_ParallelBase):
+class CoinParallelEnv(Rendered, _ParallelBase):
     """PettingZoo parallel API over one copy of the vectorised coin env.
 
     Observations are (8 + width,) float32 per agent, actions Discrete(4 + levers).
@@ -158,10 +172,6 @@ class CoinParallelEnv(_ParallelBase):
     def _split(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         return {a: obs[i].copy() for i, a in enumerate(self.possible_agents)}
 
-    def render(self) -> np.ndarray | None:
-        """With render_mode="rgb_array", the rooms and returns so far as an RGB array; else nothing."""
-        return picture(self.vec, self.config, self.returns) if self.render_mode == "rgb_array" else None
-
     def close(self) -> None:
         pass
 
@@ -171,7 +181,7 @@ class CoinParallelEnv(_ParallelBase):
         return self.vec.observe()[0].reshape(-1)
 
 
-class CoinGatheringEnv(gymnasium.Env):
+class CoinGatheringEnv(Rendered, gymnasium.Env):
     """One copy of the coin game as a gymnasium Env: the team is the single actor.
 
     Observation (N, 8 + width) float32, action MultiDiscrete([4 + levers] * N),
@@ -192,10 +202,6 @@ class CoinGatheringEnv(gymnasium.Env):
         self.action_space = self.vec.single_action_space
         self.render_mode = render_mode_of(render_mode)
         self.returns = np.zeros(self.vec.num_agents)
-
-    def render(self) -> np.ndarray | None:
-        """With render_mode="rgb_array", the rooms and returns so far as an RGB array; else nothing."""
-        return picture(self.vec, self.config, self.returns) if self.render_mode == "rgb_array" else None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)

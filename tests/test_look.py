@@ -337,3 +337,22 @@ def test_a_run_resumed_from_an_older_config_text_keeps_a_policy_that_loads(exper
     train_group([config], db, checkpoints=True, resume=[1])
     policy = load_policy(db, db.run(1))  # checked against the stored text, not a re-serialisation
     assert policy.source == "final policy" and policy.steps == 1500
+
+
+@pytest.mark.parametrize("env", ["coin2", "lbf2"])
+def test_a_reused_picture_draws_each_state_as_a_fresh_one_does(env: str, experiments: Experiments) -> None:
+    """An animation draws every frame on one figure: nothing of a frame may stay on the next."""
+    import numpy as np
+
+    from envs import make_vec_env
+    from envs.draw import Picture
+
+    config = experiments.resolve("iac", env, {}).env
+    vec = make_vec_env(config, 1)
+    vec.reset(seed=[3])
+    reused = Picture(config, 2)
+    for t in range(6):
+        state = {f.name: np.array(getattr(vec.state, f.name)[0]) for f in dataclasses.fields(vec.state)}
+        image = reused.draw(state, [0.5 * t, -t], f"step {t}")
+        assert np.array_equal(image, Picture(config, 2).draw(state, [0.5 * t, -t], f"step {t}")), t
+        vec.step(np.array([[4, 4]]) if env == "coin2" else np.array([[t % 5, (t + 2) % 5]]))

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from envs import VecEnv
-from envs.draw import draw_state
+from envs.draw import Picture
 from ppdac_core.config import ConfigError
 from ppdac_core.running.policy import StoredPolicy, play
 
@@ -73,7 +73,8 @@ def write_animation(frames: Sequence[Frame], policy: StoredPolicy, out: Path) ->
             raise ConfigError("MP4 needs imageio and imageio-ffmpeg: pip install -e \".[video]\"; "
                               "or give --out a .gif") from None
         writer = imageio
-    images = [_draw(frame, policy) for frame in frames]
+    picture = Picture(policy.config.env, len(frames[0].returns))
+    images = [picture.draw(frame.state, frame.returns, _title(frame, policy)) for frame in frames]
     out.parent.mkdir(parents=True, exist_ok=True)
     if writer is not None:
         writer.mimwrite(out, images, fps=1000 // FRAME_MS, macro_block_size=1)
@@ -85,6 +86,5 @@ def write_animation(frames: Sequence[Frame], policy: StoredPolicy, out: Path) ->
     return out
 
 
-def _draw(frame: Frame, policy: StoredPolicy) -> np.ndarray:
-    title = f"{policy.config.env_name} · run {policy.run_id} · episode {frame.episode + 1} · step {frame.t}"
-    return draw_state(policy.config.env, frame.state, frame.returns, title)
+def _title(frame: Frame, policy: StoredPolicy) -> str:
+    return f"{policy.config.env_name} · run {policy.run_id} · episode {frame.episode + 1} · step {frame.t}"
