@@ -1,17 +1,21 @@
-"""How far a stacked PPDAC update is from what this machine allows, measured rather than taken from a note.
+"""How far a training update is from what this machine allows, measured rather than taken from a note.
 
-    python benchmarks/floor.py --runs 8
+    python benchmarks/floor.py --runs 8                     # stacked PPDAC coin2 runs
+    python benchmarks/floor.py --algo iac --runs 1          # one IAC run (or seac)
     python benchmarks/floor.py & python benchmarks/floor.py    # both cores, as a 15-run sweep uses them
+    python benchmarks/floor.py --json                       # one JSON line, for benchmarks/perf_table.py
 
 One process and one thread (a 15-run sweep puts 8 runs in each of two), the
 real objects, interleaved repeats: medians for the loop, the best repeat for
 the floors (a floor is what the machine can do; noise only slows it). It
-times every phase of the trainer's loop for R stacked PPDAC coin2 runs:
-collect, observe, query (server draws, rankings, targets), the estimators'
-step, and the actor-critic update, and counts their FLOPs with
-torch.profiler. Then it times the estimators' matrix products alone: the same
-bmm calls, several member chunkings, into buffers made beforehand, without
-bias, ReLU, loss, autograd or Adam; and the bare env's steps of one rollout.
+times every phase of the trainer's loop for R stacked coin2 runs (collect,
+then for PPDAC observe, query, the estimators' step and the actor-critic
+update; for IAC and SEAC the update) and counts their FLOPs with
+torch.profiler. Then it times the update's dominant matrix products alone:
+the same bmm calls (PPDAC: the estimators' chain, several member chunkings;
+IAC and SEAC: the actor's and critic's chains on the rollout), into buffers
+made beforehand, without bias, ReLU, loss, autograd or Adam; and the bare
+env's steps of one rollout.
 
 The floor of an update is those products, the rest of the update's FLOPs at
 the same rate, and the bare env, with nothing else: no elementwise pass, no
@@ -23,9 +27,11 @@ from __future__ import annotations
 
 from itertools import pairwise
 import argparse
+import json
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -34,18 +40,18 @@ from torch.profiler import ProfilerActivity, profile
 from envs import make_vec_env
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
+from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.config import load_experiments
 from ppdac_core.running.trainer import Trainer
 
 
-def product_calls(algo: PPDAC, x: torch.Tensor, chunk: int) -> tuple[Callable[[], None], float]:
-    """Every bmm of the estimators' forward and backward on input x (G*E, S, K), `chunk` members per call,
-    and their FLOPs.
+def product_calls(weights: list[torch.Tensor], x: torch.Tensor, chunk: int) -> tuple[Callable[[], None], float]:
+    """Every bmm of a stacked chain's forward and backward with `weights` (G, in, out) on input x (G, S, K),
+    `chunk` members per call, and their FLOPs.
 
-    The shapes are the chain's (`_ReluChain`); the first layer's input needs no
-    gradient, so it has no input-gradient product.
+    The shapes are `_ReluChain`'s; the first layer's input needs no gradient,
+    so it has no input-gradient product.
     """
-    weights = [layer.weight.detach() for layer in algo.estimators.linears]
     members, samples = x.shape[:2]
     sizes = [x.shape[-1], *(w.shape[-1] for w in weights)]
     acts = [x] + [x.new_empty(members, samples, n) for n in sizes[1:]]
@@ -65,6 +71,10 @@ def product_calls(algo: PPDAC, x: torch.Tensor, chunk: int) -> tuple[Callable[[]
     pairs = list(pairwise(sizes))
     flops = 2 * members * samples * (2 * sum(a * b for a, b in pairs) + sum(a * b for a, b in pairs[1:]))
     return run, float(flops)
+
+
+def chain_weights(network: StackedMLP) -> list[torch.Tensor]:
+    return [layer.weight.detach() for layer in network.linears]
 
 
 def median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -101,39 +111,68 @@ def steps_per_second(text: str) -> float:
     return value
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=count, default=8, help="PPDAC coin2 runs stacked in the process")
-    parser.add_argument("--repeats", type=count, default=7, help="rounds of the interleaved measurements")
-    parser.add_argument("--updates", type=count, default=20, help="updates per round")
-    parser.add_argument("--target", type=steps_per_second, default=100_000, help="aggregate env steps/s asked for")
-    parser.add_argument("--processes", type=count, default=2, help="processes the target is spread over")
-    args = parser.parse_args()
+@dataclass(frozen=True)
+class Floor:
+    """One measurement: the loop's phases (ms per update, medians) and the floor (ms per update, best)."""
+
+    algo: str
+    runs: int
+    env_steps: int
+    rollout_steps: int
+    copies: int
+    phases: dict[str, float]
+    update_gflop: float
+    products_ms: float
+    products_gflop: float
+    rest_ms: float
+    env_ms: float
+    bare_bmm_gflops: float
+
+    @property
+    def loop_ms(self) -> float:
+        return sum(self.phases.values())
+
+    @property
+    def floor_ms(self) -> float:
+        return self.products_ms + self.rest_ms + self.env_ms
+
+    def steps_per_second(self, ms: float) -> float:
+        return self.env_steps / ms * 1e3
+
+
+def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floor, dict[int, float]]:
+    """The loop and its floor for `runs` stacked coin2 runs of `algo_name`; also the products' best ms by chunking."""
     torch.set_num_threads(1)
     experiments = load_experiments()
-    configs = [experiments.resolve("ppdac", "coin2", {"seed": s, "steps": 10**8}) for s in range(args.runs)]
+    configs = [experiments.resolve(algo_name, "coin2", {"seed": s, "steps": 10**8}) for s in range(runs)]
     trainer = Trainer(configs)
     algo = trainer.algo
-    assert isinstance(algo, PPDAC)
     for _ in range(max(30, configs[0].train.warmup_steps // configs[0].train.batch_steps)):
         trainer.collect()
         rollout = trainer.rollout()
         algo.observe(rollout)
         algo.update(rollout)
 
-    round_ = algo.query()
-    assert round_ is not None
-    update_flops = flops_of(algo.query) + flops_of(lambda: algo.train_estimators(round_[0], round_[2]))
-    update_flops += flops_of(lambda: ActorCritic.update(algo, rollout))
-    obs, actions, _ = algo.history.lookup(round_[0])
-    x = algo.estimator_input(obs, actions)
-    chunk_sizes = sorted({size for size in (1, 3, 6, 12, 24) if size < x.shape[0]} | {x.shape[0]})
-    products = {size: product_calls(algo, x, size) for size in chunk_sizes}
-    estimator_flops = products[1][1]
+    if isinstance(algo, PPDAC):
+        round_ = algo.query()
+        assert round_ is not None
+        update_flops = flops_of(algo.query) + flops_of(lambda: algo.train_estimators(round_[0], round_[2]))
+        update_flops += flops_of(lambda: ActorCritic.update(algo, rollout))
+        obs, actions, _ = algo.history.lookup(round_[0])
+        x = algo.estimator_input(obs, actions)
+        chunk_sizes = sorted({size for size in (1, 3, 6, 12, 24) if size < x.shape[0]} | {x.shape[0]})
+        chains = {size: [product_calls(chain_weights(algo.estimators), x, size)] for size in chunk_sizes}
+    else:
+        update_flops = flops_of(lambda: algo.update(rollout))
+        x = rollout.obs.flatten(0, 1).transpose(0, 1).contiguous()
+        chains = {algo.members: [product_calls(chain_weights(net), x, algo.members) for net in (algo.actor, algo.critic)]}
+        chunk_sizes = [algo.members]
+    products = {size: (lambda calls=calls: [run() for run, _ in calls]) for size, calls in chains.items()}
+    products_flops = sum(flops for _, flops in chains[chunk_sizes[0]])
     a, b = torch.randn(6, 640, 64), torch.randn(6, 64, 64)
     bare_flops = 2 * 6 * 640 * 64 * 64
     env = make_vec_env(configs[0].env, trainer.env.num_envs)
-    env.reset(seed=list(range(args.runs)))
+    env.reset(seed=list(range(runs)))
     steps_per_update = configs[0].train.n_steps
     env_actions = np.random.default_rng(0).integers(0, env.num_actions, (steps_per_update, env.num_envs, env.num_agents))
 
@@ -141,68 +180,101 @@ def main() -> None:
         for step_actions in env_actions:
             env.step(step_actions)
 
-    phases = ("collect", "observe", "query", "estimators", "actor-critic")
+    def ppdac_phases(rollout: object) -> list[float]:
+        marks = [time.perf_counter()]
+        algo.observe(rollout)
+        marks.append(time.perf_counter())
+        round_ = algo.query()
+        marks.append(time.perf_counter())
+        if round_ is not None:
+            algo.train_estimators(round_[0], round_[2])
+        marks.append(time.perf_counter())
+        ActorCritic.update(algo, rollout)
+        marks.append(time.perf_counter())
+        return [hi - lo for lo, hi in pairwise(marks)]
+
+    def update_phase(rollout: object) -> list[float]:
+        start = time.perf_counter()
+        algo.observe(rollout)
+        algo.update(rollout)
+        return [time.perf_counter() - start]
+
+    learn, learning = (("observe", "query", "estimators", "actor-critic"), ppdac_phases) if isinstance(algo, PPDAC) \
+        else (("update",), update_phase)
+    phases = ("collect", *learn)
     times: dict[str, list[float]] = {p: [] for p in phases}
     product_ms: dict[int, list[float]] = {size: [] for size in chunk_sizes}
     bare_ms, env_ms = [], []
-    for _ in range(args.repeats):
+    for _ in range(repeats):
         sums = dict.fromkeys(phases, 0.0)
-        for _ in range(args.updates):
-            marks = [time.perf_counter()]
+        for _ in range(updates):
+            start = time.perf_counter()
             trainer.collect()
             rollout = trainer.rollout()
-            marks.append(time.perf_counter())
-            algo.observe(rollout)
-            marks.append(time.perf_counter())
-            round_ = algo.query()
-            marks.append(time.perf_counter())
-            if round_ is not None:
-                algo.train_estimators(round_[0], round_[2])
-            marks.append(time.perf_counter())
-            ActorCritic.update(algo, rollout)
-            marks.append(time.perf_counter())
-            for phase, (lo, hi) in zip(phases, pairwise(marks), strict=True):
-                sums[phase] += (hi - lo) / args.updates
+            spent = [time.perf_counter() - start, *learning(rollout)]
+            for phase, seconds in zip(phases, spent, strict=True):
+                sums[phase] += seconds / updates
         for phase in phases:
             times[phase].append(sums[phase] * 1e3)
-        for size, (run, _) in products.items():
+        for size, run in products.items():
             product_ms[size].append(median_ms(run, 5))
         bare_ms.append(median_ms(lambda: [torch.bmm(a, b) for _ in range(50)], 5) / 50)
         env_ms.append(median_ms(bare_env, 5))
 
-    ms = {p: statistics.median(v) for p, v in times.items()}
-    total = sum(ms.values())
-    best = min(chunk_sizes, key=lambda size: min(product_ms[size]))
-    floor = min(product_ms[best])
-    bare = min(bare_ms)
-    env_floor = min(env_ms)
-    bare_rate = bare_flops / bare / 1e6
-    steps = 100 * args.runs
-    rest = total - ms["estimators"]
-    ceiling = steps / (rest + floor) * 1e3
+    best = {size: min(v) for size, v in product_ms.items()}
+    floor = min(best.values())
+    rate = products_flops / floor
+    return Floor(
+        algo=algo_name, runs=runs, env_steps=configs[0].train.batch_steps * runs, rollout_steps=steps_per_update,
+        copies=env.num_envs,
+        phases={p: statistics.median(v) for p, v in times.items()}, update_gflop=update_flops / 1e9,
+        products_ms=floor, products_gflop=products_flops / 1e9, rest_ms=(update_flops - products_flops) / rate,
+        env_ms=min(env_ms), bare_bmm_gflops=bare_flops / min(bare_ms) / 1e6,
+    ), best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", choices=("ppdac", "iac", "seac"), default="ppdac")
+    parser.add_argument("--runs", type=count, default=8, help="coin2 runs stacked in the process")
+    parser.add_argument("--repeats", type=count, default=7, help="rounds of the interleaved measurements")
+    parser.add_argument("--updates", type=count, default=20, help="updates per round")
+    parser.add_argument("--target", type=steps_per_second, default=100_000, help="aggregate env steps/s asked for")
+    parser.add_argument("--processes", type=count, default=2, help="processes the target is spread over")
+    parser.add_argument("--json", action="store_true", help="print the measurement as one JSON line, nothing else")
+    args = parser.parse_args()
+    result, by_chunk = measure(args.algo, args.runs, args.repeats, args.updates)
+    if args.json:
+        print(json.dumps(asdict(result)))
+        return
+    total, floor = result.loop_ms, result.products_ms
+    steps = result.env_steps
+    print(f"{args.runs} stacked {args.algo.upper()} coin2 runs, one thread, medians of {args.repeats} rounds of "
+          f"{args.updates} updates")
+    print(f"one update ({steps} env steps): {total:.2f} ms = {result.steps_per_second(total):,.0f} env steps/s, "
+          f"{result.update_gflop:.3f} GFLOP = {result.update_gflop / total * 1e3:.0f} GFLOP/s")
+    for phase, ms in result.phases.items():
+        print(f"  {phase:13s} {ms:7.2f} ms  {ms / total:5.1%}")
+    print(f"bare bmm (6, 640, 64) @ (6, 64, 64): {result.bare_bmm_gflops:.0f} GFLOP/s")
+    what = "the estimators' products" if args.algo == "ppdac" else "the actor's and critic's products"
+    print(f"{what} alone ({result.products_gflop:.3f} GFLOP), by members per call:")
+    for size, t in by_chunk.items():
+        print(f"  {size:3d}: {t:6.2f} ms  {result.products_gflop / t * 1e3:4.0f} GFLOP/s")
+    if "estimators" in result.phases:
+        step = result.phases["estimators"]
+        rest = total - step
+        print(f"the estimators' step takes {step / floor:.2f}x its products' best")
+        print(f"with the step at that time, the loop would do {result.steps_per_second(rest + floor):,.0f} env steps/s "
+              f"({total / (rest + floor):.2f}x)")
+    print(f"floor: {what} ({floor:.2f} ms), the rest's {result.update_gflop - result.products_gflop:.3f} GFLOP at their "
+          f"rate ({result.rest_ms:.2f} ms) and the bare env's {result.rollout_steps} steps of "
+          f"{result.copies} copies ({result.env_ms:.2f} ms), nothing else: {result.floor_ms:.2f} ms, "
+          f"{result.steps_per_second(result.floor_ms):,.0f} env steps/s; the loop is at "
+          f"{result.floor_ms / total:.0%} of it")
     budget = steps / (args.target / args.processes) * 1e3
-    print(f"{args.runs} stacked PPDAC coin2 runs, one thread, medians of {args.repeats} rounds of {args.updates} updates")
-    print(f"one update ({steps} env steps): {total:.2f} ms = {steps / total * 1e3:,.0f} env steps/s, "
-          f"{update_flops / 1e9:.3f} GFLOP = {update_flops / total / 1e6:.0f} GFLOP/s")
-    for p in phases:
-        print(f"  {p:13s} {ms[p]:7.2f} ms  {ms[p] / total:5.1%}")
-    print(f"bare bmm (6, 640, 64) @ (6, 64, 64): {bare * 1e3:.0f} us, {bare_rate:.0f} GFLOP/s")
-    print(f"estimators' products alone ({estimator_flops / 1e9:.3f} GFLOP), by members per call:")
-    for size in chunk_sizes:
-        t = min(product_ms[size])
-        print(f"  {size:3d}: {t:6.2f} ms  {estimator_flops / t / 1e6:4.0f} GFLOP/s")
-    print(f"the estimators' step takes {ms['estimators'] / floor:.2f}x its products' best ({best} per call)")
-    print(f"with the step at that time, the loop would do {ceiling:,.0f} env steps/s ({ceiling * total / steps / 1e3:.2f}x)")
-    products_rate = estimator_flops / floor
-    least = floor + (update_flops - estimator_flops) / products_rate + env_floor
-    print(f"floor: the estimators' products ({floor:.2f} ms), the rest's {(update_flops - estimator_flops) / 1e9:.3f} "
-          f"GFLOP at their rate ({(update_flops - estimator_flops) / products_rate:.2f} ms) and the bare env's "
-          f"{steps_per_update} steps of {env.num_envs} copies ({env_floor:.2f} ms), nothing else: {least:.2f} ms, "
-          f"{steps / least * 1e3:,.0f} env steps/s")
     print(f"target {args.target:,.0f} over {args.processes} processes: {budget:.2f} ms per update, so the whole loop "
-          f"at {update_flops / budget / 1e6:.0f} GFLOP/s ({update_flops / budget / 1e6 / bare_rate:.0%} of the bare bmm), "
-          f"against {estimator_flops / floor / 1e6:.0f} for the estimators' products alone; "
-          f"{budget - floor:.2f} ms would be left for what takes {rest:.2f} ms now")
+          f"at {result.update_gflop / budget * 1e3:.0f} GFLOP/s ({result.update_gflop / budget * 1e3 / result.bare_bmm_gflops:.0%} "
+          f"of the bare bmm), against {result.products_gflop / floor * 1e3:.0f} for {what} alone")
 
 
 if __name__ == "__main__":

@@ -1,17 +1,25 @@
-"""The performance table of README: `ppdac bench` on the configurations the targets name.
+"""The performance tables of docs/performance.md: `ppdac bench` on the configurations the targets name, and the
+floor each key case is held to.
 
     python benchmarks/perf_table.py [--repeats 3] [--steps 20000]
+    python benchmarks/perf_table.py --floors-only
 
 Prints a markdown table (and writes results/bench.json) with training env
 steps/s, evaluation env steps/s (every run's 100 episodes at once), CPU s per
 1,000 steps, peak memory and time to first step, plus the bare environments'
-speed, and each training speed's target with whether it is met.
+speed, and each training speed's target with whether it is met. Then, in the
+same window, the floor table: for one PPDAC, IAC and SEAC coin2 run, and for
+15 stacked PPDAC runs over two processes, `benchmarks/floor.py`'s float32
+floor (two processes at once, 8 and 7 runs, for the last), the training speed
+`ppdac bench` measures, and their ratio against the least ratio asked for.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
@@ -61,11 +69,48 @@ def target(case: tuple[str, str, int, int], measured: dict[tuple[str, str, int, 
     return goal
 
 
+FLOOR_CASES = [("ppdac", 1, 1, 0.5), ("iac", 1, 1, 0.5), ("seac", 1, 1, 0.5), ("ppdac", 15, 2, 0.7)]
+"""algo, stacked coin2 runs, processes they are split over, least measured/floor ratio asked for."""
+
+
+def floor_steps_per_second(algo: str, runs: int, processes: int) -> float:
+    """`benchmarks/floor.py`'s floor in env steps/s, its processes run at once, the runs split as a sweep does."""
+    shares = [runs // processes + (p < runs % processes) for p in range(processes)]
+    script = Path(__file__).with_name("floor.py")
+    children = [subprocess.Popen([sys.executable, str(script), "--algo", algo, "--runs", str(share), "--repeats", "5",
+                                  "--json"], stdout=subprocess.PIPE, text=True) for share in shares]
+    total = 0.0
+    for child in children:
+        out, _ = child.communicate()
+        if child.returncode != 0:
+            raise SystemExit(f"floor.py --algo {algo} failed")
+        result = json.loads(out.strip().splitlines()[-1])
+        floor_ms = result["products_ms"] + result["rest_ms"] + result["env_ms"]
+        total += result["env_steps"] / floor_ms * 1e3
+    return total
+
+
+def floor_table(repeats: int, steps: int) -> None:
+    print("| algo | coin2 runs | processes | floor env steps/s | measured env steps/s | measured / floor | asked |")
+    print("|---|---|---|---|---|---|---|")
+    for algo, runs, processes, least in FLOOR_CASES:
+        floor = floor_steps_per_second(algo, runs, processes)
+        measured = bench(algo, "coin2", runs, steps if runs == 1 else max(steps // 4, 5000), repeats,
+                         processes=processes).steps_per_second
+        ratio = measured / floor
+        print(f"| {algo} | {runs} | {processes} | {floor:,.0f} | {measured:,.0f} | {ratio:.0%} | "
+              f"{least:.0%} {'✓' if ratio >= least else '✗'} |", flush=True)
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--floors-only", action="store_true", help="only the floor table")
     args = parser.parse_args()
+    if args.floors_only:
+        floor_table(args.repeats, args.steps)
+        return
     rows = []
     print(
         "| algo | env | runs | processes | env steps/s | eval env steps/s | CPU s / 1k steps | peak MB | first step s "
@@ -89,6 +134,8 @@ def main() -> None:
         )
     Path("results").mkdir(exist_ok=True)
     Path("results/bench.json").write_text(json.dumps(rows, indent=2))
+    print()
+    floor_table(args.repeats, args.steps)
 
 
 if __name__ == "__main__":
