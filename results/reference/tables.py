@@ -52,8 +52,13 @@ def _groups(db: Database, ranges: Sequence[tuple[int, int]]) -> list[Group]:
     return group_runs(db.runs(ids=ids))
 
 
+def _num(x: float) -> str:
+    """Two decimals, and a value that rounds to zero as 0.00, never -0.00."""
+    return f"{round(x, 2) + 0.0:.2f}"
+
+
 def _span(low: float, high: float) -> str:
-    return "—" if np.isnan(low) else f"{low:.2f} to {high:.2f}"
+    return "—" if np.isnan(low) else f"{_num(low)} to {_num(high)}"
 
 
 def summary(groups: Sequence[Group], first: str = "curve", baseline: Group | None = None, name: str = "IAC") -> str:
@@ -68,12 +73,12 @@ def summary(groups: Sequence[Group], first: str = "curve", baseline: Group | Non
     for g in groups:
         mean, iqm = summarize(g), summarize(g, estimator=Estimator("iqm", "bootstrap"))
         scores = seed_scores(g)
-        row = (f"| {g.label if first == 'curve' else f'{g.value:g}'} | {len(scores)} | {mean.center:.2f} | "
-               f"{_span(mean.low, mean.high)} | {iqm.center:.2f} | {_span(iqm.low, iqm.high)} |")
+        row = (f"| {g.label if first == 'curve' else f'{g.value:g}'} | {len(scores)} | {_num(mean.center)} | "
+               f"{_span(mean.low, mean.high)} | {_num(iqm.center)} | {_span(iqm.low, iqm.high)} |")
         if against is not None:
             c = compare(scores, against, Estimator())
-            row += " — | — |" if g is baseline else f" {c.improvement[0]:.2f} | {c.p_value:.2f} |"
-        lines.append(row + f" {' / '.join(f'{v:.2f}' for v in scores)} |")
+            row += " — | — |" if g is baseline else f" {_num(c.improvement[0])} | {_num(c.p_value)} |"
+        lines.append(row + f" {' / '.join(_num(v) for v in scores)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -87,7 +92,7 @@ def along(groups: Sequence[Group]) -> str:
         for g in groups:
             values = [next(e.mean_return for e in run.evaluations if e.step == step) for run in g.runs]
             mean, half = t_interval(values)
-            cells.append(f"{mean:.2f} ± {half:.2f}")
+            cells.append(f"{_num(mean)} ± {_num(half)}")
         lines.append(f"| {step:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
