@@ -24,7 +24,7 @@ from ppdac_cli.common import (
 )
 from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
-from ppdac_cli.sweep import Backend, describe_plan, execute_plan
+from ppdac_cli.sweep import AddressOption, Backend, BackendOption, check_backend, describe_plan, execute_plan
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, load_experiments
 from ppdac_core.records.report import group_runs, render_privacy_utility, summarize
 from ppdac_core.running.reproduce import (
@@ -50,7 +50,11 @@ def reproduce(
     steps: Annotated[Optional[int], typer.Option(help="Steps per run, instead of a named budget.")] = None,
     algos: Annotated[Optional[str], typer.Option(
         help="Only these algorithms' curves, e.g. iac,seac (Figure 3 panels; default: all).")] = None,
-    workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = os.cpu_count() or 1,
+    workers: Annotated[int, typer.Option(
+        help="Parallel worker processes, or CPUs of a local Ray; with --address, the cluster's CPUs, for the estimate."
+    )] = os.cpu_count() or 1,
+    backend: BackendOption = Backend.local,
+    address: AddressOption = None,
     out: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("results/plots"),
     device: DeviceOption = "cpu",
     tensorboard: TensorBoardOption = None,
@@ -83,6 +87,7 @@ def reproduce(
         else:
             budget = "custom"
         check_device(device)
+        check_backend(backend, address)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_memory(figure_configs(experiments, fig, steps, seeds, settings), workers)
         folder = out / fig.name if fig.sweep is None else out
@@ -91,16 +96,22 @@ def reproduce(
     check_can_record(database)
     with user_errors():
         plan, configs = plan_figure(experiments, database, fig, steps, seeds, workers, settings)
+    if address is None:
+        where = f"{workers} worker{'s' if workers != 1 else ''} on a {SPEED_CORES}-core machine"
+        if backend is Backend.ray:
+            where += ", on a local Ray"
+        hours = hours_left(plan, workers)
+    else:
+        where = f"{workers} tasks at once on the Ray cluster at {address}, each at one core of a {SPEED_CORES}-core machine"
+        hours = hours_left(plan, workers, cores=workers)
     console.print(
         f"{fig.name}: {len(configs)} runs on {fig.env} at {steps:,} steps each ({budget} budget), "
-        f"{settings} settings ({chosen}); "
-        f"{describe_plan(plan)}; expect about {hours_left(plan, workers):.1f} h "
-        f"({workers} worker{'s' if workers != 1 else ''} on a {SPEED_CORES}-core machine)"
+        f"{settings} settings ({chosen}); {describe_plan(plan)}; expect about {hours:.1f} h ({where})"
     )
     wanted = {c.to_json() for c in configs}
     if plan.jobs:
         failed = execute_plan(
-            plan, database, db, workers, Backend.local, None,
+            plan, database, db, workers, backend, address,
             lambda: [r for r in database.runs(env=fig.env, evaluations=False) if r.config in wanted and r.status == "running"],
             lambda run: f"{run.algo} seed {run.seed} run {run.id}",
             device, logs,

@@ -41,12 +41,17 @@ from ppdac_core.records.report import summarize
 from ppdac_core.running.signals import StopRequest, stop_on_signals
 from ppdac_core.records.storage import Database, Run, Sweep, display_url
 from ppdac_core.running.resources import check_memory
-from ppdac_core.running.sweep import Job, Plan, plan_sweep, run_local, run_ray, sweep_configs
+from ppdac_core.running.sweep import Job, Plan, check_cluster_address, plan_sweep, run_local, run_ray, sweep_configs
 
 
 class Backend(StrEnum):
     local = "local"
     ray = "ray"
+
+
+BackendOption = Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")]
+AddressOption = Annotated[Optional[str], typer.Option(
+    help="Ray cluster address, host:port (with --backend ray; default: a local Ray of --workers CPUs).")]
 
 
 def parse_values(text: str) -> tuple[float, ...]:
@@ -74,8 +79,8 @@ def sweep(
     workers: Annotated[int, typer.Option(
         help="Parallel worker processes, or CPUs of a local Ray (default: the number of cores).")] = os.cpu_count() or 1,
     stack: Annotated[bool, typer.Option("--stack/--no-stack", help="Train runs that can share an env as one batched computation.")] = True,
-    backend: Annotated[Backend, typer.Option(help="local: a process pool here; ray: tasks on a Ray cluster.")] = Backend.local,
-    address: Annotated[Optional[str], typer.Option(help="Ray cluster address (with --backend ray; default: a local Ray).")] = None,
+    backend: BackendOption = Backend.local,
+    address: AddressOption = None,
     settings: SettingsOption = PAPER,
     device: DeviceOption = "cpu",
     tensorboard: TensorBoardOption = None,
@@ -98,6 +103,7 @@ def sweep(
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         check_device(device)
+        check_backend(backend, address)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         wanted = grid_configs(experiments, spec) if isinstance(spec, GridConfig) else sweep_configs(experiments, spec)
         check_memory([config for _, config in wanted], workers)
@@ -201,7 +207,7 @@ def execute_plan(
     def execute() -> None:
         try:
             if backend is Backend.ray:
-                run_ray(plan, db, address, on_done, device, logs, workers)
+                run_ray(plan, db, address, on_done, device, logs, workers, stop)
             else:
                 run_local(plan, db, workers, on_done, device, stop, logs)
         except BaseException as err:  # reported by the main thread below
@@ -239,6 +245,15 @@ def execute_plan(
         return (f"{len(taken) + plan.elsewhere} runs are being trained by another process, which records them; "
                 f"run the same command again once it is done to see them all")
     return None
+
+
+def check_backend(backend: Backend, address: str | None) -> None:
+    """Refuse an --address that would be ignored, or where no Ray head answers."""
+    if address is None:
+        return
+    if backend is not Backend.ray:
+        raise ConfigError(f"--address {address!r} is for --backend ray; allowed with --backend {backend.value}: no --address")
+    check_cluster_address(address)
 
 
 def check_plan_size(spec: SweepConfig | GridConfig) -> None:

@@ -1,7 +1,6 @@
 """Sweeps: planning and stacking, resuming, parallel writers into one SQLite file."""
 
 import sqlite3
-from pathlib import Path
 
 import pytest
 
@@ -94,19 +93,6 @@ def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: 
     assert expected in result.output and "Traceback" not in result.output
 
 
-@pytest.mark.slow
-def test_ray_backend_runs_a_sweep_on_a_local_ray_instance(db_url: str, tmp_path: Path) -> None:
-    pytest.importorskip("ray")
-    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "1000", "--eval-every", "500", "--backend", "ray",
-            "--workers", "1", "--db", db_url]
-    result = runner.invoke(app, args)
-    assert result.exit_code == 0, result.output
-    assert len(evaluations(db_url)) == 4
-    import ray
-
-    assert not ray.is_initialized(), "the sweep leaves no Ray instance behind"
-
-
 def test_a_resumed_group_is_costed_for_the_steps_it_has_left(experiments: Experiments, db_url: str) -> None:
     db = Database(db_url)
     configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 2000, "eval_every": 400}) for s in (1, 2)]
@@ -131,6 +117,7 @@ def test_hours_left_follow_the_workers_that_share_the_jobs(experiments: Experime
     assert len(jobs) == 4
     both = sum(run_cost(c) for c in configs) / 3600
     assert [hours_left(plan, w) for w in (1, 2, 8)] == pytest.approx([2 * both, both, both])
+    assert [hours_left(plan, w, cores=8) for w in (4, 8)] == pytest.approx([both / 2, both / 2])  # a cluster's cores
     lone = Plan(sweep_id=None, total=1, done=0, jobs=jobs[:1])
     assert hours_left(lone, 2) == pytest.approx(2 * run_cost(configs[0]) / 3600)
 

@@ -139,6 +139,46 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(whom: str, db_url: str
     assert query(path, "select status, steps_done from runs") == [("finished", 4000)] * 2
 
 
+@pytest.mark.slow
+def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str, tmp_path: Path) -> None:
+    """On a local Ray instance the driver cancels its tasks, and each running task takes the cancel as a stop at
+    the next safe point: it checkpoints and closes its runs. The driver once ignored the stop and trained every
+    run to its end. The rerun, in this process, resumes them and leaves no Ray instance behind."""
+    ray = pytest.importorskip("ray")
+    path = db_url.removeprefix("sqlite:///")
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "30000", "--eval-every", "1000",
+            "--backend", "ray", "--workers", "1", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
+    process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    wait_until(lambda: query(path, "select count(*) from evaluations") >= [(2,)], 120, "first evaluations")
+    process.send_signal(signal.SIGTERM)
+    output = process.communicate(timeout=30)[0]
+    assert process.returncode == 143, output
+    assert "run the same command again to resume" in flat(output)
+    rows = query(path, "select status, steps_done, checkpoint is not null from runs")
+    assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1)] * 2
+    assert all(steps < 30000 for _, steps, _ in rows)
+    rerun = runner.invoke(app, args)
+    assert rerun.exit_code == 0, rerun.output
+    assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.output)
+    steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
+    assert steps == [(1, 30, 30), (2, 30, 30)]
+    assert not ray.is_initialized(), "the sweep leaves no Ray instance behind"
+
+
+def test_a_cluster_address_where_nothing_answers_is_refused_at_once(db_url: str) -> None:
+    """Ray retries an unreachable head for many minutes; an address for the local backend would be ignored."""
+    base = ["sweep", "rho", "--values", "0", "--steps", "1000", "--db", db_url]
+    closed = runner.invoke(app, [*base, "--backend", "ray", "--address", "127.0.0.1:1"])
+    assert closed.exit_code == 2 and "--address '127.0.0.1:1': no Ray head answers there" in flat(closed.output)
+    for bad in ("127.0.0.1", "host:0", "host:65536", ":6379", "a b"):
+        result = runner.invoke(app, [*base, "--backend", "ray", "--address", bad])
+        assert result.exit_code == 2 and f"--address {bad!r}; allowed: the host:port" in flat(result.output), bad
+    ignored = runner.invoke(app, [*base, "--address", "127.0.0.1:6379"])
+    assert ignored.exit_code == 2 and "is for --backend ray" in flat(ignored.output)
+    assert not Path(db_url.removeprefix("sqlite:///")).exists()
+
+
 def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finished_runs(db_url: str) -> None:
     db = Database(db_url)
     a, b = (NewRun("iac", "coin2", 1, json.dumps({"run": name}), 100) for name in "ab")

@@ -121,11 +121,12 @@ def estimate_hours(configs: list[RunConfig]) -> float:
     return sum(run_cost(c) for c in configs) / 3600
 
 
-def hours_left(plan: Plan, workers: int) -> float:
-    """Rough wall time of a plan's jobs on `workers` processes of the 2-core machine, resumed jobs only for the
-    steps they have left. Each job is one process at one core's share of SPEED, and the jobs are handed out
-    costliest first, as the pool does: one worker takes twice as long as two, and a lone job uses one core."""
-    busy = [0.0] * max(1, min(workers, SPEED_CORES))
+def hours_left(plan: Plan, workers: int, cores: int = SPEED_CORES) -> float:
+    """Rough wall time of a plan's jobs on `workers` processes of a machine of `cores` cores (the 2-core one that
+    SPEED was measured on, or a cluster's), resumed jobs only for the steps they have left. Each job is one
+    process at one core's share of SPEED, and the jobs are handed out costliest first, as the pool does: one
+    worker takes twice as long as two, and a lone job uses one core."""
+    busy = [0.0] * max(1, min(workers, cores))
     for cost in sorted((job_cost(job) for job in plan.jobs), reverse=True):
         busy[busy.index(min(busy))] += cost * SPEED_CORES
     return max(busy) / 3600

@@ -40,10 +40,12 @@ class StopRequest:
 
 
 @contextmanager
-def stop_on_signals(request: StopRequest | None = None) -> Iterator[StopRequest]:
-    """Route the stop signals to `request` (a new one by default) while the block runs."""
+def stop_on_signals(
+    request: StopRequest | None = None, signals: tuple[signal.Signals, ...] = STOP_SIGNALS
+) -> Iterator[StopRequest]:
+    """Route `signals` (the stop signals by default) to `request` (a new one by default) while the block runs."""
     request = request or StopRequest()
-    previous = {sig: signal.signal(sig, request._handle) for sig in STOP_SIGNALS}
+    previous = {sig: signal.signal(sig, request._handle) for sig in signals}
     try:
         yield request
     finally:

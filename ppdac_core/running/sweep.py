@@ -16,6 +16,7 @@ import math
 import multiprocessing
 import os
 import signal
+import socket
 import threading
 import uuid
 from collections.abc import Callable, Sequence
@@ -25,8 +26,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 
-from ppdac_core.config import MOST_STACK, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
-from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_when_orphaned
+from ppdac_core.config import MOST_STACK, ConfigError, Experiments, LBFEnvConfig, RunConfig, SweepConfig, group_key
+from ppdac_core.running.signals import STOP_SIGNALS, StopRequest, stop_on_signals, stop_when_orphaned
 from ppdac_core.records.engine import FILES_ENV, anywhere_url, sqlite_file
 from ppdac_core.records.storage import HOST, CheckpointError, Database, DatabaseError, RunsTaken, Sweep, TakenOver
 
@@ -281,14 +282,20 @@ def run_job(
             db.mark_task(*task)
     except DatabaseError as err:
         raise NodeCannotRecord(f"its worker on {HOST} could not open the database: {err}") from None
+    if task is None:
+        return _train_job(job, db, sweep_id, device, tensorboard, WORKER_STOP)
     try:
-        return _train_job(job, db, sweep_id, device, tensorboard)
+        # A cluster task is asked to stop by its driver's ray.cancel, which Ray delivers as SIGINT: from here on that
+        # is a stop at the next safe point (checkpoint, runs closed), not a KeyboardInterrupt mid-update.
+        with stop_on_signals(StopRequest(), (signal.SIGINT,)) as stop:
+            return _train_job(job, db, sweep_id, device, tensorboard, stop)
     finally:
-        if task is not None:
-            db.release_task(task[0])
+        db.release_task(task[0])
 
 
-def _train_job(job: Job, db: Database, sweep_id: int | None, device: str, tensorboard: str | None) -> list[str]:
+def _train_job(
+    job: Job, db: Database, sweep_id: int | None, device: str, tensorboard: str | None, stop: StopRequest
+) -> list[str]:
     """`run_job` once its database is open."""
     from ppdac_core.running.group import Interrupted, train_group  # here, not above: planning and listing need no torch
 
@@ -300,7 +307,7 @@ def _train_job(job: Job, db: Database, sweep_id: int | None, device: str, tensor
             db.note_not_resumed(missing, f"its checkpoint is not in {db.checkpoint_dir.resolve()} on {HOST}, where "
                                          "its runs were started again as new runs (a cluster's nodes must share "
                                          f"that folder: {FILES_ENV})")
-    options = {"checkpoints": True, "stop": WORKER_STOP, "device": device,
+    options = {"checkpoints": True, "stop": stop, "device": device,
                "tensorboard": Path(tensorboard) if tensorboard else None, "exclusive": True}
 
     def train(keep: list[int], resume: tuple[int, ...] | None = None) -> list[TrainResult]:
@@ -309,7 +316,7 @@ def _train_job(job: Job, db: Database, sweep_id: int | None, device: str, tensor
 
     keep = list(range(len(job.configs)))
     with WORKER_BUSY:
-        if WORKER_STOP():
+        if stop():
             return ["interrupted"] * len(keep)
         try:
             results = None
@@ -381,6 +388,26 @@ def run_local(
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+CLUSTER_ADDRESS = "allowed: the host:port of a running Ray cluster's head, as `ray start --head` prints it, or auto"
+
+
+def check_cluster_address(address: str) -> None:
+    """Refuse at once an address where no Ray head answers: Ray itself retries for many minutes.
+
+    "auto" is Ray's own: the cluster `ray start` left on this machine, or RAY_ADDRESS's.
+    """
+    if address == "auto":
+        return
+    host, colon, port = address.removeprefix("ray://").rpartition(":")
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--address {address!r}; {CLUSTER_ADDRESS}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as err:
+        raise ConfigError(f"--address {address!r}: no Ray head answers there ({err.strerror or err}); "
+                          f"{CLUSTER_ADDRESS}") from None
+
+
 def run_ray(
     plan: Plan,
     db_url: str,
@@ -389,8 +416,10 @@ def run_ray(
     device: str = "cpu",
     tensorboard: str | None = None,
     workers: int = 1,
+    stop: Callable[[], bool] | None = None,
 ) -> None:
-    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance of `workers` CPUs).
+    """Run each job as a Ray task on the cluster at `address` (None: a local Ray instance of `workers` CPUs);
+    when `stop()` turns true, stop them cleanly.
 
     A local instance gets exactly `workers` CPUs and no dashboard, as the local pool would: Ray's default
     (every core, one idle worker process each) only adds processes competing with the jobs.
@@ -400,10 +429,12 @@ def run_ray(
     a process on another host, which no one can see die. The driver closes the lost task's runs (by the process
     the task marked in the database) and sends the job again, which resumes them from their checkpoints on
     another node. A task whose node cannot open the database fails, and the driver records its runs as
-    failed with the reason. The driver disconnects at the end (a local instance it started stops with it).
+    failed with the reason. Stopping cancels every task: one still queued never starts, and a running one
+    checkpoints and closes its runs (`run_job`). The driver disconnects at the end (a local instance it started
+    stops with it).
     """
     import ray
-    from ray.exceptions import RayError, RayTaskError
+    from ray.exceptions import RayError, RayTaskError, TaskCancelledError
 
     db_url = anywhere_url(db_url)
     db = Database(db_url)
@@ -422,12 +453,20 @@ def run_ray(
 
         for job in plan.jobs:
             send(job, 0)
+        stopping = False
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            if not stopping and stop is not None and stop():
+                stopping = True
+                for ref in pending:
+                    ray.cancel(ref)
             for ref in ready:
                 job, task, losses = pending.pop(ref)
                 try:
                     on_done(job, ray.get(ref))
+                except TaskCancelledError:  # before it could take the stop: close whatever it had started
+                    db.release_task(task, "its sweep was stopped; resumable from its checkpoint")
+                    on_done(job, ["interrupted"] * len(job.configs))
                 except RayTaskError as err:
                     if not isinstance(err.cause, NodeCannotRecord):
                         raise
@@ -437,7 +476,7 @@ def run_ray(
                 except RayError as err:
                     db.release_task(task, f"its cluster worker was lost ({type(err).__name__}); resumable from its "
                                           "checkpoint on any node")
-                    if losses < LOST_TASK_RETRIES:
+                    if losses < LOST_TASK_RETRIES and not stopping:
                         send(job, losses + 1)
                     else:
                         on_done(job, ["interrupted"] * len(job.configs))
