@@ -131,9 +131,13 @@ def compare(
     d, p = result.difference, result.improvement
     console.print(f"difference A − B: {d[0]:.2f}, 95% interval {span(*d[1:])} ({_difference_method(est)})", highlight=False)
     console.print(f"P(A > B): {p[0]:.2f}, 95% interval {span(*p[1:])} (percentile bootstrap; ties count half)", highlight=False)
-    splits = f"all {result.splits:,} splits of the seeds" if result.exact else f"{result.splits:,} random splits of the seeds"
-    console.print(f"one-sided permutation p-value of P(A > B): {result.p_value:.3g} (over {splits}; with 3 seeds a "
-                  "side, 0.05 is the smallest there is)", highlight=False)
+    sizes = f"{len(scores[0])} against {len(scores[1])} seeds"
+    if result.exact:
+        splits = f"all {result.splits:,} splits of the seeds; with {sizes}, {1 / result.splits:.3g} is the smallest there is"
+    else:
+        splits = (f"{result.splits:,} random splits of the {sizes} and the observed one; "
+                  f"{1 / (result.splits + 1):.3g} is the smallest it can give")
+    console.print(f"one-sided permutation p-value of P(A > B): {result.p_value:.3g} (over {splits})", highlight=False)
 
 
 def comparison_table(

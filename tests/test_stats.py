@@ -135,7 +135,8 @@ def test_the_permutation_p_value_counts_the_splits_of_the_pooled_seeds() -> None
     assert compare([1.0, 1.0], [1.0, 1.0], Estimator()).p_value == 1.0  # ties: every split is as extreme
     assert permutation_p_value(np.array([2.0, 1.0]), np.array([1.0, 0.0]))[0] == pytest.approx(2 / 6)  # mid-ranks
     drawn = permutation_p_value(np.arange(12.0, 24.0), np.arange(12.0))  # C(24, 12) > MOST_SPLITS: sampled
-    assert drawn[1:] == (DRAWN_SPLITS, False) and drawn[0] < 1e-4  # exactly 1 / C(24, 12) = 3.7e-7
+    # exactly 1 / C(24, 12) = 3.7e-7; no draw of 10^5 meets a split that extreme, and the observed one counts
+    assert drawn == (1 / (DRAWN_SPLITS + 1), DRAWN_SPLITS, False)
 
 
 

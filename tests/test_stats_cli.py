@@ -87,7 +87,8 @@ def test_compare_prints_both_sides_the_difference_and_p_improvement(url: str) ->
     assert f"difference A − B: {expected.difference[0]:.2f}, 95% interval {expected.difference[1]:.2f} to" in text
     assert f"P(A > B): {expected.improvement[0]:.2f}, 95% interval {expected.improvement[1]:.2f} to 1.00" in text
     assert expected.improvement[0] == pytest.approx(9 / 12)
-    assert f"one-sided permutation p-value of P(A > B): {expected.p_value:.3g} (over all 35 splits of the seeds;" in text
+    assert (f"one-sided permutation p-value of P(A > B): {expected.p_value:.3g} (over all 35 splits of the seeds; "
+            "with 4 against 3 seeds, 0.0286 is the smallest there is)") in text
 
 
 def test_compare_by_setting_run_ids_and_auc(url: str) -> None:

@@ -243,7 +243,8 @@ def permutation_p_value(a: np.ndarray, b: np.ndarray) -> tuple[float, int, bool]
     of splitting the pooled scores into sides of len(a) and len(b) whose P(A > B) is at least the observed one.
 
     Exact over every split up to MOST_SPLITS of them (3 seeds against 3 have 20, so p is never below 0.05);
-    beyond, over DRAWN_SPLITS drawn with a fixed seed. P(A > B) of a split is its Mann-Whitney U / (n m),
+    beyond, over DRAWN_SPLITS drawn with a fixed seed and the observed split, which a draw may miss: a p of 0
+    would claim what no sample of splits can show. P(A > B) of a split is its Mann-Whitney U / (n m),
     with ties counting half, i.e. A's sum of mid-ranks less n(n+1)/2: splits are compared by that rank sum.
     Returns the p-value, the number of splits and whether they were all of them.
     """
@@ -258,7 +259,9 @@ def permutation_p_value(a: np.ndarray, b: np.ndarray) -> tuple[float, int, bool]
         chosen = np.argsort(draws, axis=1)[:, :n]
     sums = ranks[chosen].sum(axis=1)
     at_least = np.count_nonzero(sums >= observed)  # sums of mid-ranks are halves: exact in floating point
-    return float(at_least / len(sums)), len(sums), total <= MOST_SPLITS
+    if total <= MOST_SPLITS:
+        return float(at_least / total), total, True
+    return float((at_least + 1) / (len(sums) + 1)), len(sums), False
 
 
 def _bounds(bounds: tuple[np.ndarray, np.ndarray]) -> tuple[float, float]:
