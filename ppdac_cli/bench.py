@@ -17,7 +17,7 @@ from ppdac_cli.common import (
     fail,
     user_errors,
 )
-from ppdac_core.config import MOST_PROCESSES, PAPER, default_experiments_path, load_experiments
+from ppdac_core.config import MOST_PROCESSES, PAPER, ConfigError, default_experiments_path, load_experiments
 from ppdac_core.running.bench import DEFAULT_STEPS
 from ppdac_core.running.resources import check_memory
 
@@ -42,6 +42,8 @@ def bench(
     with user_errors():
         for name, value in (("runs", runs), ("repeats", repeats), ("threads", threads), ("processes", processes)):
             check_count(name, value, MOST_PROCESSES)
+        if processes > runs:
+            raise ConfigError(f"--processes {processes} for --runs {runs}; allowed: at most one process per run")
         check_memory([load_experiments(config).resolve(algo, env, {"steps": steps}, settings)] * runs, processes)
         check_device(device)
     try:

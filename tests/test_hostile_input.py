@@ -282,6 +282,7 @@ def test_settings_beyond_memory_are_refused_before_anything_is_written(command: 
         (["reproduce", "fig3a", "--workers", "0"], "--workers 0; allowed"),
         (["bench", "--steps", str(10**30)], "2**63 - 1"),
         (["bench", "--processes", str(10**6)], "--processes 1000000; allowed"),
+        (["bench", "--processes", "3", "--runs", "2"], "--processes 3 for --runs 2; allowed: at most one process per run"),
     ],
 )
 def test_counts_beyond_reason_are_refused_up_front(command: list[str], expected: str, tmp_path: Path) -> None:
