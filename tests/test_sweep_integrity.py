@@ -146,7 +146,7 @@ def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str,
     run to its end. The rerun, in this process, resumes them and leaves no Ray instance behind."""
     ray = pytest.importorskip("ray")
     path = db_url.removeprefix("sqlite:///")
-    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "30000", "--eval-every", "1000",
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
             "--backend", "ray", "--workers", "1", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
     process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args], cwd=tmp_path,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -157,12 +157,12 @@ def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str,
     assert "run the same command again to resume" in flat(output)
     rows = query(path, "select status, steps_done, checkpoint is not null from runs")
     assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1)] * 2
-    assert all(steps < 30000 for _, steps, _ in rows)
+    assert all(steps < 12000 for _, steps, _ in rows)
     rerun = runner.invoke(app, args)
     assert rerun.exit_code == 0, rerun.output
     assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.output)
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
-    assert steps == [(1, 30, 30), (2, 30, 30)]
+    assert steps == [(1, 12, 12), (2, 12, 12)]
     assert not ray.is_initialized(), "the sweep leaves no Ray instance behind"
 
 
