@@ -143,13 +143,15 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(whom: str, db_url: str
 def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str, tmp_path: Path) -> None:
     """On a local Ray instance the driver cancels its tasks, and each running task takes the cancel as a stop at
     the next safe point: it checkpoints and closes its runs. The driver once ignored the stop and trained every
-    run to its end. The rerun, in this process, resumes them and leaves no Ray instance behind."""
-    ray = pytest.importorskip("ray")
+    run to its end. Its Ray instance stops with it, and the runs resume on either backend (here the local one,
+    which starts in a second rather than Ray's several)."""
+    pytest.importorskip("ray")
     path = db_url.removeprefix("sqlite:///")
     args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
-            "--backend", "ray", "--workers", "1", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
-    process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args], cwd=tmp_path,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+            "--workers", "1", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
+    process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args, "--backend", "ray"],
+                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
     wait_until(lambda: query(path, "select count(*) from evaluations") >= [(2,)], 120, "first evaluations")
     process.send_signal(signal.SIGTERM)
     output = process.communicate(timeout=30)[0]
@@ -158,12 +160,23 @@ def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str,
     rows = query(path, "select status, steps_done, checkpoint is not null from runs")
     assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1)] * 2
     assert all(steps < 12000 for _, steps, _ in rows)
+    wait_until(lambda: not session_alive(process.pid), 30, "the driver's Ray instance to stop")
     rerun = runner.invoke(app, args)
     assert rerun.exit_code == 0, rerun.output
     assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.output)
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
     assert steps == [(1, 12, 12), (2, 12, 12)]
-    assert not ray.is_initialized(), "the sweep leaves no Ray instance behind"
+
+
+def session_alive(session: int) -> bool:
+    """Whether any process of the session `session` (its leader's pid) is left."""
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and os.getsid(int(entry.name)) == session:
+                return True
+        except OSError:  # gone meanwhile
+            pass
+    return False
 
 
 def test_a_cluster_address_where_nothing_answers_is_refused_at_once(db_url: str) -> None:
