@@ -141,14 +141,15 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(whom: str, db_url: str
 
 @pytest.mark.slow
 def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str, tmp_path: Path) -> None:
-    """On a local Ray instance the driver cancels its tasks, and each running task takes the cancel as a stop at
-    the next safe point: it checkpoints and closes its runs. The driver once ignored the stop and trained every
-    run to its end. Its Ray instance stops with it, and the runs resume on either backend (here the local one,
-    which starts in a second rather than Ray's several)."""
+    """On a local Ray instance of one CPU, two unstacked runs are two tasks, one running and one queued. The driver
+    cancels both: the queued one never starts, and the running one takes the cancel as a stop at the next safe
+    point: it checkpoints and closes its run. The driver once ignored the stop and trained every run to its
+    end. Its Ray instance stops with it, and the runs resume on either backend (here the local one, which
+    starts in a second rather than Ray's several)."""
     pytest.importorskip("ray")
     path = db_url.removeprefix("sqlite:///")
     args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
-            "--workers", "1", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
+            "--workers", "1", "--no-stack", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
     process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args, "--backend", "ray"],
                              cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                              start_new_session=True)
@@ -157,13 +158,12 @@ def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str,
     output = process.communicate(timeout=30)[0]
     assert process.returncode == 143, output
     assert "run the same command again to resume" in flat(output)
-    rows = query(path, "select status, steps_done, checkpoint is not null from runs")
-    assert [(status, ckpt) for status, _, ckpt in rows] == [("interrupted", 1)] * 2
-    assert all(steps < 12000 for _, steps, _ in rows)
+    [(status, steps, checkpointed)] = query(path, "select status, steps_done, checkpoint is not null from runs")
+    assert status == "interrupted" and checkpointed and steps < 12000
     wait_until(lambda: not session_alive(process.pid), 30, "the driver's Ray instance to stop")
     rerun = runner.invoke(app, args)
     assert rerun.exit_code == 0, rerun.output
-    assert "0/2 runs already finished, 2 to resume, 0 to start" in flat(rerun.output)
+    assert "0/2 runs already finished, 1 to resume, 1 to start" in flat(rerun.output), "the queued run never started"
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
     assert steps == [(1, 12, 12), (2, 12, 12)]
 

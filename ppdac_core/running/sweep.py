@@ -434,7 +434,7 @@ def run_ray(
     stops with it).
     """
     import ray
-    from ray.exceptions import RayError, RayTaskError, TaskCancelledError
+    from ray.exceptions import RayError, RayTaskError
 
     db_url = anywhere_url(db_url)
     db = Database(db_url)
@@ -464,18 +464,15 @@ def run_ray(
                 job, task, losses = pending.pop(ref)
                 try:
                     on_done(job, ray.get(ref))
-                except TaskCancelledError:  # before it could take the stop: close whatever it had started
-                    db.release_task(task, "its sweep was stopped; resumable from its checkpoint")
-                    on_done(job, ["interrupted"] * len(job.configs))
                 except RayTaskError as err:
                     if not isinstance(err.cause, NodeCannotRecord):
                         raise
                     sweep = (plan.sweep_id, job.values) if plan.sweep_id is not None else None
                     db.record_failed(job.configs, sweep, str(err.cause))
                     on_done(job, ["failed"] * len(job.configs))
-                except RayError as err:
-                    db.release_task(task, f"its cluster worker was lost ({type(err).__name__}); resumable from its "
-                                          "checkpoint on any node")
+                except RayError as err:  # its node lost, or (stopping) cancelled before it could take the stop
+                    lost = "its sweep was stopped" if stopping else f"its cluster worker was lost ({type(err).__name__})"
+                    db.release_task(task, f"{lost}; resumable from its checkpoint on any node")
                     if losses < LOST_TASK_RETRIES and not stopping:
                         send(job, losses + 1)
                     else:
