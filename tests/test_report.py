@@ -221,3 +221,18 @@ def test_a_figure_names_the_game_settings_budget_and_seeds_of_its_curves(experim
     lbf = [summarize(group("iac", "lbf2", 3, "authors", 250_000)), summarize(group("iac", "lbf2", 3))]
     assert facts(lbf) == "lbforaging 1.1.1/2.0.0 rules, authors/paper settings, 250k/10M steps per run, 3 seeds"
     assert facts([curve(group("iac", "coin2_penalty", 1, steps=500))]) == "bombs penalty, paper settings, 500 steps per run, 1 seed"
+
+
+def test_a_curve_whose_runs_have_not_finished_says_how_far_it_got() -> None:
+    """A figure's title names the runs' budget; a curve still training is labelled with the steps it reached."""
+    from ppdac_core.records.report import unfinished
+
+    done = make_run("iac", {1_000_000: 1.0, 3_200_000: 2.0})
+    training = make_run("iac", {1_000_000: 1.5, 3_200_000: 2.5, 3_300_000: 2.6})
+    for run in (done, training):
+        run.total_steps = 10**7
+    training.status = "running"
+    assert unfinished(curve(Group("iac", "coin2", None, None, (done, training)))) == "running at 3.2M of 10M steps"
+    assert unfinished(curve(Group("iac", "coin2", None, None, (done,)))) == ""
+    done.status = "interrupted"
+    assert unfinished(curve(Group("iac", "coin2", None, None, (done, training)))) == "interrupted/running at 3.2M of 10M steps"

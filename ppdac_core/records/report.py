@@ -581,6 +581,16 @@ def _figure(size: tuple[float, float]) -> Figure:
     return fig
 
 
+def unfinished(c: Curve) -> str:
+    """"running at 3.2M of 10M steps" for a curve some of whose runs have not finished, so that it is not read
+    at the budget the title names; nothing for a finished one."""
+    statuses = sorted({run.status for run in c.group.runs} - {"finished"})
+    if not statuses:
+        return ""
+    total = max(run.total_steps for run in c.group.runs)
+    return f"{'/'.join(statuses)} at {_steps(c.steps[-1] if c.steps else 0)} of {_steps(total)} steps"
+
+
 def _colours(n: int) -> list[str]:
     return [OKABE_ITO[i % len(OKABE_ITO)] for i in range(n)]
 
@@ -595,8 +605,9 @@ def _draw_curves(ax: Axes, curves: Sequence[Curve], seed_lines: bool | None = No
             for seed in c.seeds:
                 ax.plot(steps, seed, color=colour, linewidth=0.6, alpha=0.45)
         seeds = "1 seed, no band" if c.n_seeds == 1 else f"{c.n_seeds} seeds"
+        note = unfinished(c)
         ax.plot(steps, c.center, color=colour, linewidth=1.8, marker="o" if len(steps) == 1 else None,
-                label=f"{c.group.label}, {seeds}")
+                label=f"{c.group.label}, {seeds}" + (f"\n{note}" if note else ""))
         ax.fill_between(steps, c.low, c.high, color=colour, alpha=0.2, linewidth=0)
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.set_xlabel("environment steps")
