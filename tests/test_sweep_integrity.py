@@ -19,7 +19,7 @@ from ppdac_core.config import Experiments, RunConfig
 from ppdac_core.records.storage import HOST, SCHEMA_VERSION, Database, Meta, NewRun, Run, RunsTaken, Sweep, process_alive
 from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
-from ppdac_core.running.sweep import Job, pack, resumable, run_job
+from ppdac_core.running.sweep import Job, check_cluster_address, pack, resumable, run_job
 from tests import launcher
 from tests.conftest import REPO, runner
 
@@ -190,6 +190,7 @@ def test_a_cluster_address_where_nothing_answers_is_refused_at_once(db_url: str)
     ignored = runner.invoke(app, [*base, "--address", "127.0.0.1:6379"])
     assert ignored.exit_code == 2 and "is for --backend ray" in flat(ignored.output)
     assert not Path(db_url.removeprefix("sqlite:///")).exists()
+    check_cluster_address("auto")  # Ray's own: the cluster on this machine or RAY_ADDRESS's, which Ray looks up
 
 
 def test_an_exclusive_start_writes_all_or_nothing_and_yields_to_live_and_finished_runs(db_url: str) -> None:
