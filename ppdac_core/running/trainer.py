@@ -57,11 +57,15 @@ class RunLayout:
         self.runs, self.copies, self.agents = runs, copies, agents
 
     def to_members(self, x: np.ndarray) -> np.ndarray:
+        if self.runs == 1:  # (B, N, ...) already: the reshapes below would return it, at 3 us a call
+            return x
         rest = x.shape[2:]
         grouped = x.reshape(self.runs, self.copies, self.agents, *rest).swapaxes(0, 1)
         return grouped.reshape(self.copies, self.runs * self.agents, *rest)
 
     def to_env(self, x: np.ndarray) -> np.ndarray:
+        if self.runs == 1:
+            return x
         rest = x.shape[2:]
         grouped = x.reshape(self.copies, self.runs, self.agents, *rest).swapaxes(0, 1)
         return grouped.reshape(self.runs * self.copies, self.agents, *rest)
