@@ -21,7 +21,7 @@ from ppdac_cli.common import DEFAULT_DB, DbOption, console, fail
 from ppdac_cli.plot import EnvOption, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, interval_cell, span
 from ppdac_core.records.report import LAST_EVALUATIONS, METRICS, Group, seed_scores, settings
-from ppdac_core.maths.stats import Comparison, Estimator, compare as compare_scores
+from ppdac_core.maths.stats import FEWEST_BOOTSTRAP_SEEDS, Comparison, Estimator, compare as compare_scores
 
 SELECTORS = ("algo", "env", "sweep", "run")
 
@@ -129,9 +129,18 @@ def compare(
     result = compare_scores(scores[0], scores[1], est)
     console.print(comparison_table(sides, scores, result, est, metric))
     d, p = result.difference, result.improvement
-    console.print(f"difference A − B: {d[0]:.2f}, 95% interval {span(*d[1:])} ({_difference_method(est)})", highlight=False)
-    console.print(f"P(A > B): {p[0]:.2f}, 95% interval {span(*p[1:])} (percentile bootstrap; ties count half)", highlight=False)
     sizes = f"{len(scores[0])} against {len(scores[1])} seeds"
+    few = min(len(v) for v in scores) < FEWEST_BOOTSTRAP_SEEDS
+    no_bootstrap = f"no bootstrap interval with {sizes}: it needs {FEWEST_BOOTSTRAP_SEEDS} a side"
+    if few and est.interval != "t":
+        console.print(f"difference A − B: {d[0]:.2f}; {no_bootstrap} (--interval t gives Welch's)", highlight=False)
+    else:
+        console.print(f"difference A − B: {d[0]:.2f}, 95% interval {span(*d[1:])} ({_difference_method(est)})", highlight=False)
+    if few:
+        console.print(f"P(A > B): {p[0]:.2f} (ties count half); {no_bootstrap}", highlight=False)
+    else:
+        console.print(f"P(A > B): {p[0]:.2f}, 95% interval {span(*p[1:])} (percentile bootstrap; ties count half)",
+                      highlight=False)
     if result.exact:
         splits = f"all {result.splits:,} splits of the seeds; with {sizes}, {1 / result.splits:.3g} is the smallest there is"
     else:

@@ -84,11 +84,28 @@ def test_compare_prints_both_sides_the_difference_and_p_improvement(url: str) ->
     text = " ".join(result.output.split())
     expected = compare(np.array(FINAL["ppdac"]) + 0.5, np.array(FINAL["iac"]) + 0.5, Estimator("iqm", "bootstrap"))
     assert "PPDAC (ζ=0.4)" in text and "IAC" in text
-    assert f"difference A − B: {expected.difference[0]:.2f}, 95% interval {expected.difference[1]:.2f} to" in text
-    assert f"P(A > B): {expected.improvement[0]:.2f}, 95% interval {expected.improvement[1]:.2f} to 1.00" in text
+    few = "no bootstrap interval with 4 against 3 seeds: it needs 5 a side"
+    assert f"difference A − B: {expected.difference[0]:.2f}; {few} (--interval t gives Welch's)" in text
+    assert f"P(A > B): {expected.improvement[0]:.2f} (ties count half); {few}" in text
     assert expected.improvement[0] == pytest.approx(9 / 12)
     assert (f"one-sided permutation p-value of P(A > B): {expected.p_value:.3g} (over all 35 splits of the seeds; "
             "with 4 against 3 seeds, 0.0286 is the smallest there is)") in text
+
+
+def test_compare_gives_bootstrap_intervals_from_five_seeds_a_side_and_welchs_with_fewer(tmp_path: Path) -> None:
+    """With 3 seeds a percentile bootstrap's "95%" bounds are the seed range in all but name; from 5 they are
+    printed, and the mean's difference has Welch's t interval whatever the seed count."""
+    url = f"sqlite:///{tmp_path / 'ppdac.db'}"
+    five = {"ppdac": (30.0, 31.0, 0.0, 29.0, 28.0), "iac": (15.0, 16.0, 14.0, 17.0, 13.0)}
+    record(url, {(algo, "coin2"): values for algo, values in five.items()} | {("seac", "coin2"): (1.0, 2.0, 3.0)})
+    expected = compare(np.array(five["ppdac"]) + 0.5, np.array(five["iac"]) + 0.5, Estimator("iqm", "bootstrap"))
+    text = " ".join(invoke("compare", "algo=ppdac", "algo=iac", "--db", url, "--stat", "iqm").output.split())
+    assert f"difference A − B: {expected.difference[0]:.2f}, 95% interval {expected.difference[1]:.2f} to" in text
+    assert f"P(A > B): {expected.improvement[0]:.2f}, 95% interval {expected.improvement[1]:.2f} to" in text
+    welch = compare(np.array(five["iac"]) + 0.5, np.array((1.0, 2.0, 3.0)) + 0.5, Estimator())
+    text = " ".join(invoke("compare", "algo=iac", "algo=seac", "--db", url).output.split())
+    assert f"difference A − B: {welch.difference[0]:.2f}, 95% interval {welch.difference[1]:.2f} to" in text
+    assert "P(A > B): 1.00 (ties count half); no bootstrap interval with 5 against 3 seeds: it needs 5 a side" in text
 
 
 def test_compare_by_setting_run_ids_and_auc(url: str) -> None:
