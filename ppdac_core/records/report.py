@@ -582,8 +582,8 @@ def _figure(size: tuple[float, float]) -> Figure:
 
 
 def unfinished(c: Curve) -> str:
-    """"running at 3.2M of 10M steps" for a curve some of whose runs have not finished, so that it is not read
-    at the budget the title names; nothing for a finished one."""
+    """A note such as "running at 3.2M of 10M steps" for a curve some of whose runs have not finished, so that it
+    is not read at the budget the title names; empty for a finished one."""
     statuses = sorted({run.status for run in c.group.runs} - {"finished"})
     if not statuses:
         return ""
