@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -441,7 +442,9 @@ def run_ray(
     # address "local" starts an instance of our own: None would join any cluster `ray start` left on this machine
     local = {"address": "local", "num_cpus": workers, "include_dashboard": False} if address is None else {"address": address}
     files = None if sqlite_file(db_url) else {"env_vars": {FILES_ENV: str(db.checkpoint_dir.parent.resolve())}}
-    ray.init(ignore_reinit_error=True, log_to_driver=False, runtime_env=files, **local)
+    # Ray's own INFO and WARNING lines say nothing a user can act on here ("SIGTERM handler is not set": this
+    # driver handles the stop signals itself); its errors still print, and ppdac reports every outcome.
+    ray.init(ignore_reinit_error=True, log_to_driver=False, runtime_env=files, logging_level=logging.ERROR, **local)
     try:
         remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0, max_retries=0)(run_job)
         pending: dict[object, tuple[Job, str, int]] = {}
