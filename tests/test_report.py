@@ -225,7 +225,7 @@ def test_a_figure_names_the_game_settings_budget_and_seeds_of_its_curves(experim
 
 def test_a_curve_whose_runs_have_not_finished_says_how_far_it_got() -> None:
     """A figure's title names the runs' budget; a curve still training is labelled with the steps it reached."""
-    from ppdac_core.records.report import unfinished
+    from ppdac_core.records.report import facts, unfinished
 
     done = make_run("iac", {1_000_000: 1.0, 3_200_000: 2.0})
     training = make_run("iac", {1_000_000: 1.5, 3_200_000: 2.5, 3_300_000: 2.6})
@@ -236,3 +236,4 @@ def test_a_curve_whose_runs_have_not_finished_says_how_far_it_got() -> None:
     assert unfinished(curve(Group("iac", "coin2", None, None, (done,)))) == ""
     done.status = "interrupted"
     assert unfinished(curve(Group("iac", "coin2", None, None, (done, training)))) == "interrupted/running at 3.2M of 10M steps"
+    assert facts([summarize(Group("iac", "coin2", None, None, (done, training)))]) == "paper settings, 2 seeds\n2 of 2 runs not finished"

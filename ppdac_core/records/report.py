@@ -487,7 +487,8 @@ def _steps(n: float) -> str:
 
 def facts(items: Sequence[Curve] | Sequence[Summary]) -> str:
     """The line under a figure's title: bomb rule or LBF rules, settings, budget and seeds of the curves drawn,
-    each value once (a figure of several says them all), so no figure is read for another game or budget."""
+    each value once (a figure of several says them all), so no figure is read for another game or budget; and a
+    second line counting the runs not finished, if any, whose scores are where they stand now."""
     flats = [settings(item.group.runs[0]) for item in items]
     parts = []
     for key, form in FACTS:
@@ -500,7 +501,10 @@ def facts(items: Sequence[Curve] | Sequence[Summary]) -> str:
     seeds = sorted({_seeds(item) for item in items})
     if seeds:
         parts.append(f"{seeds[0]}{f'–{seeds[-1]}' if len(seeds) > 1 else ''} seed{'s' if seeds[-1] > 1 else ''}")
-    return ", ".join(parts)
+    runs = [run for item in items for run in item.group.runs]
+    training = sum(run.status != "finished" for run in runs)
+    line = ", ".join(parts)
+    return f"{line}\n{training} of {len(runs)} runs not finished" if training else line
 
 
 SEEDS_SHOWN_UP_TO = 5
