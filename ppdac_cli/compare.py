@@ -120,7 +120,8 @@ def compare(
     interval: IntervalOption = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Compare two curves: each side's score with its 95% interval, the difference, and P(A > B) with its interval."""
+    """Compare two curves: each side's score with its 95% interval, the difference, and P(A > B) with its exact
+    permutation p-value (bootstrap intervals from 5 seeds a side)."""
     if metric not in METRICS:
         raise fail(f"--metric {metric!r}; allowed: {', '.join(METRICS)}")
     est = estimator(stat, interval)
