@@ -34,3 +34,9 @@ def test_an_update_rewrites_only_the_marked_tables() -> None:
     tables = load_tables()
     text = "intro\n<!-- table fig3a -->\n| old |\n<!-- end table -->\nmiddle | not a table\n"
     assert tables.update(text, {"fig3a": "| new |\n"}) == "intro\n<!-- table fig3a -->\n| new |\n<!-- end table -->\nmiddle | not a table\n"
+
+
+def test_a_p_value_below_a_hundredth_keeps_its_first_digit() -> None:
+    """5 seeds against 5 allow p = 1/252, which two decimals printed as 0.00, as if the test had proved certainty."""
+    tables = load_tables()
+    assert [tables._p(p) for p in (1 / 252, 0.05, 0.35, 1.0)] == ["0.004", "0.05", "0.35", "1.00"]

@@ -57,6 +57,12 @@ def _num(x: float) -> str:
     return f"{round(x, 2) + 0.0:.2f}"
 
 
+def _p(x: float) -> str:
+    """A p-value to two decimals, or to its first digit below 0.01: 5 seeds against 5 allow 1/252 = 0.004, which
+    two decimals would print as 0.00."""
+    return _num(x) if x >= 0.01 else f"{x:.1g}"
+
+
 def _span(low: float, high: float) -> str:
     return "—" if np.isnan(low) else f"{_num(low)} to {_num(high)}"
 
@@ -77,7 +83,7 @@ def summary(groups: Sequence[Group], first: str = "curve", baseline: Group | Non
                f"{_span(mean.low, mean.high)} | {_num(iqm.center)} | {_span(iqm.low, iqm.high)} |")
         if against is not None:
             c = compare(scores, against, Estimator())
-            row += " — | — |" if g is baseline else f" {_num(c.improvement[0])} | {_num(c.p_value)} |"
+            row += " — | — |" if g is baseline else f" {_num(c.improvement[0])} | {_p(c.p_value)} |"
         lines.append(row + f" {' / '.join(_num(v) for v in scores)} |")
     return "\n".join(lines) + "\n"
 
