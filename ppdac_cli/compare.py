@@ -131,13 +131,13 @@ def compare(
     console.print(comparison_table(sides, scores, result, est, metric))
     d, p = result.difference, result.improvement
     sizes = f"{len(scores[0])} against {len(scores[1])} seeds"
-    few = min(len(v) for v in scores) < FEWEST_BOOTSTRAP_SEEDS
+    fewest = min(len(v) for v in scores)
     no_bootstrap = f"no bootstrap interval with {sizes}: it needs {FEWEST_BOOTSTRAP_SEEDS} a side"
-    if few and est.interval != "t":
+    if est.range_only(fewest):
         console.print(f"difference A − B: {d[0]:.2f}; {no_bootstrap} (--interval t gives Welch's)", highlight=False)
     else:
         console.print(f"difference A − B: {d[0]:.2f}, 95% interval {span(*d[1:])} ({_difference_method(est)})", highlight=False)
-    if few:
+    if fewest < FEWEST_BOOTSTRAP_SEEDS:  # always a percentile bootstrap, whatever the sides' interval
         console.print(f"P(A > B): {p[0]:.2f} (ties count half); {no_bootstrap}", highlight=False)
     else:
         console.print(f"P(A > B): {p[0]:.2f}, 95% interval {span(*p[1:])} (percentile bootstrap; ties count half)",
