@@ -6,7 +6,7 @@ floor each key case is held to.
 
 Prints a markdown table (and writes results/bench.json) with training env
 steps/s, evaluation env steps/s (every run's 100 episodes at once), CPU s per
-1,000 steps, peak memory and time to first step, plus the bare environments'
+1,000 steps, peak memory and start-up, plus the bare environments'
 speed, and each training speed's target with whether it is met. Then, in the
 same window, the floor table: for one PPDAC, IAC and SEAC coin2 run, and for
 15 stacked PPDAC runs over two processes, `benchmarks/floor.py`'s float32

@@ -24,6 +24,9 @@ sys.dont_write_bytecode = False
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 """Some machines set PYTHONDONTWRITEBYTECODE: then every process the tests start compiled ppdac from source, and
 each worker rewrote every test module's asserts anew. The compiled files go to __pycache__, which git ignores."""
+os.environ.setdefault("PPDAC_COMPILE", "off")
+"""Runs of the paper's budget would compile their losses, 10-20 s each: the suite trains through the plain path,
+which tests/test_compiled.py compares the compiled one against."""
 typer.testing._get_command = functools.cache(typer.main.get_command)  # built once per app: 0.1 s a call otherwise
 runner = CliRunner()
 

@@ -12,7 +12,7 @@ Data are member-major inside a rollout: (T, B, G, ...), B copies per run.
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from ppdac_core.config import RunConfig
+from ppdac_core.maths.compiled import compiled
 from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.maths.optim import Adam
 from ppdac_core.maths.rollout import (
@@ -62,6 +63,12 @@ class ActorCritic:
         self.device = torch.device("cpu")
         self.acting_actor = self.actor
         """The actor acting runs through: the actor itself on the CPU, a CPU copy synced after every update otherwise."""
+        self.compute_loss: Callable[[Rollout], tuple[torch.Tensor, Metrics]] = self.loss
+        """What `update` calls: `loss` itself, or its compiled form once `compile` has run."""
+
+    def compile(self) -> None:
+        """Compute the losses through torch.compile from now on (ppdac_core/maths/compiled.py)."""
+        self.compute_loss = compiled(self.loss)
 
     def to(self, device: torch.device | str) -> None:
         """Move the learner (networks, optimiser state) to `device`; acting stays on the CPU.
@@ -107,7 +114,7 @@ class ActorCritic:
 
     def update(self, rollout: Rollout) -> Metrics:
         """One gradient step of every member on its loss; returns per-member diagnostics."""
-        loss, metrics = self.loss(rollout)
+        loss, metrics = self.compute_loss(rollout)
         self.optimizer.zero_grad()
         loss.backward()
         self.optimizer.clip_per_member(self.train.max_grad_norm)

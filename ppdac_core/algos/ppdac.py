@@ -31,6 +31,7 @@ from torch import nn
 from ppdac_core.maths.accounting import most_answers_within, pld_epsilon
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
+from ppdac_core.maths.compiled import compiled
 from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.maths.optim import Adam
 from ppdac_core.maths.privacy import composed_epsilon, epsilon, randomized_response
@@ -113,6 +114,12 @@ class PPDAC(ActorCritic):
         self.history = PrivateHistory(self.members, self.servers[0].window * self.train.num_envs, obs_dim)
         self.collected_rewards: torch.Tensor | None = None
         """r̂ of the rollout last observed, when it is estimated at collection."""
+        self.compute_estimator_losses = self.estimator_losses
+        """What `train_estimators` calls: `estimator_losses`, or its compiled form once `compile` has run."""
+
+    def compile(self) -> None:
+        super().compile()
+        self.compute_estimator_losses = compiled(self.estimator_losses)
 
     def extra_networks(self, obs_dim: int) -> list[nn.Module]:
         self.coop_critic = StackedMLP(self.members, obs_dim, self.train.hidden, 1)
@@ -162,15 +169,19 @@ class PPDAC(ActorCritic):
         x = torch.cat([obs, onehot], -1)
         return x.reshape(self.members, -1, x.shape[-1]).repeat_interleave(self.ensemble, 0)
 
+    def estimator_losses(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """Every estimator's loss (G*E,) on its member's own data of `pairs` against `targets` (G, P)."""
+        obs, actions, _ = self.history.lookup(pairs)
+        p, m = pairs.shape[1], pairs.shape[3]
+        sums = self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m).sum(-1)
+        return preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
+
     def train_estimators(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """One Adam step of every member's estimators on its own data of `pairs` against `targets` (G, P).
 
         Returns the per-member loss (G,), averaged over its ensemble.
         """
-        obs, actions, _ = self.history.lookup(pairs)
-        p, m = pairs.shape[1], pairs.shape[3]
-        sums = self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m).sum(-1)
-        losses = preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
+        losses = self.compute_estimator_losses(pairs, targets)
         self.estimator_optimizer.zero_grad()
         losses.sum().backward()
         self.estimator_optimizer.clip_per_member(self.train.max_grad_norm)

@@ -51,8 +51,11 @@ per layer, and passing over them in memory cost more than their products.
 class _ReluChain(torch.autograd.Function):
     """y = L_k(relu(... relu(L_1(x)))) for stacked affine layers L_i(h) = h @ W_i + b_i.
 
-    Saves each layer's input (the previous layer's relu output, which is zero
-    exactly where relu's gradient is zero) and the weights; nothing else.
+    Saves each chunk's layer inputs (the previous layer's relu output, which is
+    zero exactly where relu's gradient is zero) and the weights; nothing else.
+    Every tensor is made fresh and the chunks' results are joined by `torch.cat`,
+    never written into slices of a larger tensor, so that torch.compile traces
+    it without copying whole buffers for each slice (ppdac_core/maths/compiled.py).
     Equals autograd through plain `h @ W + b` and `relu` layers: tests/test_nets.py
     `test_written_out_backward_equals_autograd_of_the_layers` and `..._passes_gradcheck`.
     """
@@ -60,42 +63,54 @@ class _ReluChain(torch.autograd.Function):
     @staticmethod
     def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
         weights, biases = params[0::2], params[1::2]
-        outs = [x.new_empty(*x.shape[:2], w.shape[-1]) for w in weights]
-        for c in _chunks(x, weights):
+        chunks = _chunks(x, weights)
+        saved, outs = [], []
+        for c in chunks:
             h = x[c]
-            for i, (w, b, out) in enumerate(zip(weights, biases, outs, strict=True)):
-                h = torch.bmm(h, w[c], out=out[c]).add_(b[c])
+            for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+                saved.append(h)
+                h = torch.bmm(h, w[c]).add_(b[c])
                 if i < len(weights) - 1:
                     h.clamp_(min=0)
-        ctx.save_for_backward(x, *outs[:-1], *weights)
-        return outs[-1]
+            outs.append(h)
+        ctx.chunks = chunks
+        ctx.save_for_backward(*saved, *weights)
+        return _joined(outs)
 
     @staticmethod
     def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        chunks = ctx.chunks
         saved = ctx.saved_tensors
-        layers = len(saved) // 2
-        inputs, weights = saved[:layers], saved[layers:]
-        weight_grads = [torch.empty_like(w) for w in weights]
-        bias_grads = [w.new_empty(w.shape[0], 1, w.shape[-1]) for w in weights]
-        input_grad = torch.empty_like(inputs[0]) if ctx.needs_input_grad[0] else None
+        layers = len(saved) // (len(chunks) + 1)
+        weights = saved[len(chunks) * layers:]
+        weight_grads: list[list[torch.Tensor]] = [[] for _ in weights]
+        bias_grads: list[list[torch.Tensor]] = [[] for _ in weights]
+        input_grads = []
         grad = grad.contiguous()
-        for c in _chunks(inputs[0], weights):
+        for k, c in enumerate(chunks):
+            inputs = saved[k * layers:(k + 1) * layers]
             d = grad[c]
             ones = d.new_ones(d.shape[0], 1, d.shape[1])
             for i in reversed(range(layers)):
-                a = inputs[i][c]
+                a = inputs[i]
                 if d.shape[-1] < a.shape[-1]:
-                    weight_grads[i][c] = torch.bmm(d.transpose(1, 2), a).transpose(1, 2)
+                    weight_grads[i].append(torch.bmm(d.transpose(1, 2), a).transpose(1, 2))
                 else:
-                    torch.bmm(a.transpose(1, 2), d, out=weight_grads[i][c])
-                torch.bmm(ones, d, out=bias_grads[i][c])  # a sum over samples that rounds alike in any chunk
-                if i > 0 or input_grad is not None:
+                    weight_grads[i].append(torch.bmm(a.transpose(1, 2), d))
+                bias_grads[i].append(torch.bmm(ones, d))  # a sum over samples that rounds alike in any chunk
+                if i > 0 or ctx.needs_input_grad[0]:
                     d = torch.bmm(d, weights[i][c].transpose(1, 2))
                     if i > 0:
                         d = torch.ops.aten.threshold_backward(d, a, 0)
-            if input_grad is not None:
-                input_grad[c] = d
-        return (input_grad, *(g for pair in zip(weight_grads, bias_grads, strict=True) for g in pair))
+            input_grads.append(d)
+        input_grad = _joined(input_grads) if ctx.needs_input_grad[0] else None
+        pairs = zip(weight_grads, bias_grads, strict=True)
+        return (input_grad, *(_joined(g) for pair in pairs for g in pair))
+
+
+def _joined(parts: list[torch.Tensor]) -> torch.Tensor:
+    """The chunks' results as one tensor along the member dimension (a single chunk's as it is)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 def _chunks(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> list[slice]:

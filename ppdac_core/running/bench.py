@@ -1,10 +1,14 @@
 """Speed and memory measurements behind `ppdac bench` (never timed unit tests).
 
-Each repeat trains in a fresh child process (`python -m ppdac_core.running.bench`), so
-start-up is measured as a user sees it: from launching the process to its first
-environment step. Training speed is counted from the first step to the last,
+Each repeat trains in a fresh child process (`python -m ppdac_core.running.bench`),
+so start-up is measured as a user sees it: from launching the process to its
+first environment step (when compiled, to the end of its first update of every
+network). Training speed is counted from the first step to the last,
 with evaluation switched off, in the paper's configuration (4 copies, 25-step
-rollouts, the same update schedule). The evaluation path (every run's 100
+rollouts, the same update schedule). A child computes its losses through
+torch.compile when a run of the configured budget would (`PPDAC_COMPILE`,
+ppdac_core/maths/compiled.py); it then counts from the end of a first update
+of every network, which compiles them, and that time is start-up's. The evaluation path (every run's 100
 episodes played at once, as at each evaluation) is timed on its own after
 training. The bare environment is measured with random actions in this process.
 """
@@ -19,10 +23,14 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ppdac_core.config import PAPER
+
+if TYPE_CHECKING:
+    from ppdac_core.running.trainer import Trainer
 
 
 @dataclass(frozen=True)
@@ -30,7 +38,8 @@ class TrainSample:
     """One child process's measurements."""
 
     first_step_s: float
-    """Seconds from launching the process to its first environment step."""
+    """Seconds from launching the process to its first environment step, or when compiled, to the end of its first
+    update of every network."""
     steps_per_second: float
     """Environment steps per second of all runs together, first step to last."""
     cpu_s_per_1000: float
@@ -41,6 +50,8 @@ class TrainSample:
     """Episode steps per second played by evaluations of all runs together (3 evaluations, after training)."""
     updates: int = 0
     """Learning updates made: the named settings can change how many steps each takes."""
+    compiled: bool = False
+    """Whether the losses went through torch.compile."""
 
 
 DEFAULT_STEPS = 20_000
@@ -65,6 +76,8 @@ class BenchResult:
     eval_steps_per_second: float
     updates: int
     """Learning updates each process made (the same in every repeat)."""
+    compiled: bool
+    """Whether the losses went through torch.compile, as in a run of the configured budget."""
     bare_env_steps_per_second: float
     """The bare vectorised env with `num_envs` copies (random actions)."""
     bare_env_1024_steps_per_second: float | None
@@ -101,7 +114,7 @@ def child(
     """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml)
     and the named `settings` set them; measure it."""
     from ppdac_core.config import load_experiments
-    from ppdac_core.running.trainer import Trainer, act, action_noise, eval_seed, play_episodes
+    from ppdac_core.running.trainer import Trainer, compiles, eval_seed, play_episodes
 
     experiments = load_experiments(config)
     configs = [
@@ -109,13 +122,15 @@ def child(
         for seed in range(1, runs + 1)
     ]
     trainer = Trainer(configs, threads, device)
+    compiled = compiles(experiments.resolve(algo, env, {}, settings).train, trainer.algo.device)
+    if compiled:
+        trainer.algo.compile()
     train = configs[0].train
-    noise = action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0]
-    trainer.env.step(act(trainer.algo, trainer.layout, trainer.obs, noise))
+    first = warm_up(trainer) if compiled else 0
     first_step = time.time() - launched
     cpu0, wall0 = _cpu(), time.perf_counter()
     updates = 0
-    while trainer.steps < steps:
+    while trainer.steps - first < steps:
         trainer.collect()
         rollout = trainer.rollout()
         trainer.algo.observe(rollout)
@@ -123,7 +138,7 @@ def child(
             trainer.algo.update(rollout)
             updates += 1
     wall, cpu = time.perf_counter() - wall0, _cpu() - cpu0
-    total = runs * trainer.steps
+    total = runs * (trainer.steps - first)
     played = 0
 
     def count(t: int, running: np.ndarray, totals: np.ndarray) -> None:
@@ -142,7 +157,23 @@ def child(
         cpu_s_per_1000=1000 * cpu / total,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         updates=updates,
+        compiled=compiled,
     )
+
+
+def warm_up(trainer: Trainer) -> int:
+    """Update until every network has been updated once (PPDAC's estimators wait for pairs to rank); the steps taken.
+
+    The first update of a network builds its compiled loss, if any, and fills
+    the allocator's caches: time that belongs to start-up, not to training speed.
+    """
+    metrics: dict = {}
+    while not metrics or (trainer.algo.name == "ppdac" and "estimator_loss" not in metrics):
+        trainer.collect()
+        rollout = trainer.rollout()
+        trainer.algo.observe(rollout)
+        metrics = trainer.algo.update(rollout)
+    return trainer.steps
 
 
 def _cpu() -> float:
@@ -195,6 +226,7 @@ def bench(
                 peak_rss_mb=max(p.peak_rss_mb for p in parts),
                 eval_steps_per_second=sum(p.eval_steps_per_second for p in parts),
                 updates=max(p.updates for p in parts),
+                compiled=all(p.compiled for p in parts),
             )
         )
     from ppdac_core.config import load_experiments
@@ -208,7 +240,8 @@ def bench(
 
     return BenchResult(
         algo=algo, env=env, runs=runs, processes=processes, threads=threads, device=device, steps=steps, repeats=repeats,
-        settings=settings, updates=samples[0].updates, first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
+        settings=settings, updates=samples[0].updates, compiled=samples[0].compiled,
+        first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         eval_steps_per_second=median("eval_steps_per_second"),
         bare_env_steps_per_second=bare_env_speed(env, copies, max(100, round(5000 * share)), config),

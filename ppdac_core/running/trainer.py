@@ -16,6 +16,7 @@ copies x 25 steps = 100 per update). Evaluations happen at every multiple of
 from __future__ import annotations
 
 import ctypes
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -27,6 +28,7 @@ from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, gumbel
 from ppdac_core.config import ConfigError, RunConfig, TrainConfig, group_key
 from ppdac_core.maths import rng
+from ppdac_core.maths.compiled import compiler_available
 from ppdac_core.maths.rollout import Rollout, RolloutBuffer
 from ppdac_core.records.storage import EvalResult
 
@@ -111,6 +113,41 @@ def keep_freed_memory() -> None:
     libc.mallopt(m_trim_threshold, 2**30)
 
 
+COMPILE_FROM = 1_000_000
+"""Steps from which a run's losses are compiled when PPDAC_COMPILE is auto.
+
+Compiling takes 10-20 s at the start and then saves 1-3 ms an update of 100
+steps (docs/performance.md), so a shorter run would not win back its cost.
+"""
+
+COMPILE_MODES = ("auto", "on", "off")
+
+
+def compile_mode() -> str:
+    """$PPDAC_COMPILE: auto (the default: runs of COMPILE_FROM steps or more, on the CPU), on, or off."""
+    mode = os.environ.get("PPDAC_COMPILE", "") or "auto"
+    if mode not in COMPILE_MODES:
+        raise ConfigError(f"PPDAC_COMPILE={mode!r}; allowed: {', '.join(COMPILE_MODES)}")
+    return mode
+
+
+def compiles(train: TrainConfig, device: torch.device) -> bool:
+    """Whether a group of runs of `train` computes its losses through torch.compile here (ppdac_core/maths/compiled.py).
+
+    Only where it is worth it and can work: on the CPU, where inductor finds a
+    C++ compiler. On another device `on` leaves the choice of compiler to torch.
+    """
+    mode = compile_mode()
+    if mode == "off":
+        return False
+    on_cpu = device.type == "cpu"
+    if mode == "on":
+        if on_cpu and not compiler_available():
+            raise ConfigError("PPDAC_COMPILE=on: torch.compile finds no C++ compiler here (g++, or $CXX); allowed: auto, off")
+        return True
+    return on_cpu and train.steps >= COMPILE_FROM and compiler_available()
+
+
 def build_algorithm(
     configs: Sequence[RunConfig],
     obs_dim: int,
@@ -124,7 +161,7 @@ def build_algorithm(
     One intra-op thread by default: a single run's matrices are tiny and more
     threads only add overhead; a large stacked group may gain from more.
     Networks are initialised on the CPU (the same weights on every device),
-    then the learner moves to `device`.
+    then the learner moves to `device`, and its losses are compiled where `compiles` says.
     """
     torch.set_num_threads(threads)
     keep_freed_memory()
@@ -143,6 +180,8 @@ def build_algorithm(
                 for target, *sources in zip(stacked.parameters(), *(p.parameters() for p in parts), strict=True):
                     target.copy_(torch.cat(sources))
     group.to(device)
+    if compiles(configs[0].train, group.device):
+        group.compile()
     return group
 
 

@@ -1,0 +1,48 @@
+"""The losses through torch.compile: a run's update as a few fused loops instead of some 1,800 small calls.
+
+One update of one run is mostly per-call cost on small tensors (docs/performance.md):
+its matrix products take a third of it. torch's inductor fuses the losses'
+elementwise passes and reductions, and the stacked networks' written-out
+backward, into generated C++ loops around the same bmm calls, which halves
+the actor-critic step and cuts the estimators' by a third. The numbers equal
+the plain torch path to float rounding (tests/test_compiled.py), and a run
+gives the same numbers stacked or alone, compiled as uncompiled.
+
+Compiling costs 10-20 s per loss at a run's start (less when inductor's cache
+under the temporary folder already holds it), so `ppdac_core.running.trainer`
+compiles only runs long enough to gain from it, or as `PPDAC_COMPILE` says.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from collections.abc import Callable
+from typing import TypeVar
+
+import torch
+
+F = TypeVar("F", bound=Callable[..., object])
+
+
+@functools.cache
+def compiler_available() -> bool:
+    """Whether inductor finds the C++ compiler it generates the loops for (g++, or $CXX)."""
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    try:
+        get_cpp_compiler()
+    except Exception:  # inductor raises its own error types, which vary between torch versions
+        return False
+    return True
+
+
+def compiled(fn: F) -> F:
+    """`fn` through torch.compile, for fixed shapes (every update's are the same).
+
+    Should inductor fail on a frame, torch runs that frame uncompiled rather
+    than end the run: the plain path gives the same numbers, only slower.
+    """
+    torch._dynamo.config.suppress_errors = True
+    warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
+    return torch.compile(fn, dynamic=False)  # type: ignore[return-value]
