@@ -30,7 +30,8 @@ import argparse
 import json
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -40,6 +41,7 @@ from torch.profiler import ProfilerActivity, profile
 from envs import make_vec_env
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
+from ppdac_core.maths.rollout import Rollout
 from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.config import load_experiments
 from ppdac_core.running.trainer import Trainer
@@ -140,19 +142,8 @@ class Floor:
         return self.env_steps / ms * 1e3
 
 
-def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floor, dict[int, float]]:
-    """The loop and its floor for `runs` stacked coin2 runs of `algo_name`; also the products' best ms by chunking."""
-    torch.set_num_threads(1)
-    experiments = load_experiments()
-    configs = [experiments.resolve(algo_name, "coin2", {"seed": s, "steps": 10**8}) for s in range(runs)]
-    trainer = Trainer(configs)
-    algo = trainer.algo
-    for _ in range(max(30, configs[0].train.warmup_steps // configs[0].train.batch_steps)):
-        trainer.collect()
-        rollout = trainer.rollout()
-        algo.observe(rollout)
-        algo.update(rollout)
-
+def count_products(algo: ActorCritic, rollout: Rollout) -> tuple[float, torch.Tensor, dict, list[int]]:
+    """The update's FLOPs, the dominant chain's input, its products' calls for each member chunking, the chunkings."""
     if isinstance(algo, PPDAC):
         round_ = algo.query()
         assert round_ is not None
@@ -167,6 +158,40 @@ def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floo
         x = rollout.obs.flatten(0, 1).transpose(0, 1).contiguous()
         chains = {algo.members: [product_calls(chain_weights(net), x, algo.members) for net in (algo.actor, algo.critic)]}
         chunk_sizes = [algo.members]
+    return update_flops, x, chains, chunk_sizes
+
+
+@contextmanager
+def plain_losses(algo: ActorCritic) -> Iterator[None]:
+    """The learner's losses uncompiled for a while: inductor turns some small products into loops that
+    torch.profiler does not count, and the floor counts every FLOP of the update."""
+    fast = algo.compute_loss, getattr(algo, "compute_estimator_losses", None)
+    algo.compute_loss = algo.loss
+    if isinstance(algo, PPDAC):
+        algo.compute_estimator_losses = algo.estimator_losses
+    try:
+        yield
+    finally:
+        algo.compute_loss = fast[0]
+        if isinstance(algo, PPDAC):
+            algo.compute_estimator_losses = fast[1]
+
+
+def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floor, dict[int, float]]:
+    """The loop and its floor for `runs` stacked coin2 runs of `algo_name`; also the products' best ms by chunking."""
+    torch.set_num_threads(1)
+    experiments = load_experiments()
+    configs = [experiments.resolve(algo_name, "coin2", {"seed": s, "steps": 10**8}) for s in range(runs)]
+    trainer = Trainer(configs)
+    algo = trainer.algo
+    for _ in range(max(30, configs[0].train.warmup_steps // configs[0].train.batch_steps)):
+        trainer.collect()
+        rollout = trainer.rollout()
+        algo.observe(rollout)
+        algo.update(rollout)
+
+    with plain_losses(algo):
+        update_flops, x, chains, chunk_sizes = count_products(algo, rollout)
     products = {size: (lambda calls=calls: [run() for run, _ in calls]) for size, calls in chains.items()}
     products_flops = sum(flops for _, flops in chains[chunk_sizes[0]])
     a, b = torch.randn(6, 640, 64), torch.randn(6, 64, 64)

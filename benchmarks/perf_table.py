@@ -11,13 +11,16 @@ speed, and each training speed's target with whether it is met. Then, in the
 same window, the floor table: for one PPDAC, IAC and SEAC coin2 run, and for
 15 stacked PPDAC runs over two processes, `benchmarks/floor.py`'s float32
 floor (two processes at once, 8 and 7 runs, for the last), the training speed
-`ppdac bench` measures, and their ratio against the least ratio asked for.
+`ppdac bench` measures on the plain path (PPDAC_COMPILE=off) and compiled, as a
+run of the paper's budget trains, and the compiled one's ratio to the floor
+against the least ratio asked for.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from dataclasses import asdict
@@ -91,15 +94,31 @@ def floor_steps_per_second(algo: str, runs: int, processes: int) -> float:
 
 
 def floor_table(repeats: int, steps: int) -> None:
-    print("| algo | coin2 runs | processes | floor env steps/s | measured env steps/s | measured / floor | asked |")
-    print("|---|---|---|---|---|---|---|")
+    print("| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
+          "| measured / floor | asked |")
+    print("|---|---|---|---|---|---|---|---|")
     for algo, runs, processes, least in FLOOR_CASES:
         floor = floor_steps_per_second(algo, runs, processes)
-        measured = bench(algo, "coin2", runs, steps if runs == 1 else max(steps // 4, 5000), repeats,
-                         processes=processes).steps_per_second
+        plain, measured = (bench_with(mode, algo, runs, steps if runs == 1 else max(steps // 4, 5000), repeats, processes)
+                           for mode in ("off", "auto"))
         ratio = measured / floor
-        print(f"| {algo} | {runs} | {processes} | {floor:,.0f} | {measured:,.0f} | {ratio:.0%} | "
+        print(f"| {algo} | {runs} | {processes} | {floor:,.0f} | {plain:,.0f} | {measured:,.0f} | {ratio:.0%} | "
               f"{least:.0%} {'✓' if ratio >= least else '✗'} |", flush=True)
+
+
+def bench_with(mode: str, algo: str, runs: int, steps: int, repeats: int, processes: int) -> float:
+    """`ppdac bench`'s training env steps/s on coin2 with PPDAC_COMPILE=`mode`; `auto` must compile."""
+    before = os.environ.get("PPDAC_COMPILE")
+    os.environ["PPDAC_COMPILE"] = mode
+    try:
+        result = bench(algo, "coin2", runs, steps, repeats, processes=processes)
+    finally:
+        os.environ.pop("PPDAC_COMPILE")
+        if before is not None:
+            os.environ["PPDAC_COMPILE"] = before
+    if result.compiled != (mode != "off"):
+        raise SystemExit(f"PPDAC_COMPILE={mode} {'did not compile' if mode != 'off' else 'compiled'}: no C++ compiler?")
+    return result.steps_per_second
 
 
 def main() -> None:

@@ -50,9 +50,9 @@ def test_layout_round_trip() -> None:
     assert members.shape == (4, 6, 5)
     np.testing.assert_array_equal(members[1, 2 * 2 + 1], x[2 * 4 + 1, 1])  # copy 1, run 2, agent 1
     np.testing.assert_array_equal(layout.to_env(members), x)
-    flags = np.zeros(12, bool)
-    flags[4 + 3] = True  # run 1, copy 3
-    assert np.argwhere(layout.flags(flags)).tolist() == [[3, 2], [3, 3]]
+    flags = np.zeros((2, 12), bool)
+    flags[1, 4 + 3] = True  # step 1: run 1, copy 3
+    assert np.argwhere(layout.flags(flags)).tolist() == [[1, 3, 2], [1, 3, 3]]
 
 
 def test_a_rollouts_noise_drawn_at_once_is_each_steps_own() -> None:

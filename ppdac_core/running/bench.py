@@ -15,12 +15,15 @@ training. The bare environment is measured with random actions in this process.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -109,10 +112,11 @@ def bare_env_speed(env_name: str, copies: int, steps: int, config: Path | None =
 
 def child(
     algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1, device: str = "cpu",
-    config: Path | None = None, settings: str = PAPER,
+    config: Path | None = None, settings: str = PAPER, ready: Callable[[], None] = lambda: None,
 ) -> TrainSample:
     """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml)
-    and the named `settings` set them; measure it."""
+    and the named `settings` set them; measure it. `ready()` is called when start-up is over, just before
+    the timed training."""
     from ppdac_core.config import load_experiments
     from ppdac_core.running.trainer import Trainer, compiles, eval_seed, play_episodes
 
@@ -128,6 +132,7 @@ def child(
     train = configs[0].train
     first = warm_up(trainer) if compiled else 0
     first_step = time.time() - launched
+    ready()
     cpu0, wall0 = _cpu(), time.perf_counter()
     updates = 0
     while trainer.steps - first < steps:
@@ -202,20 +207,29 @@ def bench(
     samples = []
     for _ in range(repeats):
         launched = time.time()
-        shares = [runs // processes + (p < runs % processes) for p in range(processes)]
+        shares = [share for p in range(processes) if (share := runs // processes + (p < runs % processes)) > 0]
+        errors = [tempfile.TemporaryFile("w+") for _ in shares]
         children = [
             subprocess.Popen(
                 [sys.executable, "-m", "ppdac_core.running.bench", algo, env, str(share), str(steps), repr(launched), str(threads),
                  device, str(config.resolve()) if config is not None else "", settings],
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
             )
-            for share in shares if share > 0
+            for share, err in zip(shares, errors, strict=True)
         ]
-        parts = []
+        for child_process in children:  # every child's start-up ends before any is timed
+            child_process.stdout.readline()  # type: ignore[union-attr]
         for child_process in children:
-            out, err = child_process.communicate()
+            with contextlib.suppress(BrokenPipeError):  # a child that failed before it was ready
+                child_process.stdin.write("go\n")  # type: ignore[union-attr]
+                child_process.stdin.flush()  # type: ignore[union-attr]
+        parts = []
+        for child_process, err in zip(children, errors, strict=True):
+            out, _ = child_process.communicate()
+            with err:
+                err.seek(0)
+                last = (err.read().strip().splitlines() or ["no output"])[-1]
             if child_process.returncode != 0:
-                last = (err.strip().splitlines() or ["no output"])[-1]
                 raise RuntimeError(f"benchmark process failed: {last}")
             parts.append(TrainSample(**json.loads(out.strip().splitlines()[-1])))
         samples.append(
@@ -250,8 +264,15 @@ def bench(
     )
 
 
+def wait_for_the_others() -> None:
+    """Say this process is ready and wait for the parent's word, given once every process is: then all the
+    processes' timed windows overlap, as a sweep's workers' do, however long each one's start-up took."""
+    print("ready", flush=True)
+    sys.stdin.readline()
+
+
 if __name__ == "__main__":
     algo_, env_, runs_, steps_, launched_, threads_, device_, config_, settings_ = sys.argv[1:10]
     sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_), device_,
-                   Path(config_) if config_ else None, settings_)
+                   Path(config_) if config_ else None, settings_, wait_for_the_others)
     print(json.dumps(asdict(sample)))

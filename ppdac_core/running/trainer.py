@@ -73,8 +73,9 @@ class RunLayout:
         return grouped.reshape(self.runs * self.copies, self.agents, *rest)
 
     def flags(self, x: np.ndarray) -> np.ndarray:
-        """Per-copy flags (R*B,) as per-member flags (B, R*N)."""
-        return np.repeat(x.reshape(self.runs, self.copies).T, self.agents, axis=1)
+        """Per-copy flags of every step (T, R*B) as per-member flags (T, B, R*N)."""
+        per_run = x.reshape(len(x), self.runs, self.copies).swapaxes(1, 2)
+        return np.repeat(per_run, self.agents, axis=2)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -236,22 +237,22 @@ class Trainer:
         """Fill the rollout buffer with n_steps steps of every copy of every run."""
         buf, layout, copies = self.buffer, self.layout, self.layout.copies
         steps = self.configs[0].train.n_steps
-        noise = action_noise(self.noise_keys, self.steps // copies, steps, (layout.agents, self.env.num_actions))
+        first = self.steps // copies
+        noise = action_noise(self.noise_keys, first, steps, (layout.agents, self.env.num_actions))
+        ended = np.empty((2, steps, self.env.num_envs), bool)  # terminated, truncated per copy: made per member below
         for t in range(steps):
-            step_index = self.steps // copies + t
             actions = act(self.algo, layout, self.obs, noise[t])
             buf.obs[t] = layout.to_members(self.obs)
-            obs, rewards, terminated, truncated, infos = self.env.step(actions)
+            obs, rewards, ended[0, t], ended[1, t], infos = self.env.step(actions)
             buf.actions[t] = layout.to_members(actions)
             buf.rewards[t] = layout.to_members(rewards)
-            buf.terminated[t] = layout.flags(terminated)
-            buf.truncated[t] = layout.flags(truncated)
             final = obs
             if "final_obs" in infos:
                 final = np.where(infos["_final_obs"][:, None, None], infos["final_obs"], obs)
             buf.next_obs[t] = layout.to_members(final)
-            buf.ids[t] = np.arange(copies) + step_index * copies
             self.obs = obs
+        buf.terminated[:], buf.truncated[:] = layout.flags(ended[0]), layout.flags(ended[1])
+        buf.ids[:] = np.arange(first * copies, (first + steps) * copies).reshape(steps, copies)
         self.steps += self.configs[0].train.batch_steps
 
     def evaluate(self, alive: Callable[[], None] | None = None) -> list[EvalResult]:
