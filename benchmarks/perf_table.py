@@ -2,7 +2,7 @@
 floor each key case is held to.
 
     python benchmarks/perf_table.py [--repeats 3] [--steps 20000]
-    python benchmarks/perf_table.py --floors-only
+    python benchmarks/perf_table.py --floors-only [--readme]
 
 Prints a markdown table (and writes results/bench.json) with training env
 steps/s, evaluation env steps/s (every run's 100 episodes at once), CPU s per
@@ -19,8 +19,10 @@ against the least ratio asked for.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
+import platform
 import subprocess
 import sys
 from dataclasses import asdict
@@ -93,17 +95,42 @@ def floor_steps_per_second(algo: str, runs: int, processes: int) -> float:
     return total
 
 
-def floor_table(repeats: int, steps: int) -> None:
-    print("| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
-          "| measured / floor | asked |")
-    print("|---|---|---|---|---|---|---|---|")
+def floor_table(repeats: int, steps: int) -> list[str]:
+    """The floor table's markdown lines, each printed as soon as it is measured."""
+    lines = ["| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
+             "| measured / floor | asked |", "|---|---|---|---|---|---|---|---|"]
+    print(*lines, sep="\n")
     for algo, runs, processes, least in FLOOR_CASES:
         floor = floor_steps_per_second(algo, runs, processes)
         plain, measured = (bench_with(mode, algo, runs, steps if runs == 1 else max(steps // 4, 5000), repeats, processes)
                            for mode in ("off", "auto"))
         ratio = measured / floor
-        print(f"| {algo} | {runs} | {processes} | {floor:,.0f} | {plain:,.0f} | {measured:,.0f} | {ratio:.0%} | "
-              f"{least:.0%} {'✓' if ratio >= least else '✗'} |", flush=True)
+        lines.append(f"| {algo} | {runs} | {processes} | {floor:,.0f} | {plain:,.0f} | {measured:,.0f} | {ratio:.0%} | "
+                     f"{least:.0%} {'✓' if ratio >= least else '✗'} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
+README_MARKS = ("<!-- floor table: benchmarks/perf_table.py --floors-only --readme -->", "<!-- end of floor table -->")
+
+
+def cpu_name() -> str:
+    """The processor's model name as Linux reports it, else its architecture."""
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.machine()
+
+
+def write_readme(lines: list[str], readme: Path = Path("README.md")) -> None:
+    """Put the floor table, dated, between README's two marks."""
+    text = readme.read_text()
+    start, end = (text.index(mark) for mark in README_MARKS)
+    when = f"Measured {datetime.date.today():%d %b %Y} on {cpu_name()}, {os.cpu_count()} cores:"
+    block = "\n".join([README_MARKS[0], when, "", *lines, ""])
+    readme.write_text(text[:start] + block + text[end:])
 
 
 def bench_with(mode: str, algo: str, runs: int, steps: int, repeats: int, processes: int) -> float:
@@ -126,9 +153,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--floors-only", action="store_true", help="only the floor table")
+    parser.add_argument("--readme", action="store_true", help="also write the floor table into README.md")
     args = parser.parse_args()
     if args.floors_only:
-        floor_table(args.repeats, args.steps)
+        lines = floor_table(args.repeats, args.steps)
+        if args.readme:
+            write_readme(lines)
         return
     rows = []
     print(
@@ -154,7 +184,9 @@ def main() -> None:
     Path("results").mkdir(exist_ok=True)
     Path("results/bench.json").write_text(json.dumps(rows, indent=2))
     print()
-    floor_table(args.repeats, args.steps)
+    lines = floor_table(args.repeats, args.steps)
+    if args.readme:
+        write_readme(lines)
 
 
 if __name__ == "__main__":

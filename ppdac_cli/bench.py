@@ -62,9 +62,10 @@ def bench(
     table.add_row("CPU s per 1,000 steps", f"{result.cpu_s_per_1000:.3f}")
     table.add_row("evaluation env steps/s (all runs' episodes at once)", f"{result.eval_steps_per_second:,.0f}")
     table.add_row("learning updates per process", f"{result.updates:,}")
-    table.add_row("losses through torch.compile", "yes" if result.compiled else "no (PPDAC_COMPILE, docs/performance.md)")
+    table.add_row("losses through torch.compile", "yes" if result.compiled else "no (PPDAC_COMPILE, docs/usage.md)")
+    table.add_row("warm-up before the timed steps (s), compiling included", f"{result.warm_up_s:.2f}")
     table.add_row("peak memory (MB)", f"{result.peak_rss_mb:,.0f}")
-    table.add_row("start-up (s): to the first step, or when compiled the first update", f"{result.first_step_s:.2f}")
+    table.add_row("time to first step (s)", f"{result.first_step_s:.2f}")
     table.add_row("bare env steps/s (training copies)", f"{result.bare_env_steps_per_second:,.0f}")
     many = result.bare_env_1024_steps_per_second
     table.add_row("bare env steps/s (1,024 copies)", "— (copies stepped in a loop)" if many is None else f"{many:,.0f}")

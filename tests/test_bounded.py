@@ -96,7 +96,7 @@ def test_malformed_urls_are_one_line(url: str, expected: str) -> None:
 def test_bench_measures_an_environment_that_only_its_config_file_has(tmp_path: Path) -> None:
     """The measuring processes reloaded the default experiments.toml: an environment of --config was unknown to
     them, a traceback, and its network and env sizes were the default's. Under the default settings (Table 1's)
-    SEAC updates every 100 steps from step 1,000: 6 updates in 1,500 steps."""
+    SEAC updates every 100 steps: 15 updates in the 1,500 timed steps after the warm-up."""
     text = (REPO / "experiments.toml").read_text()
     start = text.index("[envs.coin2]")
     block = text[start:text.index("\n[", start + 1)].replace("[envs.coin2]", "[envs.mine]")
@@ -106,7 +106,7 @@ def test_bench_measures_an_environment_that_only_its_config_file_has(tmp_path: P
                     "--repeats", "1", "--json")
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert (report["env"], report["settings"], report["updates"]) == ("mine", "paper", 6)
+    assert (report["env"], report["settings"], report["updates"]) == ("mine", "paper", 15)
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here")

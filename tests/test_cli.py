@@ -100,17 +100,18 @@ def test_commands_that_only_read_start_without_torch(db_url: str, tmp_path: Path
 @pytest.mark.slow
 def test_bench_measures_under_the_named_settings() -> None:
     """One fresh process trains and evaluates, and every figure the table shows is a measured, positive number.
-    The authors' SEAC updates every 20 steps from step 21, Table 1's every 100 from step 1,000 (6 updates in 1,500
-    steps, which tests/test_bounded.py's bench under the default settings counts): the count of updates shows
-    that the measuring process trained under the settings asked for."""
+    The timed steps come after the warm-up, where every rollout updates: the authors' SEAC updates every 20 steps,
+    75 times in 1,500, Table 1's every 100, 15 times (tests/test_bounded.py's bench under the default settings
+    counts those): the count of updates shows that the measuring process trained under the settings asked for."""
     args = ["bench", "--algo", "seac", "--steps", "1500", "--repeats", "1", "--settings", "authors", "--json"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     assert report["settings"] == "authors"
     assert report["steps"] == 1500 and len(report["samples"]) == 1
-    for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "bare_env_steps_per_second"):
+    for key in ("steps_per_second", "eval_steps_per_second", "peak_rss_mb", "first_step_s", "warm_up_s",
+                "bare_env_steps_per_second"):
         assert report[key] > 0, key
-    assert report["updates"] == 74
+    assert report["updates"] == 75 and not report["compiled"]  # the suite trains plainly (tests/conftest.py)
     refused = runner.invoke(app, ["bench", "--settings", "nope", "--steps", "1500"])
     assert refused.exit_code == 2 and "unknown settings 'nope'; allowed: paper, authors" in refused.output

@@ -1,6 +1,7 @@
 """Sweeps: planning and stacking, resuming, parallel writers into one SQLite file."""
 
 import sqlite3
+from pathlib import Path
 
 import pytest
 
@@ -9,7 +10,7 @@ from ppdac_cli.sweep import sweep_spec
 from ppdac_core.config import Experiments, RunConfig, SweepConfig
 from ppdac_core.records.storage import Database
 from ppdac_core.running.reproduce import FIGURES, figure_runs, hours_left
-from ppdac_core.running.sweep import Plan, job_cost, pack, plan_runs, plan_sweep, run_cost, run_local
+from ppdac_core.running.sweep import Plan, job_cost, pack, plan_runs, plan_sweep, run_cost, run_local, task_environment
 from ppdac_core.running.group import Interrupted, train_group
 from tests.conftest import runner
 
@@ -135,3 +136,20 @@ def test_a_sweep_moved_to_another_env_takes_that_envs_budget_and_evaluation_inte
     assert (asked.steps, asked.eval_every) == (50_000, 500)
     same = sweep_spec(experiments, "zeta", None, None, None, "coin2", None, None)
     assert (same.steps, same.eval_every) == (10_000_000, 1000)
+
+
+def test_ray_tasks_get_the_drivers_settings(monkeypatch: pytest.MonkeyPatch, db_url: str) -> None:
+    """A cluster's workers do not inherit the driver's environment: its PPDAC_ settings travel in the runtime_env,
+    and for a server database so does the folder of its checkpoints."""
+    db = Database(db_url)
+    for name in ("PPDAC_COMPILE", "PPDAC_CHECKPOINT_EVERY_S", "PPDAC_DB_TIMEOUT", "PPDAC_FILES"):
+        monkeypatch.delenv(name, raising=False)
+    assert task_environment(db_url, db) is None
+    monkeypatch.setenv("PPDAC_COMPILE", "on")
+    monkeypatch.setenv("PPDAC_DB_TIMEOUT", "30")
+    assert task_environment(db_url, db) == {"env_vars": {"PPDAC_COMPILE": "on", "PPDAC_DB_TIMEOUT": "30"}}
+    server = Database.__new__(Database)  # never connected: only its URL says where its checkpoints go
+    server.url = "postgresql://host/db"
+    monkeypatch.setenv("PPDAC_COMPILE", "off")
+    env_vars = task_environment(server.url, server)["env_vars"]  # type: ignore[index]
+    assert env_vars == {"PPDAC_COMPILE": "off", "PPDAC_DB_TIMEOUT": "30", "PPDAC_FILES": str(Path("results").resolve())}

@@ -2,15 +2,16 @@
 
 Each repeat trains in a fresh child process (`python -m ppdac_core.running.bench`),
 so start-up is measured as a user sees it: from launching the process to its
-first environment step (when compiled, to the end of its first update of every
-network). Training speed is counted from the first step to the last,
-with evaluation switched off, in the paper's configuration (4 copies, 25-step
-rollouts, the same update schedule). A child computes its losses through
-torch.compile when a run of the configured budget would (`PPDAC_COMPILE`,
-ppdac_core/maths/compiled.py); it then counts from the end of a first update
-of every network, which compiles them, and that time is start-up's. The evaluation path (every run's 100
-episodes played at once, as at each evaluation) is timed on its own after
-training. The bare environment is measured with random actions in this process.
+first environment step. Training speed is counted from the end of a warm-up
+(past the configured warm-up steps, then one update of every network, which
+compiles the losses where they are compiled) to the last step, with evaluation
+switched off, in the paper's configuration (4 copies, 25-step rollouts, the
+same update schedule); several processes start their timed training together.
+A child computes its losses through torch.compile when a run of the
+configured budget would (`PPDAC_COMPILE`, ppdac_core/maths/compiled.py). The
+evaluation path (every run's 100 episodes played at once, as at each
+evaluation) is timed on its own after training. The bare environment is
+measured with random actions in this process.
 """
 
 from __future__ import annotations
@@ -41,8 +42,7 @@ class TrainSample:
     """One child process's measurements."""
 
     first_step_s: float
-    """Seconds from launching the process to its first environment step, or when compiled, to the end of its first
-    update of every network."""
+    """Seconds from launching the process to its first environment step."""
     steps_per_second: float
     """Environment steps per second of all runs together, first step to last."""
     cpu_s_per_1000: float
@@ -51,6 +51,8 @@ class TrainSample:
     """Peak resident memory of the process."""
     eval_steps_per_second: float
     """Episode steps per second played by evaluations of all runs together (3 evaluations, after training)."""
+    warm_up_s: float = 0.0
+    """Seconds of the warm-up before the timed training (`warm_up`), compiling included."""
     updates: int = 0
     """Learning updates made: the named settings can change how many steps each takes."""
     compiled: bool = False
@@ -77,6 +79,8 @@ class BenchResult:
     cpu_s_per_1000: float
     peak_rss_mb: float
     eval_steps_per_second: float
+    warm_up_s: float
+    """The training steps before the timed ones: to `warmup_steps`, then one update of every network."""
     updates: int
     """Learning updates each process made (the same in every repeat)."""
     compiled: bool
@@ -118,7 +122,7 @@ def child(
     and the named `settings` set them; measure it. `ready()` is called when start-up is over, just before
     the timed training."""
     from ppdac_core.config import load_experiments
-    from ppdac_core.running.trainer import Trainer, compiles, eval_seed, play_episodes
+    from ppdac_core.running.trainer import Trainer, act, action_noise, compiles, eval_seed, play_episodes
 
     experiments = load_experiments(config)
     configs = [
@@ -129,9 +133,12 @@ def child(
     compiled = compiles(experiments.resolve(algo, env, {}, settings).train, trainer.algo.device)
     if compiled:
         trainer.algo.compile()
-    train = configs[0].train
-    first = warm_up(trainer) if compiled else 0
+    noise = action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0]
+    trainer.env.step(act(trainer.algo, trainer.layout, trainer.obs, noise))
     first_step = time.time() - launched
+    warm_up_start = time.perf_counter()
+    first = warm_up(trainer)
+    warm_up_s = time.perf_counter() - warm_up_start
     ready()
     cpu0, wall0 = _cpu(), time.perf_counter()
     updates = 0
@@ -139,9 +146,8 @@ def child(
         trainer.collect()
         rollout = trainer.rollout()
         trainer.algo.observe(rollout)
-        if trainer.steps >= train.warmup_steps:
-            trainer.algo.update(rollout)
-            updates += 1
+        trainer.algo.update(rollout)
+        updates += 1
     wall, cpu = time.perf_counter() - wall0, _cpu() - cpu0
     total = runs * (trainer.steps - first)
     played = 0
@@ -158,6 +164,7 @@ def child(
     return TrainSample(
         eval_steps_per_second=played / eval_wall,
         first_step_s=first_step,
+        warm_up_s=warm_up_s,
         steps_per_second=total / wall,
         cpu_s_per_1000=1000 * cpu / total,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -167,17 +174,22 @@ def child(
 
 
 def warm_up(trainer: Trainer) -> int:
-    """Update until every network has been updated once (PPDAC's estimators wait for pairs to rank); the steps taken.
+    """Train past the warm-up steps until every network has been updated once (PPDAC's estimators wait for
+    pairs to rank); the steps taken.
 
-    The first update of a network builds its compiled loss, if any, and fills
-    the allocator's caches: time that belongs to start-up, not to training speed.
+    The timed training after it is the steady state: every rollout updates, no
+    first update builds a compiled loss, and the allocator's caches are full.
     """
+    from ppdac_core.algos.ppdac import PPDAC
+
+    warmup_steps = trainer.configs[0].train.warmup_steps
     metrics: dict = {}
-    while not metrics or (trainer.algo.name == "ppdac" and "estimator_loss" not in metrics):
+    while not metrics or (isinstance(trainer.algo, PPDAC) and "estimator_loss" not in metrics):
         trainer.collect()
         rollout = trainer.rollout()
         trainer.algo.observe(rollout)
-        metrics = trainer.algo.update(rollout)
+        if trainer.steps >= warmup_steps:
+            metrics = trainer.algo.update(rollout)
     return trainer.steps
 
 
@@ -239,6 +251,7 @@ def bench(
                 cpu_s_per_1000=statistics.mean(p.cpu_s_per_1000 for p in parts),
                 peak_rss_mb=max(p.peak_rss_mb for p in parts),
                 eval_steps_per_second=sum(p.eval_steps_per_second for p in parts),
+                warm_up_s=max(p.warm_up_s for p in parts),
                 updates=max(p.updates for p in parts),
                 compiled=all(p.compiled for p in parts),
             )
@@ -257,7 +270,7 @@ def bench(
         settings=settings, updates=samples[0].updates, compiled=samples[0].compiled,
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
-        eval_steps_per_second=median("eval_steps_per_second"),
+        eval_steps_per_second=median("eval_steps_per_second"), warm_up_s=median("warm_up_s"),
         bare_env_steps_per_second=bare_env_speed(env, copies, max(100, round(5000 * share)), config),
         bare_env_1024_steps_per_second=None if looped else bare_env_speed(env, 1024, max(20, round(200 * share)), config),
         samples=[asdict(s) for s in samples],

@@ -409,6 +409,19 @@ def check_cluster_address(address: str) -> None:
                           f"{CLUSTER_ADDRESS}") from None
 
 
+TASK_SETTINGS = ("PPDAC_COMPILE", "PPDAC_CHECKPOINT_EVERY_S", "PPDAC_DB_TIMEOUT")
+"""The driver's environment settings its Ray tasks get too: a cluster's workers do not inherit its environment."""
+
+
+def task_environment(db_url: str, db: Database) -> dict | None:
+    """Ray's runtime_env for the tasks: the settings of TASK_SETTINGS the driver has, and for a server database
+    where checkpoints go (a SQLite file's folder says it already); None when there is nothing to pass."""
+    env_vars = {name: os.environ[name] for name in TASK_SETTINGS if os.environ.get(name)}
+    if not sqlite_file(db_url):
+        env_vars[FILES_ENV] = str(db.checkpoint_dir.parent.resolve())
+    return {"env_vars": env_vars} if env_vars else None
+
+
 def run_ray(
     plan: Plan,
     db_url: str,
@@ -441,10 +454,10 @@ def run_ray(
     db = Database(db_url)
     # address "local" starts an instance of our own: None would join any cluster `ray start` left on this machine
     local = {"address": "local", "num_cpus": workers, "include_dashboard": False} if address is None else {"address": address}
-    files = None if sqlite_file(db_url) else {"env_vars": {FILES_ENV: str(db.checkpoint_dir.parent.resolve())}}
     # Ray's own INFO and WARNING lines say nothing a user can act on here ("SIGTERM handler is not set": this
     # driver handles the stop signals itself); its errors still print, and ppdac reports every outcome.
-    ray.init(ignore_reinit_error=True, log_to_driver=False, runtime_env=files, logging_level=logging.ERROR, **local)
+    ray.init(ignore_reinit_error=True, log_to_driver=False, runtime_env=task_environment(db_url, db),
+             logging_level=logging.ERROR, **local)
     try:
         remote = ray.remote(num_cpus=1, num_gpus=1 if device.startswith("cuda") else 0, max_retries=0)(run_job)
         pending: dict[object, tuple[Job, str, int]] = {}
