@@ -12,6 +12,7 @@ from ppdac_cli.common import (
     DeviceOption,
     SettingsOption,
     check_count,
+    check_compile,
     check_device,
     console,
     fail,
@@ -46,6 +47,7 @@ def bench(
             raise ConfigError(f"--processes {processes} for --runs {runs}; allowed: at most one process per run")
         check_memory([load_experiments(config).resolve(algo, env, {"steps": steps}, settings)] * runs, processes)
         check_device(device)
+        check_compile()
     try:
         result = run_bench(algo, env, runs, steps, repeats, threads, processes, device,
                            config or default_experiments_path(), settings)

@@ -80,6 +80,17 @@ def check_device(name: str) -> None:
     resolve_device(name)
 
 
+def check_compile() -> None:
+    """Fail now on a PPDAC_COMPILE that no run could train under, before any database is made
+    (`on` asks torch whether inductor finds a C++ compiler)."""
+    from ppdac_core.config.compiling import compile_mode
+
+    if compile_mode() == "on":
+        from ppdac_core.running.trainer import checked_compile_mode
+
+        checked_compile_mode()
+
+
 def check_count(option: str, value: int, most: int, least: int = 1) -> None:
     """A count given on the command line (seeds, workers, threads): an integer from `least` (1) to `most`."""
     if not least <= value <= most:

@@ -16,6 +16,7 @@ from ppdac_cli.common import (
     TensorBoardOption,
     check_can_record,
     check_count,
+    check_compile,
     check_device,
     console,
     fail,
@@ -87,6 +88,7 @@ def reproduce(
         else:
             budget = "custom"
         check_device(device)
+        check_compile()
         check_backend(backend, address)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_memory(figure_configs(experiments, fig, steps, seeds, settings), workers)

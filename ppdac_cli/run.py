@@ -18,6 +18,7 @@ from ppdac_cli.common import (
     SettingsOption,
     TensorBoardOption,
     check_can_record,
+    check_compile,
     check_device,
     console,
     err_console,
@@ -70,6 +71,7 @@ def run(
         run_config = experiments.resolve(algo, env, overrides, settings)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         check_device(device)
+        check_compile()
         check_memory([run_config])
         database = Database(db)
     check_can_record(database)
@@ -91,6 +93,7 @@ def resume(
     with user_errors():
         logs = tensorboard_dir(tensorboard, "")
         check_device(device)
+        check_compile()
         database = Database(db, create=False)
         run = database.run(run_id)
         if run.status == "finished":

@@ -23,6 +23,7 @@ from ppdac_cli.common import (
     TensorBoardOption,
     check_can_record,
     check_count,
+    check_compile,
     check_device,
     console,
     fail,
@@ -103,6 +104,7 @@ def sweep(
         if spec.env not in experiments.envs:
             raise ConfigError(f"unknown environment {spec.env!r}; allowed: {', '.join(experiments.envs)}")
         check_device(device)
+        check_compile()
         check_backend(backend, address)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         wanted = grid_configs(experiments, spec) if isinstance(spec, GridConfig) else sweep_configs(experiments, spec)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 from torch._dynamo.utils import counters
@@ -10,6 +12,7 @@ from ppdac_core.algos.base import ActorCritic
 from ppdac_core.config import ConfigError, Experiments, TrainConfig
 from ppdac_core.maths.compiled import compiler_available
 from ppdac_core.running.trainer import COMPILE_FROM, Trainer, compiles
+from tests.conftest import invoke, refused
 
 needs_compiler = pytest.mark.skipif(not compiler_available(), reason="torch.compile finds no C++ compiler here")
 
@@ -87,3 +90,24 @@ def test_an_unknown_mode_is_refused_by_name(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setenv("PPDAC_COMPILE", "yes")
     with pytest.raises(ConfigError, match="PPDAC_COMPILE='yes'; allowed: auto, on, off"):
         compiles(TrainConfig(), torch.device("cpu"))
+
+
+@pytest.mark.parametrize("command", [
+    ["run", "--algo", "iac", "--env", "coin2", "--steps", "200"],
+    ["sweep", "lambda", "--steps", "2000", "--seeds", "1"],
+    ["reproduce", "fig3a", "--steps", "2000", "--seeds", "1"],
+    ["bench", "--steps", "2000", "--repeats", "1"],
+])
+def test_a_bad_compile_setting_is_refused_before_any_database_is_made(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, command: list[str]
+) -> None:
+    monkeypatch.setenv("PPDAC_COMPILE", "yes")
+    db = tmp_path / "results.db"
+    refused(invoke(*command, "--db", f"sqlite:///{db}") if command[0] != "bench" else invoke(*command),
+            "PPDAC_COMPILE='yes'; allowed: auto, on, off")
+    assert not db.exists()
+    monkeypatch.setenv("PPDAC_COMPILE", "on")
+    monkeypatch.setattr("ppdac_core.running.trainer.compiler_available", lambda: False)
+    refused(invoke("run", "--algo", "iac", "--env", "coin2", "--steps", "200", "--db", f"sqlite:///{db}"),
+            "finds no C++ compiler")
+    assert not db.exists()

@@ -10,7 +10,8 @@ gives the same numbers stacked or alone, compiled as uncompiled.
 
 Compiling costs 10-20 s per loss at a run's start (less when inductor's cache
 under the temporary folder already holds it), so `ppdac_core.running.trainer`
-compiles only runs long enough to gain from it, or as `PPDAC_COMPILE` says.
+compiles only runs long enough to gain from it, or as `PPDAC_COMPILE` says
+(`ppdac_core.config.compiling`).
 """
 
 from __future__ import annotations
@@ -20,10 +21,7 @@ import warnings
 from collections.abc import Callable
 from typing import TypeVar
 
-import torch
-
 F = TypeVar("F", bound=Callable[..., object])
-
 
 @functools.cache
 def compiler_available() -> bool:
@@ -43,6 +41,8 @@ def compiled(fn: F) -> F:
     Should inductor fail on a frame, torch runs that frame uncompiled rather
     than end the run: the plain path gives the same numbers, only slower.
     """
+    import torch
+
     torch._dynamo.config.suppress_errors = True
     warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
     return torch.compile(fn, dynamic=False)  # type: ignore[return-value]

@@ -16,7 +16,6 @@ copies x 25 steps = 100 per update). Evaluations happen at every multiple of
 from __future__ import annotations
 
 import ctypes
-import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -28,6 +27,7 @@ from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, gumbel
 from ppdac_core.config import ConfigError, RunConfig, TrainConfig, group_key
 from ppdac_core.maths import rng
+from ppdac_core.config.compiling import compile_mode
 from ppdac_core.maths.compiled import compiler_available
 from ppdac_core.maths.rollout import Rollout, RolloutBuffer
 from ppdac_core.records.storage import EvalResult
@@ -121,32 +121,25 @@ Compiling takes 10-20 s at the start and then saves 1-3 ms an update of 100
 steps (docs/performance.md), so a shorter run would not win back its cost.
 """
 
-COMPILE_MODES = ("auto", "on", "off")
 
-
-def compile_mode() -> str:
-    """$PPDAC_COMPILE: auto (the default: runs of COMPILE_FROM steps or more, on the CPU), on, or off."""
-    mode = os.environ.get("PPDAC_COMPILE", "") or "auto"
-    if mode not in COMPILE_MODES:
-        raise ConfigError(f"PPDAC_COMPILE={mode!r}; allowed: {', '.join(COMPILE_MODES)}")
+def checked_compile_mode() -> str:
+    """$PPDAC_COMPILE, refusing `on` where inductor finds no C++ compiler: the run would silently train plainly."""
+    mode = compile_mode()
+    if mode == "on" and not compiler_available():
+        raise ConfigError("PPDAC_COMPILE=on: torch.compile finds no C++ compiler here (g++, or $CXX); allowed: auto, off")
     return mode
 
 
 def compiles(train: TrainConfig, device: torch.device) -> bool:
     """Whether a group of runs of `train` computes its losses through torch.compile here (ppdac_core/maths/compiled.py).
 
-    Only where it is worth it and can work: on the CPU, where inductor finds a
-    C++ compiler. On another device `on` leaves the choice of compiler to torch.
+    Under `auto` only where it is worth it and works: on the CPU, where inductor
+    finds a C++ compiler. Under `on` everywhere, a device's compiler left to torch.
     """
-    mode = compile_mode()
-    if mode == "off":
-        return False
-    on_cpu = device.type == "cpu"
-    if mode == "on":
-        if on_cpu and not compiler_available():
-            raise ConfigError("PPDAC_COMPILE=on: torch.compile finds no C++ compiler here (g++, or $CXX); allowed: auto, off")
-        return True
-    return on_cpu and train.steps >= COMPILE_FROM and compiler_available()
+    mode = checked_compile_mode()
+    if mode == "auto":
+        return device.type == "cpu" and train.steps >= COMPILE_FROM and compiler_available()
+    return mode == "on"
 
 
 def build_algorithm(
