@@ -112,3 +112,15 @@ def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(
     for run, single in enumerate(alone):
         for a, b in zip(member_state(stacked, run), member_state(single, 0), strict=True):
             assert torch.equal(a, b)
+
+
+def test_a_rollout_holds_each_steps_id_and_the_episode_ends_the_env_gave(experiments: Experiments) -> None:
+    """Two stacked coin2 runs over their first 100-step episodes: step t of copy b has id t * 4 + b in every run,
+    the fourth rollout's last step truncates every copy (no coin game terminates), and nothing else ends."""
+    trainer = Trainer([experiments.resolve("iac", "coin2", {"seed": s, "steps": 10_000}) for s in (1, 2)])
+    for rollout in range(4):
+        trainer.collect()
+        buffer = trainer.buffer
+        np.testing.assert_array_equal(buffer.ids, np.arange(rollout * 100, (rollout + 1) * 100).reshape(25, 4))
+    assert not buffer.terminated.any()
+    assert buffer.truncated[-1].all() and not buffer.truncated[:-1].any()
