@@ -9,8 +9,9 @@ import torch
 from torch._dynamo.utils import counters
 
 from ppdac_core.algos.base import ActorCritic
+from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import ConfigError, Experiments, TrainConfig
-from ppdac_core.maths.compiled import compiler_available
+from ppdac_core.maths.compiled import compiled, compiler_available
 from ppdac_core.running.trainer import COMPILE_FROM, Trainer, compiles
 from tests.conftest import invoke, refused
 
@@ -18,19 +19,24 @@ needs_compiler = pytest.mark.skipif(not compiler_available(), reason="torch.comp
 
 
 def trained(experiments: Experiments, algo: str, seeds: list[int], compile_: bool) -> ActorCritic:
-    """coin2 runs of `seeds` stacked, their losses compiled or not, to their third update of every network
-    (PPDAC's estimators first train once the server holds trajectories to pair)."""
-    trainer = Trainer([experiments.resolve(algo, "coin2", {"seed": s, "steps": 10_000}) for s in seeds])
-    if compile_:
-        trainer.algo.compile()
+    """coin2 runs of `seeds` stacked, to their third update of every network (PPDAC's estimators first train once
+    the server holds trajectories to pair). Compiled: IAC's loss, or PPDAC's estimators' loss alone (its
+    actor-critic loss compiles through the same `compute_loss` as IAC's). One hidden layer: compiling takes
+    time by the graph's operations, and one layer has every kind the chain has."""
+    trainer = Trainer([experiments.resolve(algo, "coin2", {"seed": s, "steps": 10_000, "hidden": [16]}) for s in seeds])
+    learner = trainer.algo
+    if compile_ and isinstance(learner, PPDAC):
+        learner.compute_estimator_losses = compiled(learner.estimator_losses)
+    elif compile_:
+        learner.compile()
     estimator_steps = 0
     while estimator_steps < 3:
         trainer.collect()
         rollout = trainer.rollout()
-        trainer.algo.observe(rollout)
-        metrics = trainer.algo.update(rollout)
+        learner.observe(rollout)
+        metrics = learner.update(rollout)
         estimator_steps += "estimator_loss" in metrics or algo != "ppdac"
-    return trainer.algo
+    return learner
 
 
 def parameters(algo: ActorCritic) -> list[torch.Tensor]:
@@ -39,24 +45,36 @@ def parameters(algo: ActorCritic) -> list[torch.Tensor]:
 
 @pytest.mark.slow
 @needs_compiler
-def test_a_compiled_ppdac_run_learns_what_the_plain_one_does_to_float_rounding(experiments: Experiments) -> None:
-    """Both compiled losses (the estimators' and the actor-critic's) over three updates, every parameter."""
-    plain = trained(experiments, "ppdac", [1], False)
+def test_a_compiled_run_learns_what_the_plain_one_does_and_the_same_stacked_or_alone(experiments: Experiments) -> None:
+    """To float rounding against the plain path; bit for bit as run 1 of a compiled two-run stack."""
+    plain = parameters(trained(experiments, "iac", [1], False))
     graphs = counters["stats"]["unique_graphs"]
-    fast = trained(experiments, "ppdac", [1], True)
-    assert counters["stats"]["unique_graphs"] >= graphs + 2  # inductor made both, nothing fell back to the plain path
-    differences = [(a - b).abs().max().item() for a, b in zip(parameters(plain), parameters(fast), strict=True)]
-    assert max(differences) < 1e-5
+    alone = parameters(trained(experiments, "iac", [1], True))
+    assert counters["stats"]["unique_graphs"] > graphs  # inductor made the graph: nothing fell back to the plain path
+    assert max((a - b).abs().max().item() for a, b in zip(plain, alone, strict=True)) < 1e-5
+    stacked = parameters(trained(experiments, "iac", [1, 2], True))
+    for a, s in zip(alone, stacked, strict=True):
+        assert torch.equal(a, s[: a.shape[0]])
 
 
 @pytest.mark.slow
 @needs_compiler
-def test_a_compiled_run_learns_the_same_numbers_stacked_or_alone(experiments: Experiments) -> None:
-    """Run 1 of a compiled two-run stack ends bit for bit where run 1 compiled alone does."""
-    alone = parameters(trained(experiments, "iac", [1], True))
-    stacked = parameters(trained(experiments, "iac", [1, 2], True))
-    for a, s in zip(alone, stacked, strict=True):
-        assert torch.equal(a, s[: a.shape[0]])
+def test_compiled_estimators_learn_what_the_plain_ones_do_to_float_rounding(experiments: Experiments) -> None:
+    plain = trained(experiments, "ppdac", [1], False)
+    graphs = counters["stats"]["unique_graphs"]
+    fast = trained(experiments, "ppdac", [1], True)
+    assert counters["stats"]["unique_graphs"] > graphs
+    differences = [(a - b).abs().max().item() for a, b in zip(parameters(plain), parameters(fast), strict=True)]
+    assert max(differences) < 1e-5
+
+
+def test_compiling_a_learner_wraps_every_loss_it_computes(experiments: Experiments) -> None:
+    """Wrapping is lazy (inductor compiles at the first call), so this costs nothing; the tests above run them."""
+    learner = Trainer([experiments.resolve("ppdac", "coin2", {"steps": 10_000})]).algo
+    assert learner.compute_loss == learner.loss and learner.compute_estimator_losses == learner.estimator_losses
+    learner.compile()
+    assert learner.compute_loss.__wrapped__ == learner.loss  # type: ignore[attr-defined]
+    assert learner.compute_estimator_losses.__wrapped__ == learner.estimator_losses  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize(
