@@ -40,9 +40,13 @@ def compiled(fn: F) -> F:
 
     Should inductor fail on a frame, torch runs that frame uncompiled rather
     than end the run: the plain path gives the same numbers, only slower.
+    Inductor compiles in this process: by default it would start a pool of as
+    many compiling processes as the machine has cores, in every one of a
+    sweep's workers (16 x 16 on a 16-core node).
     """
     import torch
 
     torch._dynamo.config.suppress_errors = True
+    torch._inductor.config.compile_threads = 1
     warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
     return torch.compile(fn, dynamic=False)  # type: ignore[return-value]
