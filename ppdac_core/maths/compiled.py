@@ -8,8 +8,8 @@ the actor-critic step and cuts the estimators' by a third. The numbers equal
 the plain torch path to float rounding (tests/test_compiled.py), and a run
 gives the same numbers stacked or alone, compiled as uncompiled.
 
-Compiling costs 10-20 s per loss at a run's start (less when inductor's cache
-under the temporary folder already holds it), so `ppdac_core.running.trainer`
+Compiling costs 17-70 s at a run's start, from one IAC run to 8 stacked PPDAC
+runs (about 6 s when inductor's cache under the temporary folder holds it), so `ppdac_core.running.trainer`
 compiles only runs long enough to gain from it, or as `PPDAC_COMPILE` says
 (`ppdac_core.config.compiling`).
 """
@@ -23,6 +23,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 F = TypeVar("F", bound=Callable[..., object])
+
 
 @functools.cache
 def compiler_available() -> bool:

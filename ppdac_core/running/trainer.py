@@ -26,8 +26,8 @@ from envs import VecEnv, make_vec_env
 from ppdac_core.algos.learners import ALGORITHMS
 from ppdac_core.algos.base import ActorCritic, gumbel
 from ppdac_core.config import ConfigError, RunConfig, TrainConfig, group_key
-from ppdac_core.maths import rng
 from ppdac_core.config.compiling import compile_mode
+from ppdac_core.maths import rng
 from ppdac_core.maths.compiled import compiler_available
 from ppdac_core.maths.rollout import Rollout, RolloutBuffer
 from ppdac_core.records.storage import EvalResult
@@ -117,7 +117,7 @@ def keep_freed_memory() -> None:
 COMPILE_FROM = 1_000_000
 """Steps from which a run's losses are compiled when PPDAC_COMPILE is auto.
 
-Compiling takes 10-20 s at the start and then saves 1-3 ms an update of 100
+Compiling takes 17-70 s at the start and then saves 1-3 ms an update of 100
 steps (docs/performance.md), so a shorter run would not win back its cost.
 """
 
