@@ -50,6 +50,16 @@ def test_layout_round_trip() -> None:
     assert members.shape == (4, 6, 5)
     np.testing.assert_array_equal(members[1, 2 * 2 + 1], x[2 * 4 + 1, 1])  # copy 1, run 2, agent 1
     np.testing.assert_array_equal(layout.to_env(members), x)
+    acting = layout.to_acting(x)
+    assert acting.shape == (6, 4, 5)
+    np.testing.assert_array_equal(acting[2 * 2 + 1, 3], x[2 * 4 + 3, 1])  # run 2, agent 1, copy 3
+    np.testing.assert_array_equal(layout.to_members(x[None], 1)[0], members)
+    np.testing.assert_array_equal(layout.to_acting(x[None], 1)[0], acting)
+    actions = x[..., 0]
+    np.testing.assert_array_equal(layout.from_acting(layout.to_acting(actions)), actions)
+    alone = RunLayout(runs=1, copies=4, agents=2)
+    np.testing.assert_array_equal(alone.to_acting(x[:4]), x[:4].swapaxes(0, 1))
+    np.testing.assert_array_equal(alone.from_acting(alone.to_acting(actions[:4])), actions[:4])
     flags = np.zeros((2, 12), bool)
     flags[1, 4 + 3] = True  # step 1: run 1, copy 3
     assert np.argwhere(layout.flags(flags)).tolist() == [[1, 3, 2], [1, 3, 3]]

@@ -1,12 +1,15 @@
 """Real training on small budgets: recording, determinism, learning, failure handling."""
 
+import ctypes
 import sqlite3
 
 import pytest
+import torch
 
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import Database
 from ppdac_core.running.group import train
+from ppdac_core.running.trainer import Trainer
 
 
 def test_run_records_every_evaluation(experiments: Experiments, db_url: str) -> None:
@@ -65,3 +68,29 @@ def test_a_crash_marks_the_run_failed_and_keeps_earlier_evaluations(
         evals = raw.execute("select step from evaluations order by step").fetchall()
     assert status == "failed" and "disk on fire" in error and steps == 1400
     assert evals == [(1000,)]
+
+
+def numpy_blas_threads() -> int | None:
+    """How many threads the OpenBLAS that numpy loaded runs, asked of the library itself; None without one."""
+    with open("/proc/self/maps") as maps:
+        paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower()})
+    for path in paths:
+        library = ctypes.CDLL(path)
+        for name in ("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads", "openblas_get_num_threads"):
+            getter = getattr(library, name, None)
+            if getter is not None:
+                return int(getter())
+    return None
+
+
+def test_numpy_blas_runs_as_many_threads_as_the_trainer_asks_of_torch(experiments: Experiments) -> None:
+    """numpy's BLAS left at a thread per core made a stacked coin3 evaluation 5x slower beside other workers."""
+    if numpy_blas_threads() is None:
+        pytest.skip("this numpy loaded no OpenBLAS to ask")
+    config = experiments.resolve("iac", "coin2", {"seed": 1})
+    try:
+        for threads in (2, 1):
+            Trainer([config], threads=threads)
+            assert numpy_blas_threads() == threads
+    finally:
+        torch.set_num_threads(1)

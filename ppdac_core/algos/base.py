@@ -102,11 +102,12 @@ class ActorCritic:
 
     def act(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
         """Sample actions (B, G) from observations (B, G, D) with uniform noise (B, G, A), by Gumbel-max."""
-        return self.act_gumbel(obs, gumbel(noise))
+        return self.act_gumbel(obs.swapaxes(0, 1), gumbel(noise).swapaxes(0, 1)).swapaxes(0, 1)
 
     def act_gumbel(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """`act` with the noise already turned Gumbel (a whole rollout's at once, by `gumbel`)."""
-        logits = self.acting_actor.numpy_forward(obs.swapaxes(0, 1)).swapaxes(0, 1)
+        """Actions (G, B) for member-first observations (G, B, D) and Gumbel noise (G, B, A): acting's own layout,
+        in which each member's product takes its copies as rows with no regrouping per step."""
+        logits = self.acting_actor.numpy_forward(obs)
         return (logits + noise).argmax(-1)
 
     def observe(self, rollout: Rollout) -> None:

@@ -53,24 +53,41 @@ def eval_seed(seed: int, index: int) -> int:
 
 
 class RunLayout:
-    """Maps environment arrays (R*B, N, ...) to member-major arrays (B, R*N, ...) and back."""
+    """Maps environment arrays (R*B, N, ...) to the member-major arrays the learner takes (B, R*N, ...),
+    and to the copy-major ones acting takes (R*N, B, ...), with any number of leading (time) axes."""
 
     def __init__(self, runs: int, copies: int, agents: int) -> None:
         self.runs, self.copies, self.agents = runs, copies, agents
 
-    def to_members(self, x: np.ndarray) -> np.ndarray:
+    def to_members(self, x: np.ndarray, lead: int = 0) -> np.ndarray:
+        """(*lead, R*B, N, ...) -> (*lead, B, R*N, ...)."""
         if self.runs == 1:  # (B, N, ...) already: the reshapes below would return it, at 3 us a call
             return x
-        rest = x.shape[2:]
-        grouped = x.reshape(self.runs, self.copies, self.agents, *rest).swapaxes(0, 1)
-        return grouped.reshape(self.copies, self.runs * self.agents, *rest)
+        head, rest = x.shape[:lead], x.shape[lead + 2:]
+        grouped = x.reshape(*head, self.runs, self.copies, self.agents, *rest).swapaxes(lead, lead + 1)
+        return grouped.reshape(*head, self.copies, self.runs * self.agents, *rest)
 
     def to_env(self, x: np.ndarray) -> np.ndarray:
+        """(B, R*N, ...) -> (R*B, N, ...)."""
         if self.runs == 1:
             return x
         rest = x.shape[2:]
         grouped = x.reshape(self.copies, self.runs, self.agents, *rest).swapaxes(0, 1)
         return grouped.reshape(self.runs * self.copies, self.agents, *rest)
+
+    def to_acting(self, x: np.ndarray, lead: int = 0) -> np.ndarray:
+        """(*lead, R*B, N, ...) -> (*lead, R*N, B, ...): each member's copies as the rows of its own product."""
+        if self.runs == 1:
+            return x.swapaxes(lead, lead + 1)
+        head, rest = x.shape[:lead], x.shape[lead + 2:]
+        grouped = x.reshape(*head, self.runs, self.copies, self.agents, *rest).swapaxes(lead + 1, lead + 2)
+        return grouped.reshape(*head, self.runs * self.agents, self.copies, *rest)
+
+    def from_acting(self, x: np.ndarray) -> np.ndarray:
+        """(R*N, B) actions -> (R*B, N), as the environment takes them."""
+        if self.runs == 1:
+            return x.T
+        return x.reshape(self.runs, self.agents, self.copies).swapaxes(1, 2).reshape(self.runs * self.copies, self.agents)
 
     def flags(self, x: np.ndarray) -> np.ndarray:
         """Per-copy flags of every step (T, R*B) as per-member flags (T, B, R*N)."""
@@ -112,6 +129,38 @@ def keep_freed_memory() -> None:
     m_trim_threshold, m_mmap_threshold = -1, -3
     libc.mallopt(m_mmap_threshold, 32 * 2**20)
     libc.mallopt(m_trim_threshold, 2**30)
+
+
+BLAS_THREAD_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
+                       "openblas_set_num_threads", "MKL_Set_Num_Threads")
+"""What numpy's BLAS library calls the function that sets its thread count, in the builds numpy ships with."""
+
+
+def match_blas_threads(threads: int) -> None:
+    """Give numpy's BLAS as many threads as torch's intra-op pool: `threads`, one by default.
+
+    The environments' products (the coin env's running count of free cells, a
+    stacked evaluation's acting) go through numpy's BLAS, which by default starts
+    a thread per core. Beside a sweep's other workers, one per core already,
+    those threads only wait for each other: 10 stacked coin3 runs' evaluation
+    took 2.2-2.5 s with them and 0.47 s without. Where no such library is loaded
+    (not Linux, or a numpy without one), this does nothing.
+    """
+    try:
+        with open("/proc/self/maps") as maps:
+            loaded = {line.split()[-1] for line in maps if "blas" in line.lower() or "mkl_rt" in line}
+    except OSError:
+        return
+    for path in sorted(p for p in loaded if p.startswith("/")):
+        try:
+            library = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in BLAS_THREAD_SETTERS:
+            setter = getattr(library, name, None)
+            if setter is not None:
+                setter(threads)
+                break
 
 
 COMPILE_FROM = 1_000_000
@@ -158,6 +207,7 @@ def build_algorithm(
     then the learner moves to `device`, and its losses are compiled where `compiles` says.
     """
     torch.set_num_threads(threads)
+    match_blas_threads(threads)
     keep_freed_memory()
     cls = ALGORITHMS[configs[0].algo]
     singles = []
@@ -198,6 +248,8 @@ class Trainer:
         self.algo = build_algorithm(configs, self.env.obs_dim, self.env.num_actions, n, threads, device)
         self.noise_keys = rng.stream_keys(self.seeds, train.num_envs, ACTION_NOISE)
         self.buffer = RolloutBuffer(train.n_steps, train.num_envs, runs * n, self.env.obs_dim)
+        self.staged = self.buffer if runs == 1 else RolloutBuffer(train.n_steps, runs * train.num_envs, n, self.env.obs_dim)
+        """Where `collect` writes each step: the buffer itself for one run, else arrays in the environment's layout."""
         self.obs, _ = self.env.reset(seed=self.seeds)
         self.steps = 0
         """Environment steps of each run so far."""
@@ -227,23 +279,31 @@ class Trainer:
         return self.buffer.rollout().to(self.algo.device)
 
     def collect(self) -> None:
-        """Fill the rollout buffer with n_steps steps of every copy of every run."""
+        """Fill the rollout buffer with n_steps steps of every copy of every run.
+
+        Steps are written in the environment's layout and regrouped member-major
+        once per rollout (one copy per array, not one per step); a single run's
+        layouts coincide, so its steps go straight into the buffer.
+        """
         buf, layout, copies = self.buffer, self.layout, self.layout.copies
         steps = self.configs[0].train.n_steps
         first = self.steps // copies
-        noise = action_noise(self.noise_keys, first, steps, (layout.agents, self.env.num_actions))
+        noise = np.ascontiguousarray(
+            layout.to_acting(action_noise(self.noise_keys, first, steps, (layout.agents, self.env.num_actions)), 1))
+        staged = self.staged
         ended = np.empty((2, steps, self.env.num_envs), bool)  # terminated, truncated per copy: made per member below
         for t in range(steps):
-            actions = act(self.algo, layout, self.obs, noise[t])
-            buf.obs[t] = layout.to_members(self.obs)
-            obs, rewards, ended[0, t], ended[1, t], infos = self.env.step(actions)
-            buf.actions[t] = layout.to_members(actions)
-            buf.rewards[t] = layout.to_members(rewards)
-            final = obs
+            staged.obs[t] = self.obs
+            actions = layout.from_acting(self.algo.act_gumbel(layout.to_acting(self.obs), noise[t]))
+            obs, staged.rewards[t], ended[0, t], ended[1, t], infos = self.env.step(actions)
+            staged.actions[t] = actions
+            staged.next_obs[t] = obs
             if "final_obs" in infos:
-                final = np.where(infos["_final_obs"][:, None, None], infos["final_obs"], obs)
-            buf.next_obs[t] = layout.to_members(final)
+                np.copyto(staged.next_obs[t], infos["final_obs"], where=infos["_final_obs"][:, None, None])
             self.obs = obs
+        if staged is not buf:
+            for name in ("obs", "next_obs", "actions", "rewards"):
+                getattr(buf, name)[:] = layout.to_members(getattr(staged, name), 1)
         buf.terminated[:], buf.truncated[:] = layout.flags(ended[0]), layout.flags(ended[1])
         buf.ids[:] = np.arange(first * copies, (first + steps) * copies).reshape(steps, copies)
         self.steps += self.configs[0].train.batch_steps
@@ -283,7 +343,7 @@ def action_noise(keys: np.ndarray, first: int, steps: int, shape: tuple[int, int
 
 def act(algo: ActorCritic, layout: RunLayout, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """Every run's sampled actions (R*B, N) for observations (R*B, N, D) and Gumbel noise (R*B, N, A)."""
-    return layout.to_env(algo.act_gumbel(layout.to_members(obs), layout.to_members(noise)))
+    return layout.from_acting(algo.act_gumbel(layout.to_acting(obs), layout.to_acting(noise)))
 
 
 def play_episodes(
