@@ -143,8 +143,9 @@ def match_blas_threads(threads: int) -> None:
     stacked evaluation's acting) go through numpy's BLAS, which by default starts
     a thread per core. Beside a sweep's other workers, one per core already,
     those threads only wait for each other: 10 stacked coin3 runs' evaluation
-    took 2.2-2.5 s with them and 0.47 s without. Where no such library is loaded
-    (not Linux, or a numpy without one), this does nothing.
+    took 1.5-3.2 s with them and 0.46-0.75 s without; on an idle machine the
+    same either way (docs/performance.md). Where no such library is loaded (not
+    Linux, or a numpy without one), this does nothing.
     """
     try:
         with open("/proc/self/maps") as maps:
