@@ -4,6 +4,7 @@ import numpy as np
 import torch
 import pytest
 
+from envs import make_vec_env
 from ppdac_core.maths import rng
 from ppdac_core.algos.base import gumbel
 from ppdac_core.config import ConfigError, Experiments
@@ -122,6 +123,28 @@ def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(
     for run, single in enumerate(alone):
         for a, b in zip(member_state(stacked, run), member_state(single, 0), strict=True):
             assert torch.equal(a, b)
+
+
+def test_a_rollout_holds_the_observations_the_env_gave_and_at_an_episodes_end_its_last_one(experiments: Experiments) -> None:
+    """Two stacked coin2 runs replayed on a fresh env with the actions they took: obs[t] is what the env showed
+    before step t, next_obs[t] what it showed after, and where the episode ended there (the fourth rollout's last
+    step), the episode's last observation, not the next episode's first."""
+    configs = [experiments.resolve("iac", "coin2", {"seed": s, "steps": 10_000}) for s in (1, 2)]
+    trainer = Trainer(configs)
+    layout = trainer.layout
+    replay = make_vec_env(configs[0].env, trainer.env.num_envs)
+    obs, _ = replay.reset(seed=trainer.seeds)
+    ended_here = 0
+    for _ in range(4):
+        trainer.collect()
+        buffer = trainer.buffer
+        for t in range(len(buffer.obs)):
+            np.testing.assert_array_equal(buffer.obs[t], layout.to_members(obs))
+            obs, _, terminated, truncated, infos = replay.step(layout.to_env(buffer.actions[t]))
+            last = np.where((terminated | truncated)[:, None, None], infos.get("final_obs", obs), obs)
+            np.testing.assert_array_equal(buffer.next_obs[t], layout.to_members(last))
+            ended_here += int((last != obs).any())
+    assert ended_here == 1
 
 
 def test_a_rollout_holds_each_steps_id_and_the_episode_ends_the_env_gave(experiments: Experiments) -> None:
