@@ -257,7 +257,9 @@ def bench(
             )
         )
     from ppdac_core.config import load_experiments
+    from ppdac_core.running.threads import match_blas_threads
 
+    match_blas_threads(threads)
     resolved = load_experiments(config).resolve(algo, env, settings=settings)
     copies, looped = resolved.train.num_envs, resolved.env.kind == "pettingzoo"
     share = min(1.0, steps / DEFAULT_STEPS)  # a bench shorter than the default times the bare env shorter too

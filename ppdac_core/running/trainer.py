@@ -31,6 +31,7 @@ from ppdac_core.maths import rng
 from ppdac_core.maths.compiled import compiler_available
 from ppdac_core.maths.rollout import Rollout, RolloutBuffer
 from ppdac_core.records.storage import EvalResult
+from ppdac_core.running.threads import match_blas_threads
 
 ACTION_NOISE = 1
 """Purpose id of the action-noise streams (the environment's own are purpose 0)."""
@@ -129,39 +130,6 @@ def keep_freed_memory() -> None:
     m_trim_threshold, m_mmap_threshold = -1, -3
     libc.mallopt(m_mmap_threshold, 32 * 2**20)
     libc.mallopt(m_trim_threshold, 2**30)
-
-
-BLAS_THREAD_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
-                       "openblas_set_num_threads", "MKL_Set_Num_Threads")
-"""What numpy's BLAS library calls the function that sets its thread count, in the builds numpy ships with."""
-
-
-def match_blas_threads(threads: int) -> None:
-    """Give numpy's BLAS as many threads as torch's intra-op pool: `threads`, one by default.
-
-    The environments' products (the coin env's running count of free cells, a
-    stacked evaluation's acting) go through numpy's BLAS, which by default starts
-    a thread per core. Beside a sweep's other workers, one per core already,
-    those threads only wait for each other: 10 stacked coin3 runs' evaluation
-    took 1.5-3.2 s with them and 0.46-0.75 s without; on an idle machine the
-    same either way (docs/performance.md). Where no such library is loaded (not
-    Linux, or a numpy without one), this does nothing.
-    """
-    try:
-        with open("/proc/self/maps") as maps:
-            loaded = {line.split()[-1] for line in maps if "blas" in line.lower() or "mkl_rt" in line}
-    except OSError:
-        return
-    for path in sorted(p for p in loaded if p.startswith("/")):
-        try:
-            library = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in BLAS_THREAD_SETTERS:
-            setter = getattr(library, name, None)
-            if setter is not None:
-                setter(threads)
-                break
 
 
 COMPILE_FROM = 1_000_000
