@@ -83,10 +83,14 @@ def numpy_blas_threads() -> int | None:
     return None
 
 
-def test_numpy_blas_runs_as_many_threads_as_the_trainer_asks_of_torch(experiments: Experiments) -> None:
-    """numpy's BLAS left at a thread per core made a stacked coin3 evaluation 5x slower beside other workers."""
+def test_numpy_blas_runs_as_many_threads_as_the_trainer_asks_of_torch(
+    experiments: Experiments, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """numpy's BLAS left at a thread per core made a stacked coin3 evaluation 2-5x slower beside other workers."""
     if numpy_blas_threads() is None:
         pytest.skip("this numpy loaded no OpenBLAS to ask")
+    for name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.delenv(name, raising=False)
     config = experiments.resolve("iac", "coin2", {"seed": 1})
     try:
         for threads in (2, 1):
@@ -94,3 +98,20 @@ def test_numpy_blas_runs_as_many_threads_as_the_trainer_asks_of_torch(experiment
             assert numpy_blas_threads() == threads
     finally:
         torch.set_num_threads(1)
+
+
+def test_a_blas_thread_count_the_user_set_stands(experiments: Experiments, monkeypatch: pytest.MonkeyPatch) -> None:
+    if numpy_blas_threads() is None:
+        pytest.skip("this numpy loaded no OpenBLAS to ask")
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    config = experiments.resolve("iac", "coin2", {"seed": 1})
+    try:
+        monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+        Trainer([config], threads=2)
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+        Trainer([config], threads=1)
+        assert numpy_blas_threads() == 2
+    finally:
+        monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+        Trainer([config], threads=1)
+    assert numpy_blas_threads() == 1

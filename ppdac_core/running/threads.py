@@ -7,10 +7,13 @@ bench` sets it before it times the bare env, so that the env runs as it does in 
 from __future__ import annotations
 
 import ctypes
+import os
 
 BLAS_THREAD_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
                        "openblas_set_num_threads", "MKL_Set_Num_Threads")
 """What numpy's BLAS library calls the function that sets its thread count, in the builds numpy ships with."""
+CHOSEN_BY_USER = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+"""The libraries' own variables: where one is set, its value stands."""
 
 
 def match_blas_threads(threads: int) -> None:
@@ -21,9 +24,12 @@ def match_blas_threads(threads: int) -> None:
     a thread per core. Beside a sweep's other workers, one per core already,
     those threads only wait for each other: 10 stacked coin3 runs' evaluation
     took 1.5-3.2 s with them and 0.46-0.75 s without; on an idle machine the
-    same either way (docs/performance.md). Where no such library is loaded (not
-    Linux, or a numpy without one), this does nothing.
+    same either way (docs/performance.md). Where OPENBLAS_NUM_THREADS or
+    MKL_NUM_THREADS is set, the user has chosen, and where no such library is
+    loaded (not Linux, or a numpy without one), this does nothing.
     """
+    if any(os.environ.get(name) for name in CHOSEN_BY_USER):
+        return
     try:
         with open("/proc/self/maps") as maps:
             loaded = {line.split()[-1] for line in maps if "blas" in line.lower() or "mkl_rt" in line}
