@@ -96,3 +96,13 @@ def test_a_restored_coin_env_continues_exactly(experiments: Experiments) -> None
                     np.testing.assert_array_equal(a[key], b[key])
             else:
                 np.testing.assert_array_equal(a, b)
+
+
+def test_a_state_with_a_network_missing_is_refused_not_half_loaded(experiments: Experiments) -> None:
+    """A PPDAC state has one network more than IAC's; loading a shorter list must fail, not leave one network fresh."""
+    config = experiments.resolve("ppdac", "coin2", {"hidden": [6], "num_envs": ENVS, "seed": 3})
+    algo = ALGORITHMS["ppdac"]([config], OBS, ACTIONS, AGENTS)
+    state = algo.state_dict()
+    state["modules"] = state["modules"][:-1]
+    with pytest.raises(ValueError, match="zip"):
+        algo.load_state_dict(state)
