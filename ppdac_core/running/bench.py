@@ -133,7 +133,7 @@ def child(
     compiled = compiles(experiments.resolve(algo, env, {}, settings).train, trainer.algo.device)
     if compiled:
         trainer.algo.compile()
-    noise = action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0]
+    noise = trainer.layout.to_acting(action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0])
     trainer.env.step(act(trainer.algo, trainer.layout, trainer.obs, noise))
     first_step = time.time() - launched
     warm_up_start = time.perf_counter()

@@ -263,7 +263,7 @@ class Trainer:
         ended = np.empty((2, steps, self.env.num_envs), bool)  # terminated, truncated per copy: made per member below
         for t in range(steps):
             staged.obs[t] = self.obs
-            actions = layout.from_acting(self.algo.act_gumbel(layout.to_acting(self.obs), noise[t]))
+            actions = act(self.algo, layout, self.obs, noise[t])
             obs, staged.rewards[t], ended[0, t], ended[1, t], infos = self.env.step(actions)
             staged.actions[t] = actions
             staged.next_obs[t] = obs
@@ -311,8 +311,9 @@ def action_noise(keys: np.ndarray, first: int, steps: int, shape: tuple[int, int
 
 
 def act(algo: ActorCritic, layout: RunLayout, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """Every run's sampled actions (R*B, N) for observations (R*B, N, D) and Gumbel noise (R*B, N, A)."""
-    return layout.from_acting(algo.act_gumbel(layout.to_acting(obs), layout.to_acting(noise)))
+    """Every run's sampled actions (R*B, N) for observations (R*B, N, D) and Gumbel noise already in acting's
+    layout (R*N, B, A): a rollout regroups its whole draw once (`RunLayout.to_acting`)."""
+    return layout.from_acting(algo.act_gumbel(layout.to_acting(obs), noise))
 
 
 def play_episodes(
@@ -336,7 +337,7 @@ def play_episodes(
     while running.any():
         if before_step is not None:
             before_step(t, running, totals)
-        noise = action_noise(keys, t, 1, (layout.agents, env.num_actions))[0]
+        noise = layout.to_acting(action_noise(keys, t, 1, (layout.agents, env.num_actions))[0])
         obs, rewards, terminated, truncated, _ = env.step(act(algo, layout, obs, noise))
         totals += rewards * running[:, None]
         running &= ~(terminated | truncated)
