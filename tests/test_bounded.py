@@ -133,11 +133,15 @@ def recorded_db(tmp_path: Path) -> str:
 
 
 def test_ctrl_c_while_the_command_starts_is_one_line() -> None:
-    """SIGINT during the second of imports surfaced as a KeyboardInterrupt traceback from inside an import."""
-    code = ("import os, signal, threading; threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start(); "
+    """SIGINT during the second of imports surfaced as a KeyboardInterrupt traceback from inside an import.
+    The signal is sent as typer's first module starts to load, deep inside the CLI's imports, however fast
+    the machine: a timer fell after the imports on a fast one."""
+    code = ("import os, signal, sys\n"
+            "def hook(event, args):\n"
+            "    if event == 'import' and args[0].startswith('typer'):\n"
+            "        os.kill(os.getpid(), signal.SIGINT)\n"
+            "sys.addaudithook(hook)\n"
             "from ppdac_cli.entry import main; main()")
     out = subprocess.run([sys.executable, "-c", code, "envs"], capture_output=True, text=True, timeout=60)
-    if out.returncode in (0, 1):
-        pytest.skip("the command had finished starting before the signal came")
     assert out.returncode == 130, out.stderr
     assert out.stderr.strip() == "error: interrupted while starting; nothing was written"

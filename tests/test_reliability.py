@@ -33,6 +33,7 @@ def start_run(db_url: str, cwd: Path) -> launcher.Launched:
 
 
 def wait_for_evaluations(path: str, count: int, process: launcher.Launched, timeout: float = 120) -> None:
+    """Wait until `path` holds `count` evaluations, polled every 10 ms: a run here records one every ~0.1 s."""
     deadline = time.time() + timeout
     while time.time() < deadline:
         assert process.poll() is None, process.stdout.read()
@@ -43,8 +44,32 @@ def wait_for_evaluations(path: str, count: int, process: launcher.Launched, time
                         return
                 except sqlite3.OperationalError:
                     pass
-        time.sleep(0.05)
+        time.sleep(0.01)
     raise AssertionError("no evaluations appeared")
+
+
+def evaluation_interval(path: str, process: launcher.Launched, timeout: float = 120) -> float:
+    """The seconds between the first two evaluations that `process` itself records of run 1 (a resumed run
+    keeps the earlier ones up to its checkpoint, reopening it in the same transaction that takes it over)."""
+    seen: list[float] = []
+    base = None
+    deadline = time.time() + timeout
+    while len(seen) < 3 and time.time() < deadline:
+        assert process.poll() is None, process.stdout.read()
+        pid, count = None, 0
+        if os.path.exists(path):
+            with sqlite3.connect(path) as raw:
+                try:
+                    pid, count = raw.execute("select pid, (select count(*) from evaluations) from runs where id = 1").fetchone()
+                except (sqlite3.OperationalError, TypeError):  # not created yet
+                    pass
+        if pid == process.pid:
+            base = count if base is None else base
+            while len(seen) < count - base + 1:
+                seen.append(time.perf_counter())
+        time.sleep(0.005)
+    assert len(seen) == 3, "no evaluations appeared"
+    return seen[2] - seen[1]
 
 
 def evaluations(path: str, run_id: int) -> list[tuple]:
@@ -238,14 +263,18 @@ def test_sigkill_at_seeded_random_moments_then_resume_matches_a_straight_run(
 ) -> None:
     """Fault injection: the run and then its resumption are each killed at a moment drawn from a seeded stream
     (mid-update, mid-evaluation, mid-commit or mid-checkpoint, wherever it falls); the database stays whole
-    and the final curve is the straight run's, every evaluation once."""
+    and the final curve is the straight run's, every evaluation once.
+
+    The moment is a seeded fraction of the interval that the process itself took between two evaluations,
+    after the second of them (so after the first checkpoint, which follows the first evaluation): a fixed
+    delay outlasted the whole run on a fast machine."""
     path = db_url.removeprefix("sqlite:///")
-    moments = random.Random(2026)
+    fractions = random.Random(2026)
     code = "from ppdac_cli.main import main; main()"
     process = start_run(db_url, tmp_path)
-    for attempt in range(2):
-        wait_for_evaluations(path, 1 + attempt, process)
-        time.sleep(moments.uniform(0.2, 1.0))  # from 0.2 s: the first checkpoint follows the first evaluation
+    for _ in range(2):
+        time.sleep(fractions.random() * evaluation_interval(path, process))
+        assert process.poll() is None, "the run ended before it could be killed"
         process.kill()
         process.wait(timeout=30)
         with sqlite3.connect(path) as raw:

@@ -84,7 +84,7 @@ def wait_until(predicate, timeout: float, what: str) -> None:  # type: ignore[no
     while time.time() < deadline:
         if predicate():
             return
-        time.sleep(0.1)
+        time.sleep(0.01)  # a sweep here trains its 3,000 steps after the first evaluation in ~0.2 s
     raise AssertionError(f"timed out waiting for {what}")
 
 
@@ -325,6 +325,22 @@ def test_workers_of_a_sweep_killed_while_they_start_exit_too(db_url: str, tmp_pa
         for pid in workers:
             if process_alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_the_orphan_watcher_fires_as_the_parent_exits_not_at_its_next_look() -> None:
+    """A worker looking every 0.5 s trained a short sweep to its end before it saw its command gone; the watch
+    now wakes at the exit itself (a zombie parent counts as gone), long before a 60 s look would come."""
+    parent = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        fired = threading.Event()
+        request = StopRequest()
+        stop_when_orphaned(request, then=fired.set, parent=parent.pid, every_s=60)
+        assert not fired.wait(0.3)
+        parent.kill()
+        assert fired.wait(5) and request.signal == signal.SIGTERM
+    finally:
+        parent.kill()
+        parent.wait()
 
 
 def test_the_orphan_watcher_fires_for_a_parent_gone_before_it_started() -> None:

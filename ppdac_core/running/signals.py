@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import select
 import signal
 import threading
 import time
@@ -65,9 +67,24 @@ def stop_when_orphaned(request: StopRequest, then: Callable[[], None], parent: i
     """
 
     def watch() -> None:
-        while process_alive(parent):
-            time.sleep(every_s)
+        wait_for_exit(parent, every_s)
         request.request(signal.SIGTERM)
         then()
 
     threading.Thread(target=watch, name="ppdac-parent-watch", daemon=True).start()
+
+
+def wait_for_exit(pid: int, every_s: float) -> None:
+    """Return once the process `pid` has ended: at its exit through a pidfd where Linux has them, so a worker
+    stops within one update of its command's death rather than training on for up to `every_s`; else by
+    looking every `every_s` seconds."""
+    try:
+        fd = os.pidfd_open(pid)
+    except (AttributeError, OSError):  # no pidfds here, or the process is gone already
+        while process_alive(pid):
+            time.sleep(every_s)
+        return
+    try:
+        select.select([fd], [], [])
+    finally:
+        os.close(fd)
