@@ -96,7 +96,8 @@ class PPDAC(ActorCritic):
         self.lam = self.per_member([p.lam for p in params]).view(1, 1, -1)
         self.rho = self.per_member([p.rho for p in params]).view(-1, 1)
         self.estimators = StackedMLP(
-            self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh()
+            self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh(),
+            products=torch.bfloat16 if first.estimator_precision == "bfloat16" else None,
         )
         self.estimator_optimizer = Adam([self.estimators], lr=self.train.lr, eps=self.train.adam_eps)
         self.servers: list[TrajectoryServer] = []

@@ -46,6 +46,10 @@ class PPDACConfig(AlgoSettings):
     estimate_rewards: Literal["at_update", "at_collection"] = "at_update"
     """When r̂ of a rollout's steps is computed: after the update's estimator step, or with the
     estimators the steps were collected under (the authors stored r̂ with each sample)."""
+    estimator_precision: Literal["float32", "bfloat16"] = "float32"
+    """The dtype of the reward estimators' matrix products (their parameters, gradients and Adam stay float32):
+    bfloat16 is several times faster where the CPU multiplies it natively (AVX-512 BF16 or AMX), and emulated,
+    far slower, where it does not (docs/performance.md)."""
     pairing: Literal["trajectories", "rows"] = "trajectories"
     """`trajectories`: distinct trajectories of any copies are paired; `rows`: the server keeps rows
     of m ids shared by every copy and pairs pairs_per_update / num_envs rows against as many, each

@@ -29,7 +29,7 @@ ADDED_LATER: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
     "env": {"time_limit": "truncation", "rules": "2.0.0"},
     "train": {"value_targets": "matched"},
     "params": {"importance": "ratio", "shared_bootstrap": "learner", "estimate_rewards": "at_update",
-               "pairing": "trajectories"},
+               "pairing": "trajectories", "estimator_precision": "float32"},
 })
 """Keys added after runs were stored, left out of a stored configuration while they hold the value
 those runs had: a run of the paper's settings is stored as it always was, and matches them."""

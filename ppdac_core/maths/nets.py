@@ -61,15 +61,20 @@ class _ReluChain(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
-        weights, biases = params[0::2], params[1::2]
+    def forward(
+        ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, products: torch.dtype | None, *params: torch.Tensor
+    ) -> torch.Tensor:
+        low = products or x.dtype
+        weights = [w.to(low) for w in params[0::2]]
+        biases = params[1::2]
         chunks = _chunks(x, weights)
         saved, outs = [], []
         for c in chunks:
             h = x[c]
             for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+                h = h.to(low)
                 saved.append(h)
-                h = torch.bmm(h, w[c]).add_(b[c])
+                h = torch.bmm(h, w[c]).to(x.dtype).add_(b[c])
                 if i < len(weights) - 1:
                     h.clamp_(min=0)
             outs.append(h)
@@ -93,19 +98,20 @@ class _ReluChain(torch.autograd.Function):
             ones = d.new_ones(d.shape[0], 1, d.shape[1])
             for i in reversed(range(layers)):
                 a = inputs[i]
-                if d.shape[-1] < a.shape[-1]:
-                    weight_grads[i].append(torch.bmm(d.transpose(1, 2), a).transpose(1, 2))
-                else:
-                    weight_grads[i].append(torch.bmm(a.transpose(1, 2), d))
                 bias_grads[i].append(torch.bmm(ones, d))  # a sum over samples that rounds alike in any chunk
+                low = d.to(a.dtype)
+                if d.shape[-1] < a.shape[-1]:
+                    weight_grads[i].append(torch.bmm(low.transpose(1, 2), a).transpose(1, 2).to(d.dtype))
+                else:
+                    weight_grads[i].append(torch.bmm(a.transpose(1, 2), low).to(d.dtype))
                 if i > 0 or ctx.needs_input_grad[0]:
-                    d = torch.bmm(d, weights[i][c].transpose(1, 2))
+                    d = torch.bmm(low, weights[i][c].transpose(1, 2)).to(d.dtype)
                     if i > 0:
                         d = torch.ops.aten.threshold_backward(d, a, 0)
             input_grads.append(d)
         input_grad = _joined(input_grads) if ctx.needs_input_grad[0] else None
         pairs = zip(weight_grads, bias_grads, strict=True)
-        return (input_grad, *(_joined(g) for pair in pairs for g in pair))
+        return (input_grad, None, *(_joined(g) for pair in pairs for g in pair))
 
 
 def _joined(parts: list[torch.Tensor]) -> torch.Tensor:
@@ -147,6 +153,7 @@ class StackedMLP(nn.Module):
         hidden: Sequence[int],
         fan_out: int,
         out_activation: nn.Module | None = None,
+        products: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         sizes = [fan_in, *hidden]
@@ -159,6 +166,9 @@ class StackedMLP(nn.Module):
         self.net = nn.Sequential(*layers)
         self.out_activation = out_activation
         self.members = members
+        self.products = products
+        """The dtype its matrix products take in training and `forward` (None: the inputs' own); the parameters,
+        biases, activations between layers and gradients stay in the inputs' dtype."""
         self.linears = [layer for layer in layers if isinstance(layer, StackedLinear)]
         self._numpy_views: tuple[int, list[tuple[np.ndarray, np.ndarray]]] | None = None
 
@@ -170,7 +180,7 @@ class StackedMLP(nn.Module):
         without its per-call bookkeeping.
         """
         if torch.is_grad_enabled():
-            y = _ReluChain.apply(x, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
+            y = _ReluChain.apply(x, self.products, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
         else:
             y = self._torch_forward(x)
         return y if self.out_activation is None else self.out_activation(y)
@@ -200,8 +210,12 @@ class StackedMLP(nn.Module):
 
     @torch.no_grad()
     def _torch_forward(self, x: torch.Tensor) -> torch.Tensor:
+        low = self.products
         for i, layer in enumerate(self.linears):
-            x = layer.forward(x)
+            if low is None:
+                x = layer.forward(x)
+            else:
+                x = torch.bmm(x.to(low), layer.weight.to(low)).to(layer.bias.dtype).add_(layer.bias)
             if i < len(self.linears) - 1:
                 x.clamp_(min=0)
         return x
