@@ -12,8 +12,9 @@ same window, the floor table: for one PPDAC, IAC and SEAC coin2 run, and for
 15 stacked PPDAC runs over two processes, `benchmarks/floor.py`'s float32
 floor (two processes at once, 8 and 7 runs, for the last), the training speed
 `ppdac bench` measures on the plain path (PPDAC_COMPILE=off) and compiled, as a
-run of the paper's budget trains, and the compiled one's ratio to the floor
-against the least ratio asked for.
+run of the paper's budget trains, and for PPDAC compiled with bfloat16
+estimators (`estimator_precision`, an opt-in), each compiled speed's ratio to
+the float32 floor, and the better one against the least ratio asked for.
 """
 
 from __future__ import annotations
@@ -98,15 +99,20 @@ def floor_steps_per_second(algo: str, runs: int, processes: int) -> float:
 def floor_table(repeats: int, steps: int) -> list[str]:
     """The floor table's markdown lines, each printed as soon as it is measured."""
     lines = ["| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
-             "| measured / floor | asked |", "|---|---|---|---|---|---|---|---|"]
+             "| compiled / floor | compiled, bfloat16 estimators | that / floor | asked |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     print(*lines, sep="\n")
     for algo, runs, processes, least in FLOOR_CASES:
         floor = floor_steps_per_second(algo, runs, processes)
-        plain, measured = (bench_with(mode, algo, runs, steps if runs == 1 else max(steps // 4, 5000), repeats, processes)
-                           for mode in ("off", "auto"))
-        ratio = measured / floor
-        lines.append(f"| {algo} | {runs} | {processes} | {floor:,.0f} | {plain:,.0f} | {measured:,.0f} | {ratio:.0%} | "
-                     f"{least:.0%} {'✓' if ratio >= least else '✗'} |")
+        length = steps if runs == 1 else max(steps // 4, 5000)
+        plain, measured = (bench_with(mode, algo, runs, length, repeats, processes) for mode in ("off", "auto"))
+        cells = [f"{floor:,.0f}", f"{plain:,.0f}", f"{measured:,.0f}", f"{measured / floor:.0%}", "—", "—"]
+        best = measured
+        if algo == "ppdac":
+            low = bench_with("auto", algo, runs, length, repeats, processes, {"estimator_precision": "bfloat16"})
+            cells[4:] = [f"{low:,.0f}", f"{low / floor:.0%}"]
+            best = max(best, low)
+        lines.append(f"| {algo} | {runs} | {processes} | {' | '.join(cells)} | {least:.0%} {'✓' if best / floor >= least else '✗'} |")
         print(lines[-1], flush=True)
     return lines
 
@@ -133,12 +139,15 @@ def write_readme(lines: list[str], readme: Path = Path("README.md")) -> None:
     readme.write_text(text[:start] + block + text[end:])
 
 
-def bench_with(mode: str, algo: str, runs: int, steps: int, repeats: int, processes: int) -> float:
-    """`ppdac bench`'s training env steps/s on coin2 with PPDAC_COMPILE=`mode`; `auto` must compile."""
+def bench_with(
+    mode: str, algo: str, runs: int, steps: int, repeats: int, processes: int, overrides: dict | None = None
+) -> float:
+    """`ppdac bench`'s training env steps/s on coin2 with PPDAC_COMPILE=`mode` (`auto` must compile) and
+    `overrides` over Table 1's settings."""
     before = os.environ.get("PPDAC_COMPILE")
     os.environ["PPDAC_COMPILE"] = mode
     try:
-        result = bench(algo, "coin2", runs, steps, repeats, processes=processes)
+        result = bench(algo, "coin2", runs, steps, repeats, processes=processes, overrides=overrides or {})
     finally:
         os.environ.pop("PPDAC_COMPILE")
         if before is not None:

@@ -2,6 +2,7 @@
 
     python benchmarks/sweep_time.py sweep lambda --steps 1000000
     python benchmarks/sweep_time.py reproduce fig3a --seeds 10 --steps 1000000
+    python benchmarks/sweep_time.py sweep lambda --steps 1000000 --config bfloat16.toml
 
 Runs the real command twice into a fresh database each time: once as
 configured, once with a single evaluation per run (sweeps only; `--eval-every`
@@ -18,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 from ppdac_core.config import ConfigError, load_experiments
 from ppdac_core.running.reproduce import budget_steps, figure
@@ -38,8 +40,9 @@ def main() -> None:
     parser.add_argument("name", help="the sweep (lambda, rho, ...) or the figure (fig3a, ...)")
     parser.add_argument("--steps", type=int, required=True, help="steps per run to measure at")
     parser.add_argument("--seeds", type=int, default=None)
+    parser.add_argument("--config", default=None, help="experiments.toml to read (default: the command's own)")
     args = parser.parse_args()
-    experiments = load_experiments()
+    experiments = load_experiments(Path(args.config) if args.config else None)
     if args.kind == "sweep":
         if args.name not in experiments.sweeps:
             sys.exit(f"unknown sweep {args.name!r}; allowed: {', '.join(experiments.sweeps)}")
@@ -51,6 +54,7 @@ def main() -> None:
             sys.exit(str(err))
     scale = configured / args.steps
     seeds = ["--seeds", str(args.seeds)] if args.seeds else []
+    seeds += ["--config", args.config] if args.config else []
     with tempfile.TemporaryDirectory() as tmp:
         def command(db: str, *extra: str) -> list[str]:
             base = ["ppdac", args.kind, args.name, "--steps", str(args.steps), *seeds, "--db", f"sqlite:///{tmp}/{db}"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 from rich.table import Table
@@ -18,7 +18,9 @@ from ppdac_cli.common import (
     fail,
     user_errors,
 )
-from ppdac_core.config import MOST_PROCESSES, PAPER, ConfigError, default_experiments_path, load_experiments
+from ppdac_core.config import (
+    MOST_PROCESSES, PAPER, ConfigError, default_experiments_path, load_experiments, parse_assignment,
+)
 from ppdac_core.running.bench import DEFAULT_STEPS
 from ppdac_core.running.resources import check_memory
 
@@ -33,6 +35,9 @@ def bench(
     processes: Annotated[int, typer.Option(help="Split the runs over this many concurrent processes.")] = 1,
     settings: SettingsOption = PAPER,
     device: DeviceOption = "cpu",
+    set_: Annotated[
+        Optional[list[str]], typer.Option("--set", help="Override any value: key=value (e.g. estimator_precision=bfloat16).")
+    ] = None,
     json_: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
     config: ConfigOption = None,
 ) -> None:
@@ -45,18 +50,20 @@ def bench(
             check_count(name, value, MOST_PROCESSES)
         if processes > runs:
             raise ConfigError(f"--processes {processes} for --runs {runs}; allowed: at most one process per run")
-        check_memory([load_experiments(config).resolve(algo, env, {"steps": steps}, settings)] * runs, processes)
+        overrides = dict(parse_assignment(item) for item in set_ or [])
+        check_memory([load_experiments(config).resolve(algo, env, {**overrides, "steps": steps}, settings)] * runs, processes)
         check_device(device)
         check_compile()
     try:
         result = run_bench(algo, env, runs, steps, repeats, threads, processes, device,
-                           config or default_experiments_path(), settings)
+                           config or default_experiments_path(), settings, overrides)
     except RuntimeError as err:  # a measuring process failed: its last line says why
         raise fail(str(err)) from None
     if json_:
         typer.echo(result.to_json())
         return
-    table = Table(title=f"{algo} on {env} ({settings} settings): {runs} run(s) in {processes} process(es), "
+    given = "".join(f", {key}={value}" for key, value in overrides.items())
+    table = Table(title=f"{algo} on {env} ({settings} settings{given}): {runs} run(s) in {processes} process(es), "
                         f"{threads} thread(s) on {device}, {steps:,} steps, median of {repeats}")
     table.add_column("measure")
     table.add_column("value", justify="right")

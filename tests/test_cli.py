@@ -115,3 +115,16 @@ def test_bench_measures_under_the_named_settings() -> None:
     assert report["updates"] == 75 and not report["compiled"]  # the suite trains plainly (tests/conftest.py)
     refused = runner.invoke(app, ["bench", "--settings", "nope", "--steps", "1500"])
     assert refused.exit_code == 2 and "unknown settings 'nope'; allowed: paper, authors" in refused.output
+
+
+def test_bench_measures_the_values_it_is_set_and_says_so() -> None:
+    """--set reaches the measuring process: Table 1's IAC updates every 4 x 25 steps, 15 times in 1,500; with
+    n_steps = 5, every 20, 75 times. The report names what was set; a value the key does not take is refused."""
+    args = ["bench", "--algo", "iac", "--steps", "1500", "--repeats", "1", "--set", "n_steps=5", "--json"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert report["updates"] == 75 and report["overrides"] == {"n_steps": 5}
+    refused = runner.invoke(app, ["bench", "--steps", "1500", "--set", "estimator_precision=half"])
+    assert refused.exit_code == 2
+    assert "estimator_precision = 'half'; allowed: \"float32\" or \"bfloat16\"" in refused.output

@@ -24,14 +24,15 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+import types
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ppdac_core.config import PAPER
+from ppdac_core.config import PAPER, EnvConfig
 
 if TYPE_CHECKING:
     from ppdac_core.running.trainer import Trainer
@@ -74,6 +75,8 @@ class BenchResult:
     steps: int
     repeats: int
     settings: str
+    overrides: dict[str, Any]
+    """The values set over `settings` (`ppdac bench --set`), as the runs were resolved with them."""
     first_step_s: float
     steps_per_second: float
     cpu_s_per_1000: float
@@ -96,12 +99,11 @@ class BenchResult:
         return json.dumps(asdict(self), indent=2)
 
 
-def bare_env_speed(env_name: str, copies: int, steps: int, config: Path | None = None) -> float:
-    """Random-action steps per second of `copies` copies of the bare env (median of 3)."""
+def bare_env_speed(game: EnvConfig, copies: int, steps: int) -> float:
+    """Random-action steps per second of `copies` copies of the bare env (median of 3), as the runs play it."""
     from envs import make_vec_env
-    from ppdac_core.config import load_experiments
 
-    env = make_vec_env(load_experiments(config).envs[env_name].env, copies)
+    env = make_vec_env(game, copies)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     actions = [rng.integers(0, env.num_actions, (copies, env.num_agents)) for _ in range(64)]
@@ -117,20 +119,21 @@ def bare_env_speed(env_name: str, copies: int, steps: int, config: Path | None =
 def child(
     algo: str, env: str, runs: int, steps: int, launched: float, threads: int = 1, device: str = "cpu",
     config: Path | None = None, settings: str = PAPER, ready: Callable[[], None] = lambda: None,
+    overrides: Mapping[str, Any] = types.MappingProxyType({}),
 ) -> TrainSample:
-    """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml)
-    and the named `settings` set them; measure it. `ready()` is called when start-up is over, just before
-    the timed training."""
+    """Train `runs` stacked seeds for `steps` steps each without evaluation, as `config` (experiments.toml),
+    the named `settings` and `overrides` set them; measure it. `ready()` is called when start-up is over,
+    just before the timed training."""
     from ppdac_core.config import load_experiments
     from ppdac_core.running.trainer import Trainer, act, action_noise, compiles, eval_seed, play_episodes
 
     experiments = load_experiments(config)
     configs = [
-        experiments.resolve(algo, env, {"seed": seed, "steps": steps, "eval_every": 10 * steps}, settings)
+        experiments.resolve(algo, env, {**overrides, "seed": seed, "steps": steps, "eval_every": 10 * steps}, settings)
         for seed in range(1, runs + 1)
     ]
     trainer = Trainer(configs, threads, device)
-    compiled = compiles(experiments.resolve(algo, env, {}, settings).train, trainer.algo.device)
+    compiled = compiles(experiments.resolve(algo, env, dict(overrides), settings).train, trainer.algo.device)
     if compiled:
         trainer.algo.compile()
     noise = trainer.layout.to_acting(action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0])
@@ -209,8 +212,10 @@ def bench(
     device: str = "cpu",
     config: Path | None = None,
     settings: str = PAPER,
+    overrides: Mapping[str, Any] = types.MappingProxyType({}),
 ) -> BenchResult:
-    """Medians over `repeats` fresh measurements, plus the bare env's speed, all under `config` and `settings`.
+    """Medians over `repeats` fresh measurements, plus the bare env's speed, all under `config`, `settings`
+    and `overrides` (values over them, as `ppdac run --set` gives).
 
     With `processes` > 1 the runs are split over that many concurrent processes
     (as `ppdac sweep --workers` does): speeds add up, CPU time and memory are
@@ -224,7 +229,7 @@ def bench(
         children = [
             subprocess.Popen(
                 [sys.executable, "-m", "ppdac_core.running.bench", algo, env, str(share), str(steps), repr(launched), str(threads),
-                 device, str(config.resolve()) if config is not None else "", settings],
+                 device, str(config.resolve()) if config is not None else "", settings, json.dumps(dict(overrides))],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
             )
             for share, err in zip(shares, errors, strict=True)
@@ -260,7 +265,7 @@ def bench(
     from ppdac_core.running.threads import match_blas_threads
 
     match_blas_threads(threads)
-    resolved = load_experiments(config).resolve(algo, env, settings=settings)
+    resolved = load_experiments(config).resolve(algo, env, dict(overrides), settings)
     copies, looped = resolved.train.num_envs, resolved.env.kind == "pettingzoo"
     share = min(1.0, steps / DEFAULT_STEPS)  # a bench shorter than the default times the bare env shorter too
 
@@ -269,12 +274,12 @@ def bench(
 
     return BenchResult(
         algo=algo, env=env, runs=runs, processes=processes, threads=threads, device=device, steps=steps, repeats=repeats,
-        settings=settings, updates=samples[0].updates, compiled=samples[0].compiled,
+        settings=settings, overrides=dict(overrides), updates=samples[0].updates, compiled=samples[0].compiled,
         first_step_s=median("first_step_s"), steps_per_second=median("steps_per_second"),
         cpu_s_per_1000=median("cpu_s_per_1000"), peak_rss_mb=median("peak_rss_mb"),
         eval_steps_per_second=median("eval_steps_per_second"), warm_up_s=median("warm_up_s"),
-        bare_env_steps_per_second=bare_env_speed(env, copies, max(100, round(5000 * share)), config),
-        bare_env_1024_steps_per_second=None if looped else bare_env_speed(env, 1024, max(20, round(200 * share)), config),
+        bare_env_steps_per_second=bare_env_speed(resolved.env, copies, max(100, round(5000 * share))),
+        bare_env_1024_steps_per_second=None if looped else bare_env_speed(resolved.env, 1024, max(20, round(200 * share))),
         samples=[asdict(s) for s in samples],
     )
 
@@ -287,7 +292,7 @@ def wait_for_the_others() -> None:
 
 
 if __name__ == "__main__":
-    algo_, env_, runs_, steps_, launched_, threads_, device_, config_, settings_ = sys.argv[1:10]
+    algo_, env_, runs_, steps_, launched_, threads_, device_, config_, settings_, overrides_ = sys.argv[1:11]
     sample = child(algo_, env_, int(runs_), int(steps_), float(launched_), int(threads_), device_,
-                   Path(config_) if config_ else None, settings_, wait_for_the_others)
+                   Path(config_) if config_ else None, settings_, wait_for_the_others, json.loads(overrides_))
     print(json.dumps(asdict(sample)))
