@@ -32,6 +32,9 @@ def test_bfloat16_products_round_only_the_products_forward_and_backward() -> Non
     stay float32; they differ from float32's products (the path is not silently float32) by bfloat16's rounding."""
     torch.manual_seed(0)
     net = StackedMLP(3, 6, (16, 16), 1, products=torch.bfloat16)
+    with torch.no_grad():
+        for layer in net.linears:  # biases start at zero, where a lost bias would not show
+            layer.bias.normal_(0, 0.5)
     x = torch.randn(3, 40, 6)
     out = net(x)
     out.square().sum().backward()
