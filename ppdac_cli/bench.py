@@ -17,6 +17,7 @@ from ppdac_cli.common import (
     console,
     fail,
     user_errors,
+    warn_machine,
 )
 from ppdac_core.config import (
     MOST_PROCESSES, PAPER, ConfigError, default_experiments_path, load_experiments, parse_assignment,
@@ -51,7 +52,9 @@ def bench(
         if processes > runs:
             raise ConfigError(f"--processes {processes} for --runs {runs}; allowed: at most one process per run")
         overrides = dict(parse_assignment(item) for item in set_ or [])
-        check_memory([load_experiments(config).resolve(algo, env, {**overrides, "steps": steps}, settings)] * runs, processes)
+        resolved = load_experiments(config).resolve(algo, env, {**overrides, "steps": steps}, settings)
+        check_memory([resolved] * runs, processes)
+        warn_machine([resolved], device)
         check_device(device)
         check_compile()
     try:

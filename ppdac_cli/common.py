@@ -8,7 +8,7 @@ import json
 import os
 import tempfile
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any, Optional, TypeVar
@@ -20,7 +20,7 @@ from rich.markup import escape
 from rich.table import Table
 from sqlalchemy.exc import SQLAlchemyError
 
-from ppdac_core.config import ConfigError
+from ppdac_core.config import ConfigError, RunConfig
 from ppdac_core.records.report import ReportError
 from ppdac_core.records.engine import busy_timeout_s
 from ppdac_core.records.storage import (
@@ -100,6 +100,15 @@ def check_count(option: str, value: int, most: int, least: int = 1) -> None:
 def warn(database: Database) -> None:
     """Print what the user should know before trusting the database's contents, one line each, on stderr."""
     for message in database.warnings:
+        err_console.print(f"[bold yellow]warning:[/] {escape(message)}", soft_wrap=True)
+
+
+def warn_machine(configs: Sequence[RunConfig], device: str) -> None:
+    """Print, on stderr, what would make these runs much slower on this machine than the user expects."""
+    from ppdac_core.running.resources import emulated_bfloat16
+
+    message = emulated_bfloat16(configs, device)
+    if message is not None:
         err_console.print(f"[bold yellow]warning:[/] {escape(message)}", soft_wrap=True)
 
 

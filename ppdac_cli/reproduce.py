@@ -22,6 +22,7 @@ from ppdac_cli.common import (
     fail,
     tensorboard_dir,
     user_errors,
+    warn_machine,
 )
 from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
@@ -91,7 +92,9 @@ def reproduce(
         check_compile()
         check_backend(backend, address)
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
-        check_memory(figure_configs(experiments, fig, steps, seeds, settings), workers)
+        configs = figure_configs(experiments, fig, steps, seeds, settings)
+        check_memory(configs, workers)
+        warn_machine(configs, device)
         folder = out / fig.name if fig.sweep is None else out
         check_output_folder(folder)
         database = Database(db)

@@ -24,6 +24,7 @@ from ppdac_cli.common import (
     err_console,
     tensorboard_dir,
     user_errors,
+    warn_machine,
 )
 from ppdac_core.config import PAPER, ConfigError, RunConfig, load_experiments, parse_assignment
 from ppdac_core.running.resources import check_memory
@@ -73,6 +74,7 @@ def run(
         check_device(device)
         check_compile()
         check_memory([run_config])
+        warn_machine([run_config], device)
         database = Database(db)
     check_can_record(database)
     console.print(

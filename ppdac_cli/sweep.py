@@ -30,6 +30,7 @@ from ppdac_cli.common import (
     listing,
     tensorboard_dir,
     user_errors,
+    warn_machine,
 )
 from ppdac_cli.plot import select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
@@ -109,6 +110,7 @@ def sweep(
         logs = tensorboard_dir(tensorboard, experiments.tensorboard.dir)
         wanted = grid_configs(experiments, spec) if isinstance(spec, GridConfig) else sweep_configs(experiments, spec)
         check_memory([config for _, config in wanted], workers)
+        warn_machine([config for _, config in wanted], device)
         database = Database(db)
         check_can_record(database)
         if isinstance(spec, GridConfig):

@@ -15,6 +15,9 @@ from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.maths.stats import permutation_p_value
 from ppdac_core.records.storage import Database
 from ppdac_core.running.group import train_group
+from ppdac_core.running.resources import emulated_bfloat16
+from ppdac_cli.main import app
+from tests.conftest import runner
 
 
 def layers_by_autograd(net: StackedMLP, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -81,3 +84,22 @@ def test_bfloat16_estimators_learn_as_float32_ones_do_on_a_short_coin2_run(exper
     assert np.abs(losses16.mean(0) - losses32.mean(0)).max() < 0.02
     scores32, scores16 = returns32.mean(1), returns16.mean(1)
     assert permutation_p_value(scores16, scores32)[0] > 0.025 and permutation_p_value(scores32, scores16)[0] > 0.025
+
+
+def test_bfloat16_on_a_cpu_without_it_is_warned_of_where_asked(experiments: Experiments) -> None:
+    low, exact = (experiments.resolve("ppdac", "coin2", {"estimator_precision": p}) for p in ("bfloat16", "float32"))
+    assert "emulated, far slower than float32" in emulated_bfloat16([exact, low], "cpu", {"avx2", "fma"})
+    for configs, device, flags in (([low], "cpu", {"avx2", "avx512_bf16"}), ([low], "cpu", {"amx_bf16"}),
+                                   ([exact], "cpu", {"avx2"}), ([low], "cuda", {"avx2"})):
+        assert emulated_bfloat16(configs, device, flags) is None
+
+
+def test_run_warns_on_a_cpu_without_bfloat16_and_trains_all_the_same(db_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import ppdac_core.running.resources as resources
+
+    monkeypatch.setattr(resources, "cpu_flags", lambda: {"avx2", "fma"})
+    args = ["run", "--algo", "ppdac", "--env", "coin2", "--steps", "2000", "--eval-every", "1000", "--set", "estimator_precision=bfloat16",
+            "--db", db_url]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "warning: estimator_precision = \"bfloat16\" on a CPU without native bfloat16" in " ".join(result.output.split())

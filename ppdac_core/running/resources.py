@@ -139,3 +139,27 @@ def _setting(env: EnvConfig) -> str:
 
 def _gib(size: int) -> str:
     return f"{size / 2**30:,.1f} GiB"
+
+
+def cpu_flags() -> set[str] | None:
+    """The CPU's feature flags as Linux lists them in /proc/cpuinfo; None where there is no such list."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return None
+
+
+def emulated_bfloat16(configs: Sequence[RunConfig], device: str, flags: set[str] | None = None) -> str | None:
+    """A warning for runs that ask bfloat16 estimator products of a CPU that has none of its own: there they are
+    emulated, some 20 times slower than float32 (docs/performance.md); None otherwise, or where the flags are
+    unknown."""
+    flags = cpu_flags() if flags is None else flags
+    asked = any(getattr(c.params, "estimator_precision", "float32") == "bfloat16" for c in configs)
+    if not asked or device != "cpu" or flags is None or flags & {"avx512_bf16", "amx_bf16"}:
+        return None
+    return ('estimator_precision = "bfloat16" on a CPU without native bfloat16 products (no avx512_bf16 or amx_bf16 '
+            'in /proc/cpuinfo): they are emulated, far slower than float32; leave it at "float32" here')
