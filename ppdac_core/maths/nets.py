@@ -53,6 +53,9 @@ class _ReluChain(torch.autograd.Function):
 
     Saves each chunk's layer inputs (the previous layer's relu output, which is
     zero exactly where relu's gradient is zero) and the weights; nothing else.
+    With `products` (a dtype, or None for x's own) the products take their
+    operands in that dtype, rounded as they enter, and everything else stays in
+    x's: so bfloat16 products save their inputs and weights at half the size.
     Every tensor is made fresh and the chunks' results are joined by `torch.cat`,
     never written into slices of a larger tensor, so that torch.compile traces
     it without copying whole buffers for each slice (ppdac_core/maths/compiled.py).
