@@ -237,3 +237,21 @@ def test_a_curve_whose_runs_have_not_finished_says_how_far_it_got() -> None:
     done.status = "interrupted"
     assert unfinished(curve(Group("iac", "coin2", None, None, (done, training)))) == "interrupted/running at 3.2M of 10M steps"
     assert facts([summarize(Group("iac", "coin2", None, None, (done, training)))]) == "paper settings, 2 seeds\n2 of 2 runs not finished"
+
+
+def test_a_long_label_wraps_in_the_legend_instead_of_squeezing_the_axes() -> None:
+    """A curve labelled by a long setting (estimator_precision=bfloat16) once took a legend line so wide that the
+    axes shrank to a third of the figure and its title ran off the left edge."""
+    from ppdac_core.records.report import LEGEND_WIDTH, _figure, _legend
+
+    fig = _figure((8.0, 4.5))
+    ax = fig.add_subplot()
+    long = "PPDAC (estimator_precision=bfloat16, ζ=0), 1 seed, no band"
+    ax.plot([0, 1], [0, 1], label=long)
+    ax.plot([0, 1], [1, 0], label="IAC, 5 seeds")
+    _legend(fig)
+    fig.canvas.draw()
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert texts == ["PPDAC (estimator_precision=bfloat16,\nζ=0), 1 seed, no band", "IAC, 5 seeds"]
+    assert all(len(line) <= LEGEND_WIDTH for text in texts for line in text.splitlines())
+    assert ax.get_position().width > 0.5

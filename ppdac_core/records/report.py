@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import json
 import math
+import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -379,7 +380,7 @@ def render_curves(
     ax = fig.add_subplot()
     _draw_curves(ax, curves, seed_lines)
     ax.set_title(f"{env}: {_estimator(curves).name} over seeds, {_band(curves)}\n{facts(curves)}", fontsize="medium")
-    fig.legend(loc="outside right upper", frameon=False)
+    _legend(fig)
     return _save(fig, stem, formats)
 
 
@@ -406,7 +407,7 @@ def render_sweep(
     _draw_curves(curves_ax, curves, seed_lines)
     curves_ax.set_title(f"learning curves, shaded {_band(curves)}")
     fig.suptitle(f"{title}\n{facts(summaries)}")
-    fig.legend(loc="outside right upper", frameon=False)
+    _legend(fig)
     return _save(fig, stem, formats)
 
 
@@ -442,7 +443,7 @@ def render_grid(
     ax.set_ylabel(f"{est.name} of each seed's last {last} evaluations")
     ax.set_title(f"{title}: final return over {symbol(key)}, {_band(summaries)}\n{facts(summaries)}", fontsize="medium")
     ax.grid(alpha=0.3)
-    fig.legend(loc="outside right upper", frameon=False)
+    _legend(fig)
     return _save(fig, stem, formats)
 
 
@@ -473,7 +474,7 @@ def render_profile(
     ax.set_ylim(-0.03, 1.03)
     ax.grid(alpha=0.3)
     ax.set_title(f"{title}: performance profile, shaded 95% percentile bootstrap")
-    fig.legend(loc="outside right upper", frameon=False)
+    _legend(fig)
     return _save(fig, stem, formats)
 
 
@@ -571,8 +572,23 @@ def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: It
     ax.set_title(f"privacy against utility: {summaries[0].group.env if summaries else ''}, "
                  f"{summaries[0].estimator.name if summaries else ''}, {_band(summaries) if summaries else ''}")
     ax.grid(alpha=0.3)
-    fig.legend(loc="outside right upper", frameon=False)
+    _legend(fig)
     return _save(fig, stem, formats)
+
+
+LEGEND_WIDTH = 40
+"""Characters of a legend line before it wraps: a curve labelled by several settings it differs in (a long
+name such as estimator_precision=bfloat16) made one line so wide that the axes shrank to a strip."""
+
+
+def _legend(fig: Figure) -> None:
+    """Every axes' labelled artists in one legend right of the plot, each label wrapped at LEGEND_WIDTH."""
+    handles, labels = [], []
+    for ax in fig.axes:
+        more_handles, more_labels = ax.get_legend_handles_labels()
+        handles += more_handles
+        labels += [textwrap.fill(label, LEGEND_WIDTH, break_long_words=False) for label in more_labels]
+    fig.legend(handles, labels, loc="outside right upper", frameon=False)
 
 
 def _figure(size: tuple[float, float]) -> Figure:
