@@ -232,3 +232,12 @@ def test_zeta_zero_is_recorded_as_infinite_epsilon(experiments: Experiments, db_
 
 def test_every_algorithm_is_registered() -> None:
     assert set(ALGORITHMS) == {"iac", "seac", "ppdac"}
+
+
+@pytest.mark.parametrize(("precision", "products"), [("float32", None), ("bfloat16", torch.bfloat16)])
+def test_estimator_precision_reaches_the_estimators_and_no_other_network(
+    precision: str, products: torch.dtype | None, experiments: Experiments
+) -> None:
+    learner = Trainer([experiments.resolve("ppdac", "coin2", {"steps": 10_000, "estimator_precision": precision})]).algo
+    assert learner.estimators.products is products
+    assert all(net.products is None for net in learner.networks)

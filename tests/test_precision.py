@@ -81,6 +81,7 @@ def test_bfloat16_estimators_learn_as_float32_ones_do_on_a_short_coin2_run(exper
     (returns32, losses32), (returns16, losses16) = curves["float32"], curves["bfloat16"]
     for losses in (losses32, losses16):
         assert losses[:, -1].mean() < losses[:, 0].mean() - 0.4
+    assert not np.array_equal(losses16, losses32)  # the runs did multiply in bfloat16
     assert np.abs(losses16.mean(0) - losses32.mean(0)).max() < 0.02
     scores32, scores16 = returns32.mean(1), returns16.mean(1)
     assert permutation_p_value(scores16, scores32)[0] > 0.025 and permutation_p_value(scores32, scores16)[0] > 0.025
