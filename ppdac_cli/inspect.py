@@ -1,4 +1,4 @@
-"""`ppdac runs`, `ppdac show RUN` and `ppdac envs`: read what is recorded and configured."""
+"""`ppdac runs`, `show RUN` and `envs` read what is recorded and configured; `delete` and `thin` prune the records."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from rich.table import Table
 
 from ppdac_cli.common import DEFAULT_DB, ConfigOption, DbOption, console, listing, user_errors, warn
 from ppdac_core.config import ALGO_CONFIGS, ConfigError, load_experiments
-from ppdac_core.records.report import setting_name, settings, symbol, varying_keys
+from ppdac_core.records.report import LAST_EVALUATIONS, setting_name, settings, symbol, varying_keys
 from ppdac_core.records.storage import Database, Run, display_url, is_stale
 
 
@@ -98,6 +98,7 @@ def run_record(run: Run, differs: Sequence[tuple[str, Any]], last_return: float 
         "steps_done": run.steps_done, "total_steps": run.total_steps, "sweep": run.sweep_id,
         "sweep_value": run.sweep_value, "last_return": last_return,
         "steps_per_second": run.steps_per_second, "error": run.error, "differs": dict(differs),
+        "thinned": {"every": run.thinned_every, "last": run.thinned_last} if run.thinned_every else None,
         "started_at": run.started_at.isoformat(), "finished_at": run.finished_at.isoformat() if run.finished_at else None,
     }
 
@@ -144,6 +145,9 @@ def show(
                   f"{run.steps_done:,}/{run.total_steps:,} steps", highlight=False)
     if run.error:
         console.print(f"[red]error:[/] {run.error}", highlight=False)
+    if run.thinned_every:
+        console.print(f"[bold]thinned[/]: the evaluations kept are those at multiples of {run.thinned_every:,} "
+                      f"steps and the last {run.thinned_last}", highlight=False)
     flat = settings(run)
     for section in ("params", "train", "env"):
         items = [(k.split(".", 1)[1], v) for k, v in flat.items() if k.startswith(section + ".")]
@@ -202,6 +206,30 @@ def envs(config: ConfigOption = None) -> None:
     console.print(table)
 
 
+def _chosen(database: Database, run_ids: list[int] | None, sweep: int | None) -> tuple[list[Run], list[int]]:
+    """Every recorded run, and the ids named (run ids, or a sweep's runs): each once, each one that exists."""
+    if bool(run_ids) == (sweep is not None):
+        raise ConfigError("give run ids or --sweep N (one of them)")
+    every = database.runs(evaluations=False)
+    if sweep is not None:
+        if sweep not in {s.id for s in database.sweeps()}:
+            raise ConfigError(f"no sweep {sweep} in {display_url(database.url)}")
+        run_ids = [r.id for r in every if r.sweep_id == sweep]
+    chosen = list(dict.fromkeys(run_ids or []))
+    known = {r.id for r in every}
+    for run_id in chosen:
+        if run_id not in known:
+            database.run(run_id)  # the one-line "no run N" error
+    return every, chosen
+
+
+def _confirm(yes: bool, question: str, done: str) -> None:
+    """Ask before a change that cannot be undone (unless --yes); a no is exit 1, with `nothing <done>` said."""
+    if not yes and not typer.confirm(question, default=False):
+        console.print(f"nothing {done}")
+        raise typer.Exit(1)
+
+
 def delete(
     run_ids: Annotated[Optional[list[int]], typer.Argument(metavar="RUN...", help="Run ids to delete.")] = None,
     sweep: Annotated[Optional[int], typer.Option(help="Delete this sweep and all its runs.")] = None,
@@ -210,19 +238,10 @@ def delete(
 ) -> None:
     """Delete runs (or a sweep) with their evaluations, privacy accounts, checkpoints and stored policies."""
     with user_errors():
-        if bool(run_ids) == (sweep is not None):
-            raise ConfigError("give run ids or --sweep N (one of them)")
         database = Database(db, create=False)
-        every = database.runs(evaluations=False)
+        every, chosen = _chosen(database, run_ids, sweep)
         known = {r.id: r for r in every}
-        if sweep is not None:
-            if sweep not in {s.id for s in database.sweeps()}:
-                raise ConfigError(f"no sweep {sweep} in {display_url(db)}")
-            run_ids = [r.id for r in every if r.sweep_id == sweep]
-        chosen = list(dict.fromkeys(run_ids or []))
         for run_id in chosen:
-            if run_id not in known:
-                database.run(run_id)  # the one-line "no run N" error
             run = known[run_id]
             if state(run) == "running":
                 raise ConfigError(f"run {run_id} is running (process {run.pid} on {run.host}); stop it first")
@@ -231,13 +250,48 @@ def delete(
                 raise ConfigError(f"run {run_id} was trained stacked with runs {', '.join(map(str, partners))} and "
                                   f"shares their checkpoint; delete them together")
     what = f"sweep {sweep} and its {len(chosen)} run(s)" if sweep is not None else f"run(s) {', '.join(map(str, chosen))}"
-    if not yes and not typer.confirm(f"Delete {what}, with their evaluations, checkpoints and policies, "
-                                     f"from {display_url(db)}?", default=False):
-        console.print("nothing deleted")
-        raise typer.Exit(1)
+    _confirm(yes, f"Delete {what}, with their evaluations, checkpoints and policies, from {display_url(db)}?", "deleted")
     with user_errors():
         files = database.delete_runs(chosen, sweep)
     removed = [path for path in files if path.exists()]
     for path in removed:
         path.unlink(missing_ok=True)
     console.print(f"deleted {what} and {len(removed)} file(s)")
+
+
+def thin(
+    run_ids: Annotated[Optional[list[int]], typer.Argument(metavar="RUN...", help="Finished runs to thin.")] = None,
+    every: Annotated[int, typer.Option("--every", help="Keep the evaluations at multiples of this many steps.")] = 10_000,
+    keep_last: Annotated[int, typer.Option(
+        "--keep-last", help=f"Also keep each run's last evaluations (at least {LAST_EVALUATIONS}: its final score).")]
+        = LAST_EVALUATIONS,
+    sweep: Annotated[Optional[int], typer.Option(help="Thin this sweep's runs.")] = None,
+    yes: Annotated[bool, typer.Option("--yes", help="Do not ask for confirmation.")] = False,
+    db: DbOption = DEFAULT_DB,
+) -> None:
+    """Keep only every --every steps' evaluations of finished runs, and each one's last: a database to share stays
+    small, while each run's final score is unchanged."""
+    with user_errors():
+        database = Database(db, create=False)
+        every_run, chosen = _chosen(database, run_ids, sweep)
+        if keep_last < LAST_EVALUATIONS:
+            raise ConfigError(f"--keep-last {keep_last}; allowed: {LAST_EVALUATIONS} or more (a run's final score "
+                              f"is the mean of its last {LAST_EVALUATIONS} evaluations)")
+        for run in (r for r in every_run if r.id in set(chosen)):
+            if run.status != "finished":
+                raise ConfigError(f"run {run.id} is {state(run)}, not finished; only finished runs are thinned "
+                                  "(their curve is complete)")
+            interval = json.loads(run.config)["train"]["eval_every"]
+            if every < 1 or every % interval:
+                raise ConfigError(f"--every {every}; allowed: a multiple of run {run.id}'s evaluation interval, "
+                                  f"{interval:,} steps")
+    what = f"sweep {sweep}'s {len(chosen)} run(s)" if sweep is not None else f"run(s) {', '.join(map(str, chosen))}"
+    _confirm(yes, f"Keep only the evaluations at multiples of {every:,} steps and the last {keep_last} of {what} in "
+                  f"{display_url(db)}?", "thinned")
+    with user_errors():
+        size = database.file.stat().st_size if database.file is not None else None
+        removed, total = database.thin(chosen, every, keep_last)
+        database.compact()
+    console.print(f"thinned {what}: removed {removed:,} of {total:,} evaluations"
+                  + (f"; the file went from {size / 2**20:.1f} to {database.file.stat().st_size / 2**20:.1f} MiB"
+                     if database.file is not None and size is not None else ""), highlight=False)

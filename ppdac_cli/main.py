@@ -39,6 +39,7 @@ COMMANDS = {
     "reproduce": reproduce.reproduce,
     "compare": compare.compare,
     "delete": inspect.delete,
+    "thin": inspect.thin,
     "merge": merge.merge,
     "eval": evaluate.eval_,
     "render": evaluate.render,

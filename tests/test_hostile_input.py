@@ -94,7 +94,8 @@ def test_huge_ids_name_no_run(copy: Path) -> None:
 
 
 @pytest.mark.parametrize("command", [
-    ["runs"], ["show", "1"], ["resume", "1"], ["delete", "1", "--yes"], ["sweeps"], ["plot"], ["export"],
+    ["runs"], ["show", "1"], ["resume", "1"], ["delete", "1", "--yes"], ["thin", "1", "--yes"], ["sweeps"], ["plot"],
+    ["export"],
     ["compare", "algo=ppdac", "algo=iac"], ["eval", "1"], ["render", "1", "--out", "episode.gif"],
     ["privacy-eps", "--run", "1"],
 ])

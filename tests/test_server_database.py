@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import create_engine, inspect, text
 from sqlalchemy.engine import make_url
 
-from ppdac_core.records.storage import Database, EvalResult, EvaluationRow, NewRun, RunsTaken
+from ppdac_core.records.storage import Database, DatabaseError, EvalResult, EvaluationRow, NewRun, RunsTaken
 from ppdac_core.running.group import train
 from tests import launcher
 from tests.conftest import invoke, refused
@@ -160,6 +160,20 @@ def test_delete_removes_a_run_with_its_evaluations_and_nothing_else(store_url: s
     assert invoke("delete", str(first), "--yes", "--db", store_url).exit_code == 0
     assert rows(store_url, "select id from runs") == [(second,)]
     assert rows(store_url, "select run_id, step from evaluations") == [(second, 100)]
+
+
+def test_thinning_keeps_the_multiples_and_the_last_evaluations(store_url: str) -> None:
+    """The step's modulo is SQL on both stores; a run still running is refused with nothing removed
+    (the command's own checks are in tests/test_thin.py)."""
+    db = Database(store_url)
+    finished = record(db, 1, [float(i) for i in range(25)])
+    [running] = db.start_runs([NewRun("iac", "coin2", 2, '{"seed": 2}', 1000)])
+    with pytest.raises(DatabaseError, match=f"run {running} has not finished"):
+        db.thin([finished, running], 500, 20)
+    assert len(rows(store_url, f"select step from evaluations where run_id = {finished}")) == 25
+    assert db.thin([finished], 500, 20) == (4, 25)
+    kept = rows(store_url, f"select step from evaluations where run_id = {finished} order by step")
+    assert [step for (step,) in kept] == [500, *range(600, 2501, 100)]
 
 
 def test_where_the_two_stores_differ_and_where_they_agree(store_url: str) -> None:

@@ -104,6 +104,11 @@ class Run(Base):
     host: Mapped[str | None] = mapped_column(String)
     pid: Mapped[int | None] = mapped_column(Integer)
     """Host and process training the run, so a dead process is noticed at once."""
+    thinned_every: Mapped[int | None] = mapped_column(BigInteger)
+    thinned_last: Mapped[int | None] = mapped_column(Integer)
+    """After `ppdac thin`: a finished run keeps only the evaluations at multiples of `thinned_every` steps and
+    its last `thinned_last` (NULL: every evaluation it made), so a shared database can stay small while
+    the final score and the area under the curve are those of the full curve."""
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )

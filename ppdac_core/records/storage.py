@@ -10,6 +10,7 @@ records layer's one interface.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 import uuid
@@ -520,6 +521,44 @@ class Database:
                 session.execute(delete(Sweep).where(Sweep.id == sweep_id))
             session.commit()
         return list(dict.fromkeys(files))
+
+    def thin(self, run_ids: Sequence[int], every: int, last: int) -> tuple[int, int]:
+        """Drop the evaluations of finished runs that are neither at a multiple of `every` steps nor among each
+        run's `last`, in one transaction; returns (evaluations removed, evaluations there were).
+
+        The kept set is recorded with the run. Thinning again keeps what both thinnings keep: multiples
+        of the least common multiple of the two spacings, and the fewer last evaluations.
+        """
+        removed = total = 0
+        with self.session() as session:
+            lock(session)
+            runs = session.scalars(select(Run).where(Run.id.in_(run_ids))).all()
+            unfinished = [r.id for r in runs if r.status != "finished"]
+            if unfinished:
+                raise DatabaseError(f"run {unfinished[0]} has not finished; only finished runs are thinned "
+                                    "(their curve is complete)")
+            for run in runs:
+                run.thinned_every = math.lcm(every, run.thinned_every or every)
+                run.thinned_last = min(last, run.thinned_last or last)
+                total += session.scalar(select(func.count()).where(Evaluation.run_id == run.id)) or 0
+                tail = session.scalars(select(Evaluation.step).where(Evaluation.run_id == run.id).order_by(
+                    Evaluation.step.desc()).offset(run.thinned_last - 1).limit(1)).first()
+                if tail is not None:
+                    removed += session.execute(delete(Evaluation).where(
+                        Evaluation.run_id == run.id, Evaluation.step < tail,
+                        Evaluation.step % run.thinned_every != 0)).rowcount
+            session.commit()
+        return removed, total
+
+    def compact(self) -> None:
+        """Give an SQLite file's free pages back to the file system (VACUUM): deleted rows alone leave its size.
+
+        In WAL mode the rewritten file is in the log until a checkpoint folds it in, hence the one after.
+        """
+        if self.file is not None:
+            with self.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+                conn.exec_driver_sql("VACUUM")
+            self.checkpoint_wal()
 
     def add_policy_evaluation(self, row: PolicyEvaluation) -> int:
         """Record a re-evaluation of a stored policy; returns its id."""
