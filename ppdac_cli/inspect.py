@@ -289,9 +289,10 @@ def thin(
     _confirm(yes, f"Keep only the evaluations at multiples of {every:,} steps and the last {keep_last} of {what} in "
                   f"{display_url(db)}?", "thinned")
     with user_errors():
-        size = database.file.stat().st_size if database.file is not None else None
+        size = database.size()
         removed, total = database.thin(chosen, every, keep_last)
         database.compact()
+        after = database.size()
     console.print(f"thinned {what}: removed {removed:,} of {total:,} evaluations"
-                  + (f"; the file went from {size / 2**20:.1f} to {database.file.stat().st_size / 2**20:.1f} MiB"
-                     if database.file is not None and size is not None else ""), highlight=False)
+                  + (f"; the database went from {size / 2**20:.1f} to {after / 2**20:.1f} MiB" if size and after else ""),
+                  highlight=False)

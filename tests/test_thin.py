@@ -74,7 +74,14 @@ def test_the_file_shrinks(copy: str) -> None:
     Database(copy).checkpoint_wal()
     size = path.stat().st_size
     assert runner.invoke(app, ["thin", "--sweep", "1", "--yes", "--db", copy]).exit_code == 2  # no sweep here
-    assert runner.invoke(app, ["thin", "1", "2", "--every", "1000", "--yes", "--db", copy]).exit_code == 0
+    reader = sqlite3.connect(path)  # another process reading: the main file shrinks only when it stops
+    reader.execute("begin")
+    reader.execute("select count(*) from evaluations").fetchone()
+    thinned = runner.invoke(app, ["thin", "1", "2", "--every", "1000", "--yes", "--db", copy])
+    shown = " ".join(thinned.output.split())
+    assert thinned.exit_code == 0 and "the database went from 0.4 to 0.2 MiB" in shown, shown
+    reader.close()
+    Database(copy).checkpoint_wal()
     assert path.stat().st_size < size * 0.7
 
 

@@ -550,6 +550,15 @@ class Database:
             session.commit()
         return removed, total
 
+    def size(self) -> int | None:
+        """An SQLite database's size in bytes as its pages count it (what the file holds once its log is folded in:
+        while other processes read, the main file keeps its old size a while); None for a server."""
+        if self.file is None:
+            return None
+        with self.engine.connect() as conn:
+            pages, page = (conn.exec_driver_sql(f"PRAGMA {name}").scalar_one() for name in ("page_count", "page_size"))
+        return int(pages) * int(page)
+
     def compact(self) -> None:
         """Give an SQLite file's free pages back to the file system (VACUUM): deleted rows alone leave its size.
 
