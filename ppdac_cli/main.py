@@ -41,6 +41,7 @@ COMMANDS = {
     "delete": inspect.delete,
     "thin": inspect.thin,
     "merge": merge.merge,
+    "copy": merge.copy,
     "eval": evaluate.eval_,
     "render": evaluate.render,
 }

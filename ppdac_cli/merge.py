@@ -1,14 +1,16 @@
-"""`ppdac merge SRC... --into DST`: gather the finished runs that separate machines recorded into one database."""
+"""`ppdac merge SRC... --into DST` gathers the finished runs that separate machines recorded into one database;
+`ppdac copy SRC DEST` copies one database whole (or its finished runs) while runs may still write to it."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
 from ppdac_cli.common import check_can_record, console, user_errors
-from ppdac_core.records.storage import display_url
+from ppdac_core.records.storage import Database, display_url
 
 
 def as_url(text: str) -> str:
@@ -32,3 +34,18 @@ def merge(
         note = f"merged before, on {r.before} UTC: skipped" if r.before else ("finish them there, then merge again" if r.left else "")
         table.add_row(r.source, str(r.merged), str(r.left), note)
     console.print(table)
+
+
+def copy(
+    source: Annotated[str, typer.Argument(metavar="SRC", help="The database to copy (URL or SQLite file).")],
+    dest: Annotated[Path, typer.Argument(metavar="DEST", help="The new SQLite file, in another folder.")],
+    finished: Annotated[bool, typer.Option("--finished", help="Keep only the finished runs (and their sweeps).")] = False,
+) -> None:
+    """Copy an SQLite database consistently, even while runs write to it, with its runs' checkpoints and policies."""
+    from ppdac_core.records.snapshot import copy_database
+
+    with user_errors():
+        copied = copy_database(Database(as_url(source), create=False, readonly=True), dest, finished)
+    left = f", {copied.left_out} unfinished left out" if finished else ""
+    console.print(f"copied {copied.runs} run(s){left} and {copied.files} file(s) to {dest} "
+                  f"({copied.size / 2**20:.1f} MiB)", highlight=False)
