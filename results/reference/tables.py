@@ -40,7 +40,8 @@ PANELS = {
     "warehouse": ((294, 305),),
 }
 """Each Figure 3 panel's runs in the shipped database, as id ranges."""
-SWEEPS = {"fig4-lambda": (1, "λ", True), "fig4-rho": (2, "ρ", False), "fig4-trajectory": (3, "m", False)}
+SWEEPS = {"fig4-lambda": (1, "λ", True), "fig4-rho": (2, "ρ", False), "fig4-trajectory": (3, "m", False),
+          "fig4-lambda-authors": (6, "λ", True)}
 """Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and whether each value is
 set against the first (λ = 0: no cooperation)."""
 CHECKPOINTS = (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000)
@@ -117,6 +118,7 @@ def tables(db: Database) -> dict[str, str]:
         groups = sorted(group_runs(db.runs(ids=finished), {sweep: param}), key=lambda g: g.value or 0.0)
         first = groups[0] if against_first else None
         out[figure] = summary(groups, symbol, first, f"{symbol} = {groups[0].value:g}")
+        out[f"{figure}-along"] = along(groups)
     return out
 
 
