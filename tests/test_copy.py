@@ -1,25 +1,39 @@
 """`ppdac copy`: a consistent copy of a live database, its run files with it, and no writer's marks."""
 
 import sqlite3
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
-from ppdac_core.records.storage import Database, EvalResult, EvaluationRow, NewRun
-from ppdac_core.running.group import train_group
+from ppdac_core.records.storage import Database, EvalResult, EvaluationRow, NewRun, Run, Sweep
+from ppdac_core.running.group import Interrupted, train_group
 from tests.conftest import runner
 
 
 @pytest.fixture
-def live(experiments: Experiments, tmp_path: Path) -> Database:
-    """Run 1 finished in sweep-less training, with its policy; run 2 still running in this process, whose last
-    evaluation sits in the write-ahead log alone (a reader holds the log open, so nothing folds it in)."""
+def live(experiments: Experiments, tmp_path: Path) -> Iterator[Database]:
+    """Run 1 finished, with its policy, in sweep 1; run 2 interrupted, with its checkpoint, in sweep 2; run 3
+    running in this process, whose evaluation sits in the write-ahead log alone (a reader holds the log open,
+    so nothing folds it in)."""
     db = Database(f"sqlite:///{tmp_path / 'src' / 'ppdac.db'}")
-    train_group([experiments.resolve("iac", "coin2", {"steps": 1000, "eval_every": 500, "eval_episodes": 4})], db)
-    config = experiments.resolve("iac", "coin2", {"steps": 1000, "seed": 2}).to_json()
-    [running] = db.start_runs([NewRun("iac", "coin2", 2, config, 1000)])
+    tiny = {"steps": 1000, "eval_every": 500, "eval_episodes": 4}
+    train_group([experiments.resolve("iac", "coin2", tiny)], db)
+    updates = iter(range(1000))
+    with pytest.raises(Interrupted):
+        train_group([experiments.resolve("iac", "coin2", tiny | {"seed": 2})], db, checkpoints=True,
+                    stop=lambda: next(updates) >= 7)
+    with db.session() as session:
+        for run_id in (1, 2):
+            sweep = Sweep(param="lr", key="lr", algo="iac", env="coin2", values=[run_id], seeds=[1], steps=1000)
+            session.add(sweep)
+            session.flush()
+            session.get_one(Run, run_id).sweep_id = sweep.id
+        session.commit()
+    [running] = db.start_runs([NewRun("iac", "coin2", 3, experiments.resolve("iac", "coin2", tiny | {"seed": 3}).to_json(),
+                                      1000)])
     reader = sqlite3.connect(db.file)
     reader.execute("begin")
     reader.execute("select count(*) from runs").fetchone()
@@ -30,15 +44,18 @@ def live(experiments: Experiments, tmp_path: Path) -> Database:
 
 def test_a_copy_holds_what_the_log_holds_and_no_writer(live: Database, tmp_path: Path) -> None:
     assert sqlite3.connect(f"file:{live.file}?mode=ro&immutable=1", uri=True).execute(
-        "select count(*) from evaluations where run_id = 2").fetchone() == (0,)  # the main file alone lacks it
+        "select count(*) from evaluations where run_id = 3").fetchone() == (0,)  # the main file alone lacks it
     dest = tmp_path / "elsewhere" / "copy.db"
     result = runner.invoke(app, ["copy", str(live.file), str(dest)])
     assert result.exit_code == 0, result.output
-    assert "copied 2 run(s) and 1 file(s)" in " ".join(result.output.split())
+    assert "copied 3 run(s) and 2 file(s)" in " ".join(result.output.split())
     copy = Database(f"sqlite:///{dest}", create=False, readonly=True)
     assert copy.db_id == live.db_id and copy.warnings == []
-    assert [ev.mean_return for ev in copy.run(2).evaluations] == [1.5]
-    assert (dest.parent / "policies" / copy.run(1).policy).read_bytes() == (live.policy_dir / copy.run(1).policy).read_bytes()
+    assert [ev.mean_return for ev in copy.run(3).evaluations] == [1.5]
+    policy, checkpoint = copy.run(1).policy, copy.run(2).checkpoint
+    assert (dest.parent / "policies" / policy).read_bytes() == (live.policy_dir / policy).read_bytes()
+    assert (dest.parent / "checkpoints" / checkpoint).read_bytes() == (live.checkpoint_dir / checkpoint).read_bytes()
+    assert copy.checkpoint_of(2) == dest.parent / "checkpoints" / checkpoint  # the copy resumes from its own file
     with sqlite3.connect(dest) as raw:
         assert raw.execute("select count(*) from meta where key like 'writer:%'").fetchone() == (0,)
     with sqlite3.connect(live.file) as raw:  # the source keeps its writer's mark: it still writes there
@@ -48,10 +65,17 @@ def test_a_copy_holds_what_the_log_holds_and_no_writer(live: Database, tmp_path:
 
 
 def test_finished_only_leaves_out_the_running_runs(live: Database, tmp_path: Path) -> None:
+    with sqlite3.connect(live.file) as raw:  # pages enough that leaving run 2 out frees some: the copy gives them back
+        raw.execute("update evaluations set diagnostics = json_object('pad', printf('%.9000c', 'x')) where run_id = 2")
     dest = tmp_path / "shared" / "ppdac.db"
     result = runner.invoke(app, ["copy", str(live.file), str(dest), "--finished"])
-    assert result.exit_code == 0 and "copied 1 run(s), 1 unfinished left out" in " ".join(result.output.split())
-    assert [r.id for r in Database(f"sqlite:///{dest}", create=False).runs()] == [1]
+    assert result.exit_code == 0, result.output
+    assert "copied 1 run(s), 2 unfinished left out and 1 file(s)" in " ".join(result.output.split())
+    assert sorted(p.name for p in dest.parent.iterdir()) == ["policies", "ppdac.db"]
+    with sqlite3.connect(f"file:{dest}?mode=ro", uri=True) as raw:
+        assert raw.execute("pragma freelist_count").fetchone() == (0,)
+    copy = Database(f"sqlite:///{dest}", create=False)
+    assert [r.id for r in copy.runs()] == [1] and [s.id for s in copy.sweeps()] == [1]
 
 
 @pytest.mark.parametrize(("where", "expected"), [

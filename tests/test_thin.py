@@ -60,8 +60,8 @@ def test_thinning_keeps_the_multiples_and_the_last_evaluations_and_the_final_sco
 
 
 def test_thinning_again_keeps_what_both_keep(copy: str) -> None:
-    assert runner.invoke(app, ["thin", "1", "--every", "300", "--keep-last", "30", "--yes", "--db", copy]).exit_code == 0
-    assert runner.invoke(app, ["thin", "1", "--every", "200", "--yes", "--db", copy]).exit_code == 0
+    assert runner.invoke(app, ["thin", "1", "--every", "300", "--yes", "--db", copy]).exit_code == 0
+    assert runner.invoke(app, ["thin", "1", "--every", "200", "--keep-last", "30", "--yes", "--db", copy]).exit_code == 0
     assert steps(copy, 1) == [600, 1200, 1800] + list(range(2100, STEPS + 1, INTERVAL))
     run = Database(copy).run(1)
     assert (run.thinned_every, run.thinned_last) == (600, 20)

@@ -87,13 +87,24 @@ def _prune(path: Path, finished_only: bool) -> tuple[list[RunFiles], int]:
 
 
 def _bring_files(source: Database, folder: Path, kept: list[RunFiles]) -> int:
-    """Copy the kept runs' checkpoint and policy files into the copy's folders (named alike: one database)."""
-    count = 0
+    """Copy the kept runs' checkpoint and policy files into the copy's folders (named alike: one database); a
+    failure removes what this copy wrote before it."""
     wanted = [(source.checkpoint_dir / name, folder / "checkpoints" / name) for name, _ in kept if name]
     wanted += [(source.policy_dir / name, folder / "policies" / name) for _, name in kept if name]
-    for origin, target in dict.fromkeys(wanted):
-        if origin.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(origin, target)
-            count += 1
-    return count
+    written: list[Path] = []
+    try:
+        for origin, target in dict.fromkeys(wanted):
+            if origin.exists():
+                if not target.parent.is_dir():
+                    target.parent.mkdir(parents=True)
+                    written.append(target.parent)
+                shutil.copy2(origin, target)
+                written.append(target)
+    except OSError:
+        for path in reversed(written):
+            if path.is_dir():
+                path.rmdir()
+            else:
+                path.unlink(missing_ok=True)
+        raise
+    return sum(1 for path in written if not path.is_dir())
