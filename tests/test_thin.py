@@ -67,6 +67,13 @@ def test_thinning_again_keeps_what_both_keep(copy: str) -> None:
     assert (run.thinned_every, run.thinned_last) == (600, 20)
 
 
+def test_a_run_that_loses_nothing_is_not_marked_thinned(copy: str) -> None:
+    result = runner.invoke(app, ["thin", "1", "--every", "100", "--yes", "--db", copy])
+    assert result.exit_code == 0 and "removed 0 of 40 evaluations" in " ".join(result.output.split())
+    run = Database(copy).run(1)
+    assert (run.thinned_every, run.thinned_last, len(run.evaluations)) == (None, None, 40)
+
+
 def test_the_file_shrinks(copy: str) -> None:
     path = Path(copy.removeprefix("sqlite:///"))
     with sqlite3.connect(path) as raw:  # evaluations big enough that their pages outweigh the schema's

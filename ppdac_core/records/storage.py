@@ -526,8 +526,8 @@ class Database:
         """Drop the evaluations of finished runs that are neither at a multiple of `every` steps nor among each
         run's `last`, in one transaction; returns (evaluations removed, evaluations there were).
 
-        The kept set is recorded with the run. Thinning again keeps what both thinnings keep: multiples
-        of the least common multiple of the two spacings, and the fewer last evaluations.
+        The kept set is recorded with a run that lost evaluations. Thinning again keeps what both thinnings
+        keep: multiples of the least common multiple of the two spacings, and the fewer last evaluations.
         """
         removed = total = 0
         with self.session() as session:
@@ -538,15 +538,16 @@ class Database:
                 raise DatabaseError(f"run {unfinished[0]} has not finished; only finished runs are thinned "
                                     "(their curve is complete)")
             for run in runs:
-                run.thinned_every = math.lcm(every, run.thinned_every or every)
-                run.thinned_last = min(last, run.thinned_last or last)
+                spacing = math.lcm(every, run.thinned_every or every)
+                kept_last = min(last, run.thinned_last or last)
                 total += session.scalar(select(func.count()).where(Evaluation.run_id == run.id)) or 0
                 tail = session.scalars(select(Evaluation.step).where(Evaluation.run_id == run.id).order_by(
-                    Evaluation.step.desc()).offset(run.thinned_last - 1).limit(1)).first()
-                if tail is not None:
-                    removed += session.execute(delete(Evaluation).where(
-                        Evaluation.run_id == run.id, Evaluation.step < tail,
-                        Evaluation.step % run.thinned_every != 0)).rowcount
+                    Evaluation.step.desc()).offset(kept_last - 1).limit(1)).first()
+                gone = 0 if tail is None else session.execute(delete(Evaluation).where(
+                    Evaluation.run_id == run.id, Evaluation.step < tail, Evaluation.step % spacing != 0)).rowcount
+                if gone or run.thinned_every:  # a run that lost nothing keeps every evaluation it made: no record
+                    run.thinned_every, run.thinned_last = spacing, kept_last
+                removed += gone
             session.commit()
         return removed, total
 
