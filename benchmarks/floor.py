@@ -4,6 +4,7 @@
     python benchmarks/floor.py --algo iac --runs 1          # one IAC run (or seac)
     python benchmarks/floor.py & python benchmarks/floor.py    # both cores, as a 15-run sweep uses them
     python benchmarks/floor.py --json                       # one JSON line, for benchmarks/perf_table.py
+    python benchmarks/floor.py --products bfloat16          # PPDAC's opt-in bfloat16 estimators, and their floor
 
 One process and one thread (a 15-run sweep puts 8 runs in each of two), the
 real objects, interleaved repeats: medians for the loop, the best repeat for
@@ -20,7 +21,10 @@ env's steps of one rollout.
 The floor of an update is those products, the rest of the update's FLOPs at
 the same rate, and the bare env, with nothing else: no elementwise pass, no
 optimiser, no acting, no Python. No float32 implementation on this machine
-can beat it, so a target above it is out of reach here.
+can beat it, so a target above it is out of reach here. With `--products
+bfloat16` the loop runs PPDAC's opt-in bfloat16 estimators and the floor times
+their products in bfloat16 (the rest of the update's FLOPs still at the
+float32 products' rate): no implementation of that path can beat it.
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ def product_calls(weights: list[torch.Tensor], x: torch.Tensor, chunk: int) -> t
     members, samples = x.shape[:2]
     sizes = [x.shape[-1], *(w.shape[-1] for w in weights)]
     acts = [x] + [x.new_empty(members, samples, n) for n in sizes[1:]]
-    grads = [torch.randn(members, samples, n) for n in sizes[1:]]
+    grads = [torch.randn(members, samples, n).to(x.dtype) for n in sizes[1:]]
     weight_grads = [torch.empty_like(w) for w in weights]
     chunks = [slice(lo, lo + chunk) for lo in range(0, members, chunk)]
 
@@ -129,6 +133,8 @@ class Floor:
     rest_ms: float
     env_ms: float
     bare_bmm_gflops: float
+    products: str = "float32"
+    """The dtype of the estimators' products, in the loop and in the floor (PPDAC's `estimator_precision`)."""
 
     @property
     def loop_ms(self) -> float:
@@ -142,8 +148,11 @@ class Floor:
         return self.env_steps / ms * 1e3
 
 
-def count_products(algo: ActorCritic, rollout: Rollout) -> tuple[float, torch.Tensor, dict, list[int]]:
-    """The update's FLOPs, the dominant chain's input, its products' calls for each member chunking, the chunkings."""
+def count_products(
+    algo: ActorCritic, rollout: Rollout, dtype: torch.dtype = torch.float32
+) -> tuple[float, torch.Tensor, dict, list[int]]:
+    """The update's FLOPs, the dominant chain's input, its products' calls for each member chunking (PPDAC's
+    estimators' in `dtype`), the chunkings."""
     if isinstance(algo, PPDAC):
         round_ = algo.query()
         assert round_ is not None
@@ -152,7 +161,8 @@ def count_products(algo: ActorCritic, rollout: Rollout) -> tuple[float, torch.Te
         obs, actions, _ = algo.history.lookup(round_[0])
         x = algo.estimator_input(obs, actions)
         chunk_sizes = sorted({size for size in (1, 3, 6, 12, 24) if size < x.shape[0]} | {x.shape[0]})
-        chains = {size: [product_calls(chain_weights(algo.estimators), x, size)] for size in chunk_sizes}
+        weights = [w.to(dtype) for w in chain_weights(algo.estimators)]
+        chains = {size: [product_calls(weights, x.to(dtype), size)] for size in chunk_sizes}
     else:
         update_flops = flops_of(lambda: algo.update(rollout))
         x = rollout.obs.flatten(0, 1).transpose(0, 1).contiguous()
@@ -177,11 +187,14 @@ def plain_losses(algo: ActorCritic) -> Iterator[None]:
             algo.compute_estimator_losses = fast[1]
 
 
-def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floor, dict[int, float]]:
+def measure(
+    algo_name: str, runs: int, repeats: int, updates: int, products: str = "float32"
+) -> tuple[Floor, dict[int, float]]:
     """The loop and its floor for `runs` stacked coin2 runs of `algo_name`; also the products' best ms by chunking."""
     torch.set_num_threads(1)
     experiments = load_experiments()
-    configs = [experiments.resolve(algo_name, "coin2", {"seed": s, "steps": 10**8}) for s in range(runs)]
+    precision = {"estimator_precision": products} if products != "float32" else {}
+    configs = [experiments.resolve(algo_name, "coin2", {"seed": s, "steps": 10**8, **precision}) for s in range(runs)]
     trainer = Trainer(configs)
     algo = trainer.algo
     for _ in range(max(30, configs[0].train.warmup_steps // configs[0].train.batch_steps)):
@@ -192,7 +205,9 @@ def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floo
 
     with plain_losses(algo):
         update_flops, x, chains, chunk_sizes = count_products(algo, rollout)
-    products = {size: (lambda calls=calls: [run() for run, _ in calls]) for size, calls in chains.items()}
+    low = count_products(algo, rollout, getattr(torch, products))[2] if products != "float32" else {}
+    timed = {(dtype, size): (lambda calls=calls: [run() for run, _ in calls])
+             for dtype, family in (("float32", chains), (products, low)) for size, calls in family.items()}
     products_flops = sum(flops for _, flops in chains[chunk_sizes[0]])
     a, b = torch.randn(6, 640, 64), torch.randn(6, 64, 64)
     bare_flops = 2 * 6 * 640 * 64 * 64
@@ -228,7 +243,7 @@ def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floo
         else (("update",), update_phase)
     phases = ("collect", *learn)
     times: dict[str, list[float]] = {p: [] for p in phases}
-    product_ms: dict[int, list[float]] = {size: [] for size in chunk_sizes}
+    product_ms: dict[tuple[str, int], list[float]] = {key: [] for key in timed}
     bare_ms, env_ms = [], []
     for _ in range(repeats):
         sums = dict.fromkeys(phases, 0.0)
@@ -241,20 +256,20 @@ def measure(algo_name: str, runs: int, repeats: int, updates: int) -> tuple[Floo
                 sums[phase] += seconds / updates
         for phase in phases:
             times[phase].append(sums[phase] * 1e3)
-        for size, run in products.items():
-            product_ms[size].append(median_ms(run, 5))
+        for key, run in timed.items():
+            product_ms[key].append(median_ms(run, 5))
         bare_ms.append(median_ms(lambda: [torch.bmm(a, b) for _ in range(50)], 5) / 50)
         env_ms.append(median_ms(bare_env, 5))
 
-    best = {size: min(v) for size, v in product_ms.items()}
+    best = {size: min(v) for (dtype, size), v in product_ms.items() if dtype == products}
     floor = min(best.values())
-    rate = products_flops / floor
+    rate = products_flops / min(min(v) for (dtype, _), v in product_ms.items() if dtype == "float32")
     return Floor(
         algo=algo_name, runs=runs, env_steps=configs[0].train.batch_steps * runs, rollout_steps=steps_per_update,
         copies=env.num_envs,
         phases={p: statistics.median(v) for p, v in times.items()}, update_gflop=update_flops / 1e9,
         products_ms=floor, products_gflop=products_flops / 1e9, rest_ms=(update_flops - products_flops) / rate,
-        env_ms=min(env_ms), bare_bmm_gflops=bare_flops / min(bare_ms) / 1e6,
+        env_ms=min(env_ms), bare_bmm_gflops=bare_flops / min(bare_ms) / 1e6, products=products,
     ), best
 
 
@@ -266,9 +281,13 @@ def main() -> None:
     parser.add_argument("--updates", type=count, default=20, help="updates per round")
     parser.add_argument("--target", type=steps_per_second, default=100_000, help="aggregate env steps/s asked for")
     parser.add_argument("--processes", type=count, default=2, help="processes the target is spread over")
+    parser.add_argument("--products", choices=("float32", "bfloat16"), default="float32",
+                        help="PPDAC's estimators' products: the loop's estimator_precision and the floor's dtype")
     parser.add_argument("--json", action="store_true", help="print the measurement as one JSON line, nothing else")
     args = parser.parse_args()
-    result, by_chunk = measure(args.algo, args.runs, args.repeats, args.updates)
+    if args.products != "float32" and args.algo != "ppdac":
+        parser.error(f"--products {args.products}; allowed with --algo {args.algo}: float32 (only PPDAC's estimators take it)")
+    result, by_chunk = measure(args.algo, args.runs, args.repeats, args.updates, args.products)
     if args.json:
         print(json.dumps(asdict(result)))
         return
@@ -281,7 +300,7 @@ def main() -> None:
     for phase, ms in result.phases.items():
         print(f"  {phase:13s} {ms:7.2f} ms  {ms / total:5.1%}")
     print(f"bare bmm (6, 640, 64) @ (6, 64, 64): {result.bare_bmm_gflops:.0f} GFLOP/s")
-    what = "the estimators' products" if args.algo == "ppdac" else "the actor's and critic's products"
+    what = f"the estimators' {args.products} products" if args.algo == "ppdac" else "the actor's and critic's products"
     print(f"{what} alone ({result.products_gflop:.3f} GFLOP), by members per call:")
     for size, t in by_chunk.items():
         print(f"  {size:3d}: {t:6.2f} ms  {result.products_gflop / t * 1e3:4.0f} GFLOP/s")

@@ -14,7 +14,9 @@ floor (two processes at once, 8 and 7 runs, for the last), the training speed
 `ppdac bench` measures on the plain path (PPDAC_COMPILE=off) and compiled, as a
 run of the paper's budget trains, and for PPDAC compiled with bfloat16
 estimators (`estimator_precision`, an opt-in), each compiled speed's ratio to
-the float32 floor, and the better one against the least ratio asked for.
+the float32 floor, and the better one against the least ratio asked for; for
+PPDAC also the floor of the bfloat16 path (`floor.py --products bfloat16`) and
+that path's ratio to it, the ceiling that path cannot pass.
 """
 
 from __future__ import annotations
@@ -79,12 +81,13 @@ FLOOR_CASES = [("ppdac", 1, 1, 0.5), ("iac", 1, 1, 0.5), ("seac", 1, 1, 0.5), ("
 """algo, stacked coin2 runs, processes they are split over, least measured/floor ratio asked for."""
 
 
-def floor_steps_per_second(algo: str, runs: int, processes: int) -> float:
+def floor_steps_per_second(algo: str, runs: int, processes: int, products: str = "float32") -> float:
     """`benchmarks/floor.py`'s floor in env steps/s, its processes run at once, the runs split as a sweep does."""
     shares = [runs // processes + (p < runs % processes) for p in range(processes)]
     script = Path(__file__).with_name("floor.py")
     children = [subprocess.Popen([sys.executable, str(script), "--algo", algo, "--runs", str(share), "--repeats", "5",
-                                  "--json"], stdout=subprocess.PIPE, text=True) for share in shares]
+                                  "--products", products, "--json"], stdout=subprocess.PIPE, text=True)
+                for share in shares]
     total = 0.0
     for child in children:
         out, _ = child.communicate()
@@ -99,18 +102,19 @@ def floor_steps_per_second(algo: str, runs: int, processes: int) -> float:
 def floor_table(repeats: int, steps: int) -> list[str]:
     """The floor table's markdown lines, each printed as soon as it is measured."""
     lines = ["| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
-             "| compiled / floor | compiled, bfloat16 estimators | that / floor | asked |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| compiled / floor | compiled, bfloat16 estimators | that / floor | bfloat16 floor | that / bfloat16 floor "
+             "| asked |", "|---" * 12 + "|"]
     print(*lines, sep="\n")
     for algo, runs, processes, least in FLOOR_CASES:
         floor = floor_steps_per_second(algo, runs, processes)
         length = steps if runs == 1 else max(steps // 4, 5000)
         plain, measured = (bench_with(mode, algo, runs, length, repeats, processes) for mode in ("off", "auto"))
-        cells = [f"{floor:,.0f}", f"{plain:,.0f}", f"{measured:,.0f}", f"{measured / floor:.0%}", "—", "—"]
+        cells = [f"{floor:,.0f}", f"{plain:,.0f}", f"{measured:,.0f}", f"{measured / floor:.0%}", *("—",) * 4]
         best = measured
         if algo == "ppdac":
             low = bench_with("auto", algo, runs, length, repeats, processes, {"estimator_precision": "bfloat16"})
-            cells[4:] = [f"{low:,.0f}", f"{low / floor:.0%}"]
+            low_floor = floor_steps_per_second(algo, runs, processes, "bfloat16")
+            cells[4:] = [f"{low:,.0f}", f"{low / floor:.0%}", f"{low_floor:,.0f}", f"{low / low_floor:.0%}"]
             best = max(best, low)
         lines.append(f"| {algo} | {runs} | {processes} | {' | '.join(cells)} | {least:.0%} {'✓' if best / floor >= least else '✗'} |")
         print(lines[-1], flush=True)
