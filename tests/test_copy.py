@@ -1,6 +1,9 @@
 """`ppdac copy`: a consistent copy of a live database, its run files with it, and no writer's marks."""
 
+import os
 import sqlite3
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -62,6 +65,18 @@ def test_a_copy_holds_what_the_log_holds_and_no_writer(live: Database, tmp_path:
         assert raw.execute("select count(*) from meta where key like 'writer:%'").fetchone() == (1,)
     listed = runner.invoke(app, ["runs", "--db", f"sqlite:///{dest}"])
     assert listed.exit_code == 0 and "warning" not in listed.output
+
+
+def test_a_copy_killed_before_removes_its_partial_file_once_its_process_is_gone(live: Database, tmp_path: Path) -> None:
+    dest = tmp_path / "again" / "ppdac.db"
+    dest.parent.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    left = dest.parent / f".ppdac.db.{int(dead.stdout)}.partial"
+    busy = dest.parent / f".ppdac.db.{os.getppid()}.partial"  # a live process's copy under way: not ours to remove
+    for path in (left, busy):
+        path.write_bytes(b"half")
+    assert runner.invoke(app, ["copy", str(live.file), str(dest)]).exit_code == 0
+    assert not left.exists() and busy.exists() and dest.exists()
 
 
 def test_finished_only_leaves_out_the_running_runs(live: Database, tmp_path: Path) -> None:

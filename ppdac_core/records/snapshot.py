@@ -6,7 +6,9 @@ in another folder (the same id, so its runs' checkpoints and policies stay
 valid and come along), less the marks the source's writers left: they name
 processes that write to the source, never to the copy, and kept there they
 would read as writers that died and lost their log. It is written beside its
-destination and renamed into place, so a copy that is stopped leaves nothing.
+destination and renamed into place, so a copy that is stopped leaves no DEST;
+one killed outright leaves its hidden partial file, which the next copy to
+that destination removes once its process is gone.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from sqlalchemy import create_engine, delete, select
 
 from ppdac_core.records.engine import read_only
 from ppdac_core.records.models import Meta, Run, Sweep
-from ppdac_core.records.processes import WRITER_MARK
+from ppdac_core.records.processes import WRITER_MARK, process_alive
 from ppdac_core.records.storage import Database, DatabaseError, display_url
 
 
@@ -48,6 +50,10 @@ def copy_database(source: Database, dest: Path, finished_only: bool = False) -> 
         raise DatabaseError(f"{dest} lies beside {source.file}, where the two would share their runs' checkpoint and "
                             "policy files; allowed: a file in another folder")
     dest.parent.mkdir(parents=True, exist_ok=True)
+    for stale in dest.parent.glob(f".{dest.name}.*.partial"):
+        pid = stale.name.removeprefix(f".{dest.name}.").removesuffix(".partial")
+        if pid.isdigit() and not process_alive(int(pid)):
+            stale.unlink(missing_ok=True)
     partial = dest.with_name(f".{dest.name}.{os.getpid()}.partial")
     try:
         with closing(read_only(source.file)()) as reading, closing(sqlite3.connect(partial)) as writing:
