@@ -41,7 +41,7 @@ PANELS = {
 }
 """Each Figure 3 panel's runs in the shipped database, as id ranges."""
 SWEEPS = {"fig4-lambda": (1, "λ", True), "fig4-rho": (2, "ρ", False), "fig4-trajectory": (3, "m", False),
-          "fig4-lambda-authors": (6, "λ", True)}
+          "fig4-lambda-authors": (6, "λ", True), "fig4-rho-authors": (7, "ρ", True)}
 """Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and whether each value is
 set against the first (λ = 0: no cooperation)."""
 CHECKPOINTS = (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000)
