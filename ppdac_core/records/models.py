@@ -108,7 +108,7 @@ class Run(Base):
     thinned_last: Mapped[int | None] = mapped_column(Integer)
     """After `ppdac thin`: a finished run keeps only the evaluations at multiples of `thinned_every` steps and
     its last `thinned_last` (NULL: every evaluation it made), so a shared database can stay small while
-    the final score and the area under the curve are those of the full curve."""
+    the final score stays that of the full curve (the area under it is then measured on the kept points)."""
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )
