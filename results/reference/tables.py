@@ -40,10 +40,10 @@ PANELS = {
     "warehouse": ((294, 305),),
 }
 """Each Figure 3 panel's runs in the shipped database, as id ranges."""
-SWEEPS = {"fig4-lambda": (1, "λ", True), "fig4-rho": (2, "ρ", False), "fig4-trajectory": (3, "m", False),
-          "fig4-lambda-authors": (6, "λ", True), "fig4-rho-authors": (7, "ρ", True)}
-"""Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and whether each value is
-set against the first (λ = 0: no cooperation)."""
+SWEEPS = {"fig4-lambda": (1, "λ", 0.0), "fig4-rho": (2, "ρ", None), "fig4-trajectory": (3, "m", None),
+          "fig4-lambda-authors": (6, "λ", 0.0), "fig4-rho-authors": (7, "ρ", 0.0)}
+"""Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and the value each other
+value is set against (λ = 0: no cooperation; ρ = 0: no threshold), or None."""
 CHECKPOINTS = (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000)
 """The steps at which the along-the-way tables give each curve."""
 MARKER = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
@@ -112,12 +112,12 @@ def tables(db: Database) -> dict[str, str]:
         groups = _groups(db, ranges)
         out[panel] = summary(groups, baseline=next(g for g in groups if g.algo == "iac"))
         out[f"{panel}-along"] = along(groups)
-    for figure, (sweep, symbol, against_first) in SWEEPS.items():
+    for figure, (sweep, symbol, against) in SWEEPS.items():
         finished = [r.id for r in db.sweep_runs(sweep) if r.status == "finished"]
         param = next(row.param for row in db.sweeps() if row.id == sweep)
         groups = sorted(group_runs(db.runs(ids=finished), {sweep: param}), key=lambda g: g.value or 0.0)
-        first = groups[0] if against_first else None
-        out[figure] = summary(groups, symbol, first, f"{symbol} = {groups[0].value:g}")
+        baseline = next(g for g in groups if g.value == against) if against is not None else None
+        out[figure] = summary(groups, symbol, baseline, f"{symbol} = {against:g}" if against is not None else "")
         out[f"{figure}-along"] = along(groups)
     return out
 
