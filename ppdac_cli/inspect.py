@@ -277,7 +277,8 @@ def thin(
         if keep_last < LAST_EVALUATIONS:
             raise ConfigError(f"--keep-last {keep_last}; allowed: {LAST_EVALUATIONS} or more (a run's final score "
                               f"is the mean of its last {LAST_EVALUATIONS} evaluations)")
-        for run in (r for r in every_run if r.id in set(chosen)):
+        named = set(chosen)
+        for run in (r for r in every_run if r.id in named):
             if run.status != "finished":
                 raise ConfigError(f"run {run.id} is {state(run)}, not finished; only finished runs are thinned "
                                   "(their curve is complete)")
