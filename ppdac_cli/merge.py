@@ -45,7 +45,7 @@ def copy(
     from ppdac_core.records.snapshot import copy_database
 
     with user_errors():
-        copied = copy_database(Database(as_url(source), create=False, readonly=True), dest, finished)
+        copied = copy_database(Database(as_url(source), create=False, readonly=True, given_as="SRC"), dest, finished)
     left = f", {copied.left_out} unfinished left out" if finished else ""
     console.print(f"copied {copied.runs} run(s){left} and {copied.files} file(s) to {dest} "
                   f"({copied.size / 2**20:.1f} MiB)", highlight=False)

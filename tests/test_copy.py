@@ -114,3 +114,10 @@ def test_a_refused_or_failed_copy_leaves_nothing(where: str, expected: str, live
                     "blocked": ["policies"]}[where]
     if where == "exists":
         assert dest.read_bytes() == b"mine"
+
+
+def test_a_missing_source_is_named_as_the_argument_it_was_given_as(tmp_path: Path) -> None:
+    result = runner.invoke(app, ["copy", str(tmp_path / "nope.db"), str(tmp_path / "out" / "copy.db")])
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"error: SRC 'sqlite:///{tmp_path / 'nope.db'}': no database at"), result.stderr
+    assert not (tmp_path / "out").exists()

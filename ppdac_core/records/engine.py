@@ -108,30 +108,32 @@ def display_url(url: str) -> str:
     return SECRET_KEYS.sub(r"\1***", f"{scheme}://{authority}{slash}{tail}")
 
 
-def make_engine(url: str, create: bool, readonly: bool = False) -> Engine:
+def make_engine(url: str, create: bool, readonly: bool = False, given_as: str = "--db") -> Engine:
     """An engine for the URL; a SQLite file's folder is made with `create`, else the file must exist.
+
+    `given_as` names where the user gave the URL (an option, or an argument such as SRC), as its errors say.
 
     `readonly` opens an existing SQLite file read-only; in a folder this user cannot write, and with no
     write-ahead log to read, as immutable too, since SQLite could not make its shared-memory file there.
     """
     shown = display_url(url)
     if url.partition("://")[2].partition("/")[0].count("@") > 1:
-        raise DatabaseError(f"--db {shown!r}: an '@' in its user name or password is ambiguous; allowed: write it "
+        raise DatabaseError(f"{given_as} {shown!r}: an '@' in its user name or password is ambiguous; allowed: write it "
                             "as %40, e.g. postgresql://user:pa%40word@host/db")
     try:
         parsed = make_url(url)
     except (ArgumentError, ValueError) as err:  # ValueError: a port that is not a number
         reason = "" if isinstance(err, ArgumentError) else f" ({first_line(err)})"
-        raise DatabaseError(f"--db {shown!r} is not a database URL{reason}; e.g. sqlite:///results/ppdac.db") from None
+        raise DatabaseError(f"{given_as} {shown!r} is not a database URL{reason}; e.g. sqlite:///results/ppdac.db") from None
     try:
         if parsed.get_backend_name() == "sqlite":
             path = sqlite_file(url)
             if path is not None and (path.is_dir() or not path.name):
-                raise DatabaseError(f"--db {shown!r} names a folder; allowed: a database file in it, "
+                raise DatabaseError(f"{given_as} {shown!r} names a folder; allowed: a database file in it, "
                                     "e.g. sqlite:///results/ppdac.db")
             if path is not None and not create and not path.exists():
                 raise DatabaseError(
-                    f"--db {shown!r}: no database at {path}; allowed: an existing ppdac database "
+                    f"{given_as} {shown!r}: no database at {path}; allowed: an existing ppdac database "
                     "(run, sweep and reproduce create one)"
                 )
             if path is not None and readonly and path.exists():
@@ -142,16 +144,16 @@ def make_engine(url: str, create: bool, readonly: bool = False) -> Engine:
                 try:
                     path.parent.mkdir(parents=True, exist_ok=True)
                 except OSError as err:
-                    raise DatabaseError(f"--db {shown!r}: cannot create {path.parent} ({err.strerror})") from None
+                    raise DatabaseError(f"{given_as} {shown!r}: cannot create {path.parent} ({err.strerror})") from None
             engine = create_engine(parsed, connect_args={"timeout": busy_timeout_s()})
             event.listen(engine, "connect", sqlite_pragmas)
             return engine
         server = {"connect_timeout": CONNECT_TIMEOUT_S} if parsed.get_backend_name() == "postgresql" else {}
         return create_engine(parsed, pool_pre_ping=True, connect_args=server)
     except (NoSuchModuleError, ImportError) as err:
-        raise DatabaseError(f"--db {shown!r}: no driver for it ({first_line(err)})") from None
+        raise DatabaseError(f"{given_as} {shown!r}: no driver for it ({first_line(err)})") from None
     except ArgumentError as err:
-        raise DatabaseError(f"--db {shown!r}: {first_line(err)}") from None
+        raise DatabaseError(f"{given_as} {shown!r}: {first_line(err)}") from None
 
 
 def read_only(path: Path) -> Callable[[], sqlite3.Connection]:

@@ -223,13 +223,15 @@ class Database:
     mistyped --db is named rather than left behind as a new empty database.
     """
 
-    def __init__(self, url: str = DEFAULT_URL, create: bool = True, readonly: bool = False) -> None:
+    def __init__(self, url: str = DEFAULT_URL, create: bool = True, readonly: bool = False, given_as: str = "--db") -> None:
         self.url = url
+        self.given_as = given_as
+        """Where the user gave the URL (--db, or an argument such as SRC), as errors name it."""
         self.create = create
         self.readonly = readonly
         """Commands that only read open an SQLite file read-only: a reader needs no write permission and never
         folds the WAL into the main file, so a log left by a killed writer stays there to be seen."""
-        self.engine = make_engine(url, create, readonly)
+        self.engine = make_engine(url, create, readonly, given_as)
         self.file = sqlite_file(url)
         wal = self.file.with_name(self.file.name + "-wal") if self.file is not None else None
         self.wal_present = wal is not None and wal.exists() and wal.stat().st_size > 0
@@ -239,7 +241,7 @@ class Database:
                 break
             except (SQLAlchemyError, _BeingCreated) as err:
                 if attempt == MIGRATE_ATTEMPTS - 1 or not _racing(err):
-                    raise _unusable(url, err) from None
+                    raise _unusable(url, err, given_as) from None
                 time.sleep(0.1)
         self.warnings = self._check_writers()
         """What a user should know before trusting this database's contents (a lost write-ahead log)."""
@@ -256,7 +258,7 @@ class Database:
         found = self._look()
         shown = display_url(self.url)
         if not found.tables and not self.create:
-            raise DatabaseError(f"--db {shown!r} is empty, not a ppdac database; allowed: an existing ppdac database "
+            raise DatabaseError(f"{self.given_as} {shown!r} is empty, not a ppdac database; allowed: an existing ppdac database "
                                 "(run, sweep and reproduce create one)")
         if found.being_created() and not last:
             raise _BeingCreated("ppdac's meta table without its schema version: another process is creating it")
@@ -908,12 +910,12 @@ RACES = ("already exists", "unique constraint", "database is locked", "database 
 """What SQLite says when another process creates the same new database at the same moment: worth a retry."""
 
 
-def _unusable(url: str, err: BaseException) -> DatabaseError:
+def _unusable(url: str, err: BaseException, given_as: str) -> DatabaseError:
     """The one line for a database that cannot be opened; a server's missing database is named as such, since a
     server database is made with the server's own tools (createdb), never by ppdac."""
     name = make_url(url).database
     if sqlite_file(url) is None and name and f'database "{name}" does not exist' in str(err):
-        return DatabaseError(f"--db {display_url(url)!r}: the server has no database {name!r}; allowed: an existing "
+        return DatabaseError(f"{given_as} {display_url(url)!r}: the server has no database {name!r}; allowed: an existing "
                              f"database (create it on the server first, e.g. `createdb {name}`)")
     return DatabaseError(f"database {display_url(url)!r} cannot be used: {first_line(err)}")
 

@@ -34,7 +34,7 @@ class Merged:
 
 def open_sources(urls: Sequence[str]) -> list[Database]:
     """Every source, opened read-only and checked before anything is written: each a ppdac database, none twice."""
-    sources = [Database(url, create=False, readonly=True) for url in urls]
+    sources = [Database(url, create=False, readonly=True, given_as="SRC") for url in urls]
     seen: dict[str, str] = {}
     for db in sources:
         if db.db_id in seen:
@@ -68,7 +68,7 @@ def merge(urls: Sequence[str], into_url: str, ready: Callable[[Database], None] 
     sources = open_sources(urls)
     runs = {db.db_id: db.finished_runs() for db in sources}
     check_seeds_once([(db, runs[db.db_id]) for db in sources], {})
-    into = Database(into_url)
+    into = Database(into_url, given_as="--into")
     for db in sources:
         if db.db_id == into.db_id:
             raise DatabaseError(f"{display_url(db.url)!r} is the destination itself; allowed: other databases")
