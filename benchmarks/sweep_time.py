@@ -13,9 +13,11 @@ must not be projected with the steps: compiling the losses takes 40-70 s a
 process, once, and at a tenth of the budget a linear projection would count it
 ten times. So the configured command also runs at `--fixed-steps` (a tenth of
 `--steps` unless told), and the two give a line, start-up plus seconds per step;
-the projection is that line at the configured steps. Both budgets run with the
-compile mode that the configured budget would get (PPDAC_COMPILE as set, else
-`auto`'s choice for that budget), so the line measures the run it projects.
+the projection is that line at the configured steps. Every measurement runs with
+the compile mode that the configured budget would get (PPDAC_COMPILE as set, else
+`auto`'s choice for that budget) and an inductor cache of its own, empty: each
+compiles from scratch, as a first sweep does, so no measurement gains from
+another's compiling (a warm cache takes about 6 s where a cold one takes 40-70).
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ def main() -> None:
         def seconds(db: str, steps: int, *more: str) -> float:
             command = ["ppdac", args.kind, args.name, "--steps", str(steps), *extra, "--db", f"sqlite:///{tmp}/{db}"]
             command += ["--out", f"{tmp}/plots"] if args.kind == "reproduce" else []
-            return timed(command + list(more), args.code, env)
+            return timed(command + list(more), args.code, env | {"TORCHINDUCTOR_CACHE_DIR": f"{tmp}/inductor-{db}"})
 
         total = seconds("full.db", args.steps)
         print(f"{args.kind} {args.name} at {args.steps:,} steps per run (PPDAC_COMPILE={mode}, code {args.code}): "
