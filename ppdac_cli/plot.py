@@ -30,6 +30,7 @@ from ppdac_core.records.report import (
     group_runs,
     render_curves,
     render_grid,
+    render_privacy_utility,
     render_profile,
     render_sweep,
     summarize,
@@ -153,6 +154,10 @@ def draw(
                 written += [(p, f"{what}, over {key}") for p in figures]
         elif images:
             written += [(p, what) for p in render_sweep(curves, summaries, s.param, title, stem, images, seed_lines)]
+        if images and s.key == "zeta":  # a ζ sweep is the privacy-utility trade-off: drawn as such beside it
+            privacy_stem = output_stem(out, f"{stem.name}-privacy-utility", db)
+            written += [(p, f"{what}, final score against ε(δ) spent")
+                        for p in render_privacy_utility(summaries, privacy_stem, images)]
         if images and profile:
             written += draw_profile(summaries, title, out, stem, db, images, what)
         if "csv" in formats:

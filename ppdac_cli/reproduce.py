@@ -28,7 +28,7 @@ from ppdac_cli.plot import Selection, check_output_folder, draw, select_runs
 from ppdac_cli.statistics import IntervalOption, StatOption, estimator, summary_table
 from ppdac_cli.sweep import AddressOption, Backend, BackendOption, check_backend, describe_plan, execute_plan
 from ppdac_core.config import MOST_PROCESSES, MOST_SEEDS, ConfigError, load_experiments
-from ppdac_core.records.report import group_runs, render_privacy_utility, summarize
+from ppdac_core.records.report import group_runs, summarize
 from ppdac_core.running.reproduce import (
     FIGURES, budget_steps, estimate_hours, figure, figure_configs, figure_runs, hours_left, plan_figure,
 )
@@ -133,9 +133,6 @@ def reproduce(
         selection = Selection(group_runs(database.runs(ids=list(first_finished.values()))), None)
     written = draw(selection, folder, ("png", "svg", "csv"), db, est)
     summaries = [summarize(g, estimator=est) for g in selection.groups]
-    if fig.name == "privacy-utility":
-        stem = folder / "privacy-utility"
-        written += [(path, "final score against ε(δ) spent") for path in render_privacy_utility(summaries, stem)]
     for path, what in written:
         console.print(f"wrote {path} ({what})", soft_wrap=True, highlight=False)
     console.print(summary_table(summaries, fig.name))

@@ -173,8 +173,13 @@ def test_reproduce_privacy_utility_draws_score_against_epsilon(db_url: str, tmp_
             "--out", str(tmp_path), "--db", db_url]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
-    png = tmp_path / "privacy-utility.png"
+    [sweep] = Database(db_url).sweeps()
+    png = tmp_path / f"sweep-{sweep.id}-zeta-privacy-utility.png"
     assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
+    again = tmp_path / "again"  # `plot` draws it too, from the database alone
+    assert runner.invoke(app, ["plot", "--sweep", str(sweep.id), "--out", str(again), "--db", db_url]).exit_code == 0
+    assert sorted(p.name for p in again.glob("*.png")) == [f"sweep-{sweep.id}-zeta-privacy-utility.png",
+                                                           f"sweep-{sweep.id}-zeta.png"]
     spent = {round(a.zeta, 1): a.tight_epsilon for r in Database(db_url).runs() for a in r.privacy[:1]}
     assert spent[0.0] is None and spent[1.0] == 0.0 and spent[0.8] < spent[0.4] < spent[0.2]
 

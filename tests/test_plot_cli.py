@@ -58,8 +58,10 @@ def test_plot_draws_one_figure_per_environment_and_per_sweep(recorded: tuple[str
     assert result.exit_code == 0, result.output
     assert_figures(tmp_path / "coin2")
     assert_figures(tmp_path / f"sweep-{sweep_id}-zeta")
+    assert_figures(tmp_path / f"sweep-{sweep_id}-zeta-privacy-utility")  # a ζ sweep is also the trade-off's figure
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "coin2.png", "coin2.svg", f"sweep-{sweep_id}-zeta.png", f"sweep-{sweep_id}-zeta.svg",
+        "coin2.png", "coin2.svg", f"sweep-{sweep_id}-zeta-privacy-utility.png", f"sweep-{sweep_id}-zeta-privacy-utility.svg",
+        f"sweep-{sweep_id}-zeta.png", f"sweep-{sweep_id}-zeta.svg",
     ]
     assert "coin2.png" in result.output and "coin2.svg" in result.output
     assert "(failed)" in result.output
