@@ -166,7 +166,9 @@ to 6 runs (fig3a on coin2, fig3b on coin3, fig3c on lbf2 natively); "lbforaging"
 backend; a PettingZoo game, stepped copy by copy in Python, is costed as rware_tiny2 ran (IAC alone and a
 stack of 6 PPDAC runs each about 2,300 agent steps/s a process, the `warehouse` study). VMAS's
 navigation (`ppdac bench`: about 1,200 env steps/s of 2 agents a process) is bound by the simulator's own cost
-per call, about 3 ms whatever the batch."""
+per call, about 3 ms whatever the batch. One speed per kind: PPDAC on the larger LBF settings (lbf3, lbf3_4,
+lbf2_coop) trained 1.5-2 times slower per agent step than on lbf2, so their estimates are low by as much
+(REPRODUCTION.md, "What is still to run")."""
 SPEED_CORES = 2
 """The cores SPEED was measured over, both busy: one process alone trains at SPEED / SPEED_CORES."""
 BALANCE_SLACK = 1.25
