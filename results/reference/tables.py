@@ -41,9 +41,10 @@ PANELS = {
 }
 """Each Figure 3 panel's runs in the shipped database, as id ranges."""
 SWEEPS = {"fig4-lambda": (1, "λ", 0.0), "fig4-rho": (2, "ρ", None), "fig4-trajectory": (3, "m", None),
-          "fig4-lambda-authors": (6, "λ", 0.0), "fig4-rho-authors": (7, "ρ", 0.0)}
+          "fig4-lambda-authors": (6, "λ", 0.0), "fig4-rho-authors": (7, "ρ", 0.0),
+          "fig4-trajectory-authors": (8, "m", 10.0)}
 """Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and the value each other
-value is set against (λ = 0: no cooperation; ρ = 0: no threshold), or None."""
+value is set against (λ = 0: no cooperation; ρ = 0: no threshold; m = 10: the paper's best length), or None."""
 CHECKPOINTS = (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000)
 """The steps at which the along-the-way tables give each curve."""
 MARKER = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
