@@ -96,7 +96,12 @@ def main() -> None:
     small = args.fixed_steps or args.steps // 10
     if not 0 < small < args.steps:
         sys.exit(f"--fixed-steps {small}; allowed: a budget above 0 and below --steps ({args.steps})")
-    mode = projected_compile_mode(configured)
+    if not (args.code / "ppdac_cli").is_dir():
+        sys.exit(f"--code {args.code}: no ppdac checkout there; allowed: a folder holding ppdac_cli/ and ppdac_core/")
+    try:
+        mode = projected_compile_mode(configured)
+    except ConfigError as err:
+        sys.exit(str(err))
     env = os.environ | {"PYTHONPATH": str(args.code.resolve()), "PPDAC_COMPILE": mode}
     extra = ["--seeds", str(args.seeds)] if args.seeds else []
     extra += ["--config", str(Path(args.config).resolve())] if args.config else []
