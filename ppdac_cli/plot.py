@@ -157,7 +157,7 @@ def draw(
         if images and s.key == "zeta":  # a ζ sweep is the privacy-utility trade-off: drawn as such beside it
             privacy_stem = output_stem(out, f"{stem.name}-privacy-utility", db)
             written += [(p, f"{what}, final score against ε(δ) spent")
-                        for p in render_privacy_utility(summaries, privacy_stem, images)]
+                        for p in render_privacy_utility(summaries, privacy_stem, images, seed_lines)]
         if images and profile:
             written += draw_profile(summaries, title, out, stem, db, images, what)
         if "csv" in formats:

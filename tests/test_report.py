@@ -11,6 +11,7 @@ import pytest
 from ppdac_core.records.report import (
     Group,
     ReportError,
+    Summary,
     curve,
     group_runs,
     summarize,
@@ -255,3 +256,25 @@ def test_a_long_label_wraps_in_the_legend_instead_of_squeezing_the_axes() -> Non
     assert texts == ["PPDAC (estimator_precision=bfloat16,\nζ=0), 1 seed, no band", "IAC, 5 seeds"]
     assert all(len(line) <= LEGEND_WIDTH for text in texts for line in text.splitlines())
     assert ax.get_position().width > 0.5
+
+
+def test_the_privacy_utility_figure_names_what_it_shows_and_draws_each_seed(experiments: Experiments, tmp_path: Path) -> None:
+    """Its title says the game, settings, budget and seeds, its legend counts each point's seeds, and each of a few
+    seeds' scores is drawn beside its mean."""
+    from ppdac_core.records.report import render_privacy_utility
+    from ppdac_core.records.storage import PrivacyAccount
+
+    def point(zeta: float, tight: float | None) -> Summary:
+        runs = []
+        for seed in (1, 2, 3):
+            config = experiments.resolve("ppdac", "coin2", {"seed": seed, "zeta": zeta, "steps": 10**7}, "authors")
+            runs.append(Run(id=seed, algo="ppdac", env="coin2", seed=seed, status="finished", config=config.to_json(),
+                            evaluations=[Evaluation(step=10, mean_return=seed + zeta)],
+                            privacy=[PrivacyAccount(agent=0, zeta=zeta, rankings=5, most_ranked=5, tight_epsilon=tight)]))
+        return summarize(Group("ppdac", "coin2", None, None, tuple(runs)))
+
+    [svg] = render_privacy_utility([point(0.0, None), point(0.4, 12.5)], tmp_path / "pu", formats=("svg",))
+    text = svg.read_text(encoding="utf-8")
+    assert "bombs block, authors settings, 10M steps per run, 3 seeds" in text
+    assert text.count("3 seeds") == 3  # the title's facts and both legend labels
+    assert text.count('id="PathCollection_') == 2  # one set of open circles, a seed each, per point

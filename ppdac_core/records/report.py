@@ -518,9 +518,11 @@ def _show_seeds(asked: bool | None, items: Sequence[Curve] | Sequence[Summary]) 
     return asked if asked is not None else all(_seeds(item) <= SEEDS_SHOWN_UP_TO for item in items)
 
 
-def _seed_points(ax: Axes, x: float, values: Sequence[float], colour: str) -> None:
-    """Each seed's score as an open circle just right of its aggregate, where the error bar does not hide it."""
-    ax.scatter([x + 0.1] * len(values), values, s=16, facecolors="none", edgecolors=colour, linewidths=1.0)
+def _seed_points(ax: Axes, x: float, values: Sequence[float], colour: str, log: bool = False) -> None:
+    """Each seed's score as an open circle just right of its aggregate, where the error bar does not hide it
+    (on a `log` x axis, a fixed factor to its right)."""
+    right = x * 1.12 if log else x + 0.1
+    ax.scatter([right] * len(values), values, s=16, facecolors="none", edgecolors=colour, linewidths=1.0)
 
 
 def _yerr(s: Summary) -> list[list[float]] | None:
@@ -540,12 +542,16 @@ def privacy_spent(run: Run) -> float:
     return math.inf if account.zeta == 0 else math.nan
 
 
-def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: Iterable[str] = ("png", "svg")) -> list[Path]:
+def render_privacy_utility(
+    summaries: Sequence[Summary], stem: Path, formats: Iterable[str] = ("png", "svg"), seed_lines: bool | None = None,
+) -> list[Path]:
     """Final score against the ε(δ) each curve's trajectories actually spent (log axis): the trade-off as a picture.
 
     A point's x is the mean over seeds of the most-ranked trajectory's tight ε;
     no privacy (ζ = 0, ε = ∞) sits at the axis's right end, marked ∞, and
     answers that reveal nothing (ζ = 1, ε = 0) at its left end, marked 0.
+    The title names the game, settings, budget and seeds (`facts`), and with
+    few seeds each seed's score is drawn beside its mean, as in a sweep's figure.
     """
     spent = [[privacy_spent(run) for run in s.group.runs] for s in summaries]
     finite = [e for row in spent for e in row if math.isfinite(e) and e > 0]
@@ -559,8 +565,10 @@ def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: It
         x = right if any(math.isinf(e) for e in values) else float(np.mean(values))
         x = left if x == 0 else x
         spread = None if x in (left, right) or len(values) < 2 else [[max(x - min(values), 0.0)], [max(max(values) - x, 0.0)]]
-        yerr = None if math.isnan(s.low) else [[s.center - s.low], [s.high - s.center]]
-        ax.errorbar([x], [s.center], xerr=spread, yerr=yerr, fmt="o", color=colour, capsize=4, label=s.group.label)
+        label = f"{s.group.label}, {len(s.per_seed)} seed{'s' if len(s.per_seed) != 1 else ''}"
+        ax.errorbar([x], [s.center], xerr=spread, yerr=_yerr(s), fmt="o", color=colour, capsize=4, label=label)
+        if _show_seeds(seed_lines, summaries):
+            _seed_points(ax, x, s.per_seed, colour, log=True)
     ax.set_xscale("log")
     ticks = [t for t in ax.get_xticks() if left * 1.5 < t < right / 1.5]
     ax.set_xticks([left, *ticks, right], ["0", *(f"{t:g}" for t in ticks), "∞"])
@@ -569,10 +577,11 @@ def render_privacy_utility(summaries: Sequence[Summary], stem: Path, formats: It
     ax.set_xlabel(f"ε(δ = {', '.join(f'{d:g}' for d in sorted(deltas)) or '?'}) spent by the most-ranked trajectory "
                   f"(log scale)")
     ax.set_ylabel(f"final return (mean of last {LAST_EVALUATIONS} evaluations)")
-    ax.set_title(f"privacy against utility: {summaries[0].group.env if summaries else ''}, "
-                 f"{summaries[0].estimator.name if summaries else ''}, {_band(summaries) if summaries else ''}")
+    if summaries:
+        fig.suptitle(f"{summaries[0].group.env}: privacy against utility, {summaries[0].estimator.name} with "
+                     f"{_band(summaries)}\n{facts(summaries)}")
     ax.grid(alpha=0.3)
-    _legend(fig)
+    _legend(fig, "outside right lower")
     return _save(fig, stem, formats)
 
 
@@ -581,14 +590,15 @@ LEGEND_WIDTH = 40
 name such as estimator_precision=bfloat16) made one line so wide that the axes shrank to a strip."""
 
 
-def _legend(fig: Figure) -> None:
-    """Every axes' labelled artists in one legend right of the plot, each label wrapped at LEGEND_WIDTH."""
+def _legend(fig: Figure, loc: str = "outside right upper") -> None:
+    """Every axes' labelled artists in one legend right of the plot, each label wrapped at LEGEND_WIDTH
+    (`loc` "outside right lower" leaves the corner above it to a title of several lines)."""
     handles, labels = [], []
     for ax in fig.axes:
         more_handles, more_labels = ax.get_legend_handles_labels()
         handles += more_handles
         labels += [textwrap.fill(label, LEGEND_WIDTH, break_long_words=False) for label in more_labels]
-    fig.legend(handles, labels, loc="outside right upper", frameon=False)
+    fig.legend(handles, labels, loc=loc, frameon=False)
 
 
 def _figure(size: tuple[float, float]) -> Figure:
