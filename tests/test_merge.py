@@ -120,6 +120,7 @@ def test_foreign_missing_and_self_sources_are_one_line_errors(machines: tuple[Pa
     refused(invoke("merge", str(foreign), "--into", str(tmp_path / "all.db")), "not a ppdac database")
     refused(invoke("merge", str(tmp_path / "nope.db"), "--into", str(tmp_path / "all.db")), "SRC 'sqlite:///", "no database at")
     refused(invoke("merge", str(a), "--into", str(a)), "is the destination itself")
+    refused(invoke("merge", str(a), "--into", str(tmp_path)), f"--into 'sqlite:///{tmp_path}' names a folder")
     refused(invoke("merge", str(a), url(a), "--into", str(tmp_path / "all.db")), "are one database")
     assert digests(tmp_path) == before
 
