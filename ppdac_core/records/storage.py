@@ -281,7 +281,7 @@ class Database:
         if found.db_id is not None and found.version == SCHEMA_VERSION and not found.lacking():
             self.db_id = found.db_id
             return
-        engine = make_engine(self.url, self.create, readonly=False) if self.readonly else self.engine
+        engine = make_engine(self.url, self.create, False, self.given_as) if self.readonly else self.engine
         try:
             if engine.dialect.name == "sqlite":  # set once, kept by the file: writers no longer block readers
                 with engine.connect() as conn:
