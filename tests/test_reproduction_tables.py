@@ -24,7 +24,7 @@ def test_every_marked_table_of_reproduction_md_is_the_databases(tmp_path: Path) 
     made = tables.tables(Database(url(shipped), create=False, readonly=True))
     text = (REPO / "REPRODUCTION.md").read_text(encoding="utf-8")
     marked = {m.group("name"): m.group(3) for m in tables.MARKER.finditer(text)}
-    assert len(marked) == 34 and set(marked) <= set(made)
+    assert len(marked) == 37 and set(marked) <= set(made)
     for name, table in marked.items():
         assert table == made[name], f"REPRODUCTION.md's table {name} is not the database's: run tables.py --update"
     assert tables.update(text, made) == text

@@ -21,5 +21,5 @@ draw fig3e $(ids 193 210) --db "$db"
 draw fig3f $(ids 175 192) --db "$db"
 draw fig3f-authors $(ids 265 270) $(ids 276 287) --db "$db"
 draw warehouse $(ids 294 305) --db "$db"
-for sweep in 1 2 3 6 7 8; do draw . --sweep "$sweep" --db "$db"; done
+for sweep in 1 2 3 6 7 8 9; do draw . --sweep "$sweep" --db "$db"; done
 draw settings-coin2 $(ids 1 10) --db "$settings_db"

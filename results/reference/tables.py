@@ -11,6 +11,7 @@ runs are named by id, as results/reference/redraw.sh draws them.
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
 from collections.abc import Sequence
@@ -42,9 +43,9 @@ PANELS = {
 """Each Figure 3 panel's runs in the shipped database, as id ranges."""
 SWEEPS = {"fig4-lambda": (1, "λ", 0.0), "fig4-rho": (2, "ρ", None), "fig4-trajectory": (3, "m", None),
           "fig4-lambda-authors": (6, "λ", 0.0), "fig4-rho-authors": (7, "ρ", 0.0),
-          "fig4-trajectory-authors": (8, "m", 10.0)}
+          "fig4-trajectory-authors": (8, "m", 10.0), "privacy-utility-authors": (9, "ζ", 0.0)}
 """Figure 4's sweeps in the shipped database: sweep id, the symbol of its parameter, and the value each other
-value is set against (λ = 0: no cooperation; ρ = 0: no threshold; m = 10: the paper's best length), or None."""
+value is set against (λ = 0: no cooperation; ρ = 0: no threshold; m = 10: the paper's best length; ζ = 0: no privacy), or None."""
 CHECKPOINTS = (250_000, 500_000, 1_000_000, 2_000_000, 5_000_000, 10_000_000)
 """The steps at which the along-the-way tables give each curve."""
 MARKER = re.compile(r"(<!-- table (?P<name>[\w-]+) -->\n)(.*?)(<!-- end table -->)", re.S)
@@ -106,6 +107,31 @@ def along(groups: Sequence[Group]) -> str:
     return "\n".join(lines) + "\n"
 
 
+PRIVACY = {"privacy-utility-authors": 9}
+"""ζ sweeps whose privacy accounts get a table of their own (PANEL-privacy): the ε each ζ gives away."""
+
+
+def privacy(groups: Sequence[Group]) -> str:
+    """Each ζ's ε per answer, how often its runs' most-ranked trajectory was ranked, and the ε(δ) that trajectory
+    spent by the tight accountant: the range over every agent of every seed, since each agent answers for itself."""
+    lines = ["| ζ | ε per answer | times the most-ranked trajectory was ranked | its ε(δ) by the tight accountant |",
+             "|---|---|---|---|"]
+    for g in groups:
+        accounts = [a for run in g.runs for a in run.privacy]
+        ranked = sorted(a.most_ranked for a in accounts)
+        spent = sorted(math.inf if a.tight_epsilon is None else a.tight_epsilon for a in accounts)
+        each = "∞" if accounts[0].epsilon is None else f"{accounts[0].epsilon:.2f}"
+        delta = "" if accounts[0].delta is None else f" (δ = {accounts[0].delta:g})"
+        lines.append(f"| {g.value:g} | {each} | {_range(ranked, '{:,}')} | {_range(spent, '{:.2f}')}{delta} |")
+    return "\n".join(lines) + "\n"
+
+
+def _range(values: Sequence[float], form: str) -> str:
+    """The lowest and highest of `values` in `form` (∞ as such), once where they are equal."""
+    shown = ["∞" if math.isinf(v) else form.format(v) for v in (values[0], values[-1])]
+    return shown[0] if shown[0] == shown[1] else f"{shown[0]} to {shown[1]}"
+
+
 def tables(db: Database) -> dict[str, str]:
     """Every table by its marker name: PANEL for a panel's summary, PANEL-along for its curves along the way."""
     out = {}
@@ -120,6 +146,8 @@ def tables(db: Database) -> dict[str, str]:
         baseline = next(g for g in groups if g.value == against) if against is not None else None
         out[figure] = summary(groups, symbol, baseline, f"{symbol} = {against:g}" if against is not None else "")
         out[f"{figure}-along"] = along(groups)
+        if figure in PRIVACY:
+            out[f"{figure}-privacy"] = privacy(groups)
     return out
 
 
