@@ -107,10 +107,6 @@ def along(groups: Sequence[Group]) -> str:
     return "\n".join(lines) + "\n"
 
 
-PRIVACY = {"privacy-utility-authors": 9}
-"""ζ sweeps whose privacy accounts get a table of their own (PANEL-privacy): the ε each ζ gives away."""
-
-
 def privacy(groups: Sequence[Group]) -> str:
     """Each ζ's ε per answer, how often its runs' most-ranked trajectory was ranked, and the ε(δ) that trajectory
     spent by the tight accountant: the range over every agent of every seed, since each agent answers for itself."""
@@ -133,7 +129,8 @@ def _range(values: Sequence[float], form: str) -> str:
 
 
 def tables(db: Database) -> dict[str, str]:
-    """Every table by its marker name: PANEL for a panel's summary, PANEL-along for its curves along the way."""
+    """Every table by its marker name: PANEL for a panel's summary, PANEL-along for its curves along the way,
+    PANEL-privacy for a ζ sweep's privacy accounts."""
     out = {}
     for panel, ranges in PANELS.items():
         groups = _groups(db, ranges)
@@ -146,7 +143,7 @@ def tables(db: Database) -> dict[str, str]:
         baseline = next(g for g in groups if g.value == against) if against is not None else None
         out[figure] = summary(groups, symbol, baseline, f"{symbol} = {against:g}" if against is not None else "")
         out[f"{figure}-along"] = along(groups)
-        if figure in PRIVACY:
+        if param == "zeta":  # a ζ sweep's privacy accounts get a table of their own: the ε each ζ gives away
             out[f"{figure}-privacy"] = privacy(groups)
     return out
 
