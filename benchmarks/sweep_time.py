@@ -33,6 +33,7 @@ from pathlib import Path
 
 from ppdac_core.config import ConfigError, load_experiments
 from ppdac_core.config.compiling import compile_mode
+from ppdac_core.maths.compiled import compiler_available
 from ppdac_core.running.reproduce import budget_steps, figure
 from ppdac_core.running.trainer import COMPILE_FROM
 
@@ -64,11 +65,11 @@ def timed(command: list[str], cwd: Path, env: dict[str, str]) -> float:
 
 def projected_compile_mode(configured: int) -> str:
     """PPDAC_COMPILE for every measurement: as the user set it, else what `auto` gives a run of `configured` steps
-    (on the CPU with a compiler: compiled from COMPILE_FROM steps; the trainer falls back where none is found)."""
+    on the CPU (compiled from COMPILE_FROM steps where inductor finds a C++ compiler, as the trainer decides)."""
     mode = compile_mode()
     if mode != "auto":
         return mode
-    return "on" if configured >= COMPILE_FROM else "off"
+    return "on" if configured >= COMPILE_FROM and compiler_available() else "off"
 
 
 def main() -> None:
