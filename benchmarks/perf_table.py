@@ -3,6 +3,7 @@ floor each key case is held to.
 
     python benchmarks/perf_table.py [--repeats 3] [--steps 20000]
     python benchmarks/perf_table.py --floors-only [--readme]
+    python benchmarks/perf_table.py --floors-only --sweep-against /tmp/old [--readme]
 
 Prints a markdown table (and writes results/bench.json) with training env
 steps/s, evaluation env steps/s (every run's 100 episodes at once), CPU s per
@@ -17,6 +18,13 @@ estimators (`estimator_precision`, an opt-in), each compiled speed's ratio to
 the float32 floor, and the better one against the least ratio asked for; for
 PPDAC also the floor of the bfloat16 path (`floor.py --products bfloat16`) and
 that path's ratio to it, the ceiling that path cannot pass.
+
+With `--sweep-against DIR` (a checkout of the code a sweep's time is held to),
+the same window then times the λ sweep end to end, this checkout's bfloat16
+path against DIR's code, in turn (`benchmarks/sweep_time.py --against`), and
+prints that table too: each measurement's projection to the sweep's 10^7 steps
+with its training and evaluation shares, the median of the pairs' ratios, and
+the most it may be.
 """
 
 from __future__ import annotations
@@ -26,11 +34,16 @@ import datetime
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
+import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
+import sweep_time
+
+from ppdac_core.config import load_experiments
 from ppdac_core.running.bench import bench
 
 CASES = [  # algo, env, stacked runs, processes they are split over
@@ -121,6 +134,49 @@ def floor_table(repeats: int, steps: int) -> list[str]:
     return lines
 
 
+SWEEP_RATIO = 0.5
+"""Most a sweep's projected end-to-end time may be of the reference code's, both measured in one window."""
+
+
+def bfloat16_config(folder: Path) -> Path:
+    """This checkout's experiments.toml with PPDAC's estimators in bfloat16, written into `folder` and loaded once
+    so that a key gone wrong fails here, not an hour into the window."""
+    text = Path("experiments.toml").read_text()
+    section = "[algos.ppdac]\n"
+    if section not in text:
+        raise SystemExit(f"experiments.toml has no {section.strip()} section to set estimator_precision in")
+    path = folder / "experiments.toml"
+    path.write_text(text.replace(section, section + 'estimator_precision = "bfloat16"\n', 1))
+    load_experiments(path)
+    return path
+
+
+def sweep_table(against: Path, steps: int, pairs: int) -> list[str]:
+    """The λ sweep end to end, this checkout's bfloat16 path and `against`'s code in turn, as markdown lines."""
+    job = sweep_time.job_from("sweep", "lambda", steps, None, None, None)
+    with tempfile.TemporaryDirectory() as tmp:
+        found = sweep_time.interleaved(job, Path.cwd(), bfloat16_config(Path(tmp)), against, pairs)
+
+    def cell(m: sweep_time.Measurement) -> str:
+        return f"{m.minutes:.0f} ({m.training:.0f}, {m.evaluation:.0f})"
+
+    ratios = [ours.minutes / theirs.minutes for theirs, ours in found]
+    median = statistics.median(ratios)
+    return [
+        f"`sweep lambda`, 15 runs, measured at {steps:,} steps and projected to {job.configured:,} "
+        f"(PPDAC_COMPILE={job.mode}), minutes: all (training, evaluation); measured in turn, reference first in odd "
+        "pairs, this code first in even ones:",
+        "",
+        "| pair | reference code | this code, bfloat16 estimators | ratio |",
+        "|---|---|---|---|",
+        *(f"| {k + 1} | {cell(theirs)} | {cell(ours)} | {ratio:.2f} |"
+          for k, ((theirs, ours), ratio) in enumerate(zip(found, ratios, strict=True))),
+        f"| median | {statistics.median(t.minutes for t, _ in found):.0f} | "
+        f"{statistics.median(o.minutes for _, o in found):.0f} | {median:.2f} (at most {SWEEP_RATIO}) "
+        f"{'✓' if median <= SWEEP_RATIO else '✗'} |",
+    ]
+
+
 README_MARKS = ("<!-- floor table: benchmarks/perf_table.py --floors-only --readme -->", "<!-- end of floor table -->")
 
 
@@ -167,11 +223,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--floors-only", action="store_true", help="only the floor table")
     parser.add_argument("--readme", action="store_true", help="also write the floor table into README.md")
+    parser.add_argument("--sweep-against", type=Path, default=None,
+                        help="a checkout of the reference code: also time the λ sweep end to end against it")
+    parser.add_argument("--sweep-steps", type=int, default=500_000, help="steps per run to time the sweep at")
+    parser.add_argument("--sweep-pairs", type=int, default=3, help="measurements of each code (default: 3)")
     args = parser.parse_args()
+    if args.sweep_against is not None:
+        sweep_time.checkout(args.sweep_against, "--sweep-against")
+        if args.sweep_pairs < 1:
+            raise SystemExit(f"--sweep-pairs {args.sweep_pairs}; allowed: 1 or more")
     if args.floors_only:
-        lines = floor_table(args.repeats, args.steps)
-        if args.readme:
-            write_readme(lines)
+        finish(floor_table(args.repeats, args.steps), args)
         return
     rows = []
     print(
@@ -197,7 +259,15 @@ def main() -> None:
     Path("results").mkdir(exist_ok=True)
     Path("results/bench.json").write_text(json.dumps(rows, indent=2))
     print()
-    lines = floor_table(args.repeats, args.steps)
+    finish(floor_table(args.repeats, args.steps), args)
+
+
+def finish(lines: list[str], args: argparse.Namespace) -> None:
+    """The sweep table after the floor table, where asked, and both into README."""
+    if args.sweep_against is not None:
+        sweep = sweep_table(args.sweep_against, args.sweep_steps, args.sweep_pairs)
+        print("", *sweep, sep="\n", flush=True)
+        lines = [*lines, "", *sweep]
     if args.readme:
         write_readme(lines)
 

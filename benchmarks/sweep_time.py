@@ -4,6 +4,7 @@
     python benchmarks/sweep_time.py reproduce fig3a --seeds 10 --steps 1000000
     python benchmarks/sweep_time.py sweep lambda --steps 1000000 --config bfloat16.toml
     python benchmarks/sweep_time.py sweep lambda --steps 500000 --code /tmp/old   # another checkout's code
+    python benchmarks/sweep_time.py sweep lambda --steps 500000 --against /tmp/old --pairs 3 --config bfloat16.toml
 
 Runs the real command into a fresh database each time: as configured, and
 (sweeps only) with a single evaluation per run (`--eval-every` set to the
@@ -18,12 +19,20 @@ the compile mode that the configured budget would get (PPDAC_COMPILE as set, els
 `auto`'s choice for that budget) and an inductor cache of its own, empty: each
 compiles from scratch, as a first sweep does, so no measurement gains from
 another's compiling (a warm cache takes about 6 s where a cold one takes 40-70).
+
+With `--against DIR` it measures this checkout and DIR's in turn, `--pairs`
+times each, in the order DIR, --code, --code, DIR, DIR, --code, ... so that a
+machine that speeds up or slows down steadily over the window weighs on both
+alike, and prints each pair's ratio, their median, and the ratio of the two
+medians. `--config` is --code's alone; DIR's measurements read DIR's
+own experiments.toml.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -72,6 +81,116 @@ def projected_compile_mode(configured: int) -> str:
     return "on" if configured >= COMPILE_FROM and compiler_available() else "off"
 
 
+@dataclass(frozen=True)
+class Measurement:
+    """One checkout's sweep or figure, end to end, projected to the configured steps."""
+
+    code: Path
+    minutes: float
+    training: float | None
+    evaluation: float | None
+    startup_s: float | None
+
+
+@dataclass(frozen=True)
+class Job:
+    """What to measure, the same for every checkout timed in one window."""
+
+    kind: str
+    name: str
+    steps: int
+    small: int
+    configured: int
+    seeds: int | None
+    mode: str
+
+    def measure(self, code: Path, config: Path | None) -> Measurement:
+        """Time `code`'s command into fresh databases, each with an empty inductor cache, and print what it found."""
+        env = os.environ | {"PYTHONPATH": str(code.resolve()), "PPDAC_COMPILE": self.mode}
+        extra = ["--seeds", str(self.seeds)] if self.seeds else []
+        extra += ["--config", str(config.resolve())] if config else []
+        with tempfile.TemporaryDirectory() as tmp:
+            def seconds(db: str, steps: int, *more: str) -> float:
+                command = ["ppdac", self.kind, self.name, "--steps", str(steps), *extra, "--db", f"sqlite:///{tmp}/{db}"]
+                command += ["--out", f"{tmp}/plots"] if self.kind == "reproduce" else []
+                return timed(command + list(more), code, env | {"TORCHINDUCTOR_CACHE_DIR": f"{tmp}/inductor-{db}"})
+
+            total = seconds("full.db", self.steps)
+            print(f"{self.kind} {self.name} at {self.steps:,} steps per run (PPDAC_COMPILE={self.mode}, code {code}"
+                  f"{f', config {config}' if config else ''}): {total / 60:.1f} min end to end")
+            training = None
+            if self.kind == "sweep":
+                training = seconds("train.db", self.steps, "--eval-every", str(self.steps))
+                print(f"  with one evaluation per run: {training / 60:.1f} min, so evaluations take "
+                      f"{(total - training) / 60:.1f} min")
+            if self.configured == self.steps:
+                split = (training / 60, (total - training) / 60) if training is not None else (None, None)
+                return Measurement(code, total / 60, *split, None)
+            line = Line.through((self.small, seconds("small.db", self.small)), (self.steps, total))
+            minutes = line.at(self.configured) / 60
+            print(f"  start-up {line.fixed:.0f} s (from a run of {self.small:,} steps); projected to "
+                  f"{self.configured:,} steps: {minutes:.0f} min", end="")
+            if training is None:
+                print(flush=True)
+                return Measurement(code, minutes, None, None, line.fixed)
+            evaluation = (total - training) / self.steps * self.configured / 60
+            print(f" (training {minutes - evaluation:.0f}, evaluation {evaluation:.0f})", flush=True)
+            return Measurement(code, minutes, minutes - evaluation, evaluation, line.fixed)
+
+
+def interleaved(job: Job, code: Path, config: Path | None, against: Path, pairs: int) -> list[tuple[Measurement, Measurement]]:
+    """`pairs` measurements of each checkout, ordered against, code, code, against, against, code, ...: each pair
+    is (against, code), its two measured next to each other."""
+    found = []
+    for pair in range(pairs):
+        order = [(against, None), (code, config)] if pair % 2 == 0 else [(code, config), (against, None)]
+        first, second = (job.measure(where, toml) for where, toml in order)
+        found.append((first, second) if pair % 2 == 0 else (second, first))
+    return found
+
+
+def summary(pairs: list[tuple[Measurement, Measurement]]) -> list[str]:
+    """Each pair's ratio (this checkout over the other), their median, and the ratio of the medians."""
+    ratios = [ours.minutes / theirs.minutes for theirs, ours in pairs]
+    theirs_median = statistics.median(theirs.minutes for theirs, _ in pairs)
+    ours_median = statistics.median(ours.minutes for _, ours in pairs)
+    lines = [f"pair {k + 1}: {ours.minutes:.0f} against {theirs.minutes:.0f} min, ratio {ratio:.2f}"
+             for k, ((theirs, ours), ratio) in enumerate(zip(pairs, ratios, strict=True))]
+    lines.append(f"median ratio {statistics.median(ratios):.2f} (range {min(ratios):.2f}-{max(ratios):.2f}); "
+                 f"medians {ours_median:.0f} against {theirs_median:.0f} min, ratio {ours_median / theirs_median:.2f}")
+    return lines
+
+
+def job_from(kind: str, name: str, steps: int, fixed_steps: int | None, seeds: int | None,
+             config: Path | None) -> Job:
+    """The job the arguments describe, or exit with a one-line error naming the bad one."""
+    experiments = load_experiments(config)
+    if kind == "sweep":
+        if name not in experiments.sweeps:
+            sys.exit(f"unknown sweep {name!r}; allowed: {', '.join(experiments.sweeps)}")
+        configured = experiments.sweeps[name].steps
+    else:
+        try:
+            configured = budget_steps(experiments, figure(name), "paper")
+        except ConfigError as err:
+            sys.exit(str(err))
+    small = fixed_steps or steps // 10
+    if not 0 < small < steps:
+        sys.exit(f"--fixed-steps {small}; allowed: a budget above 0 and below --steps ({steps})")
+    try:
+        mode = projected_compile_mode(configured)
+    except ConfigError as err:
+        sys.exit(str(err))
+    return Job(kind, name, steps, small, configured, seeds, mode)
+
+
+def checkout(path: Path, flag: str) -> Path:
+    """`path` if it holds a ppdac checkout, else exit naming the flag."""
+    if not (path / "ppdac_cli").is_dir():
+        sys.exit(f"{flag} {path}: no ppdac checkout there; allowed: a folder holding ppdac_cli/ and ppdac_core/")
+    return path
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("kind", choices=("sweep", "reproduce"))
@@ -80,56 +199,23 @@ def main() -> None:
     parser.add_argument("--fixed-steps", type=int, default=None,
                         help="the smaller budget that separates start-up from per-step cost (default: steps / 10)")
     parser.add_argument("--seeds", type=int, default=None)
-    parser.add_argument("--config", default=None, help="experiments.toml to read (default: the command's own)")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="experiments.toml to read (default: the command's own)")
     parser.add_argument("--code", type=Path, default=Path.cwd(),
                         help="checkout whose ppdac to time, run from its folder (default: this folder)")
+    parser.add_argument("--against", type=Path, default=None,
+                        help="another checkout to measure in turn with --code, in one window")
+    parser.add_argument("--pairs", type=int, default=3, help="with --against: measurements of each (default: 3)")
     args = parser.parse_args()
-    experiments = load_experiments(Path(args.config) if args.config else None)
-    if args.kind == "sweep":
-        if args.name not in experiments.sweeps:
-            sys.exit(f"unknown sweep {args.name!r}; allowed: {', '.join(experiments.sweeps)}")
-        configured = experiments.sweeps[args.name].steps
-    else:
-        try:
-            configured = budget_steps(experiments, figure(args.name), "paper")
-        except ConfigError as err:
-            sys.exit(str(err))
-    small = args.fixed_steps or args.steps // 10
-    if not 0 < small < args.steps:
-        sys.exit(f"--fixed-steps {small}; allowed: a budget above 0 and below --steps ({args.steps})")
-    if not (args.code / "ppdac_cli").is_dir():
-        sys.exit(f"--code {args.code}: no ppdac checkout there; allowed: a folder holding ppdac_cli/ and ppdac_core/")
-    try:
-        mode = projected_compile_mode(configured)
-    except ConfigError as err:
-        sys.exit(str(err))
-    env = os.environ | {"PYTHONPATH": str(args.code.resolve()), "PPDAC_COMPILE": mode}
-    extra = ["--seeds", str(args.seeds)] if args.seeds else []
-    extra += ["--config", str(Path(args.config).resolve())] if args.config else []
-    with tempfile.TemporaryDirectory() as tmp:
-        def seconds(db: str, steps: int, *more: str) -> float:
-            command = ["ppdac", args.kind, args.name, "--steps", str(steps), *extra, "--db", f"sqlite:///{tmp}/{db}"]
-            command += ["--out", f"{tmp}/plots"] if args.kind == "reproduce" else []
-            return timed(command + list(more), args.code, env | {"TORCHINDUCTOR_CACHE_DIR": f"{tmp}/inductor-{db}"})
-
-        total = seconds("full.db", args.steps)
-        print(f"{args.kind} {args.name} at {args.steps:,} steps per run (PPDAC_COMPILE={mode}, code {args.code}): "
-              f"{total / 60:.1f} min end to end")
-        training = None
-        if args.kind == "sweep":
-            training = seconds("train.db", args.steps, "--eval-every", str(args.steps))
-            print(f"  with one evaluation per run: {training / 60:.1f} min, so evaluations take "
-                  f"{(total - training) / 60:.1f} min")
-        if configured == args.steps:
-            return
-        line = Line.through((small, seconds("small.db", small)), (args.steps, total))
-        print(f"  start-up {line.fixed:.0f} s (from a run of {small:,} steps); projected to {configured:,} steps: "
-              f"{line.at(configured) / 60:.0f} min", end="")
-        if training is None:
-            print()
-            return
-        evaluation = (total - training) / args.steps * configured
-        print(f" (training {(line.at(configured) - evaluation) / 60:.0f}, evaluation {evaluation / 60:.0f})")
+    job = job_from(args.kind, args.name, args.steps, args.fixed_steps, args.seeds, args.config)
+    code = checkout(args.code, "--code")
+    if args.against is None:
+        job.measure(code, args.config)
+        return
+    against = checkout(args.against, "--against")
+    if args.pairs < 1:
+        sys.exit(f"--pairs {args.pairs}; allowed: 1 or more")
+    print(*summary(interleaved(job, code, args.config, against, args.pairs)), sep="\n")
 
 
 if __name__ == "__main__":
