@@ -17,19 +17,24 @@ run of the paper's budget trains, and for PPDAC compiled with bfloat16
 estimators (`estimator_precision`, an opt-in), each compiled speed's ratio to
 the float32 floor, and the better one against the least ratio asked for; for
 PPDAC also the floor of the bfloat16 path (`floor.py --products bfloat16`) and
-that path's ratio to it, the ceiling that path cannot pass.
+that path's ratio to it, the ceiling that path cannot pass. Each case runs
+`--repeats` rounds of its floor and its speeds one after another, and each
+ratio is the median of the rounds' own.
 
 With `--sweep-against DIR` (a checkout of the code a sweep's time is held to),
 the same window then times the λ sweep end to end, this checkout's bfloat16
 path against DIR's code, in turn (`benchmarks/sweep_time.py --against`), and
 prints that table too: each measurement's projection to the sweep's 10^7 steps
 with its training and evaluation shares, the median of the pairs' ratios, and
-the most it may be.
+the most it may be; and last, whether seeded runs still give DIR's numbers: a
+PPDAC and an IAC coin2 run of 10^5 steps (ten evaluations) trained by each code,
+this one on its plain path and compiled, their evaluations compared.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import datetime
 import json
 import os
@@ -112,24 +117,49 @@ def floor_steps_per_second(algo: str, runs: int, processes: int, products: str =
     return total
 
 
+def floor_round(algo: str, runs: int, processes: int, steps: int) -> dict[str, float]:
+    """One round of a key case: its floor and every path's training speed, measured one right after another."""
+    found = {"floor": floor_steps_per_second(algo, runs, processes)}
+    found["plain"], found["compiled"] = (bench_with(mode, algo, runs, steps, 1, processes) for mode in ("off", "auto"))
+    if algo == "ppdac":
+        found["bfloat16"] = bench_with("auto", algo, runs, steps, 1, processes, {"estimator_precision": "bfloat16"})
+        found["bfloat16 floor"] = floor_steps_per_second(algo, runs, processes, "bfloat16")
+    return found
+
+
+def median_ratio(rounds: list[dict[str, float]], speed: str, floor: str) -> str:
+    """The median over rounds of each round's `speed` over its own `floor`, with their range."""
+    ratios = [r[speed] / r[floor] for r in rounds]
+    spread = f" ({min(ratios):.0%}-{max(ratios):.0%})" if len(ratios) > 1 else ""
+    return f"{statistics.median(ratios):.0%}{spread}"
+
+
 def floor_table(repeats: int, steps: int) -> list[str]:
-    """The floor table's markdown lines, each printed as soon as it is measured."""
-    lines = ["| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
+    """The floor table's markdown lines, each printed as soon as it is measured.
+
+    A case's floor and its speeds are measured in `repeats` rounds, each a floor
+    and one bench of every path one after another, and a ratio is the median of
+    its rounds' ratios: this machine's speed drifts by half within an hour, and a
+    floor measured at the window's start and a speed at its end would be two
+    machines' numbers.
+    """
+    lines = [f"Speeds are medians of {repeats} rounds; a ratio is the median of the rounds' own ratios (their range).",
+             "", "| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
              "| compiled / floor | compiled, bfloat16 estimators | that / floor | bfloat16 floor | that / bfloat16 floor "
              "| asked |", "|---" * 12 + "|"]
     print(*lines, sep="\n")
     for algo, runs, processes, least in FLOOR_CASES:
-        floor = floor_steps_per_second(algo, runs, processes)
         length = steps if runs == 1 else max(steps // 4, 5000)
-        plain, measured = (bench_with(mode, algo, runs, length, repeats, processes) for mode in ("off", "auto"))
-        cells = [f"{floor:,.0f}", f"{plain:,.0f}", f"{measured:,.0f}", f"{measured / floor:.0%}", *("—",) * 4]
-        best = measured
-        if algo == "ppdac":
-            low = bench_with("auto", algo, runs, length, repeats, processes, {"estimator_precision": "bfloat16"})
-            low_floor = floor_steps_per_second(algo, runs, processes, "bfloat16")
-            cells[4:] = [f"{low:,.0f}", f"{low / floor:.0%}", f"{low_floor:,.0f}", f"{low / low_floor:.0%}"]
-            best = max(best, low)
-        lines.append(f"| {algo} | {runs} | {processes} | {' | '.join(cells)} | {least:.0%} {'✓' if best / floor >= least else '✗'} |")
+        rounds = [floor_round(algo, runs, processes, length) for _ in range(repeats)]
+        speed = {key: statistics.median(r[key] for r in rounds) for key in rounds[0]}
+        cells = [*(f"{speed[key]:,.0f}" for key in ("floor", "plain", "compiled")),
+                 median_ratio(rounds, "compiled", "floor"), *("—",) * 4]
+        best = max(statistics.median(r[key] / r["floor"] for r in rounds) for key in ("compiled", "bfloat16")
+                   if key in speed)
+        if "bfloat16" in speed:
+            cells[4:] = [f"{speed['bfloat16']:,.0f}", median_ratio(rounds, "bfloat16", "floor"),
+                         f"{speed['bfloat16 floor']:,.0f}", median_ratio(rounds, "bfloat16", "bfloat16 floor")]
+        lines.append(f"| {algo} | {runs} | {processes} | {' | '.join(cells)} | {least:.0%} {'✓' if best >= least else '✗'} |")
         print(lines[-1], flush=True)
     return lines
 
@@ -175,6 +205,51 @@ def sweep_table(against: Path, steps: int, pairs: int) -> list[str]:
         f"{statistics.median(o.minutes for _, o in found):.0f} | {median:.2f} (at most {SWEEP_RATIO}) "
         f"{'✓' if median <= SWEEP_RATIO else '✗'} |",
     ]
+
+
+AGREEMENT_RUNS = (("ppdac", 3), ("iac", 3))
+"""The seeded coin2 runs whose evaluations must equal the reference code's, to float rounding."""
+AGREEMENT_STEPS = 100_000
+
+
+def evaluations(code: Path, algo: str, seed: int, mode: str, folder: Path) -> list[tuple[int, float]]:
+    """(step, mean return) of every evaluation of a seeded coin2 run that `code` trains under PPDAC_COMPILE=`mode`."""
+    db, table = (folder / f"{code.name}-{algo}-{mode}{suffix}" for suffix in (".db", ".csv"))
+    env = os.environ | {"PYTHONPATH": str(code.resolve()), "PPDAC_COMPILE": mode,
+                        "TORCHINDUCTOR_CACHE_DIR": str(folder / "inductor")}
+    for command in (
+        ["ppdac", "run", "--algo", algo, "--env", "coin2", "--seed", str(seed), "--steps", str(AGREEMENT_STEPS)],
+        ["ppdac", "export", "--out", str(table)],
+    ):
+        done = subprocess.run([*command, "--db", f"sqlite:///{db}"], cwd=code, env=env, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"{' '.join(command)} in {code} failed:\n{done.stdout[-1500:]}{done.stderr[-1500:]}")
+    with table.open(newline="") as f:
+        return [(int(row["step"]), float(row["mean"])) for row in csv.DictReader(f)]
+
+
+def agreement(ours: list[tuple[int, float]], theirs: list[tuple[int, float]]) -> str:
+    """"identical", else where the two runs' evaluations first part and by how much at most."""
+    if ours == theirs:
+        return f"identical ({len(ours)} evaluations)"
+    if [step for step, _ in ours] != [step for step, _ in theirs]:
+        return f"evaluated at other steps: {[s for s, _ in ours]} against {[s for s, _ in theirs]}"
+    parted = next(k for k, (a, b) in enumerate(zip(ours, theirs, strict=True)) if a != b)
+    largest = max(abs(a - b) for (_, a), (_, b) in zip(ours, theirs, strict=True))
+    return (f"first {parted} of {len(ours)} identical; from step {ours[parted][0]:,} they differ by up to "
+            f"{largest:.3g} (e.g. {ours[parted][1]:.4g} against {theirs[parted][1]:.4g})")
+
+
+def agreement_table(against: Path) -> list[str]:
+    """Seeded runs of this code, plain and compiled, against the same runs of `against`, as markdown lines."""
+    lines = [f"Seeded coin2 runs of {AGREEMENT_STEPS:,} steps, their evaluations' mean returns against the "
+             "reference code's:", "", "| algo | seed | plain path | compiled |", "|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for algo, seed in AGREEMENT_RUNS:
+            theirs = evaluations(against, algo, seed, "off", Path(tmp))
+            cells = [agreement(evaluations(Path.cwd(), algo, seed, mode, Path(tmp)), theirs) for mode in ("off", "on")]
+            lines.append(f"| {algo} | {seed} | {' | '.join(cells)} |")
+    return lines
 
 
 README_MARKS = ("<!-- floor table: benchmarks/perf_table.py --floors-only --readme -->", "<!-- end of floor table -->")
@@ -267,7 +342,9 @@ def finish(lines: list[str], args: argparse.Namespace) -> None:
     if args.sweep_against is not None:
         sweep = sweep_table(args.sweep_against, args.sweep_steps, args.sweep_pairs)
         print("", *sweep, sep="\n", flush=True)
-        lines = [*lines, "", *sweep]
+        agreed = agreement_table(args.sweep_against)
+        print("", *agreed, sep="\n", flush=True)
+        lines = [*lines, "", *sweep, "", *agreed]
     if args.readme:
         write_readme(lines)
 

@@ -11,14 +11,17 @@ Runs the real command into a fresh database each time: as configured, and
 budget), so the difference is what the evaluations cost. At a budget below the
 configured one it projects to the configured steps, and a fixed start-up cost
 must not be projected with the steps: compiling the losses takes 40-70 s a
-process, once, and at a tenth of the budget a linear projection would count it
-ten times. So the configured command also runs at `--fixed-steps` (a tenth of
-`--steps` unless told), and the two give a line, start-up plus seconds per step;
-the projection is that line at the configured steps. Every measurement runs with
-the compile mode that the configured budget would get (PPDAC_COMPILE as set, else
-`auto`'s choice for that budget) and an inductor cache of its own, empty: each
-compiles from scratch, as a first sweep does, so no measurement gains from
-another's compiling (a warm cache takes about 6 s where a cold one takes 40-70).
+process, once, and at a twentieth of the budget a linear projection would
+count it twenty times. So the configured command also runs at `--fixed-steps`
+(a tenth of `--steps` unless told), and the two give a line, start-up plus
+seconds per step; the projection is that line at the configured steps. Every
+measurement runs with the compile mode that the configured budget would get
+(PPDAC_COMPILE as set, else `auto`'s choice for that budget) and an inductor
+cache of its own, empty at its start: its first command, at `--fixed-steps`,
+compiles from scratch as a user's first sweep does, and the rest load what it
+compiled (about 6 s), so that the line's slope carries none of compiling's
+variation (tens of seconds from one cold run to the next); what the cold run
+took beyond the warm one at the same budget is added to the projection once.
 
 With `--against DIR` it measures this checkout and DIR's in turn, `--pairs`
 times each, in the order DIR, --code, --code, DIR, DIR, --code, ... so that a
@@ -105,7 +108,15 @@ class Job:
     mode: str
 
     def measure(self, code: Path, config: Path | None) -> Measurement:
-        """Time `code`'s command into fresh databases, each with an empty inductor cache, and print what it found."""
+        """Time `code`'s command into fresh databases under one inductor cache, empty at the start, and print
+        what it found.
+
+        The first command compiles from scratch, as a user's first sweep does,
+        and the rest load what it compiled: compiling takes 40-70 s and varies by
+        tens of seconds between two runs, which a projection to 20 times the
+        steps would multiply into minutes. So the line is drawn through two warm
+        runs, and the cold run's extra seconds are added once, as measured.
+        """
         env = os.environ | {"PYTHONPATH": str(code.resolve()), "PPDAC_COMPILE": self.mode}
         extra = ["--seeds", str(self.seeds)] if self.seeds else []
         extra += ["--config", str(config.resolve())] if config else []
@@ -113,29 +124,25 @@ class Job:
             def seconds(db: str, steps: int, *more: str) -> float:
                 command = ["ppdac", self.kind, self.name, "--steps", str(steps), *extra, "--db", f"sqlite:///{tmp}/{db}"]
                 command += ["--out", f"{tmp}/plots"] if self.kind == "reproduce" else []
-                return timed(command + list(more), code, env | {"TORCHINDUCTOR_CACHE_DIR": f"{tmp}/inductor-{db}"})
+                return timed(command + list(more), code, env | {"TORCHINDUCTOR_CACHE_DIR": f"{tmp}/inductor"})
 
-            total = seconds("full.db", self.steps)
-            print(f"{self.kind} {self.name} at {self.steps:,} steps per run (PPDAC_COMPILE={self.mode}, code {code}"
-                  f"{f', config {config}' if config else ''}): {total / 60:.1f} min end to end")
-            training = None
-            if self.kind == "sweep":
-                training = seconds("train.db", self.steps, "--eval-every", str(self.steps))
-                print(f"  with one evaluation per run: {training / 60:.1f} min, so evaluations take "
-                      f"{(total - training) / 60:.1f} min")
-            if self.configured == self.steps:
-                split = (training / 60, (total - training) / 60) if training is not None else (None, None)
-                return Measurement(code, total / 60, *split, None)
-            line = Line.through((self.small, seconds("small.db", self.small)), (self.steps, total))
-            minutes = line.at(self.configured) / 60
-            print(f"  start-up {line.fixed:.0f} s (from a run of {self.small:,} steps); projected to "
+            cold, warm, total = seconds("cold.db", self.small), seconds("small.db", self.small), seconds("full.db", self.steps)
+            line = Line.through((self.small, warm), (self.steps, total))
+            compiling = cold - warm
+            minutes = (line.at(self.configured) + compiling) / 60
+            print(f"{self.kind} {self.name} (PPDAC_COMPILE={self.mode}, code {code}"
+                  f"{f', config {config}' if config else ''}): {self.small:,} steps per run {cold:.0f} s cold, "
+                  f"{warm:.0f} s warm; {self.steps:,} steps {total / 60:.1f} min warm")
+            print(f"  start-up {line.fixed + compiling:.0f} s ({compiling:.0f} s of it compiling); projected to "
                   f"{self.configured:,} steps: {minutes:.0f} min", end="")
-            if training is None:
+            if self.kind != "sweep":
                 print(flush=True)
-                return Measurement(code, minutes, None, None, line.fixed)
+                return Measurement(code, minutes, None, None, line.fixed + compiling)
+            training = seconds("train.db", self.steps, "--eval-every", str(self.steps))
             evaluation = (total - training) / self.steps * self.configured / 60
-            print(f" (training {minutes - evaluation:.0f}, evaluation {evaluation:.0f})", flush=True)
-            return Measurement(code, minutes, minutes - evaluation, evaluation, line.fixed)
+            print(f" (training {minutes - evaluation:.0f}, evaluation {evaluation:.0f}: at {self.steps:,} steps "
+                  f"one evaluation per run took {training / 60:.1f} min)", flush=True)
+            return Measurement(code, minutes, minutes - evaluation, evaluation, line.fixed + compiling)
 
 
 def interleaved(job: Job, code: Path, config: Path | None, against: Path, pairs: int) -> list[tuple[Measurement, Measurement]]:
