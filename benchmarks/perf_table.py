@@ -252,7 +252,10 @@ def agreement_table(against: Path) -> list[str]:
     return lines
 
 
-README_MARKS = ("<!-- floor table: benchmarks/perf_table.py --floors-only --readme -->", "<!-- end of floor table -->")
+README_MARKS = (
+    "<!-- performance table: python benchmarks/perf_table.py --floors-only --sweep-against DIR --readme -->",
+    "<!-- end of performance table -->",
+)
 
 
 def cpu_name() -> str:
@@ -266,7 +269,7 @@ def cpu_name() -> str:
 
 
 def write_readme(lines: list[str], readme: Path = Path("README.md")) -> None:
-    """Put the floor table, dated, between README's two marks."""
+    """Put the tables, dated, between README's two marks."""
     text = readme.read_text()
     start, end = (text.index(mark) for mark in README_MARKS)
     when = f"Measured {datetime.date.today():%d %b %Y} on {cpu_name()}, {os.cpu_count()} cores:"
@@ -297,7 +300,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--floors-only", action="store_true", help="only the floor table")
-    parser.add_argument("--readme", action="store_true", help="also write the floor table into README.md")
+    parser.add_argument("--readme", action="store_true", help="also write the tables into README.md")
     parser.add_argument("--sweep-against", type=Path, default=None,
                         help="a checkout of the reference code: also time the λ sweep end to end against it")
     parser.add_argument("--sweep-steps", type=int, default=500_000, help="steps per run to time the sweep at")
