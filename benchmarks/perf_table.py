@@ -14,7 +14,8 @@ same window, the floor table: for one PPDAC, IAC and SEAC coin2 run, and for
 floor (two processes at once, 8 and 7 runs, for the last), the training speed
 `ppdac bench` measures on the plain path (PPDAC_COMPILE=off) and compiled, as a
 run of the paper's budget trains, and for PPDAC compiled with bfloat16
-estimators (`estimator_precision`, an opt-in), each compiled speed's ratio to
+estimators (`estimator_precision`, an opt-in; only where the CPU multiplies
+bfloat16 itself, as AVX-512 BF16 and AMX do), each compiled speed's ratio to
 the float32 floor, and the better one against the least ratio asked for; for
 PPDAC also the floor of the bfloat16 path (`floor.py --products bfloat16`) and
 that path's ratio to it, the ceiling that path cannot pass. Each case runs
@@ -23,7 +24,7 @@ ratio is the median of the rounds' own.
 
 With `--sweep-against DIR` (a checkout of the code a sweep's time is held to),
 the same window then times the λ sweep end to end, this checkout's bfloat16
-path against DIR's code, in turn (`benchmarks/sweep_time.py --against`), and
+path (float32 where bfloat16 would be emulated) against DIR's code, in turn (`benchmarks/sweep_time.py --against`), and
 prints that table too: each measurement's projection to the sweep's 10^7 steps
 with its training and evaluation shares, the median of the pairs' ratios, and
 the most it may be; and last, whether seeded runs still give DIR's numbers: a
@@ -50,6 +51,7 @@ import sweep_time
 
 from ppdac_core.config import load_experiments
 from ppdac_core.running.bench import bench
+from ppdac_core.running.resources import cpu_flags
 
 CASES = [  # algo, env, stacked runs, processes they are split over
     ("ppdac", "coin2", 1, 1),
@@ -117,11 +119,22 @@ def floor_steps_per_second(algo: str, runs: int, processes: int, products: str =
     return total
 
 
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 itself (or may: its flags are unknown); elsewhere the opt-in is
+    emulated, some 20 times slower than float32, and timing it would only lengthen the window."""
+    flags = cpu_flags()
+    return flags is None or bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
+EMULATED = ("This CPU has no bfloat16 products of its own (no avx512_bf16 or amx_bf16 in /proc/cpuinfo): the "
+            "bfloat16 opt-in would be emulated, some 20 times slower than float32, so it is not measured here.")
+
+
 def floor_round(algo: str, runs: int, processes: int, steps: int) -> dict[str, float]:
     """One round of a key case: its floor and every path's training speed, measured one right after another."""
     found = {"floor": floor_steps_per_second(algo, runs, processes)}
     found["plain"], found["compiled"] = (bench_with(mode, algo, runs, steps, 1, processes) for mode in ("off", "auto"))
-    if algo == "ppdac":
+    if algo == "ppdac" and native_bfloat16():
         found["bfloat16"] = bench_with("auto", algo, runs, steps, 1, processes, {"estimator_precision": "bfloat16"})
         found["bfloat16 floor"] = floor_steps_per_second(algo, runs, processes, "bfloat16")
     return found
@@ -161,6 +174,9 @@ def floor_table(repeats: int, steps: int) -> list[str]:
                          f"{speed['bfloat16 floor']:,.0f}", median_ratio(rounds, "bfloat16", "bfloat16 floor")]
         lines.append(f"| {algo} | {runs} | {processes} | {' | '.join(cells)} | {least:.0%} {'✓' if best >= least else '✗'} |")
         print(lines[-1], flush=True)
+    if not native_bfloat16():
+        lines += ["", EMULATED]
+        print(*lines[-2:], sep="\n", flush=True)
     return lines
 
 
@@ -182,10 +198,13 @@ def bfloat16_config(folder: Path) -> Path:
 
 
 def sweep_table(against: Path, steps: int, pairs: int) -> list[str]:
-    """The λ sweep end to end, this checkout's bfloat16 path and `against`'s code in turn, as markdown lines."""
+    """The λ sweep end to end, this checkout's fastest path (bfloat16 estimators where the CPU has them, else
+    float32) and `against`'s code in turn, as markdown lines."""
     job = sweep_time.job_from("sweep", "lambda", steps, None, None, None)
+    native = native_bfloat16()
     with tempfile.TemporaryDirectory() as tmp:
-        found = sweep_time.interleaved(job, Path.cwd(), bfloat16_config(Path(tmp)), against, pairs)
+        config = bfloat16_config(Path(tmp)) if native else None
+        found = sweep_time.interleaved(job, Path.cwd(), config, against, pairs)
 
     def cell(m: sweep_time.Measurement) -> str:
         return f"{m.minutes:.0f} ({m.training:.0f}, {m.evaluation:.0f})"
@@ -197,7 +216,7 @@ def sweep_table(against: Path, steps: int, pairs: int) -> list[str]:
         f"(PPDAC_COMPILE={job.mode}), minutes: all (training, evaluation); measured in turn, reference first in odd "
         "pairs, this code first in even ones:",
         "",
-        "| pair | reference code | this code, bfloat16 estimators | ratio |",
+        f"| pair | reference code | this code, {'bfloat16 estimators' if native else 'float32'} | ratio |",
         "|---|---|---|---|",
         *(f"| {k + 1} | {cell(theirs)} | {cell(ours)} | {ratio:.2f} |"
           for k, ((theirs, ours), ratio) in enumerate(zip(found, ratios, strict=True))),
