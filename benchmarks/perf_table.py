@@ -325,10 +325,11 @@ def main() -> None:
     parser.add_argument("--sweep-steps", type=int, default=500_000, help="steps per run to time the sweep at")
     parser.add_argument("--sweep-pairs", type=int, default=3, help="measurements of each code (default: 3)")
     args = parser.parse_args()
+    for flag in ("repeats", "steps", "sweep_steps", "sweep_pairs"):
+        if getattr(args, flag) < 1:
+            raise SystemExit(f"--{flag.replace('_', '-')} {getattr(args, flag)}; allowed: 1 or more")
     if args.sweep_against is not None:
         sweep_time.checkout(args.sweep_against, "--sweep-against")
-        if args.sweep_pairs < 1:
-            raise SystemExit(f"--sweep-pairs {args.sweep_pairs}; allowed: 1 or more")
     if args.floors_only:
         finish(floor_table(args.repeats, args.steps), args)
         return

@@ -1,0 +1,78 @@
+"""The arithmetic behind the performance table: what it says about a window must follow from what was measured."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+
+import perf_table  # noqa: E402
+import sweep_time  # noqa: E402
+
+
+def test_a_sweep_line_is_start_up_plus_a_cost_per_step_through_both_budgets() -> None:
+    line = sweep_time.Line.through((50_000, 30.0), (500_000, 210.0))
+    assert line.per_step == pytest.approx(180 / 450_000)
+    assert line.fixed == pytest.approx(10.0)
+    assert line.at(10_000_000) == pytest.approx(10 + 4000)
+
+
+def test_a_ratio_is_the_median_of_each_rounds_own_with_their_range() -> None:
+    rounds = [{"floor": 100.0, "fast": 30.0}, {"floor": 50.0, "fast": 40.0}, {"floor": 200.0, "fast": 100.0}]
+    assert perf_table.median_ratio(rounds, "fast", "floor") == "50% (30%-80%)"
+    assert perf_table.median_ratio(rounds[:2], "fast", "floor") == "55% (30%-80%)"
+    assert perf_table.median_ratio(rounds[:1], "fast", "floor") == "30%"
+
+
+def test_pairs_ratios_are_this_code_over_the_reference_measured_beside_it() -> None:
+    def measured(minutes: float) -> sweep_time.Measurement:
+        return sweep_time.Measurement(Path("."), minutes, None, None, None)
+
+    pairs = [(measured(80), measured(60)), (measured(100), measured(40)), (measured(90), measured(81))]
+    lines = sweep_time.summary(pairs)
+    assert lines[:3] == ["pair 1: 60 against 80 min, ratio 0.75", "pair 2: 40 against 100 min, ratio 0.40",
+                         "pair 3: 81 against 90 min, ratio 0.90"]
+    assert lines[3] == "median ratio 0.75 (range 0.40-0.90); medians 60 against 90 min, ratio 0.67"
+
+
+def test_seeded_runs_agree_or_say_where_they_part_and_by_how_much() -> None:
+    ours = [(10_000, 0.25), (20_000, 0.33), (30_000, 0.45)]
+    assert perf_table.agreement(ours, list(ours)) == "identical (3 evaluations)"
+    theirs = [(10_000, 0.25), (20_000, 0.32), (30_000, 0.48)]
+    assert perf_table.agreement(ours, theirs) == (
+        "first 1 of 3 identical; from step 20,000 they differ by up to 0.03 (e.g. 0.33 against 0.32)")
+    assert perf_table.agreement(ours, [(10_000, 0.25), (25_000, 0.33), (30_000, 0.45)]).startswith(
+        "evaluated at other steps: [10000, 20000, 30000] against [10000, 25000, 30000]")
+
+
+def test_the_readme_block_is_replaced_between_its_marks_and_nothing_else(tmp_path: Path) -> None:
+    start, end = perf_table.README_MARKS
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n\n{start}\nold table\n{end}\n\nafter\n")
+    perf_table.write_readme(["| new | table |"], readme)
+    text = readme.read_text()
+    assert text.startswith(f"# title\n\nbefore\n\n{start}\nMeasured ")
+    assert text.endswith(f"\n\n| new | table |\n{end}\n\nafter\n")
+    assert "old table" not in text
+    assert (Path(__file__).resolve().parents[1] / "README.md").read_text().count(start) == 1
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--repeats", "0"], "--repeats 0; allowed: 1 or more"),
+    (["--steps", "-5"], "--steps -5; allowed: 1 or more"),
+    (["--sweep-pairs", "0"], "--sweep-pairs 0; allowed: 1 or more"),
+    (["--sweep-against", "/nowhere"], "--sweep-against /nowhere: no ppdac checkout there; allowed: a folder "
+                                      "holding ppdac_cli/ and ppdac_core/"),
+])
+def test_bad_flags_are_one_line_errors_before_anything_is_measured(
+    flags: list[str], message: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(sys, "argv", ["perf_table.py", "--floors-only", *flags])
+    with pytest.raises(SystemExit) as stopped:
+        perf_table.main()
+    assert stopped.value.code == message
+    assert capsys.readouterr().out == ""
