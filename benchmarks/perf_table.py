@@ -287,10 +287,22 @@ def cpu_name() -> str:
     return platform.machine()
 
 
+def readme_marks(readme: Path) -> tuple[int, int]:
+    """Where README's block starts and ends, or exit naming what is missing: checked before an hour of
+    measuring, not after it."""
+    text = readme.read_text() if readme.is_file() else ""
+    missing = [mark for mark in README_MARKS if mark not in text]
+    if missing:
+        sys.exit(f"--readme: {readme.resolve()} has no line {missing[0]!r}; allowed: a README holding both "
+                 "marks of the performance block (run from the repository's root)")
+    start, end = (text.index(mark) for mark in README_MARKS)
+    return start, end
+
+
 def write_readme(lines: list[str], readme: Path = Path("README.md")) -> None:
     """Put the tables, dated, between README's two marks."""
+    start, end = readme_marks(readme)
     text = readme.read_text()
-    start, end = (text.index(mark) for mark in README_MARKS)
     when = f"Measured {datetime.date.today():%d %b %Y} on {cpu_name()}, {os.cpu_count()} cores:"
     block = "\n".join([README_MARKS[0], when, "", *lines, ""])
     readme.write_text(text[:start] + block + text[end:])
@@ -328,8 +340,11 @@ def main() -> None:
     for flag in ("repeats", "steps", "sweep_steps", "sweep_pairs"):
         if getattr(args, flag) < 1:
             raise SystemExit(f"--{flag.replace('_', '-')} {getattr(args, flag)}; allowed: 1 or more")
+    if args.readme:
+        readme_marks(Path("README.md"))
     if args.sweep_against is not None:
         sweep_time.checkout(args.sweep_against, "--sweep-against")
+        sweep_time.checkout(Path.cwd(), "--sweep-against times the code in the current folder, and")
     if args.floors_only:
         finish(floor_table(args.repeats, args.steps), args)
         return

@@ -76,3 +76,28 @@ def test_bad_flags_are_one_line_errors_before_anything_is_measured(
         perf_table.main()
     assert stopped.value.code == message
     assert capsys.readouterr().out == ""
+
+
+def test_a_readme_without_the_block_is_refused_before_anything_is_measured(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "README.md").write_text(f"# title\n{perf_table.README_MARKS[0]}\nno end mark\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["perf_table.py", "--floors-only", "--readme"])
+    with pytest.raises(SystemExit) as stopped:
+        perf_table.main()
+    assert stopped.value.code == (
+        f"--readme: {tmp_path / 'README.md'} has no line {perf_table.README_MARKS[1]!r}; allowed: a README holding "
+        "both marks of the performance block (run from the repository's root)")
+    assert capsys.readouterr().out == ""
+
+
+def test_a_sweep_timed_from_outside_a_checkout_is_refused_before_anything_is_measured(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["perf_table.py", "--floors-only", "--sweep-against", str(BENCHMARKS.parent)])
+    with pytest.raises(SystemExit) as stopped:
+        perf_table.main()
+    assert stopped.value.code == (f"--sweep-against times the code in the current folder, and {tmp_path}: no ppdac "
+                                  "checkout there; allowed: a folder holding ppdac_cli/ and ppdac_core/")
