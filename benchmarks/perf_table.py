@@ -140,9 +140,14 @@ def floor_round(algo: str, runs: int, processes: int, steps: int) -> dict[str, f
     return found
 
 
+def round_ratios(rounds: list[dict[str, float]], speed: str, floor: str) -> list[float]:
+    """Each round's `speed` over its own `floor`."""
+    return [r[speed] / r[floor] for r in rounds]
+
+
 def median_ratio(rounds: list[dict[str, float]], speed: str, floor: str) -> str:
     """The median over rounds of each round's `speed` over its own `floor`, with their range."""
-    ratios = [r[speed] / r[floor] for r in rounds]
+    ratios = round_ratios(rounds, speed, floor)
     spread = f" ({min(ratios):.0%}-{max(ratios):.0%})" if len(ratios) > 1 else ""
     return f"{statistics.median(ratios):.0%}{spread}"
 
@@ -167,7 +172,7 @@ def floor_table(repeats: int, steps: int) -> list[str]:
         speed = {key: statistics.median(r[key] for r in rounds) for key in rounds[0]}
         cells = [*(f"{speed[key]:,.0f}" for key in ("floor", "plain", "compiled")),
                  median_ratio(rounds, "compiled", "floor"), *("—",) * 4]
-        best = max(statistics.median(r[key] / r["floor"] for r in rounds) for key in ("compiled", "bfloat16")
+        best = max(statistics.median(round_ratios(rounds, key, "floor")) for key in ("compiled", "bfloat16")
                    if key in speed)
         if "bfloat16" in speed:
             cells[4:] = [f"{speed['bfloat16']:,.0f}", median_ratio(rounds, "bfloat16", "floor"),
@@ -209,7 +214,7 @@ def sweep_table(against: Path, steps: int, pairs: int) -> list[str]:
     def cell(m: sweep_time.Measurement) -> str:
         return f"{m.minutes:.0f} ({m.training:.0f}, {m.evaluation:.0f})"
 
-    ratios = [ours.minutes / theirs.minutes for theirs, ours in found]
+    ratios = sweep_time.pair_ratios(found)
     median = statistics.median(ratios)
     return [
         f"`sweep lambda`, 15 runs, measured at {steps:,} steps and projected to {job.configured:,} "
@@ -287,22 +292,21 @@ def cpu_name() -> str:
     return platform.machine()
 
 
-def readme_marks(readme: Path) -> tuple[int, int]:
-    """Where README's block starts and ends, or exit naming what is missing: checked before an hour of
-    measuring, not after it."""
+def readme_marks(readme: Path) -> tuple[str, int, int]:
+    """README's text and where its block starts and ends, or exit naming what is missing: checked before an
+    hour of measuring, not after it."""
     text = readme.read_text() if readme.is_file() else ""
     missing = [mark for mark in README_MARKS if mark not in text]
     if missing:
         sys.exit(f"--readme: {readme.resolve()} has no line {missing[0]!r}; allowed: a README holding both "
                  "marks of the performance block (run from the repository's root)")
     start, end = (text.index(mark) for mark in README_MARKS)
-    return start, end
+    return text, start, end
 
 
 def write_readme(lines: list[str], readme: Path = Path("README.md")) -> None:
     """Put the tables, dated, between README's two marks."""
-    start, end = readme_marks(readme)
-    text = readme.read_text()
+    text, start, end = readme_marks(readme)
     when = f"Measured {datetime.date.today():%d %b %Y} on {cpu_name()}, {os.cpu_count()} cores:"
     block = "\n".join([README_MARKS[0], when, "", *lines, ""])
     readme.write_text(text[:start] + block + text[end:])

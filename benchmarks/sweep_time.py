@@ -88,11 +88,9 @@ def projected_compile_mode(configured: int) -> str:
 class Measurement:
     """One checkout's sweep or figure, end to end, projected to the configured steps."""
 
-    code: Path
     minutes: float
     training: float | None
     evaluation: float | None
-    startup_s: float | None
 
 
 @dataclass(frozen=True)
@@ -137,12 +135,12 @@ class Job:
                   f"{self.configured:,} steps: {minutes:.0f} min", end="")
             if self.kind != "sweep":
                 print(flush=True)
-                return Measurement(code, minutes, None, None, line.fixed + compiling)
+                return Measurement(minutes, None, None)
             training = seconds("train.db", self.steps, "--eval-every", str(self.steps))
             evaluation = (total - training) / self.steps * self.configured / 60
             print(f" (training {minutes - evaluation:.0f}, evaluation {evaluation:.0f}: at {self.steps:,} steps "
                   f"one evaluation per run took {training / 60:.1f} min)", flush=True)
-            return Measurement(code, minutes, minutes - evaluation, evaluation, line.fixed + compiling)
+            return Measurement(minutes, minutes - evaluation, evaluation)
 
 
 def interleaved(job: Job, code: Path, config: Path | None, against: Path, pairs: int) -> list[tuple[Measurement, Measurement]]:
@@ -156,9 +154,14 @@ def interleaved(job: Job, code: Path, config: Path | None, against: Path, pairs:
     return found
 
 
+def pair_ratios(pairs: list[tuple[Measurement, Measurement]]) -> list[float]:
+    """Each (against, code) pair's ratio: this checkout's minutes over the other's, measured beside it."""
+    return [ours.minutes / theirs.minutes for theirs, ours in pairs]
+
+
 def summary(pairs: list[tuple[Measurement, Measurement]]) -> list[str]:
     """Each pair's ratio (this checkout over the other), their median, and the ratio of the medians."""
-    ratios = [ours.minutes / theirs.minutes for theirs, ours in pairs]
+    ratios = pair_ratios(pairs)
     theirs_median = statistics.median(theirs.minutes for theirs, _ in pairs)
     ours_median = statistics.median(ours.minutes for _, ours in pairs)
     lines = [f"pair {k + 1}: {ours.minutes:.0f} against {theirs.minutes:.0f} min, ratio {ratio:.2f}"

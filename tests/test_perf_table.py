@@ -30,7 +30,7 @@ def test_a_ratio_is_the_median_of_each_rounds_own_with_their_range() -> None:
 
 def test_pairs_ratios_are_this_code_over_the_reference_measured_beside_it() -> None:
     def measured(minutes: float) -> sweep_time.Measurement:
-        return sweep_time.Measurement(Path("."), minutes, None, None, None)
+        return sweep_time.Measurement(minutes, None, None)
 
     pairs = [(measured(80), measured(60)), (measured(100), measured(40)), (measured(90), measured(81))]
     lines = sweep_time.summary(pairs)
