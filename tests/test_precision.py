@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from ppdac_core.config import Experiments
-from ppdac_core.maths.nets import StackedMLP
+from ppdac_core.maths.nets import StackedMLP, _chunks
 from ppdac_core.maths.stats import permutation_p_value
 from ppdac_core.records.storage import Database
 from ppdac_core.running.group import train_group
@@ -104,3 +105,31 @@ def test_run_warns_on_a_cpu_without_bfloat16_and_trains_all_the_same(db_url: str
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "warning: estimator_precision = \"bfloat16\" on a CPU without native bfloat16" in " ".join(result.output.split())
+
+
+@pytest.mark.parametrize(("products", "chunk"), [(torch.bfloat16, 6), (None, 3)])
+def test_a_run_gets_the_same_numbers_in_any_chunk_of_the_estimators_shape(
+    products: torch.dtype | None, chunk: int
+) -> None:
+    """bfloat16 products go through 6 members at a time at the estimators' shape, float32's through 3 (a chunk's
+    widest operand is 2^19 bytes in either); either way the 6 estimators of a coin2 run (3 for each of 2 agents) get bit for bit the outputs
+    and gradients they get alone, whichever chunk they share with other runs."""
+    torch.manual_seed(0)
+    per_run, runs = 6, 3
+    net = StackedMLP(per_run * runs, 16, (64, 64), 1, out_activation=nn.Tanh(), products=products)
+    x = torch.randn(per_run * runs, 640, 16)
+    low = [layer.weight.to(products or torch.float32) for layer in net.linears]
+    assert _chunks(x, low)[:2] == [slice(0, chunk), slice(chunk, 2 * chunk)]
+    stacked_out = net(x)
+    stacked_out.square().sum().backward()
+    for r in range(runs):
+        run = slice(r * per_run, (r + 1) * per_run)
+        alone = StackedMLP(per_run, 16, (64, 64), 1, out_activation=nn.Tanh(), products=products)
+        with torch.no_grad():
+            for mine, stacked in zip(alone.parameters(), net.parameters(), strict=True):
+                mine.copy_(stacked[run])
+        out = alone(x[run])
+        assert torch.equal(out, stacked_out[run])
+        out.square().sum().backward()
+        for mine, stacked in zip(alone.parameters(), net.parameters(), strict=True):
+            assert torch.equal(mine.grad, stacked.grad[run])

@@ -40,11 +40,15 @@ class StackedLinear(nn.Module):
 
 
 CHUNK_BYTES = 2**19
-"""On the CPU, members go through the layers a few at a time, each chunk's widest activation at most this size.
+"""On the CPU, members go through the layers a few at a time, each chunk's widest product operand at most this size.
 
 A chunk's activations then stay in a core's L2 cache from one layer (and one
 elementwise pass) to the next; eight stacked PPDAC runs' estimators have 8 MB
 per layer, and passing over them in memory cost more than their products.
+Counted in the products' dtype, bfloat16 products go through twice as many
+members a call as float32's (6 against 3 at the estimators' shape), which
+took 5-7% off an update of 7 or 8 stacked runs beside another process
+(docs/performance.md).
 """
 
 
@@ -128,7 +132,7 @@ def _chunks(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> list[slice]:
     if x.device.type != "cpu":
         return [slice(0, members)]
     widest = max(w.shape[-1] for w in weights)
-    step = max(1, CHUNK_BYTES // (samples * widest * x.element_size()))
+    step = max(1, CHUNK_BYTES // (samples * widest * weights[0].element_size()))
     return [slice(lo, lo + step) for lo in range(0, members, step)]
 
 
