@@ -127,13 +127,22 @@ def _joined(parts: list[torch.Tensor]) -> torch.Tensor:
 
 
 def _chunks(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> list[slice]:
-    """Slices of the member dimension to process together: all at once off the CPU, else CHUNK_BYTES each."""
+    """Slices of the member dimension to process together: all at once off the CPU, else CHUNK_BYTES each.
+
+    A lone last member joins the chunk before it: a product of one member goes
+    through another kernel than a batched one and rounds differently, so a run
+    whose last estimator sat alone in a chunk (ensemble_size 2 stacked) got other
+    numbers stacked than alone. Chunks of two members or more agree whatever their size.
+    """
     members, samples = x.shape[:2]
     if x.device.type != "cpu":
         return [slice(0, members)]
     widest = max(w.shape[-1] for w in weights)
     step = max(1, CHUNK_BYTES // (samples * widest * weights[0].element_size()))
-    return [slice(lo, lo + step) for lo in range(0, members, step)]
+    bounds = [*range(0, members, step), members]
+    if step > 1 and len(bounds) > 2 and bounds[-1] - bounds[-2] == 1:
+        del bounds[-2]
+    return [slice(lo, hi) for lo, hi in pairwise(bounds)]
 
 
 TORCH_BATCH = 32
