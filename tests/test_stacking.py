@@ -102,16 +102,20 @@ def member_state(trainer: Trainer, run: int) -> list[torch.Tensor]:
     return [t[run * t.shape[0] // algo.runs:(run + 1) * t.shape[0] // algo.runs].clone() for t in tensors]
 
 
-@pytest.mark.parametrize("env", ["coin2", "lbf2"])
-@pytest.mark.parametrize("algo", sorted(VARIANTS))
+@pytest.mark.parametrize(
+    ("algo", "env", "common"),
+    [(algo, env, {}) for algo in sorted(VARIANTS) for env in ("coin2", "lbf2")] + [("ppdac", "coin2", {"ensemble_size": 2})],
+    ids=lambda value: ("-".join(f"{k}={v}" for k, v in value.items()) or "defaults") if isinstance(value, dict) else value,
+)
 def test_a_six_stack_keeps_every_member_bit_identical_to_the_member_alone(
-    algo: str, env: str, experiments: Experiments
+    algo: str, env: str, common: dict, experiments: Experiments
 ) -> None:
     """Reductions over samples, the bias gradients and the fused Adam's tail once rounded by stack size and
     position: stacked runs matched alone for a few thousand steps, then their actions parted (a λ sweep's
     member differed from itself alone by 0.3 in return at 3·10^5 steps). Every parameter, moment and action
-    must stay equal to the bit, past the 9th to 19th updates where the rounding differences first showed."""
-    extras = [{"lam": 0.1 * k, "zeta": 0.1 * k} if algo == "ppdac" else {} for k in range(6)]
+    must stay equal to the bit, past the 9th to 19th updates where the rounding differences first showed.
+    With ensemble_size 2 a run's fourth estimator once sat alone in a chunk of its own (ppdac_core/maths/nets.py)."""
+    extras = [({"lam": 0.1 * k, "zeta": 0.1 * k} if algo == "ppdac" else {}) | common for k in range(6)]
     configs = [experiments.resolve(algo, env, {"seed": k + 1, "steps": 10**6} | extra) for k, extra in enumerate(extras)]
     stacked, alone = Trainer(configs), [Trainer([c]) for c in configs]
     n = stacked.env.num_agents
