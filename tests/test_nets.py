@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from ppdac_core.maths.nets import TORCH_BATCH, StackedMLP
+from ppdac_core.maths.nets import TORCH_BATCH, StackedMLP, _chunks
 from ppdac_core.maths.optim import Adam, FlatParameters
 
 
@@ -137,3 +137,42 @@ def test_forward_without_gradients_gives_the_chains_numbers() -> None:
     with torch.no_grad():
         plain = net(x)
     assert torch.equal(plain, net(x).detach())
+
+
+def test_chunks_hold_2_pow_19_bytes_of_the_products_operands_and_never_one_member_alone() -> None:
+    """At the estimators' shape (640 samples, 64 wide) bfloat16 chunks are 6 members, float32's 3, and a lone
+    last member joins the chunk before it, unless every chunk is one member."""
+    x = torch.randn(7, 640, 16)
+    weights = [torch.randn(7, 16, 64), torch.randn(7, 64, 64)]
+    assert _chunks(x, [w.bfloat16() for w in weights]) == [slice(0, 7)]
+    assert _chunks(x, weights) == [slice(0, 3), slice(3, 7)]
+    assert _chunks(x[:6], weights) == [slice(0, 3), slice(3, 6)]
+    assert _chunks(x[:1], weights) == [slice(0, 1)]
+    wide = torch.randn(3, 2048, 16)  # one member fills a chunk: every member alone, stacked or not
+    assert _chunks(wide, [w[:3] for w in weights]) == [slice(0, 1), slice(1, 2), slice(2, 3)]
+
+
+@pytest.mark.parametrize(("products", "per_run"), [(torch.bfloat16, 6), (None, 6), (None, 4)])
+def test_a_run_gets_the_same_numbers_in_any_chunk_of_the_estimators_shape(
+    products: torch.dtype | None, per_run: int
+) -> None:
+    """The estimators of a coin2 run (3 or, with ensemble_size 2, 2 for each of 2 agents) get bit for bit the
+    outputs and gradients they get alone, whichever chunk they share with other runs' (a lone member's product
+    would round differently)."""
+    torch.manual_seed(0)
+    runs = 3
+    net = StackedMLP(per_run * runs, 16, (64, 64), 1, out_activation=nn.Tanh(), products=products)
+    x = torch.randn(per_run * runs, 640, 16)
+    stacked_out = net(x)
+    stacked_out.square().sum().backward()
+    for r in range(runs):
+        run = slice(r * per_run, (r + 1) * per_run)
+        alone = StackedMLP(per_run, 16, (64, 64), 1, out_activation=nn.Tanh(), products=products)
+        with torch.no_grad():
+            for mine, stacked in zip(alone.parameters(), net.parameters(), strict=True):
+                mine.copy_(stacked[run])
+        out = alone(x[run])
+        assert torch.equal(out, stacked_out[run])
+        out.square().sum().backward()
+        for mine, stacked in zip(alone.parameters(), net.parameters(), strict=True):
+            assert torch.equal(mine.grad, stacked.grad[run])
