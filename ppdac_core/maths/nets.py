@@ -8,8 +8,10 @@ member exactly the gradient it would get alone.
 A `StackedMLP`'s forward and backward are written out (`_ReluChain`) rather
 than left to autograd's generic per-layer graph: that saves a pass over every
 activation per layer (the bias broadcast of baddbmm, relu's separate output)
-and computes the skinny last layer's weight gradient as (1 x S) @ (S x H)
-rather than (H x S) @ (S x 1).
+and takes a skinny last layer's products in their fast orientation: its weight
+gradient as (1 x S) @ (S x H) rather than (H x S) @ (S x 1), and for a single
+output column (critics, estimators) its forward as (1 x H) @ (H x S) and its
+input gradient as a broadcast multiply, each giving the same numbers.
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ class _ReluChain(torch.autograd.Function):
             for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
                 h = h.to(low)
                 saved.append(h)
-                h = torch.bmm(h, w[c]).to(x.dtype).add_(b[c])
+                h = _product(h, w[c]).to(x.dtype).add_(b[c])
                 if i < len(weights) - 1:
                     h.clamp_(min=0)
             outs.append(h)
@@ -112,13 +114,31 @@ class _ReluChain(torch.autograd.Function):
                 else:
                     weight_grads[i].append(torch.bmm(a.transpose(1, 2), low).to(d.dtype))
                 if i > 0 or ctx.needs_input_grad[0]:
-                    d = torch.bmm(low, weights[i][c].transpose(1, 2)).to(d.dtype)
+                    d = _input_grad(low, weights[i][c], d.dtype)
                     if i > 0:
                         d = torch.ops.aten.threshold_backward(d, a, 0)
             input_grads.append(d)
         input_grad = _joined(input_grads) if ctx.needs_input_grad[0] else None
         pairs = zip(weight_grads, bias_grads, strict=True)
         return (input_grad, None, *(_joined(g) for pair in pairs for g in pair))
+
+
+def _product(h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """h @ w; a single output column (the critics', the estimators') as the row (w^T @ h^T)^T, which MKL
+    computes 2.5-3 times faster than the (S x H) @ (H x 1) product and, on the AVX-512 EPYC measured, to the same
+    bits (docs/performance.md, "Skinny layers")."""
+    if w.shape[-1] == 1:
+        return torch.bmm(w.transpose(1, 2), h.transpose(1, 2)).transpose(1, 2)
+    return torch.bmm(h, w)
+
+
+def _input_grad(d: torch.Tensor, w: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """d @ w^T in `dtype`. Back from a single output column each entry is one product, which a broadcast multiply
+    rounds exactly as the matrix product does and in float32 takes a tenth of its time; bfloat16 products
+    keep the matrix product, which rounds its output alike and is faster than bfloat16's multiply here."""
+    if w.shape[-1] == 1 and d.dtype == dtype:
+        return d * w.transpose(1, 2)
+    return torch.bmm(d, w.transpose(1, 2)).to(dtype)
 
 
 def _joined(parts: list[torch.Tensor]) -> torch.Tensor:
