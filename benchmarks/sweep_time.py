@@ -8,7 +8,9 @@
 
 Runs the real command into a fresh database each time: as configured, and
 (sweeps only) with a single evaluation per run (`--eval-every` set to the
-budget), so the difference is what the evaluations cost. At a budget below the
+budget), so the difference is what the evaluations cost, projected by how many
+each run makes (counted at both budgets: a sweep that keeps fewer of its
+grid's, `keep_every`, makes a fixed last 20 and a share of the rest). At a budget below the
 configured one it projects to the configured steps, and a fixed start-up cost
 must not be projected with the steps: compiling the losses takes 40-70 s a
 process, once, and at a twentieth of the budget a linear projection would
@@ -35,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sqlite3
 import statistics
 import subprocess
 import sys
@@ -73,6 +76,15 @@ def timed(command: list[str], cwd: Path, env: dict[str, str]) -> float:
     if done.returncode != 0:
         sys.exit(f"{' '.join(command)} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
     return time.perf_counter() - start
+
+
+def evaluations_per_run(db: Path) -> float:
+    """How many evaluations each run of a measured database made: a sweep that keeps only some of its grid's
+    (`keep_every`) makes a fixed last 20 and a share of the rest, which a projection by steps alone would
+    count twenty times over."""
+    with sqlite3.connect(db) as raw:
+        made, runs = raw.execute("select count(*), count(distinct run_id) from evaluations").fetchone()
+    return made / runs
 
 
 def projected_compile_mode(configured: int) -> str:
@@ -137,9 +149,12 @@ class Job:
                 print(flush=True)
                 return Measurement(minutes, None, None)
             training = seconds("train.db", self.steps, "--eval-every", str(self.steps))
-            evaluation = (total - training) / self.steps * self.configured / 60
+            made = Line.through(*((steps, evaluations_per_run(Path(tmp) / db))
+                                  for steps, db in ((self.small, "small.db"), (self.steps, "full.db"))))
+            evaluation = (total - training) / (made.at(self.steps) - 1) * made.at(self.configured) / 60
             print(f" (training {minutes - evaluation:.0f}, evaluation {evaluation:.0f}: at {self.steps:,} steps "
-                  f"one evaluation per run took {training / 60:.1f} min)", flush=True)
+                  f"one evaluation per run took {training / 60:.1f} min; {made.at(self.steps):,.0f} evaluations "
+                  f"a run there, {made.at(self.configured):,.0f} projected)", flush=True)
             return Measurement(minutes, minutes - evaluation, evaluation)
 
 

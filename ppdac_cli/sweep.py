@@ -78,6 +78,9 @@ def sweep(
     env: Annotated[Optional[str], typer.Option(help="Environment preset.")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Steps per run.")] = None,
     eval_every: Annotated[Optional[int], typer.Option(help="Steps between evaluations.")] = None,
+    keep_every: Annotated[Optional[int], typer.Option(
+        help="Make only the evaluations `ppdac thin --every N` keeps: multiples of N and each run's last 20; "
+             "0: every one (default: experiments.toml).")] = None,
     workers: Annotated[int, typer.Option(
         help="Parallel worker processes, or CPUs of a local Ray (default: the number of cores).")] = os.cpu_count() or 1,
     stack: Annotated[bool, typer.Option("--stack/--no-stack", help="Train runs that can share an env as one batched computation.")] = True,
@@ -98,7 +101,7 @@ def sweep(
     est = estimator(stat, interval)
     with user_errors():
         experiments = load_experiments(config)
-        spec = sweep_spec(experiments, param, values, grid_params, seeds, env, steps, eval_every, settings)
+        spec = sweep_spec(experiments, param, values, grid_params, seeds, env, steps, eval_every, settings, keep_every)
         check_count("seeds", spec.seeds, MOST_SEEDS)
         check_count("workers", workers, MOST_PROCESSES)
         check_plan_size(spec)
@@ -149,14 +152,19 @@ def sweep(
 def sweep_spec(
     experiments: Experiments, param: str, values: str | None, grid_params: Sequence[str] | None,
     seeds: int | None, env: str | None, steps: int | None, eval_every: int | None, settings: str = PAPER,
+    keep_every: int | None = None,
 ) -> SweepConfig | GridConfig:
     """The sweep the options ask for: a named one (experiments.toml's, with the options' changes) or a grid."""
     for name, value in (("steps", steps), ("eval_every", eval_every)):
         if value is not None and value <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} {value}; allowed: an integer >= 1")
+    if keep_every is not None and keep_every < 0:
+        raise ConfigError(f"--keep-every {keep_every}; allowed: 0 (every evaluation) or an integer >= 1")
     if param == GRID:
         if values is not None:
             raise ConfigError(f"--values is for a named sweep; allowed with {GRID}: --param key=v1,v2,...")
+        if keep_every is not None:
+            raise ConfigError(f"--keep-every is for a named sweep ({', '.join(SWEEP_PARAMS)}); a {GRID} makes every evaluation")
         return GridConfig(parse_axes(grid_params or []), env or "coin2", 3 if seeds is None else seeds, steps, eval_every,
                           settings=settings)
     if param not in SWEEP_PARAMS:
@@ -168,8 +176,11 @@ def sweep_spec(
         # A sweep's budget and evaluation interval belong to its env: moved to another, it takes that one's.
         preset = experiments.envs[env]
         steps, eval_every = steps or preset.budget, eval_every or preset.eval_every
+    if keep_every is None and eval_every not in (None, base.eval_every):
+        keep_every = 0  # which evaluations to keep goes with the interval it was given for
     changes = {"values": parse_values(values) if values is not None else None, "seeds": seeds, "env": env,
-               "steps": steps, "eval_every": eval_every, "settings": settings if settings != PAPER else None}
+               "steps": steps, "eval_every": eval_every, "settings": settings if settings != PAPER else None,
+               "keep_every": keep_every}
     return dataclasses.replace(base, **{k: v for k, v in changes.items() if v is not None})
 
 

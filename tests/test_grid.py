@@ -94,6 +94,7 @@ def test_sweep_grid_end_to_end_resumes_and_plots_per_parameter(db_url: str, tmp_
     (["grid", "--param", "zet=0,1"], "--param zet: unknown key for ppdac"),
     (["grid", "--param", "seed=1,2"], "seed is not a grid axis"),
     (["grid", "--param", "lam=0,1", "--values", "1,2"], "--values is for a named sweep; allowed with grid: --param"),
+    (["grid", "--param", "lam=0,1", "--keep-every", "1000"], "--keep-every is for a named sweep"),
     (["lambda", "--param", "zeta=0,1"], "--param is for `ppdac sweep grid`; allowed with lambda: --values"),
     (["gird"], "unknown sweep 'gird'; allowed: lambda, trajectory-length, rho, zeta, grid"),
 ])

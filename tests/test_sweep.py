@@ -86,12 +86,39 @@ def test_sweep_command_resumes_skipping_finished_and_rerunning_failed(db_url: st
         (["sweep", "lambda", "--seeds", "0"], "--seeds 0"),
         (["sweep", "lambda", "--env", "maze"], "unknown environment 'maze'"),
         (["sweep", "trajectory-length", "--values", "2.5", "--steps", "100"], "trajectory_length = 2.5"),
+        (["sweep", "lambda", "--keep-every", "-1"], "--keep-every -1; allowed: 0 (every evaluation) or an integer >= 1"),
+        (["sweep", "rho", "--eval-every", "300", "--keep-every", "1000"],
+         "keep_every = 1000 is not a multiple of eval_every = 300; allowed: 0 (every evaluation) or a multiple"),
     ],
 )
 def test_bad_sweeps_are_one_line_errors(args: list[str], expected: str, db_url: str) -> None:
     result = runner.invoke(app, [*args, "--db", db_url])
     assert result.exit_code == 2, result.output
-    assert expected in result.output and "Traceback" not in result.output
+    assert expected in " ".join(result.output.split()) and "Traceback" not in result.output
+    assert not Path(db_url.removeprefix("sqlite:///")).exists()
+
+
+def test_a_sweep_that_keeps_fewer_evaluations_is_recorded_so_and_its_runs_serve_the_same_sweep(db_url: str) -> None:
+    """The runs of `--keep-every 1000` evaluate at 1,000 and at the last 20 steps of their grid; their
+    configuration is the same experiment, so the sweep asked for again with every evaluation finds them finished."""
+    args = ["sweep", "lambda", "--values", "0", "--seeds", "1", "--steps", "3000", "--eval-every", "100", "--db", db_url]
+    sparse = runner.invoke(app, [*args, "--keep-every", "1000"])
+    assert sparse.exit_code == 0, sparse.output
+    run = Database(db_url).run(1)
+    assert [e.step for e in run.evaluations] == [1000, *range(1100, 3001, 100)]
+    assert (run.thinned_every, run.thinned_last) == (1000, 20)
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and "1/1 runs already finished, 0 to resume, 0 to start" in " ".join(again.output.split())
+
+
+def test_a_sweeps_kept_evaluations_go_with_the_interval_they_were_set_for(experiments: Experiments) -> None:
+    """experiments.toml's ablations evaluate every 1,000 steps and keep what thinning to 10^4 keeps; another
+    interval (or env) makes every evaluation unless --keep-every comes with it."""
+    assert sweep_spec(experiments, "lambda", None, None, None, None, 50_000, None).keep_every == 10_000
+    assert sweep_spec(experiments, "lambda", None, None, None, None, None, 1000).keep_every == 10_000
+    assert sweep_spec(experiments, "lambda", None, None, None, None, None, 500).keep_every == 0
+    assert sweep_spec(experiments, "lambda", None, None, None, "spread2", None, None).keep_every == 0
+    assert sweep_spec(experiments, "lambda", None, None, None, None, None, 500, keep_every=5000).keep_every == 5000
 
 
 def test_a_resumed_group_is_costed_for_the_steps_it_has_left(experiments: Experiments, db_url: str) -> None:

@@ -11,7 +11,7 @@ from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.report import Group, seed_scores
 from ppdac_core.records.storage import Database, NewRun
-from ppdac_core.running.group import train_group
+from ppdac_core.running.group import Interrupted, train_group
 from tests.conftest import runner
 
 STEPS, INTERVAL = 4000, 100
@@ -123,3 +123,32 @@ def test_a_merge_carries_what_was_thinned(copy: str, tmp_path: Path) -> None:
     merged = Database(f"sqlite:///{into}")
     assert [(r.thinned_every, r.thinned_last) for r in merged.runs()] == [(500, 20), (500, 20)]
     assert steps(f"sqlite:///{into}", 1) == steps(copy, 1)
+
+
+def made(url: str) -> list[tuple]:
+    """Every evaluation of runs 1-2 as recorded, all but its wall time; and the runs' thinned marks."""
+    with sqlite3.connect(url.removeprefix("sqlite:///")) as raw:
+        rows = raw.execute("select run_id, step, episodes, mean_return, std_return, agent_returns, diagnostics "
+                           "from evaluations where run_id in (1, 2) order by run_id, step").fetchall()
+        marks = raw.execute("select thinned_every, thinned_last from runs where id in (1, 2)").fetchall()
+    return [*rows, *marks]
+
+
+def test_a_group_that_keeps_every_300_steps_makes_just_what_thinning_keeps_stopped_or_not(
+    experiments: Experiments, copy: str, tmp_path: Path
+) -> None:
+    """keep_every 300: the evaluations made are those `ppdac thin --every 300` leaves of the whole grid, with
+    the same numbers (each keeps its seed on the grid) and diagnostics, the runs marked thinned from the start;
+    stopped between two kept evaluations and resumed, the same again."""
+    assert runner.invoke(app, ["thin", "1", "2", "--every", "300", "--yes", "--db", copy]).exit_code == 0
+    tiny = {"steps": STEPS, "eval_every": INTERVAL, "eval_episodes": 4}
+    configs = [experiments.resolve("iac", "coin2", tiny | {"seed": s}) for s in (1, 2)]
+    straight, stopped = (f"sqlite:///{tmp_path / name}" for name in ("straight.db", "stopped.db"))
+    train_group(configs, Database(straight), keep_every=300)
+    updates = iter(range(100))
+    with pytest.raises(Interrupted):
+        train_group(configs, Database(stopped), checkpoints=True, keep_every=300, stop=lambda: next(updates) == 9)
+    assert steps(stopped, 1) == [300, 600, 900]  # stopped at 1,000, a step it evaluates not
+    train_group(configs, Database(stopped), checkpoints=True, resume=[1, 2])
+    assert made(straight) == made(stopped) == made(copy)
+    assert made(copy)[-2:] == [(300, 20), (300, 20)]

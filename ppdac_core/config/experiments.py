@@ -24,6 +24,7 @@ from ppdac_core.config.schema import (
     EnvPreset,
     TrainConfig,
     check,
+    non_negative,
     positive,
 )
 from ppdac_core.config.stored import RunConfig, as_toml_env
@@ -53,6 +54,10 @@ class SweepConfig:
     """Steps per run."""
     settings: str = PAPER
     """The named settings every run of the sweep is resolved under."""
+    keep_every: int = field(default=0, metadata=check(non_negative, "0 (every evaluation) or an integer >= 1"))
+    """Make only the evaluations `ppdac thin --every keep_every` would keep (multiples of it and each run's last
+    20, with the numbers the whole grid gives them); 0: every one. Not part of a run's identity: a run that
+    made every evaluation serves a sweep that keeps fewer, as its thinned copy would."""
 
     @property
     def key(self) -> str:

@@ -34,6 +34,9 @@ class NewRun:
     total_steps: int
     sweep_id: int | None = None
     sweep_value: float | None = None
+    thinned_every: int | None = None
+    thinned_last: int | None = None
+    """Set for a run that evaluates only what `ppdac thin --every thinned_every` keeps (a sweep's `keep_every`)."""
 
 
 class Base(DeclarativeBase):
@@ -106,9 +109,10 @@ class Run(Base):
     """Host and process training the run, so a dead process is noticed at once."""
     thinned_every: Mapped[int | None] = mapped_column(BigInteger)
     thinned_last: Mapped[int | None] = mapped_column(Integer)
-    """After `ppdac thin`: a finished run keeps only the evaluations at multiples of `thinned_every` steps and
-    its last `thinned_last` (NULL: every evaluation it made), so a shared database can stay small while
-    the final score stays that of the full curve (the area under it is then measured on the kept points)."""
+    """After `ppdac thin`, or from the start for a sweep's `keep_every`: the run keeps (or makes) only the
+    evaluations at multiples of `thinned_every` steps and its last `thinned_last` (NULL: every evaluation),
+    so a shared database can stay small while the final score stays that of the full curve (the area under
+    it is then measured on the kept points)."""
     evaluations: Mapped[list[Evaluation]] = relationship(
         back_populates="run", cascade="all, delete-orphan", order_by="Evaluation.step"
     )

@@ -619,7 +619,7 @@ class Database:
                 Run(
                     algo=r.algo, env=r.env, seed=r.seed, config=r.config, total_steps=r.total_steps,
                     status="running", heartbeat_at=utcnow(), sweep_id=r.sweep_id, sweep_value=r.sweep_value,
-                    host=HOST, pid=os.getpid(),
+                    host=HOST, pid=os.getpid(), thinned_every=r.thinned_every, thinned_last=r.thinned_last,
                 )
                 for r in runs
             ]
@@ -960,11 +960,16 @@ def _close_task(session: Session, mark: Meta, reason: str | None) -> list[int]:
     return [run.id for run in left]
 
 
-def new_runs(configs: Sequence[RunConfig], sweep: tuple[int, Sequence[float]] | None = None) -> list[NewRun]:
-    """The rows that start these runs, in a sweep (its id, and each run's value) if given."""
+def new_runs(
+    configs: Sequence[RunConfig], sweep: tuple[int, Sequence[float]] | None = None, thinned: tuple[int, int] | None = None
+) -> list[NewRun]:
+    """The rows that start these runs, in a sweep (its id, and each run's value) if given, and recorded as
+    thinned to (every, last) if they will evaluate only what `ppdac thin` keeps."""
+    every, last = thinned or (None, None)
     return [
         NewRun(c.algo, c.env_name, c.train.seed, c.to_json(), c.train.steps,
-               sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None)
+               sweep_id=sweep[0] if sweep else None, sweep_value=sweep[1][r] if sweep else None,
+               thinned_every=every, thinned_last=last)
         for r, c in enumerate(configs)
     ]
 

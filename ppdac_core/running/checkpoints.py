@@ -16,7 +16,7 @@ import torch
 
 from ppdac_core.config import TrainConfig
 from ppdac_core.records.storage import CheckpointError, Run
-from ppdac_core.running.trainer import evaluation_steps
+from ppdac_core.running.trainer import evaluation_steps, skipped_evaluations
 
 
 CHECKPOINT_FORMAT = 3
@@ -107,12 +107,14 @@ def check_counters(state: object, path: Path, train: TrainConfig, runs: Sequence
         raise CheckpointError(f"checkpoint {path} counts {evals} evaluations at step {steps}, where the runs make "
                               f"{len(grid)}; it is not used")
     for run in runs:
+        skipped = skipped_evaluations(train, run.thinned_every or 0, run.thinned_last or 0)
+        made = [step for step in grid if step not in skipped]
         recorded = [e.step for e in run.evaluations if e.step <= steps]
-        whole = recorded == grid or (run.status == "failed" and recorded == grid[:len(recorded)])
+        whole = recorded == made or (run.status == "failed" and recorded == made[:len(recorded)])
         if not whole:
             raise CheckpointError(
                 f"checkpoint {path} is at step {steps}, but run {run.id} recorded evaluations at "
-                f"{_steps_list(recorded)} up to there, not at {_steps_list(grid)}; it is not used"
+                f"{_steps_list(recorded)} up to there, not at {_steps_list(made)}; it is not used"
             )
 
 

@@ -27,7 +27,8 @@ from ppdac_core.records.tensorboard import run_name
 import ppdac_core.running.checkpoints as checkpoint_io
 from ppdac_core.running.checkpoints import CHECKPOINT_FORMAT, POLICY_FORMAT, check_counters, check_identity
 from ppdac_core.running.recorders import DatabaseRecorder, Progress, ProgressRecorder, Recorder, TensorBoardRecorder
-from ppdac_core.running.trainer import Trainer, crosses_evaluation
+from ppdac_core.records.report import LAST_EVALUATIONS
+from ppdac_core.running.trainer import Trainer, crosses_evaluation, skipped_evaluations
 
 CHECKPOINT_EVERY_S = 60.0
 """Least time between two checkpoints taken at evaluations ($PPDAC_CHECKPOINT_EVERY_S overrides it): 8 stacked
@@ -68,6 +69,10 @@ class GroupRun:
     a CheckpointError and changes nothing. With `exclusive` (the jobs of a
     plan), runs that another process trains or has finished are not started
     again: RunsTaken, and nothing is written. Resuming is always exclusive.
+
+    With `keep_every`, new runs make only the evaluations that `ppdac thin --every keep_every` would keep
+    (`skipped_evaluations`), and are recorded as thinned so from the start; a resumed group keeps the
+    schedule its runs were recorded with.
     """
 
     def __init__(
@@ -81,6 +86,7 @@ class GroupRun:
         device: torch.device | str = "cpu",
         tensorboard: Path | None = None,
         exclusive: bool = False,
+        keep_every: int = 0,
     ) -> None:
         self.configs, self.db, self.train = configs, db, configs[0].train
         self.checkpoint_every_s = seconds_setting("PPDAC_CHECKPOINT_EVERY_S", CHECKPOINT_EVERY_S)
@@ -89,11 +95,15 @@ class GroupRun:
         if resume is not None:
             self.run_ids = list(resume)
             state = _resume_state(self.trainer, db, self.run_ids, configs)
+            [first] = db.runs(evaluations=False, ids=self.run_ids[:1])
+            self.skipped = skipped_evaluations(self.train, first.thinned_every or 0, first.thinned_last or 0)
         else:
             if checkpoints:
                 _check_writable(db.checkpoint_dir)
             _check_writable(db.policy_dir)
-            self.run_ids = db.start_runs(new_runs(configs, sweep), exclusive=exclusive)
+            self.skipped = skipped_evaluations(self.train, keep_every, LAST_EVALUATIONS)
+            thinned = (keep_every, LAST_EVALUATIONS) if self.skipped else None
+            self.run_ids = db.start_runs(new_runs(configs, sweep, thinned), exclusive=exclusive)
         self.path = db.checkpoint_dir / f"{db.file_stem(self.run_ids[0])}.pt" if checkpoints or resume is not None else None
         self.results = [TrainResult(run_id=i, status="running", steps=self.trainer.steps, wall_time=0.0)
                         for i in self.run_ids]
@@ -176,7 +186,10 @@ class GroupRun:
         try:
             for update in range(trainer.steps // self.train.batch_steps, updates):
                 self.collect_and_update()
-                if crosses_evaluation(self.train, trainer.steps) or update == updates - 1:
+                if trainer.steps in self.skipped:
+                    trainer.skip_evaluation()
+                    self.sums, self.count = {}, 0  # the diagnostics of a thinned evaluation go with it
+                elif crosses_evaluation(self.train, trainer.steps) or update == updates - 1:
                     self.evaluate()
                     if update < updates - 1 and time.perf_counter() - self.saved >= self.checkpoint_every_s:
                         self.checkpoint()
@@ -250,6 +263,7 @@ def train_group(
     device: torch.device | str = "cpu",
     tensorboard: Path | None = None,
     exclusive: bool = False,
+    keep_every: int = 0,
 ) -> list[TrainResult]:
     """Train a group of runs to their step budget, recording each in `db` (`GroupRun` says how).
 
@@ -260,7 +274,7 @@ def train_group(
     """
     recorders = [ProgressRecorder(progress)] if progress is not None else []
     group = GroupRun(configs, db, recorders, sweep=sweep, checkpoints=checkpoints, resume=resume, device=device,
-                     tensorboard=tensorboard, exclusive=exclusive)
+                     tensorboard=tensorboard, exclusive=exclusive, keep_every=keep_every)
     return group.run(stop)
 
 

@@ -22,7 +22,7 @@ import threading
 import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -48,6 +48,8 @@ class Job:
     """Run ids of the checkpointed group this job continues; empty for new runs."""
     steps_done: int = 0
     """Steps per run the resumed group had recorded (its checkpoint is at most a minute behind); 0 for new runs."""
+    keep_every: int = 0
+    """New runs evaluate only what `ppdac thin --every keep_every` keeps (a sweep's `keep_every`); 0: every time."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,9 @@ class Plan:
 
 def sweep_configs(experiments: Experiments, sweep: SweepConfig) -> list[tuple[float, RunConfig]]:
     """Every (value, seed) run of the sweep, fully resolved; bad values fail here, before anything is written."""
+    if sweep.keep_every % sweep.eval_every:
+        raise ConfigError(f"keep_every = {sweep.keep_every} is not a multiple of eval_every = {sweep.eval_every}; "
+                          "allowed: 0 (every evaluation) or a multiple of eval_every")
     return [
         (float(value), experiments.resolve(
             "ppdac", sweep.env, {"seed": seed, "steps": sweep.steps, "eval_every": sweep.eval_every, sweep.key: value},
@@ -102,7 +107,8 @@ def plan_sweep(
     """Find or create the sweep and plan its unfinished runs for `workers` workers."""
     wanted = sweep_configs(experiments, sweep)
     sweep_id = find_or_create_sweep(db, sweep, fingerprint(wanted[0][1], sweep.key))
-    return plan_runs(db, wanted, sweep_id, workers, stack)
+    plan = plan_runs(db, wanted, sweep_id, workers, stack)
+    return replace(plan, jobs=tuple(replace(job, keep_every=sweep.keep_every) for job in plan.jobs))
 
 
 def plan_runs(
@@ -305,7 +311,7 @@ def _train_job(
     if not job.resume:
         again, _, _, missing = resumable(db, set(job.configs), sweep_id)
         if len(again) == 1 and again[0].configs == job.configs:
-            job = again[0]
+            job = replace(again[0], keep_every=job.keep_every)
         elif missing:
             db.note_not_resumed(missing, f"its checkpoint is not in {db.checkpoint_dir.resolve()} on {HOST}, where "
                                          "its runs were started again as new runs (a cluster's nodes must share "
@@ -315,7 +321,8 @@ def _train_job(
 
     def train(keep: list[int], resume: tuple[int, ...] | None = None) -> list[TrainResult]:
         sweep = (sweep_id, [job.values[i] for i in keep]) if sweep_id is not None else None
-        return train_group([RunConfig.from_json(job.configs[i]) for i in keep], db, sweep=sweep, resume=resume, **options)
+        return train_group([RunConfig.from_json(job.configs[i]) for i in keep], db, sweep=sweep, resume=resume,
+                           keep_every=job.keep_every, **options)
 
     keep = list(range(len(job.configs)))
     with WORKER_BUSY:

@@ -16,6 +16,7 @@ copies x 25 steps = 100 per update). Evaluations happen at every multiple of
 from __future__ import annotations
 
 import ctypes
+import math
 import sys
 from collections.abc import Callable, Sequence
 
@@ -46,6 +47,21 @@ def evaluation_steps(train: TrainConfig, steps: int) -> list[int]:
     """The steps, up to `steps`, at which the loop evaluates on its grid (the last update's extra one aside)."""
     batch = train.batch_steps
     return [k * batch for k in range(1, steps // batch + 1) if crosses_evaluation(train, k * batch)]
+
+
+def skipped_evaluations(train: TrainConfig, every: int, last: int) -> frozenset[int]:
+    """The steps of a run's grid at which it makes no evaluation: none (`every` 0), or all but those `ppdac thin
+    --every N --keep-last L` would keep of the whole grid, the multiples of `every` and the last `last`.
+
+    A skipped evaluation still counts (`Trainer.skip_evaluation`): the evaluations made get the seeds they have
+    on the whole grid, so their numbers are those of a run that made every one and was thinned afterwards.
+    """
+    if not every:
+        return frozenset()
+    end = math.ceil(train.steps / train.batch_steps) * train.batch_steps
+    grid = evaluation_steps(train, end)
+    grid = grid if grid[-1:] == [end] else [*grid, end]
+    return frozenset(step for step in grid[:-last] if step % every)
 
 
 def eval_seed(seed: int, index: int) -> int:
@@ -276,6 +292,10 @@ class Trainer:
         buf.terminated[:], buf.truncated[:] = layout.flags(ended[0]), layout.flags(ended[1])
         buf.ids[:] = np.arange(first * copies, (first + steps) * copies).reshape(steps, copies)
         self.steps += self.configs[0].train.batch_steps
+
+    def skip_evaluation(self) -> None:
+        """Pass an evaluation of the grid without making it (`keeps_evaluation`): the next one keeps its seed."""
+        self.evals_done += 1
 
     def evaluate(self, alive: Callable[[], None] | None = None) -> list[EvalResult]:
         """One episode in each evaluation copy; every run's result depends only on its seed and policy.
