@@ -148,7 +148,7 @@ def test_a_group_that_keeps_every_300_steps_makes_just_what_thinning_keeps_stopp
     updates = iter(range(100))
     with pytest.raises(Interrupted):
         train_group(configs, Database(stopped), checkpoints=True, keep_every=300, stop=lambda: next(updates) == 9)
-    assert steps(stopped, 1) == [300, 600, 900]  # stopped at 1,000, a step it evaluates not
+    assert steps(stopped, 1) == [300, 600, 900]  # stopped at 1,000, a step of the grid it skips
     train_group(configs, Database(stopped), checkpoints=True, resume=[1, 2])
     assert made(straight) == made(stopped) == made(copy)
     assert made(copy)[-2:] == [(300, 20), (300, 20)]

@@ -294,7 +294,7 @@ class Trainer:
         self.steps += self.configs[0].train.batch_steps
 
     def skip_evaluation(self) -> None:
-        """Pass an evaluation of the grid without making it (`keeps_evaluation`): the next one keeps its seed."""
+        """Pass an evaluation of the grid without making it (`skipped_evaluations`): the next one keeps its seed."""
         self.evals_done += 1
 
     def evaluate(self, alive: Callable[[], None] | None = None) -> list[EvalResult]:
