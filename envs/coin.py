@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 from dataclasses import dataclass, fields
 
@@ -200,7 +200,11 @@ class CoinGatheringVecEnv:
             s = self.state
             rewards = self._move_and_collect(actions)
             if pulled:
-                self._pull_levers(actions, self._spawn)
+                pulls, effects, draws = self._lever_effects(actions)
+                for i in range(self.num_agents):
+                    rows = np.flatnonzero(pulls[:, i])
+                    if rows.size:
+                        self._spawn(rows, effects[rows, i], draws[rows, i])
             s.t += 1
             truncated = s.t >= self.config.episode_length
             obs = self.observe()
@@ -212,7 +216,9 @@ class CoinGatheringVecEnv:
             rewards = tables.move_reward[rooms, actions]
             rooms[...] = tables.move_next[rooms, actions]
             if pulled:
-                self._pull_levers(actions, lambda rows, effect, draws: tables.spawn(rooms, rows, effect, draws))
+                pulls, effects, draws = self._lever_effects(actions)
+                for i in range(self.num_agents):
+                    tables.spawn(rooms, np.where(pulls[:, i, None], effects[:, i], NOTHING), draws[:, i])
             self._t += 1
             truncated = self._t >= self.config.episode_length
             obs = tables.obs[rooms]
@@ -270,23 +276,21 @@ class CoinGatheringVecEnv:
         rewards = got_coin * np.float32(COIN_REWARD)
         return rewards if self._block else rewards + bomb_there * np.float32(BOMB_REWARD)
 
-    def _pull_levers(self, actions: np.ndarray, apply: Callable[[np.ndarray, np.ndarray, np.ndarray], None]) -> None:
-        """Apply pulled levers in agent order: own effect to the puller, one shared effect to the rest.
+    def _lever_effects(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What every copy's levers do this step, applied in agent order by `step`: (pulled (B, N),
+        effects (B, N, N), draws (B, N, N)), [b, i, j] being agent i's pull in room j of copy b.
 
-        Only the copies where agent i pulled are touched; every copy's draws of the
-        step are made in one call, each the same as if its copy drew alone (site i
-        for agent i). `apply(rows, effects, draws)` puts the effects into those copies' rooms.
+        A pull gives its own effect to the puller's room and one shared effect to
+        every other room. Every copy's draws of the step are made in one call,
+        each the same as if its copy drew alone (site i for agent i); a copy's
+        entries where agent i did not pull are left for `step` to ignore.
         """
         every = rng.uniform_sites(self.keys, self.counters, self.num_agents, (2 + self.num_agents,))
-        for i in range(self.num_agents):
-            rows = np.flatnonzero(actions[:, i] >= 4)
-            if rows.size == 0:
-                continue
-            k = actions[rows, i] - 4
-            draws = every[rows, i]
-            own = (draws[:, :1] >= self._own_cdf[k]).sum(1)
-            other = (draws[:, 1:2] >= self._other_cdf[k]).sum(1)
-            apply(rows, np.where(self._agent_ids == i, own[:, None], other[:, None]), draws[:, 2:])
+        lever = np.maximum(actions - 4, 0)
+        own = (every[..., :1] >= self._own_cdf[lever]).sum(-1)
+        other = (every[..., 1:2] >= self._other_cdf[lever]).sum(-1)
+        effects = np.where(self._agent_ids == self._agent_ids[:, None], own[..., None], other[..., None])
+        return actions >= 4, effects, every[..., 2:]
 
     def _spawn(self, rows: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
         """Apply effects (len(rows), N) of COIN/BOMB/STAR/NOTHING to every room of copies `rows`.
@@ -409,11 +413,15 @@ class RoomTables:
         fields_ = {f: getattr(self.decoded, f)[rooms, 0] for f in ("pos", "coin", "coin_pos", "star", "star_pos", "bombs")}
         return CoinState(**fields_, t=t)
 
-    def spawn(self, rooms: np.ndarray, rows: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
-        """`CoinGatheringVecEnv._spawn` on state indices: rooms (B, N) updated in place."""
-        before = rooms[rows]
-        k = (draws * self.free_count[before, effect]).astype(np.int64)
-        rooms[rows] = self.spawn_next[before, effect, k]
+    def spawn(self, rooms: np.ndarray, effect: np.ndarray, draws: np.ndarray) -> None:
+        """`CoinGatheringVecEnv._spawn` on state indices, in every copy at once: rooms (B, N) updated in place.
+
+        NOTHING leaves every state as it is (no free cell, and its successor is itself), so copies
+        without a pull take it rather than being picked out; flat indices are faster than three.
+        """
+        at = rooms * 4 + effect
+        k = (draws * self.free_count.reshape(-1)[at]).astype(np.int64)
+        rooms[...] = self.spawn_next.reshape(-1)[at * self.spawn_next.shape[-1] + k]
 
 
 @functools.lru_cache(maxsize=8)
