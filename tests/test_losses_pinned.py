@@ -150,8 +150,8 @@ def test_ppdac_loss_term_by_term_with_cooperation_rewards_from_the_estimators(ex
     algo = build(ppdac_configs(experiments))
     assert isinstance(algo, PPDAC)
     with torch.no_grad():  # push r̂ well away from 0, so that r̂ = 0 could not pass for it
-        algo.estimators.net[-2].weight *= 0.2
-        algo.estimators.net[-2].bias += torch.linspace(0.3, 0.9, 12).view(12, 1, 1)
+        algo.estimators.net[-1].weight *= 0.2
+        algo.estimators.net[-1].bias += torch.linspace(0.3, 0.9, 12).view(12, 1, 1)
     rollout = tiny_rollout(4)
     actors, critics, coops = members(algo.actor, 4), members(algo.critic, 4), members(algo.coop_critic, 4)
     estimators = members(algo.estimators, 12, tanh=True)

@@ -79,8 +79,8 @@ def test_numpy_forward_matches_torch_and_follows_updates() -> None:
 def test_written_out_backward_equals_autograd_of_the_layers() -> None:
     """The fast forward/backward is the plain layer stack's map and gradient, for a wide and a skinny output."""
     torch.manual_seed(0)
-    for fan_out, activation in ((5, None), (1, nn.Tanh())):
-        net = StackedMLP(3, 4, (6, 7), fan_out, out_activation=activation).double()
+    for fan_out in (5, 1):
+        net = StackedMLP(3, 4, (6, 7), fan_out).double()
         x = torch.randn(3, 9, 4, dtype=torch.float64, requires_grad=True)
         weights = torch.randn(3, 9, fan_out, dtype=torch.float64)
         (net(x) * weights).sum().backward()
@@ -132,7 +132,7 @@ def test_numpy_forward_of_large_batches_matches_and_does_not_depend_on_the_stack
 def test_forward_without_gradients_gives_the_chains_numbers() -> None:
     """Bootstrap values and rankings (no_grad) see exactly what the training forward computes."""
     torch.manual_seed(0)
-    net = StackedMLP(3, 5, (8, 8), 1, out_activation=nn.Tanh())
+    net = StackedMLP(3, 5, (8, 8), 1)
     x = torch.randn(3, 40, 5)
     with torch.no_grad():
         plain = net(x)
@@ -161,13 +161,13 @@ def test_a_run_gets_the_same_numbers_in_any_chunk_of_the_estimators_shape(
     would round differently)."""
     torch.manual_seed(0)
     runs = 3
-    net = StackedMLP(per_run * runs, 16, (64, 64), 1, out_activation=nn.Tanh(), products=products)
+    net = StackedMLP(per_run * runs, 16, (64, 64), 1, products=products)
     x = torch.randn(per_run * runs, 640, 16)
     stacked_out = net(x)
     stacked_out.square().sum().backward()
     for r in range(runs):
         run = slice(r * per_run, (r + 1) * per_run)
-        alone = StackedMLP(per_run, 16, (64, 64), 1, out_activation=nn.Tanh(), products=products)
+        alone = StackedMLP(per_run, 16, (64, 64), 1, products=products)
         with torch.no_grad():
             for mine, stacked in zip(alone.parameters(), net.parameters(), strict=True):
                 mine.copy_(stacked[run])

@@ -96,9 +96,12 @@ class PPDAC(ActorCritic):
         self.lam = self.per_member([p.lam for p in params]).view(1, 1, -1)
         self.rho = self.per_member([p.rho for p in params]).view(-1, 1)
         self.estimators = StackedMLP(
-            self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1, out_activation=nn.Tanh(),
+            self.members * self.ensemble, obs_dim + num_actions, self.train.hidden, 1,
             products=torch.bfloat16 if first.estimator_precision == "bfloat16" else None,
         )
+        """r̂ = tanh of their output, the tanh taken where it is used: `estimator_losses` takes it on the (pair, side,
+        step) view it sums over, so that the compiled backward recomputes it in one vectorised loop rather than
+        element by element with an index division for each (docs/performance.md, "Estimator head")."""
         self.estimator_optimizer = Adam([self.estimators], lr=self.train.lr, eps=self.train.adam_eps)
         self.servers: list[TrajectoryServer] = []
         self.answer_generators: list[torch.Generator] = []
@@ -174,7 +177,7 @@ class PPDAC(ActorCritic):
         """Every estimator's loss (G*E,) on its member's own data of `pairs` against `targets` (G, P)."""
         obs, actions, _ = self.history.lookup(pairs)
         p, m = pairs.shape[1], pairs.shape[3]
-        sums = self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m).sum(-1)
+        sums = torch.tanh(self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m)).sum(-1)
         return preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
 
     def train_estimators(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -192,7 +195,7 @@ class PPDAC(ActorCritic):
     @torch.no_grad()
     def cooperation_rewards(self, rollout: Rollout) -> torch.Tensor:
         """r̂ for every step of the rollout, the ensemble mean of each member's own estimators: (T, B, G)."""
-        out = self.estimators(self.estimator_input(member_major(rollout.obs), member_major(rollout.actions)))
+        out = torch.tanh(self.estimators(self.estimator_input(member_major(rollout.obs), member_major(rollout.actions))))
         mean = out.view(self.members, self.ensemble, -1).mean(1)
         return time_major(mean, rollout.steps, rollout.envs)
 

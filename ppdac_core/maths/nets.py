@@ -188,7 +188,6 @@ class StackedMLP(nn.Module):
         fan_in: int,
         hidden: Sequence[int],
         fan_out: int,
-        out_activation: nn.Module | None = None,
         products: torch.dtype | None = None,
     ) -> None:
         super().__init__()
@@ -197,10 +196,7 @@ class StackedMLP(nn.Module):
         for a, b in pairwise(sizes):
             layers += [StackedLinear(members, a, b, gain=math.sqrt(2)), nn.ReLU()]
         layers.append(StackedLinear(members, sizes[-1], fan_out, gain=math.sqrt(2)))
-        if out_activation is not None:
-            layers.append(out_activation)
         self.net = nn.Sequential(*layers)
-        self.out_activation = out_activation
         self.members = members
         self.products = products
         """The dtype its matrix products take in training and `forward` (None: the inputs' own); the parameters,
@@ -216,10 +212,8 @@ class StackedMLP(nn.Module):
         without its per-call bookkeeping.
         """
         if torch.is_grad_enabled():
-            y = _ReluChain.apply(x, self.products, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
-        else:
-            y = self._torch_forward(x)
-        return y if self.out_activation is None else self.out_activation(y)
+            return _ReluChain.apply(x, self.products, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
+        return self._torch_forward(x)
 
     def numpy_forward(self, x: np.ndarray) -> np.ndarray:
         """The same map in numpy on views of the parameters, for acting on the CPU.
@@ -227,7 +221,7 @@ class StackedMLP(nn.Module):
         Per environment step the batch is tiny and numpy's per-call cost is a
         fraction of torch's; the views share memory with the parameters, so they
         always see the latest update. They are made once per parameter memory
-        (making them cost more than the products). Not for an output activation or gradients.
+        (making them cost more than the products). Not for gradients.
         Equals `forward` without gradients: tests/test_nets.py `test_numpy_forward_matches_torch_and_follows_updates`.
         Batches of TORCH_BATCH samples or more go through torch's bmm instead.
         """
