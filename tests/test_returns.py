@@ -1,9 +1,12 @@
 """n-step returns and advantage normalisation on tiny hand-computed rollouts."""
 
+import numpy as np
 import pytest
 import torch
 
-from ppdac_core.maths.rollout import member_major, normalise, nstep_returns, time_major
+from ppdac_core.maths.rollout import (
+    RolloutBuffer, bootstrap_values, member_major, normalise, nstep_returns, time_major,
+)
 
 GAMMA = 0.5
 REWARDS = torch.tensor([1.0, 2.0, 3.0]).view(3, 1, 1)
@@ -81,3 +84,53 @@ def test_normalise_keeps_the_signs_of_a_nearly_constant_member() -> None:
     far below 1, where subtracting it would flip them."""
     signs = normalise(torch.tensor([[[0.0]], [[1e-9]]]))[:, 0, 0]  # (T=2, B=1, N=1)
     assert signs[0] < 0 < signs[1] and signs.abs().max() < 0.1
+
+
+def collected(truncated_at: list[tuple[int, int]], terminated_at: list[tuple[int, int]] = ()) -> RolloutBuffer:
+    """A buffer of 5 steps of 3 copies for 2 members, distinct next observations, episodes ended where asked."""
+    buf = RolloutBuffer(5, 3, 2, 4)
+    buf.next_obs[:] = np.arange(buf.next_obs.size, dtype=np.float32).reshape(buf.next_obs.shape) / 7
+    buf.rewards[:] = np.arange(buf.rewards.size, dtype=np.float32).reshape(buf.rewards.shape) % 3
+    for t, b in truncated_at:
+        buf.truncated[t, b] = True
+    for t, b in terminated_at:
+        buf.terminated[t, b] = True
+    return buf
+
+
+@pytest.mark.parametrize(("truncated_at", "inside"), [([], False), ([(4, 1)], False), ([(2, 0)], True), ([(0, 2), (4, 0)], True)])
+def test_a_collected_rollout_says_whether_an_episode_was_truncated_before_its_last_step(
+    truncated_at: list[tuple[int, int]], inside: bool
+) -> None:
+    """Only truncations before the last step need next values inside the rollout; one at the last step is the
+    rollout's own bootstrap. A rollout made by hand keeps the safe default."""
+    rollout = collected(truncated_at).rollout()
+    assert rollout.truncated_inside is inside
+    assert rollout.to(torch.device("cpu")).truncated_inside is inside
+    by_hand = type(rollout)(**{name: getattr(rollout, name) for name in ("obs", "actions", "rewards", "next_obs",
+                                                                       "terminated", "truncated", "ids")})
+    assert by_hand.truncated_inside is True
+
+
+@pytest.mark.parametrize("truncated_at", [[], [(4, 1)], [(2, 0)], [(0, 2), (3, 1), (4, 0)]])
+def test_values_only_where_targets_bootstrap_give_the_targets_of_values_everywhere(
+    truncated_at: list[tuple[int, int]]
+) -> None:
+    """With no truncation inside, only the last step's observations go through the network, and every target is
+    what values of every next observation give; with one inside, every step's do."""
+    rollout = collected(truncated_at, terminated_at=[(1, 2)]).rollout()
+    seen: list[int] = []
+
+    def values_of(obs: torch.Tensor) -> torch.Tensor:
+        seen.append(obs.shape[0])
+        return obs.sum(-1) - 3.0
+
+    everywhere = values_of(rollout.next_obs)
+    seen.clear()
+    partial = bootstrap_values(values_of, rollout)
+    assert seen == ([1, 4] if rollout.truncated_inside else [1])
+    args = (rollout.terminated, rollout.truncated, 0.9)
+    assert torch.equal(nstep_returns(rollout.rewards, partial, *args), nstep_returns(rollout.rewards, everywhere, *args))
+    assert torch.equal(partial[-1], everywhere[-1])
+    if not rollout.truncated_inside:
+        assert not partial[:-1].any()

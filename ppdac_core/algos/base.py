@@ -25,6 +25,7 @@ from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.maths.optim import Adam
 from ppdac_core.maths.rollout import (
     Rollout,
+    bootstrap_values,
     broadcast_advantages,
     broadcast_value_loss,
     member_major,
@@ -141,7 +142,7 @@ class ActorCritic:
         """
         values = self.values(critic, rollout.obs)
         with torch.no_grad():
-            next_values = self.values(critic, rollout.next_obs)
+            next_values = bootstrap_values(lambda obs: self.values(critic, obs), rollout)
         returns = nstep_returns(rewards, next_values, rollout.terminated, rollout.truncated, self.train.gamma)
         if self.train.value_targets == "broadcast":
             return broadcast_value_loss(returns, values), broadcast_advantages(returns, values.detach())

@@ -16,6 +16,7 @@ from torch import nn
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.maths.rollout import (
     Rollout,
+    bootstrap_values,
     broadcast_advantages,
     broadcast_value_loss,
     normalise,
@@ -49,7 +50,7 @@ class SEAC(ActorCritic):
         members = torch.arange(self.members, device=self.device)
         own_index = members % n
         with torch.no_grad():
-            next_values = self.cross(self.critic, rollout.next_obs)[..., 0]
+            next_values = bootstrap_values(lambda obs: self.cross(self.critic, obs)[..., 0], rollout)
             if self.configs[0].params.shared_bootstrap == "owner":
                 next_values = self.within_run(next_values[:, :, members, own_index])
         returns = nstep_returns(

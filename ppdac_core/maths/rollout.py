@@ -9,6 +9,7 @@ as CleanRL does. Networks want member-major `(members, samples, ...)`;
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -33,10 +34,15 @@ class Rollout:
     """(T, B, G) bool, the episode was cut by a time limit (bootstrap from next_obs)."""
     ids: torch.Tensor
     """(T, B) int64 unique timestep ids, the only thing about a step the trajectory server sees."""
+    truncated_inside: bool = True
+    """Whether an episode may have been cut by its time limit before the rollout's last step, so that targets
+    bootstrap there too (`bootstrap_values`). The collector, which knows, says False where none was; a rollout
+    made any other way keeps True, which is right for any `truncated`, even one edited after."""
 
     def to(self, device: torch.device) -> Rollout:
         """The same rollout on `device` (itself where it already is there)."""
-        return Rollout(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        tensors = {f.name: getattr(self, f.name).to(device) for f in fields(self) if f.name != "truncated_inside"}
+        return Rollout(**tensors, truncated_inside=self.truncated_inside)
 
     @property
     def steps(self) -> int:
@@ -68,7 +74,26 @@ class RolloutBuffer:
             terminated=torch.from_numpy(self.terminated),
             truncated=torch.from_numpy(self.truncated),
             ids=torch.from_numpy(self.ids),
+            truncated_inside=bool(self.truncated[:-1].any()),
         )
+
+
+def bootstrap_values(values_of: Callable[[torch.Tensor], torch.Tensor], rollout: Rollout) -> torch.Tensor:
+    """`values_of(rollout.next_obs)` (T, B, ...) where `nstep_returns` bootstraps from it, zeros elsewhere.
+
+    Targets bootstrap only at truncations and at the rollout's last step. Where no
+    episode was truncated before that step (coin's 100-step episodes end with a
+    25-step rollout), only the last step's observations go through the network:
+    4 rows a member instead of 100. The last step goes through on its own either
+    way, so that a run's values round alike whether or not a run stacked with it
+    was truncated inside its rollout.
+    """
+    last = values_of(rollout.next_obs[-1:])
+    if rollout.truncated_inside:
+        inside = values_of(rollout.next_obs[:-1])
+    else:
+        inside = last.new_zeros((rollout.steps - 1, *last.shape[1:]))
+    return torch.cat([inside, last])
 
 
 def nstep_returns(
@@ -80,7 +105,7 @@ def nstep_returns(
 ) -> torch.Tensor:
     """n-step targets Y_t = r_t + γ Y_{t+1}, cut at episode ends and at the rollout's end.
 
-    rewards and next_values (value of next_obs) are (T, B, ...); terminated and
+    rewards and next_values (value of next_obs, read only where it bootstraps) are (T, B, ...); terminated and
     truncated are (T, B, ...) with as many or fewer trailing dims. At a truncation
     and at the last step the target bootstraps from next_values; at a
     termination it does not bootstrap at all.
