@@ -43,7 +43,7 @@ def bench(
     config: ConfigOption = None,
 ) -> None:
     """Measure env steps/s of training (no evaluation) and of evaluation, CPU s per 1,000 steps, peak memory,
-    time to first step, the updates made, and the bare env's steps/s, under the named settings."""
+    time to first rollout, the updates made, and the bare env's steps/s, under the named settings."""
     from ppdac_core.running.bench import bench as run_bench
 
     with user_errors():
@@ -77,7 +77,7 @@ def bench(
     table.add_row("losses through torch.compile", "yes" if result.compiled else "no (PPDAC_COMPILE, docs/usage.md)")
     table.add_row("warm-up before the timed steps (s), compiling included", f"{result.warm_up_s:.2f}")
     table.add_row("peak memory (MB)", f"{result.peak_rss_mb:,.0f}")
-    table.add_row("time to first step (s)", f"{result.first_step_s:.2f}")
+    table.add_row("time to first rollout (s)", f"{result.first_step_s:.2f}")
     table.add_row("bare env steps/s (training copies)", f"{result.bare_env_steps_per_second:,.0f}")
     many = result.bare_env_1024_steps_per_second
     table.add_row("bare env steps/s (1,024 copies)", "— (copies stepped in a loop)" if many is None else f"{many:,.0f}")

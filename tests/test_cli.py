@@ -117,6 +117,29 @@ def test_bench_measures_under_the_named_settings() -> None:
     assert refused.exit_code == 2 and "unknown settings 'nope'; allowed: paper, authors" in refused.output
 
 
+def test_bench_trains_on_the_episodes_a_run_has(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The measuring process steps its env only by training: an extra step before the warm-up once put every
+    coin episode's end one step inside a rollout, which a run never has, so the timed training paid for every
+    next value (and, compiled, for a second graph) where runs pay for the last step's."""
+    import time
+
+    from ppdac_core.running import bench
+    from ppdac_core.running.trainer import Trainer
+
+    inside = []
+    collected = Trainer.rollout
+
+    def rollout(self: Trainer):  # type: ignore[no-untyped-def]
+        made = collected(self)
+        inside.append(made.truncated_inside)
+        return made
+
+    monkeypatch.setattr(Trainer, "rollout", rollout)
+    sample = bench.child("iac", "coin2", 1, 3000, time.time())
+    assert sample.first_step_s > 0 and sample.updates == 30
+    assert len(inside) == 40 and not any(inside)
+
+
 def test_bench_measures_the_values_it_is_set_and_says_so() -> None:
     """--set reaches the measuring process: Table 1's IAC updates every 4 x 25 steps, 15 times in 1,500; with
     n_steps = 5, every 20, 75 times. The report names what was set; a value the key does not take is refused."""

@@ -43,7 +43,7 @@ class TrainSample:
     """One child process's measurements."""
 
     first_step_s: float
-    """Seconds from launching the process to its first environment step."""
+    """Seconds from launching the process to the end of its first rollout (every copy's first n_steps steps)."""
     steps_per_second: float
     """Environment steps per second of all runs together, first step to last."""
     cpu_s_per_1000: float
@@ -125,7 +125,7 @@ def child(
     the named `settings` and `overrides` set them; measure it. `ready()` is called when start-up is over,
     just before the timed training."""
     from ppdac_core.config import load_experiments
-    from ppdac_core.running.trainer import Trainer, act, action_noise, compiles, eval_seed, play_episodes
+    from ppdac_core.running.trainer import Trainer, compiles, eval_seed, play_episodes
 
     experiments = load_experiments(config)
     configs = [
@@ -136,11 +136,14 @@ def child(
     compiled = compiles(experiments.resolve(algo, env, dict(overrides), settings).train, trainer.algo.device)
     if compiled:
         trainer.algo.compile()
-    noise = trainer.layout.to_acting(action_noise(trainer.noise_keys, 0, 1, (trainer.layout.agents, trainer.env.num_actions))[0])
-    trainer.env.step(act(trainer.algo, trainer.layout, trainer.obs, noise))
-    first_step = time.time() - launched
+    first_step = 0.0
+
+    def collected() -> None:
+        nonlocal first_step
+        first_step = first_step or time.time() - launched
+
     warm_up_start = time.perf_counter()
-    first = warm_up(trainer)
+    first = warm_up(trainer, collected)
     warm_up_s = time.perf_counter() - warm_up_start
     ready()
     cpu0, wall0 = _cpu(), time.perf_counter()
@@ -176,12 +179,14 @@ def child(
     )
 
 
-def warm_up(trainer: Trainer) -> int:
+def warm_up(trainer: Trainer, collected: Callable[[], None] = lambda: None) -> int:
     """Train past the warm-up steps until every network has been updated once (PPDAC's estimators wait for
-    pairs to rank); the steps taken.
+    pairs to rank); the steps taken. `collected()` is called after every rollout.
 
     The timed training after it is the steady state: every rollout updates, no
     first update builds a compiled loss, and the allocator's caches are full.
+    The env is stepped only by the training itself, so that its episodes end
+    where a run's do (with coin's, at a rollout's end).
     """
     from ppdac_core.algos.ppdac import PPDAC
 
@@ -189,6 +194,7 @@ def warm_up(trainer: Trainer) -> int:
     metrics: dict = {}
     while not metrics or (isinstance(trainer.algo, PPDAC) and "estimator_loss" not in metrics):
         trainer.collect()
+        collected()
         rollout = trainer.rollout()
         trainer.algo.observe(rollout)
         if trainer.steps >= warmup_steps:
