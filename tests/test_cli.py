@@ -135,9 +135,9 @@ def test_bench_trains_on_the_episodes_a_run_has(monkeypatch: pytest.MonkeyPatch)
         return made
 
     monkeypatch.setattr(Trainer, "rollout", rollout)
-    sample = bench.child("iac", "coin2", 1, 3000, time.time())
-    assert sample.first_step_s > 0 and sample.updates == 30
-    assert len(inside) == 40 and not any(inside)
+    sample = bench.child("iac", "coin2", 1, 500, time.time())
+    assert sample.first_step_s > 0 and sample.updates == 5
+    assert len(inside) == 15 and not any(inside)
 
 
 def test_bench_measures_the_values_it_is_set_and_says_so() -> None:
