@@ -354,7 +354,7 @@ def main() -> None:
         return
     rows = []
     print(
-        "| algo | env | runs | processes | env steps/s | eval env steps/s | CPU s / 1k steps | peak MB | first step s "
+        "| algo | env | runs | processes | env steps/s | eval env steps/s | CPU s / 1k steps | peak MB | first rollout s "
         "| bare env steps/s (4 / 1024 copies) | target env steps/s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
