@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -40,9 +40,9 @@ class Rollout:
     made any other way keeps True, which is right for any `truncated`, even one edited after."""
 
     def to(self, device: torch.device) -> Rollout:
-        """The same rollout on `device` (itself where it already is there)."""
-        tensors = {f.name: getattr(self, f.name).to(device) for f in fields(self) if f.name != "truncated_inside"}
-        return Rollout(**tensors, truncated_inside=self.truncated_inside)
+        """The same rollout on `device` (itself where it already is there); its other fields as they are."""
+        tensors = {f.name: value for f in fields(self) if isinstance(value := getattr(self, f.name), torch.Tensor)}
+        return replace(self, **{name: value.to(device) for name, value in tensors.items()})
 
     @property
     def steps(self) -> int:
