@@ -98,7 +98,9 @@ def collected(truncated_at: list[tuple[int, int]], terminated_at: list[tuple[int
     return buf
 
 
-@pytest.mark.parametrize(("truncated_at", "inside"), [([], False), ([(4, 1)], False), ([(2, 0)], True), ([(0, 2), (4, 0)], True)])
+@pytest.mark.parametrize(
+    ("truncated_at", "inside"), [([], False), ([(4, 1)], False), ([(3, 0)], True), ([(2, 0)], True), ([(0, 2), (4, 0)], True)]
+)
 def test_a_collected_rollout_says_whether_an_episode_was_truncated_before_its_last_step(
     truncated_at: list[tuple[int, int]], inside: bool
 ) -> None:
