@@ -159,6 +159,25 @@ def test_histogram_counts_every_trajectory_including_those_that_left_the_window(
     assert server.most_ranked == 3
 
 
+@pytest.mark.parametrize("rows", [False, True])
+@pytest.mark.parametrize("rollout", [1, 3, 7])
+def test_a_rollout_registered_at_once_is_as_its_steps_one_by_one(rows: bool, rollout: int) -> None:
+    # window 6 steps, m = 2, slots 5: a 7-step rollout is longer than the window and reuses slots within itself
+    servers = [TrajectoryServer(num_envs=2, capacity=12, trajectory_length=2, pairs=2, seed=0, rows=rows)
+               for _ in range(2)]
+    for k in range(30 // rollout + 2):
+        ids = np.arange(rollout * 2).reshape(rollout, 2) + k * rollout * 2
+        servers[0].register(ids)
+        for step in ids:
+            servers[1].register(step[None])
+        for server in servers:
+            server.draw_pairs()
+        assert servers[0].steps == servers[1].steps
+        for field in ("ids", "times_ranked", "retired"):
+            assert getattr(servers[0], field).tolist() == getattr(servers[1], field).tolist()
+    assert servers[0].histogram().sum() > 0 and servers[0].retired.sum() > 0
+
+
 def test_histogram_survives_a_checkpoint() -> None:
     server = TrajectoryServer(num_envs=2, capacity=4, trajectory_length=2, pairs=1, seed=0)
     for _ in range(5):

@@ -56,15 +56,19 @@ class TrajectoryServer:
         self.rng = np.random.default_rng(seed)
 
     def register(self, ids: np.ndarray) -> None:
-        """Record the ids (T, B) of a new rollout; column b continues env copy b."""
-        for t in range(ids.shape[0]):
-            self.ids[:, self.steps % self.window] = ids[t]
-            self.steps += 1
-            chunk = self.counted(self.steps) - 1
-            if chunk > self.counted(self.steps - 1) - 1 and chunk >= self.slots:
-                slot = chunk % self.slots
-                self.retired = _merged(self.retired, np.bincount(self.times_ranked[:, slot]))
-                self.times_ranked[:, slot] = 0
+        """Record the ids (T, B) of a new rollout; column b continues env copy b.
+
+        Every chunk first counted in these steps takes its slot over from the
+        chunk `slots` before it, whose counts are retired into the histogram.
+        """
+        first = self.steps
+        self.steps += len(ids)
+        kept = ids[-self.window:]  # steps a window further back would be overwritten within this rollout
+        self.ids[:, np.arange(self.steps - len(kept), self.steps) % self.window] = kept.T
+        for chunk in range(max(self.counted(first), self.slots), self.counted(self.steps)):
+            slot = chunk % self.slots
+            self.retired = _merged(self.retired, np.bincount(self.times_ranked[:, slot]))
+            self.times_ranked[:, slot] = 0
 
     def counted(self, steps: int) -> int:
         """Chunks that can have been ranked after `steps` steps: the complete ones, and under `rows` the one begun."""
