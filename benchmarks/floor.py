@@ -158,7 +158,7 @@ def count_products(
         assert round_ is not None
         update_flops = flops_of(algo.query) + flops_of(lambda: algo.train_estimators(round_[0], round_[2]))
         update_flops += flops_of(lambda: ActorCritic.update(algo, rollout))
-        obs, actions, _ = algo.history.lookup(round_[0])
+        obs, actions = algo.history.obs_at(round_[0]), algo.history.actions_at(round_[0])
         x = algo.estimator_input(obs, actions)
         chunk_sizes = sorted({size for size in (1, 3, 6, 12, 24) if size < x.shape[0]} | {x.shape[0]})
         weights = [w.to(dtype) for w in chain_weights(algo.estimators)]

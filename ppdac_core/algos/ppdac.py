@@ -67,17 +67,23 @@ class PrivateHistory:
         self.actions[:, slots] = member_major(rollout.actions)
         self.rewards[:, slots] = member_major(rollout.rewards)
 
-    def lookup(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Member g's own obs (G, ..., D), actions and rewards (G, ...) at ids[g] (G, ...).
-
-        Row g's slots are read as positions g * capacity + slot of the flattened
-        rows: one index_select each, twice as fast as indexing by (row, slot).
-        """
+    def positions(self, ids: torch.Tensor) -> torch.Tensor:
+        """Where member g's steps ids[g] (G, ...) lie in its rows flattened, g * capacity + slot: one
+        index_select per field reads them, twice as fast as indexing by (row, slot)."""
         rows = torch.arange(ids.shape[0], device=ids.device).view(-1, *([1] * (ids.dim() - 1)))
-        at = (rows * self.capacity + ids % self.capacity).view(-1)
-        obs = self.obs.view(-1, self.obs.shape[-1]).index_select(0, at).view(*ids.shape, -1)
-        actions = self.actions.view(-1).index_select(0, at).view(ids.shape)
-        return obs, actions, self.rewards.view(-1).index_select(0, at).view(ids.shape)
+        return (rows * self.capacity + ids % self.capacity).view(-1)
+
+    def obs_at(self, ids: torch.Tensor) -> torch.Tensor:
+        """Member g's own observations (G, ..., D) at ids[g] (G, ...)."""
+        return self.obs.view(-1, self.obs.shape[-1]).index_select(0, self.positions(ids)).view(*ids.shape, -1)
+
+    def actions_at(self, ids: torch.Tensor) -> torch.Tensor:
+        """Member g's own actions (G, ...) at ids[g]."""
+        return self.actions.view(-1).index_select(0, self.positions(ids)).view(ids.shape)
+
+    def rewards_at(self, ids: torch.Tensor) -> torch.Tensor:
+        """Member g's own rewards (G, ...) at ids[g]."""
+        return self.rewards.view(-1).index_select(0, self.positions(ids)).view(ids.shape)
 
 
 class PPDAC(ActorCritic):
@@ -154,10 +160,9 @@ class PPDAC(ActorCritic):
         score_g(σ) = Σ_{t∈σ} r_t^g + V_g(o^g at σ's last step) (Eq. 9); a gap of at
         most ρ is a tie (0.5), else 0 if σ1 scores higher and 1 if σ2 does.
         """
-        obs, _, rewards = self.history.lookup(pairs)
-        g, p = obs.shape[:2]
-        last_values = self.critic(obs[:, :, :, -1].reshape(g, p * 2, -1)).view(g, p, 2)
-        score = rewards.sum(-1) + last_values
+        g, p = pairs.shape[:2]
+        last_values = self.critic(self.history.obs_at(pairs[..., -1]).view(g, p * 2, -1)).view(g, p, 2)
+        score = self.history.rewards_at(pairs).sum(-1) + last_values
         gap = score[..., 0] - score[..., 1]
         truthful = torch.where(gap.abs() <= self.rho, 0.5, torch.where(gap > 0, 0.0, 1.0))
         n = self.num_agents
@@ -175,7 +180,7 @@ class PPDAC(ActorCritic):
 
     def estimator_losses(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """Every estimator's loss (G*E,) on its member's own data of `pairs` against `targets` (G, P)."""
-        obs, actions, _ = self.history.lookup(pairs)
+        obs, actions = self.history.obs_at(pairs), self.history.actions_at(pairs)
         p, m = pairs.shape[1], pairs.shape[3]
         sums = torch.tanh(self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m)).sum(-1)
         return preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
