@@ -5,6 +5,7 @@
     python benchmarks/floor.py & python benchmarks/floor.py    # both cores, as a 15-run sweep uses them
     python benchmarks/floor.py --json                       # one JSON line, for benchmarks/perf_table.py
     python benchmarks/floor.py --products bfloat16          # PPDAC's opt-in bfloat16 estimators, and their floor
+    python benchmarks/floor.py --runs 1 --compiled          # the loop's losses compiled, as a run's are
 
 One process and one thread (a 15-run sweep puts 8 runs in each of two), the
 real objects, interleaved repeats: medians for the loop, the best repeat for
@@ -25,6 +26,12 @@ can beat it, so a target above it is out of reach here. With `--products
 bfloat16` the loop runs PPDAC's opt-in bfloat16 estimators and the floor times
 their products in bfloat16 (the rest of the update's FLOPs still at the
 float32 products' rate): no implementation of that path can beat it.
+
+Every round also pairs its loop with the float32 floor timed right after it
+(`Floor.paired`). This machine switches between two speeds, some 1.5 times
+apart, every few seconds; the best floor of all rounds comes from the faster
+speed, while a loop timed once may come from either. A pair's two sides share
+one speed.
 """
 
 from __future__ import annotations
@@ -135,6 +142,10 @@ class Floor:
     bare_bmm_gflops: float
     products: str = "float32"
     """The dtype of the estimators' products, in the loop and in the floor (PPDAC's `estimator_precision`)."""
+    paired: tuple[float, ...] = ()
+    """Per round, the float32 floor timed in that round over the loop timed just before it: both in the same
+    seconds, which on a machine that changes speed from one second to the next the best floor and a median loop
+    are not."""
 
     @property
     def loop_ms(self) -> float:
@@ -188,15 +199,20 @@ def plain_losses(algo: ActorCritic) -> Iterator[None]:
 
 
 def measure(
-    algo_name: str, runs: int, repeats: int, updates: int, products: str = "float32"
+    algo_name: str, runs: int, repeats: int, updates: int, products: str = "float32", compiled: bool = False
 ) -> tuple[Floor, dict[int, float]]:
-    """The loop and its floor for `runs` stacked coin2 runs of `algo_name`; also the products' best ms by chunking."""
+    """The loop and its floor for `runs` stacked coin2 runs of `algo_name`; also the products' best ms by chunking.
+
+    With `compiled` the loop computes its losses through torch.compile, as a run of the paper's budget does.
+    """
     torch.set_num_threads(1)
     experiments = load_experiments()
     precision = {"estimator_precision": products} if products != "float32" else {}
     configs = [experiments.resolve(algo_name, "coin2", {"seed": s, "steps": 10**8, **precision}) for s in range(runs)]
     trainer = Trainer(configs)
     algo = trainer.algo
+    if compiled:
+        algo.compile()
     for _ in range(max(30, configs[0].train.warmup_steps // configs[0].train.batch_steps)):
         trainer.collect()
         rollout = trainer.rollout()
@@ -244,7 +260,7 @@ def measure(
     phases = ("collect", *learn)
     times: dict[str, list[float]] = {p: [] for p in phases}
     product_ms: dict[tuple[str, int], list[float]] = {key: [] for key in timed}
-    bare_ms, env_ms = [], []
+    bare_ms, env_ms, paired = [], [], []
     for _ in range(repeats):
         sums = dict.fromkeys(phases, 0.0)
         for _ in range(updates):
@@ -260,6 +276,9 @@ def measure(
             product_ms[key].append(median_ms(run, 5))
         bare_ms.append(median_ms(lambda: [torch.bmm(a, b) for _ in range(50)], 5) / 50)
         env_ms.append(median_ms(bare_env, 5))
+        float32_ms = min(v[-1] for (dtype, _), v in product_ms.items() if dtype == "float32")
+        rest_ms = (update_flops - products_flops) / products_flops * float32_ms
+        paired.append((float32_ms + rest_ms + env_ms[-1]) / sum(sums.values()) / 1e3)
 
     best = {size: min(v) for (dtype, size), v in product_ms.items() if dtype == products}
     floor = min(best.values())
@@ -269,7 +288,7 @@ def measure(
         copies=env.num_envs,
         phases={p: statistics.median(v) for p, v in times.items()}, update_gflop=update_flops / 1e9,
         products_ms=floor, products_gflop=products_flops / 1e9, rest_ms=(update_flops - products_flops) / rate,
-        env_ms=min(env_ms), bare_bmm_gflops=bare_flops / min(bare_ms) / 1e6, products=products,
+        env_ms=min(env_ms), bare_bmm_gflops=bare_flops / min(bare_ms) / 1e6, products=products, paired=tuple(paired),
     ), best
 
 
@@ -283,11 +302,12 @@ def main() -> None:
     parser.add_argument("--processes", type=count, default=2, help="processes the target is spread over")
     parser.add_argument("--products", choices=("float32", "bfloat16"), default="float32",
                         help="PPDAC's estimators' products: the loop's estimator_precision and the floor's dtype")
+    parser.add_argument("--compiled", action="store_true", help="the loop's losses through torch.compile, as a run's")
     parser.add_argument("--json", action="store_true", help="print the measurement as one JSON line, nothing else")
     args = parser.parse_args()
     if args.products != "float32" and args.algo != "ppdac":
         parser.error(f"--products {args.products}; allowed with --algo {args.algo}: float32 (only PPDAC's estimators take it)")
-    result, by_chunk = measure(args.algo, args.runs, args.repeats, args.updates, args.products)
+    result, by_chunk = measure(args.algo, args.runs, args.repeats, args.updates, args.products, args.compiled)
     if args.json:
         print(json.dumps(asdict(result)))
         return
@@ -315,6 +335,9 @@ def main() -> None:
           f"{result.copies} copies ({result.env_ms:.2f} ms), nothing else: {result.floor_ms:.2f} ms, "
           f"{result.steps_per_second(result.floor_ms):,.0f} env steps/s; the loop is at "
           f"{result.floor_ms / total:.0%} of it")
+    paired = sorted(result.paired)
+    print(f"round by round, the floor timed in the same seconds as the loop: the loop at {statistics.median(paired):.0%} "
+          f"of it ({paired[0]:.0%}-{paired[-1]:.0%})")
     budget = steps / (args.target / args.processes) * 1e3
     print(f"target {args.target:,.0f} over {args.processes} processes: {budget:.2f} ms per update, so the whole loop "
           f"at {result.update_gflop / budget * 1e3:.0f} GFLOP/s ({result.update_gflop / budget * 1e3 / result.bare_bmm_gflops:.0%} "

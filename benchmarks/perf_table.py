@@ -20,7 +20,11 @@ the float32 floor, and the better one against the least ratio asked for; for
 PPDAC also the floor of the bfloat16 path (`floor.py --products bfloat16`) and
 that path's ratio to it, the ceiling that path cannot pass. Each case runs
 `--repeats` rounds of its floor and its speeds one after another, and each
-ratio is the median of the rounds' own.
+ratio is the median of the rounds' own. For one process, floor.py times the
+compiled loop (and PPDAC's bfloat16 one) beside each of its floors, five pairs
+a round, and the better path's median over all pairs is the verdict: this
+machine switches between two speeds every few seconds, and only a pair is sure
+to see one speed on both sides (`verdict_ratio`).
 
 With `--sweep-against DIR` (a checkout of the code a sweep's time is held to),
 the same window then times the λ sweep end to end, this checkout's bfloat16
@@ -101,14 +105,18 @@ FLOOR_CASES = [("ppdac", 1, 1, 0.5), ("iac", 1, 1, 0.5), ("seac", 1, 1, 0.5), ("
 """algo, stacked coin2 runs, processes they are split over, least measured/floor ratio asked for."""
 
 
-def floor_steps_per_second(algo: str, runs: int, processes: int, products: str = "float32") -> float:
-    """`benchmarks/floor.py`'s floor in env steps/s, its processes run at once, the runs split as a sweep does."""
+def floor_steps_per_second(
+    algo: str, runs: int, processes: int, products: str = "float32"
+) -> tuple[float, tuple[float, ...]]:
+    """`benchmarks/floor.py`'s floor in env steps/s, its processes run at once, the runs split as a sweep does;
+    and for one process its rounds' paired ratios (`Floor.paired`), its loop compiled as a run's is."""
     shares = [runs // processes + (p < runs % processes) for p in range(processes)]
     script = Path(__file__).with_name("floor.py")
+    compiled = ["--compiled"] if processes == 1 else []
     children = [subprocess.Popen([sys.executable, str(script), "--algo", algo, "--runs", str(share), "--repeats", "5",
-                                  "--products", products, "--json"], stdout=subprocess.PIPE, text=True)
+                                  "--products", products, *compiled, "--json"], stdout=subprocess.PIPE, text=True)
                 for share in shares]
-    total = 0.0
+    total, paired = 0.0, ()
     for child in children:
         out, _ = child.communicate()
         if child.returncode != 0:
@@ -116,7 +124,8 @@ def floor_steps_per_second(algo: str, runs: int, processes: int, products: str =
         result = json.loads(out.strip().splitlines()[-1])
         floor_ms = result["products_ms"] + result["rest_ms"] + result["env_ms"]
         total += result["env_steps"] / floor_ms * 1e3
-    return total
+        paired = tuple(result["paired"])
+    return total, paired if processes == 1 else ()
 
 
 def native_bfloat16() -> bool:
@@ -130,14 +139,16 @@ EMULATED = ("This CPU has no bfloat16 products of its own (no avx512_bf16 or amx
             "bfloat16 opt-in would be emulated, some 20 times slower than float32, so it is not measured here.")
 
 
-def floor_round(algo: str, runs: int, processes: int, steps: int) -> dict[str, float]:
-    """One round of a key case: its floor and every path's training speed, measured one right after another."""
-    found = {"floor": floor_steps_per_second(algo, runs, processes)}
+def floor_round(algo: str, runs: int, processes: int, steps: int) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """One round of a key case: its floor and every path's training speed, measured one right after another;
+    and for one process each compiled path's paired ratios to the float32 floor (`Floor.paired`)."""
+    found, pairs = {}, {}
+    found["floor"], pairs["compiled"] = floor_steps_per_second(algo, runs, processes)
     found["plain"], found["compiled"] = (bench_with(mode, algo, runs, steps, 1, processes) for mode in ("off", "auto"))
     if algo == "ppdac" and native_bfloat16():
         found["bfloat16"] = bench_with("auto", algo, runs, steps, 1, processes, {"estimator_precision": "bfloat16"})
-        found["bfloat16 floor"] = floor_steps_per_second(algo, runs, processes, "bfloat16")
-    return found
+        found["bfloat16 floor"], pairs["bfloat16"] = floor_steps_per_second(algo, runs, processes, "bfloat16")
+    return found, {key: list(v) for key, v in pairs.items() if v}
 
 
 def round_ratios(rounds: list[dict[str, float]], speed: str, floor: str) -> list[float]:
@@ -145,11 +156,41 @@ def round_ratios(rounds: list[dict[str, float]], speed: str, floor: str) -> list
     return [r[speed] / r[floor] for r in rounds]
 
 
+def spread(ratios: list[float]) -> str:
+    """The median of `ratios` with their range."""
+    extent = f" ({min(ratios):.0%}-{max(ratios):.0%})" if len(ratios) > 1 else ""
+    return f"{statistics.median(ratios):.0%}{extent}"
+
+
 def median_ratio(rounds: list[dict[str, float]], speed: str, floor: str) -> str:
     """The median over rounds of each round's `speed` over its own `floor`, with their range."""
-    ratios = round_ratios(rounds, speed, floor)
-    spread = f" ({min(ratios):.0%}-{max(ratios):.0%})" if len(ratios) > 1 else ""
-    return f"{statistics.median(ratios):.0%}{spread}"
+    return spread(round_ratios(rounds, speed, floor))
+
+
+def verdict_ratio(rounds: list[dict[str, float]], pairs: dict[str, list[float]]) -> float:
+    """The ratio a key case is judged by: the better compiled path's.
+
+    With paired ratios (one process), the median of all rounds' pairs, floor
+    and loop timed in the same seconds. This machine switches between two
+    speeds some 1.5 times apart every few seconds (the bare env's 25 steps take
+    0.95 or 1.5 ms, and a training cycle moves with them), so a round's best
+    floor and its one bench can come from different speeds; a pair cannot.
+    Without them (two processes), the median over rounds of the path's bench
+    over the round's floor.
+    """
+    if pairs:
+        return max(statistics.median(v) for v in pairs.values())
+    return max(statistics.median(round_ratios(rounds, key, "floor")) for key in ("compiled", "bfloat16")
+               if key in rounds[0])
+
+
+def pooled(found: list[tuple[dict[str, float], dict[str, list[float]]]]) -> dict[str, list[float]]:
+    """Every round's pairs of each path, together."""
+    pairs: dict[str, list[float]] = {}
+    for _, round_pairs in found:
+        for key, ratios in round_pairs.items():
+            pairs.setdefault(key, []).extend(ratios)
+    return pairs
 
 
 def floor_table(repeats: int, steps: int) -> list[str]:
@@ -159,24 +200,28 @@ def floor_table(repeats: int, steps: int) -> list[str]:
     and one bench of every path one after another, and a ratio is the median of
     its rounds' ratios: this machine's speed drifts by half within an hour, and a
     floor measured at the window's start and a speed at its end would be two
-    machines' numbers.
+    machines' numbers. For one process, floor.py also times the compiled loop
+    beside each of its floors (`verdict_ratio`), and those pairs judge the case.
     """
-    lines = [f"Speeds are medians of {repeats} rounds; a ratio is the median of the rounds' own ratios (their range).",
+    lines = [f"Speeds are medians of {repeats} rounds; a ratio is the median of the rounds' own ratios (their range). "
+             "In the same seconds: floor.py's compiled loop against the float32 floor timed right after it, five "
+             "pairs a round, the median of all pairs (their range); for one process it is the verdict.",
              "", "| algo | coin2 runs | processes | floor env steps/s | plain path env steps/s | compiled env steps/s "
              "| compiled / floor | compiled, bfloat16 estimators | that / floor | bfloat16 floor | that / bfloat16 floor "
-             "| asked |", "|---" * 12 + "|"]
+             "| in the same seconds: loop / floor | asked |", "|---" * 13 + "|"]
     print(*lines, sep="\n")
     for algo, runs, processes, least in FLOOR_CASES:
         length = steps if runs == 1 else max(steps // 4, 5000)
-        rounds = [floor_round(algo, runs, processes, length) for _ in range(repeats)]
+        found = [floor_round(algo, runs, processes, length) for _ in range(repeats)]
+        rounds, pairs = [speeds for speeds, _ in found], pooled(found)
         speed = {key: statistics.median(r[key] for r in rounds) for key in rounds[0]}
         cells = [*(f"{speed[key]:,.0f}" for key in ("floor", "plain", "compiled")),
-                 median_ratio(rounds, "compiled", "floor"), *("—",) * 4]
-        best = max(statistics.median(round_ratios(rounds, key, "floor")) for key in ("compiled", "bfloat16")
-                   if key in speed)
+                 median_ratio(rounds, "compiled", "floor"), *("—",) * 4,
+                 ", ".join(f"{key} {spread(v)}" for key, v in pairs.items()) or "—"]
         if "bfloat16" in speed:
-            cells[4:] = [f"{speed['bfloat16']:,.0f}", median_ratio(rounds, "bfloat16", "floor"),
-                         f"{speed['bfloat16 floor']:,.0f}", median_ratio(rounds, "bfloat16", "bfloat16 floor")]
+            cells[4:8] = [f"{speed['bfloat16']:,.0f}", median_ratio(rounds, "bfloat16", "floor"),
+                          f"{speed['bfloat16 floor']:,.0f}", median_ratio(rounds, "bfloat16", "bfloat16 floor")]
+        best = verdict_ratio(rounds, pairs)
         lines.append(f"| {algo} | {runs} | {processes} | {' | '.join(cells)} | {least:.0%} {'✓' if best >= least else '✗'} |")
         print(lines[-1], flush=True)
     if not native_bfloat16():

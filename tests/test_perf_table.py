@@ -101,3 +101,22 @@ def test_a_sweep_timed_from_outside_a_checkout_is_refused_before_anything_is_mea
         perf_table.main()
     assert stopped.value.code == (f"--sweep-against times the code in the current folder, and {tmp_path}: no ppdac "
                                   "checkout there; allowed: a folder holding ppdac_cli/ and ppdac_core/")
+
+
+def test_one_process_is_judged_by_its_pairs_and_two_by_their_benches() -> None:
+    rounds = [{"floor": 100.0, "compiled": 30.0, "bfloat16": 40.0}, {"floor": 50.0, "compiled": 30.0, "bfloat16": 20.0}]
+    found = [(rounds[0], {"compiled": [0.40, 0.48], "bfloat16": [0.55]}), (rounds[1], {"compiled": [0.52], "bfloat16": [0.51, 0.2]})]
+    pairs = perf_table.pooled(found)
+    assert pairs == {"compiled": [0.40, 0.48, 0.52], "bfloat16": [0.55, 0.51, 0.2]}
+    assert perf_table.verdict_ratio(rounds, pairs) == pytest.approx(0.51)  # the better path's median of all its pairs
+    assert perf_table.verdict_ratio(rounds, {}) == pytest.approx(0.45)  # benches: compiled 0.3, 0.6; bfloat16 0.4, 0.4
+    assert perf_table.verdict_ratio([{"floor": 10.0, "compiled": 4.0}], {}) == pytest.approx(0.4)
+    assert perf_table.spread([0.40, 0.48, 0.52]) == "48% (40%-52%)"
+
+
+def test_floor_pairs_each_round_s_loop_with_the_floor_timed_after_it() -> None:
+    import floor
+
+    result, _ = floor.measure("iac", 1, repeats=3, updates=2)
+    assert len(result.paired) == 3
+    assert all(0 < ratio < 1 for ratio in result.paired)  # the loop does the floor's work and more
