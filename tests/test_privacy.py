@@ -29,6 +29,15 @@ def test_zeta_0_never_lies_and_zeta_1_is_uniform() -> None:
         assert observed == pytest.approx(1 / 3, abs=0.008)
 
 
+def test_zeta_0_draws_nothing_and_a_small_zeta_still_draws() -> None:
+    generator = torch.Generator().manual_seed(0)
+    before = generator.get_state()
+    assert randomized_response(torch.full((8,), 0.5), 0.0, generator).tolist() == [0.5] * 8
+    assert torch.equal(generator.get_state(), before)
+    randomized_response(torch.full((8,), 0.5), 1e-300, generator)
+    assert not torch.equal(generator.get_state(), before)
+
+
 def test_epsilon_values() -> None:
     assert epsilon(0.4) == pytest.approx(math.log(5.5))
     assert epsilon(0.4) == pytest.approx(1.7047, abs=1e-4)

@@ -210,7 +210,7 @@ class PPDAC(ActorCritic):
         drawn = [server.draw_pairs() for server in self.servers]
         if any(d is None for d in drawn):
             return None
-        pairs = torch.from_numpy(np.stack(drawn)).to(self.device).repeat_interleave(self.num_agents, 0)
+        pairs = torch.from_numpy(np.repeat(np.stack(drawn), self.num_agents, 0)).to(self.device)
         answers, truthful = self.rank(pairs)
         n = self.num_agents
         targets = np.concatenate([

@@ -44,8 +44,11 @@ def randomized_response(answers: torch.Tensor, zeta: float, generator: torch.Gen
     """Replace each answer, with probability ζ, by a uniform draw from {0, 0.5, 1}.
 
     The draws come from the agent's CPU generator wherever the answers live, so
-    a run's answers are the same on every device.
+    a run's answers are the same on every device. At ζ = 0 no answer is
+    replaced and nothing is drawn: the generator serves these draws alone.
     """
+    if zeta == 0:
+        return answers
     import torch  # here, not above: the accounting above serves commands that never load torch
 
     lie = (torch.rand(answers.shape, generator=generator) < zeta).to(answers.device)
