@@ -101,6 +101,20 @@ def test_written_out_backward_passes_gradcheck() -> None:
     assert torch.autograd.gradcheck(lambda x_, *p: net(x_), (x, *net.parameters()))
 
 
+def test_numpy_forward_gives_each_call_its_own_output_whatever_the_batch() -> None:
+    torch.manual_seed(0)
+    net = StackedMLP(2, 5, (8, 6), 3)
+    batches = [torch.randn(2, b, 5).numpy() for b in (4, 7, 4)]
+    outputs = [net.numpy_forward(x) for x in batches]
+    for x, out in zip(batches, outputs, strict=True):
+        h = x
+        for i, layer in enumerate(net.linears):
+            h = h @ layer.weight.detach().numpy() + layer.bias.detach().numpy()
+            h = np.maximum(h, 0) if i < len(net.linears) - 1 else h
+        assert np.array_equal(out, h)  # bit for bit, and not overwritten by the calls after it
+    assert not np.shares_memory(outputs[0], outputs[2])
+
+
 def test_numpy_forward_follows_parameters_moved_into_flat_buffers_and_their_updates() -> None:
     torch.manual_seed(0)
     net = StackedMLP(2, 5, (8,), 3)

@@ -203,6 +203,9 @@ class StackedMLP(nn.Module):
         biases, activations between layers and gradients stay in the inputs' dtype."""
         self.linears = [layer for layer in layers if isinstance(layer, StackedLinear)]
         self._numpy_views: tuple[int, list[tuple[np.ndarray, np.ndarray]]] | None = None
+        self._numpy_hidden: tuple[tuple[int, ...], list[np.ndarray]] | None = None
+        """The hidden layers' outputs of `numpy_forward`, written in place for each step's batch shape rather than
+        allocated (2.3 of 12.4 us a step for one run's actor); the output is always a new array."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (G, batch, in) -> (G, batch, out); the same map as `self.net(x)`, faster.
@@ -221,7 +224,8 @@ class StackedMLP(nn.Module):
         Per environment step the batch is tiny and numpy's per-call cost is a
         fraction of torch's; the views share memory with the parameters, so they
         always see the latest update. They are made once per parameter memory
-        (making them cost more than the products). Not for gradients.
+        (making them cost more than the products). Not for gradients, nor for
+        two threads at once on one network (the hidden layers' arrays are shared).
         Equals `forward` without gradients: tests/test_nets.py `test_numpy_forward_matches_torch_and_follows_updates`.
         Batches of TORCH_BATCH samples or more go through torch's bmm instead.
         """
@@ -232,11 +236,15 @@ class StackedMLP(nn.Module):
             views = [(layer.weight.detach().numpy(), layer.bias.detach().numpy()) for layer in self.linears]
             self._numpy_views = (where, views)
         views = self._numpy_views[1]
-        for i, (weight, bias) in enumerate(views):
-            x = x @ weight + bias
-            if i < len(views) - 1:
-                np.maximum(x, 0, out=x)
-        return x
+        if self._numpy_hidden is None or self._numpy_hidden[0] != x.shape[:2]:
+            self._numpy_hidden = (x.shape[:2], [np.empty((*x.shape[:2], w.shape[-1]), w.dtype) for w, _ in views[:-1]])
+        for (weight, bias), h in zip(views[:-1], self._numpy_hidden[1], strict=True):
+            x = np.matmul(x, weight, out=h)
+            x += bias
+            np.maximum(x, 0, out=x)
+        out = x @ views[-1][0]
+        out += views[-1][1]
+        return out
 
     @torch.no_grad()
     def _torch_forward(self, x: torch.Tensor) -> torch.Tensor:
