@@ -18,7 +18,7 @@ from envs.coin import CoinGatheringVecEnv
 from ppdac_cli.main import app
 from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
-from ppdac_core.running.group import Interrupted, train, train_group
+from ppdac_core.running.group import Interrupted, accumulate, non_finite, train, train_group
 from tests import launcher
 from tests.conftest import runner
 
@@ -286,3 +286,24 @@ def test_sigkill_at_seeded_random_moments_then_resume_matches_a_straight_run(
     steps = [row[0] for row in evaluations(path, 1)]
     assert steps == sorted(set(steps)) == list(range(500, 4001, 500))
     assert evaluations(path, 1) == straight(experiments, tmp_path)
+
+
+def test_non_finite_names_each_run_whose_diagnostic_is_not_finite() -> None:
+    import torch
+
+    nan, inf = float("nan"), float("inf")
+    metrics = {"a": torch.tensor([1.0, nan, 1.0, 1.0]), "b": torch.tensor([1.0, 1.0, 1.0, -inf]), "c": torch.ones(4)}
+    assert non_finite(metrics, runs=2) == [("a", 0), ("b", 1)]  # two runs of two agents: members 1 and 3
+    assert non_finite({"a": torch.ones(4)}, runs=2) == [] and non_finite({}, runs=2) == []
+
+
+def test_accumulate_adds_each_diagnostic_without_holding_on_to_the_update_s_tensors() -> None:
+    import torch
+
+    sums: dict = {}
+    first = {"a": torch.tensor([1.0, 2.0]), "b": torch.tensor([3.0, 4.0])}
+    accumulate(sums, first)
+    first["a"].fill_(100.0)  # the update's own tensor: the sums must not see it
+    accumulate(sums, {"a": torch.tensor([0.5, 0.5]), "b": torch.tensor([1.0, 1.0])})  # the same keys: in one call
+    accumulate(sums, {"a": torch.tensor([1.0, 1.0]), "c": torch.tensor([7.0, 8.0])})  # a new key, one missing
+    assert {k: v.tolist() for k, v in sums.items()} == {"a": [2.5, 3.5], "b": [4.0, 5.0], "c": [7.0, 8.0]}

@@ -125,6 +125,7 @@ def child(
     the named `settings` and `overrides` set them; measure it. `ready()` is called when start-up is over,
     just before the timed training."""
     from ppdac_core.config import load_experiments
+    from ppdac_core.running.group import accumulate, non_finite
     from ppdac_core.running.trainer import Trainer, compiles, eval_seed, play_episodes
 
     experiments = load_experiments(config)
@@ -147,12 +148,14 @@ def child(
     warm_up_s = time.perf_counter() - warm_up_start
     ready()
     cpu0, wall0 = _cpu(), time.perf_counter()
-    updates = 0
-    while trainer.steps - first < steps:
+    updates, sums = 0, {}
+    while trainer.steps - first < steps:  # a run's loop (`GroupRun.collect_and_update`), its diagnostics included
         trainer.collect()
         rollout = trainer.rollout()
         trainer.algo.observe(rollout)
-        trainer.algo.update(rollout)
+        metrics = trainer.algo.update(rollout)
+        non_finite(metrics, runs)
+        accumulate(sums, metrics)
         updates += 1
     wall, cpu = time.perf_counter() - wall0, _cpu() - cpu0
     total = runs * (trainer.steps - first)

@@ -135,8 +135,7 @@ class GroupRun:
         if trainer.steps >= self.train.warmup_steps:
             metrics = trainer.algo.update(rollout)
             self._fail_non_finite(metrics)
-            for key, value in metrics.items():
-                self.sums[key] = self.sums.get(key, 0) + value
+            accumulate(self.sums, metrics)
             self.count += 1
 
     def evaluate(self) -> None:
@@ -240,16 +239,36 @@ class GroupRun:
 
     def _fail_non_finite(self, metrics: Metrics) -> None:
         """Mark failed every still-running run whose diagnostics are no longer finite."""
-        runs = len(self.configs)
-        for key, value in metrics.items():
-            bad = ~torch.isfinite(value.view(runs, -1)).all(1)
-            for r in torch.nonzero(bad).flatten().tolist():
-                result = self.results[r]
-                if result.status == "running":
-                    result.status = "failed"
-                    result.error = f"NumericalError: {key} became non-finite at step {self.trainer.steps}"
-                    result.wall_time = time.perf_counter() - self.start
-                    self.db.finish_run(result.run_id, "failed", result.steps, result.wall_time, result.error)
+        for key, r in non_finite(metrics, len(self.configs)):
+            result = self.results[r]
+            if result.status == "running":
+                result.status = "failed"
+                result.error = f"NumericalError: {key} became non-finite at step {self.trainer.steps}"
+                result.wall_time = time.perf_counter() - self.start
+                self.db.finish_run(result.run_id, "failed", result.steps, result.wall_time, result.error)
+
+
+def non_finite(metrics: Metrics, runs: int) -> list[tuple[str, int]]:
+    """(diagnostic, run) of every run's diagnostic of an update that is not finite.
+
+    They nearly always all are: one check of them stacked together answers
+    that (3 operators, against 5 for each diagnostic), and only a failed check
+    looks for which.
+    """
+    if not metrics or bool(torch.isfinite(torch.stack(list(metrics.values()))).all()):
+        return []
+    return [(key, r) for key, value in metrics.items()
+            for r in torch.nonzero(~torch.isfinite(value.view(runs, -1)).all(1)).flatten().tolist()]
+
+
+def accumulate(sums: dict[str, torch.Tensor], metrics: Metrics) -> None:
+    """Add an update's diagnostics to their sums since the last evaluation: in one call where the update has the
+    same diagnostics as the sums (every update but the first, and PPDAC's before its first ranking)."""
+    if sums and sums.keys() == metrics.keys():
+        torch._foreach_add_([sums[key] for key in metrics], list(metrics.values()))
+        return
+    for key, value in metrics.items():
+        sums[key] = sums[key] + value if key in sums else value.clone()
 
 
 def train_group(
