@@ -261,6 +261,7 @@ def measure(
     times: dict[str, list[float]] = {p: [] for p in phases}
     product_ms: dict[tuple[str, int], list[float]] = {key: [] for key in timed}
     bare_ms, env_ms, paired = [], [], []
+    rest_share = (update_flops - products_flops) / products_flops  # the rest's FLOPs run at the products' rate
     for _ in range(repeats):
         sums = dict.fromkeys(phases, 0.0)
         for _ in range(updates):
@@ -277,17 +278,16 @@ def measure(
         bare_ms.append(median_ms(lambda: [torch.bmm(a, b) for _ in range(50)], 5) / 50)
         env_ms.append(median_ms(bare_env, 5))
         float32_ms = min(v[-1] for (dtype, _), v in product_ms.items() if dtype == "float32")
-        rest_ms = (update_flops - products_flops) / products_flops * float32_ms
-        paired.append((float32_ms + rest_ms + env_ms[-1]) / sum(sums.values()) / 1e3)
+        paired.append((float32_ms * (1 + rest_share) + env_ms[-1]) / sum(sums.values()) / 1e3)
 
     best = {size: min(v) for (dtype, size), v in product_ms.items() if dtype == products}
     floor = min(best.values())
-    rate = products_flops / min(min(v) for (dtype, _), v in product_ms.items() if dtype == "float32")
+    float32_ms = min(min(v) for (dtype, _), v in product_ms.items() if dtype == "float32")
     return Floor(
         algo=algo_name, runs=runs, env_steps=configs[0].train.batch_steps * runs, rollout_steps=steps_per_update,
         copies=env.num_envs,
         phases={p: statistics.median(v) for p, v in times.items()}, update_gflop=update_flops / 1e9,
-        products_ms=floor, products_gflop=products_flops / 1e9, rest_ms=(update_flops - products_flops) / rate,
+        products_ms=floor, products_gflop=products_flops / 1e9, rest_ms=rest_share * float32_ms,
         env_ms=min(env_ms), bare_bmm_gflops=bare_flops / min(bare_ms) / 1e6, products=products, paired=tuple(paired),
     ), best
 
