@@ -184,18 +184,14 @@ def count_products(
 
 @contextmanager
 def plain_losses(algo: ActorCritic) -> Iterator[None]:
-    """The learner's losses uncompiled for a while: inductor turns some small products into loops that
-    torch.profiler does not count, and the floor counts every FLOP of the update."""
-    fast = algo.compute_loss, getattr(algo, "compute_estimator_losses", None)
-    algo.compute_loss = algo.loss
-    if isinstance(algo, PPDAC):
-        algo.compute_estimator_losses = algo.estimator_losses
+    """The learner's gradients taken uncompiled for a while: inductor turns some small products into loops that
+    torch.profiler does not count, and the floor counts every FLOP of the update. `compile` set the compiled
+    ones on the instance, over the methods that take them through autograd."""
+    fast = {name: algo.__dict__.pop(name) for name in ("gradient", "estimator_gradient") if name in algo.__dict__}
     try:
         yield
     finally:
-        algo.compute_loss = fast[0]
-        if isinstance(algo, PPDAC):
-            algo.compute_estimator_losses = fast[1]
+        algo.__dict__.update(fast)
 
 
 def measure(

@@ -11,7 +11,7 @@ from torch._dynamo.utils import counters
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import ConfigError, Experiments, TrainConfig
-from ppdac_core.maths.compiled import compiled, compiler_available
+from ppdac_core.maths.compiled import compiled_gradient, compiler_available
 from ppdac_core.running.trainer import COMPILE_FROM, Trainer, compiles
 from tests.conftest import invoke, refused
 
@@ -20,13 +20,14 @@ needs_compiler = pytest.mark.skipif(not compiler_available(), reason="torch.comp
 
 def trained(experiments: Experiments, algo: str, seeds: list[int], compile_: bool) -> ActorCritic:
     """coin2 runs of `seeds` stacked, to their third update of every network (PPDAC's estimators first train once
-    the server holds trajectories to pair). Compiled: IAC's loss, or PPDAC's estimators' loss alone (its
-    actor-critic loss compiles through the same `compute_loss` as IAC's). One hidden layer: compiling takes
-    time by the graph's operations, and one layer has every kind the chain has."""
+    the server holds trajectories to pair). Compiled: IAC's gradient, or PPDAC's estimators' gradient alone (its
+    actor-critic gradient compiles through the same `compiled_gradient` as IAC's). One hidden layer: compiling
+    takes time by the graph's operations, and one layer has every kind the chain has."""
     trainer = Trainer([experiments.resolve(algo, "coin2", {"seed": s, "steps": 10_000, "hidden": [16]}) for s in seeds])
     learner = trainer.algo
     if compile_ and isinstance(learner, PPDAC):
-        learner.compute_estimator_losses = compiled(learner.estimator_losses)
+        learner.estimator_gradient = compiled_gradient(  # type: ignore[method-assign]
+            learner.estimator_objective, learner.estimator_optimizer, learner.train.max_grad_norm)
     elif compile_:
         learner.compile()
     estimator_steps = 0
@@ -68,13 +69,13 @@ def test_compiled_estimators_learn_what_the_plain_ones_do_to_float_rounding(expe
     assert max(differences) < 1e-5
 
 
-def test_compiling_a_learner_wraps_every_loss_it_computes(experiments: Experiments) -> None:
-    """Wrapping is lazy (inductor compiles at the first call), so this costs nothing; the tests above run them."""
+def test_compiling_a_learner_compiles_every_gradient_it_takes(experiments: Experiments) -> None:
+    """Compiling is lazy (inductor compiles at the first call), so this costs nothing; the tests above run them."""
     learner = Trainer([experiments.resolve("ppdac", "coin2", {"steps": 10_000})]).algo
-    assert learner.compute_loss == learner.loss and learner.compute_estimator_losses == learner.estimator_losses
+    assert learner.gradient.__func__ is PPDAC.gradient and learner.estimator_gradient.__func__ is PPDAC.estimator_gradient
     learner.compile()
-    assert learner.compute_loss.__wrapped__ == learner.loss  # type: ignore[attr-defined]
-    assert learner.compute_estimator_losses.__wrapped__ == learner.estimator_losses  # type: ignore[attr-defined]
+    fast = learner.gradient, learner.estimator_gradient
+    assert all(fn.__qualname__ == "compiled_gradient.<locals>.<lambda>" for fn in fast)
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from ppdac_core.maths.nets import StackedMLP
+from ppdac_core.maths.compiled import compiled_gradient, compiler_available
 from ppdac_core.maths.optim import ROW_ALIGN, Adam
 
 
@@ -123,3 +124,50 @@ def test_moments_saved_before_the_padding_load_into_the_rows_leading_columns() -
     assert torch.equal(opt.exp_avg[0][:, :26], saved["exp_avg"][0]) and torch.count_nonzero(opt.exp_avg[0][:, 26:]) == 0
     with pytest.raises(ValueError, match="another layout"):
         opt.load_state_dict({"steps": 1, "exp_avg": [torch.ones(2, 25)], "exp_avg_sq": [torch.ones(2, 25)]})
+
+
+def _two_networks() -> tuple[StackedMLP, StackedMLP, Adam, torch.Tensor]:
+    torch.manual_seed(0)
+    first, second = StackedMLP(3, 3, (4,), 2), StackedMLP(3, 2, (), 1)
+    return first, second, Adam([first, second], lr=0.1), torch.randn(3, 5, 3)
+
+
+def _objective(first: StackedMLP, second: StackedMLP, x: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """Member 0's gradient is far above the clip, member 1's far below; aux is a detached value."""
+    out = second(first(x)) * scale.view(3, 1, 1)
+    return out.pow(2).sum(), {"mean": out.detach().mean((1, 2))}
+
+
+def test_gradient_writes_autograds_gradient_clipped_per_member_and_returns_the_aux() -> None:
+    first, second, opt, x = _two_networks()
+    scale = torch.tensor([30.0, 0.01, 1.0])
+    reference = [(p.detach().clone().requires_grad_()) for net in (first, second) for p in net.parameters()]
+    aux = opt.gradient(lambda x_: _objective(first, second, x_, scale), 0.5, x)
+    w1, b1, w2, b2, w3, b3 = reference
+    out = (torch.relu(x @ w1 + b1) @ w2 + b2) @ w3 + b3
+    (out * scale.view(3, 1, 1)).pow(2).sum().backward()
+    for group, params in zip(opt.groups, (reference[:4], reference[4:]), strict=True):
+        raw = torch.cat([p.grad.reshape(3, -1) for p in params], 1)
+        factor = (0.5 / (raw.norm(dim=1) + 1e-6)).clamp(max=1.0)
+        assert factor[0] < 0.01 and factor[1] == 1.0
+        assert torch.allclose(group.grad[:, :raw.shape[1]], raw * factor[:, None], rtol=1e-5, atol=1e-8)
+        assert not group.grad[:, raw.shape[1]:].any()  # the padding
+    assert torch.allclose(aux["mean"], (out * scale.view(3, 1, 1)).detach().mean((1, 2)))
+
+
+@pytest.mark.skipif(not compiler_available(), reason="torch.compile finds no C++ compiler here")
+def test_the_compiled_gradient_is_the_plain_one_in_one_frame() -> None:
+    """Over two steps, so that the second call sees the first step's parameters, not values traced at the first."""
+    first, second, opt, x = _two_networks()
+    twin_first, twin_second, twin, _ = _two_networks()
+    scale = torch.tensor([30.0, 0.01, 1.0])
+    fast = compiled_gradient(lambda x_: _objective(twin_first, twin_second, x_, scale), twin, 0.5)
+    for _ in range(2):
+        aux = opt.gradient(lambda x_: _objective(first, second, x_, scale), 0.5, x)
+        fast_aux = fast(x)
+        for group, twin_group in zip(opt.groups, twin.groups, strict=True):
+            assert torch.allclose(twin_group.grad, group.grad, rtol=1e-5, atol=1e-8)
+        assert torch.allclose(fast_aux["mean"], aux["mean"], rtol=1e-6)
+        opt.step()
+        twin.step()
+    assert not torch.equal(twin.groups[0].data, _two_networks()[2].groups[0].data)

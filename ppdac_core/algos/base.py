@@ -12,7 +12,7 @@ Data are member-major inside a rollout: (T, B, G, ...), B copies per run.
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from ppdac_core.config import RunConfig
-from ppdac_core.maths.compiled import compiled
+from ppdac_core.maths.compiled import compiled_gradient
 from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.maths.optim import Adam
 from ppdac_core.maths.rollout import (
@@ -64,12 +64,11 @@ class ActorCritic:
         self.device = torch.device("cpu")
         self.acting_actor = self.actor
         """The actor acting runs through: the actor itself on the CPU, a CPU copy synced after every update otherwise."""
-        self.compute_loss: Callable[[Rollout], tuple[torch.Tensor, Metrics]] = self.loss
-        """What `update` calls: `loss` itself, or its compiled form once `compile` has run."""
 
     def compile(self) -> None:
-        """Compute the losses through torch.compile from now on (ppdac_core/maths/compiled.py)."""
-        self.compute_loss = compiled(self.loss)
+        """Take the gradients through torch.compile from now on (ppdac_core/maths/compiled.py): `gradient`
+        becomes, on this instance, one compiled frame that computes the same."""
+        self.gradient = compiled_gradient(self.loss, self.optimizer, self.train.max_grad_norm)  # type: ignore[method-assign]
 
     def to(self, device: torch.device | str) -> None:
         """Move the learner (networks, optimiser state) to `device`; acting stays on the CPU.
@@ -116,13 +115,14 @@ class ActorCritic:
 
     def update(self, rollout: Rollout) -> Metrics:
         """One gradient step of every member on its loss; returns per-member diagnostics."""
-        loss, metrics = self.compute_loss(rollout)
-        self.optimizer.zero_grad()
-        loss.backward()
-        self.optimizer.clip_per_member(self.train.max_grad_norm)
+        metrics = self.gradient(rollout)
         self.optimizer.step()
         self.sync_acting()
         return metrics
+
+    def gradient(self, rollout: Rollout) -> Metrics:
+        """The loss's gradient, clipped per member, into the optimiser's buffers; the loss's diagnostics."""
+        return self.optimizer.gradient(self.loss, self.train.max_grad_norm, rollout)
 
     def loss(self, rollout: Rollout) -> tuple[torch.Tensor, Metrics]:
         """The sum over members of each member's own loss, and diagnostics."""

@@ -31,7 +31,7 @@ from torch import nn
 from ppdac_core.maths.accounting import most_answers_within, pld_epsilon
 from ppdac_core.algos.base import ActorCritic, Metrics
 from ppdac_core.config import ConfigError, PPDACConfig, RunConfig
-from ppdac_core.maths.compiled import compiled
+from ppdac_core.maths.compiled import compiled_gradient
 from ppdac_core.maths.nets import StackedMLP
 from ppdac_core.maths.optim import Adam
 from ppdac_core.maths.privacy import composed_epsilon, epsilon, randomized_response
@@ -124,12 +124,11 @@ class PPDAC(ActorCritic):
         self.history = PrivateHistory(self.members, self.servers[0].window * self.train.num_envs, obs_dim)
         self.collected_rewards: torch.Tensor | None = None
         """r̂ of the rollout last observed, when it is estimated at collection."""
-        self.compute_estimator_losses = self.estimator_losses
-        """What `train_estimators` calls: `estimator_losses`, or its compiled form once `compile` has run."""
 
     def compile(self) -> None:
         super().compile()
-        self.compute_estimator_losses = compiled(self.estimator_losses)
+        self.estimator_gradient = compiled_gradient(  # type: ignore[method-assign]
+            self.estimator_objective, self.estimator_optimizer, self.train.max_grad_norm)
 
     def extra_networks(self, obs_dim: int) -> list[nn.Module]:
         self.coop_critic = StackedMLP(self.members, obs_dim, self.train.hidden, 1)
@@ -185,17 +184,24 @@ class PPDAC(ActorCritic):
         sums = torch.tanh(self.estimators(self.estimator_input(obs, actions)).view(-1, p, 2, m)).sum(-1)
         return preference_loss(sums, targets.repeat_interleave(self.ensemble, 0))
 
+    def estimator_gradient(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """The estimators' clipped gradient into their optimiser's buffers, as `gradient` is for the actor-critic;
+        every estimator's loss (G*E,)."""
+        return self.estimator_optimizer.gradient(self.estimator_objective, self.train.max_grad_norm, pairs, targets)
+
+    def estimator_objective(self, pairs: torch.Tensor, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the estimators' step minimises, the sum of `estimator_losses`, and those losses."""
+        losses = self.estimator_losses(pairs, targets)
+        return losses.sum(), losses.detach()
+
     def train_estimators(self, pairs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """One Adam step of every member's estimators on its own data of `pairs` against `targets` (G, P).
 
         Returns the per-member loss (G,), averaged over its ensemble.
         """
-        losses = self.compute_estimator_losses(pairs, targets)
-        self.estimator_optimizer.zero_grad()
-        losses.sum().backward()
-        self.estimator_optimizer.clip_per_member(self.train.max_grad_norm)
+        losses = self.estimator_gradient(pairs, targets)
         self.estimator_optimizer.step()
-        return losses.detach().view(self.members, self.ensemble).mean(1)
+        return losses.view(self.members, self.ensemble).mean(1)
 
     @torch.no_grad()
     def cooperation_rewards(self, rollout: Rollout) -> torch.Tensor:

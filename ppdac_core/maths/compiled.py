@@ -20,9 +20,15 @@ import functools
 import os
 import warnings
 from collections.abc import Callable
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
+
+if TYPE_CHECKING:
+    import torch
+
+    from ppdac_core.maths.optim import Adam
 
 F = TypeVar("F", bound=Callable[..., object])
+T = TypeVar("T")
 
 
 @functools.cache
@@ -54,3 +60,56 @@ def compiled(fn: F) -> F:
         torch._inductor.config.compile_threads = min(2, torch._inductor.config.compile_threads or 1)
     warnings.filterwarnings("ignore", message="Dynamo detected a call to a `functools.lru_cache`")
     return torch.compile(fn, dynamic=False)  # type: ignore[return-value]
+
+
+def compiled_gradient(
+    objective: Callable[..., tuple[torch.Tensor, T]], optimizer: Adam, max_norm: float
+) -> Callable[..., T]:
+    """`lambda *args: optimizer.gradient(objective, max_norm, *args)` as one compiled frame: the loss, its
+    gradient with respect to every network's flat buffer, and the per-member clipping written into the
+    gradient buffers.
+
+    torch.func differentiates the objective with the networks' parameters
+    taken as views of the flat buffers, so the compiled code holds the forward
+    and the backward together: no autograd graph is built at run time, no
+    gradient is accumulated parameter by parameter, and the clipping is fused
+    into the loops that write the gradients. For a single run that per-call
+    cost was about a third of the update (docs/performance.md, "One frame for
+    the gradient"). `objective` may use the networks only through their modules
+    (`functional_call` swaps their parameters); its other tensors are constants.
+    """
+    import torch
+    from torch import nn
+
+    from ppdac_core.maths.optim import clip_factor
+
+    class Objective(nn.Module):
+        """The optimiser's networks as one module whose forward is `objective`, for `functional_call`."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.networks = nn.ModuleList([group.network for group in groups])
+
+        def forward(self, *args: object) -> tuple[torch.Tensor, T]:
+            return objective(*args)
+
+    groups = optimizer.groups
+    module = Objective()
+    names = [[f"networks.{i}.{name}" for name, _ in group.network.named_parameters()] for i, group in enumerate(groups)]
+
+    def of_buffers(buffers: list[torch.Tensor], args: tuple) -> tuple[torch.Tensor, T]:
+        params = {
+            name: view
+            for group, buffer, own in zip(groups, buffers, names, strict=True)
+            for name, view in zip(own, group.views(buffer), strict=True)
+        }
+        return torch.func.functional_call(module, params, args)
+
+    def gradient(buffers: list[torch.Tensor], *args: object) -> T:
+        grads, aux = torch.func.grad(of_buffers, has_aux=True)(buffers, args)
+        for group, grad in zip(groups, grads, strict=True):
+            group.grad.copy_(grad * clip_factor(grad, max_norm)[0])
+        return aux
+
+    fast = compiled(gradient)
+    return lambda *args: fast([group.data for group in groups], *args)

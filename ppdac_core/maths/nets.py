@@ -70,15 +70,13 @@ class _ReluChain(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(
-        ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, products: torch.dtype | None, *params: torch.Tensor
-    ) -> torch.Tensor:
+    def forward(x: torch.Tensor, products: torch.dtype | None, *params: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The output, then every chunk's layer inputs (for `setup_context` to save; no gradient flows into them)."""
         low = products or x.dtype
         weights = [w.to(low) for w in params[0::2]]
         biases = params[1::2]
-        chunks = _chunks(x, weights)
         saved, outs = [], []
-        for c in chunks:
+        for c in _chunks(x, weights):
             h = x[c]
             for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
                 h = h.to(low)
@@ -87,12 +85,21 @@ class _ReluChain(torch.autograd.Function):
                 if i < len(weights) - 1:
                     h.clamp_(min=0)
             outs.append(h)
-        ctx.chunks = chunks
-        ctx.save_for_backward(*saved, *weights)
-        return _joined(outs)
+        return (_joined(outs), *saved)
 
     @staticmethod
-    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+    def setup_context(ctx: torch.autograd.function.FunctionCtx, inputs: tuple, output: tuple) -> None:
+        """Save the layer inputs and the weights in the products' dtype: the forward of torch.func's transforms
+        (which `compiled_gradient` differentiates through) may not touch ctx itself."""
+        x, products, *params = inputs
+        low = products or x.dtype
+        weights = [w.to(low) for w in params[0::2]]
+        ctx.chunks = _chunks(x, weights)
+        ctx.mark_non_differentiable(*output[1:])
+        ctx.save_for_backward(*output[1:], *weights)
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor, *_: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         chunks = ctx.chunks
         saved = ctx.saved_tensors
         layers = len(saved) // (len(chunks) + 1)
@@ -215,7 +222,7 @@ class StackedMLP(nn.Module):
         without its per-call bookkeeping.
         """
         if torch.is_grad_enabled():
-            return _ReluChain.apply(x, self.products, *(p for layer in self.linears for p in (layer.weight, layer.bias)))
+            return _ReluChain.apply(x, self.products, *(p for layer in self.linears for p in (layer.weight, layer.bias)))[0]
         return self._torch_forward(x)
 
     def numpy_forward(self, x: np.ndarray) -> np.ndarray:

@@ -14,9 +14,13 @@ from __future__ import annotations
 
 import copy
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import ParamSpec, TypeVar
 
 import torch
+
+P = ParamSpec("P")
+T = TypeVar("T")
 
 warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
 """Autograd warns once when it adds into a `.grad` that is not laid out like a lone tensor would be; the
@@ -58,14 +62,20 @@ class FlatParameters:
         rows.append(rows[0].new_zeros(members, -self.width % ROW_ALIGN))
         self.data = torch.cat(rows, 1)
         self.grad = torch.zeros_like(self.data)
-        self.grads = []
-        offset = 0
-        for p in self.params:
-            size = p.numel() // members
-            p.data = self.data[:, offset:offset + size].view(p.shape)
-            self.grads.append(self.grad[:, offset:offset + size].view(p.shape))
-            offset += size
+        for p, view in zip(self.params, self.views(self.data), strict=True):
+            p.data = view
+        self.grads = self.views(self.grad)
         self.zero_grad()
+
+    def views(self, buffer: torch.Tensor) -> list[torch.Tensor]:
+        """Every parameter's view of a (members, size) buffer laid out like `data`: the parameters themselves
+        for `data`, their gradients for `grad`, and for `Adam.compiled_gradient` the buffer it differentiates."""
+        views, offset = [], 0
+        for p in self.params:
+            size = p[0].numel()
+            views.append(buffer[:, offset:offset + size].view(p.shape))
+            offset += size
+        return views
 
     def __deepcopy__(self, memo: dict) -> FlatParameters:
         """A copy over the copied network: copying the buffers and the parameters apart would part them."""
@@ -82,9 +92,16 @@ class FlatParameters:
 
         Returns the members' norms before clipping, shape (members,).
         """
-        norms = torch.linalg.vector_norm(self.grad, dim=1)
-        self.grad.mul_((max_norm / (norms + 1e-6)).clamp(max=1.0)[:, None])
+        factor, norms = clip_factor(self.grad, max_norm)
+        self.grad.mul_(factor)
         return norms
+
+
+def clip_factor(grad: torch.Tensor, max_norm: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """What each member's row of a flat gradient (members, size) is multiplied by to have norm at most
+    `max_norm`, (members, 1), and the rows' norms (members,): torch's clip_grad_norm_, member by member."""
+    norms = torch.linalg.vector_norm(grad, dim=1)
+    return (max_norm / (norms + 1e-6)).clamp(max=1.0)[:, None], norms
 
 
 class Adam:
@@ -121,6 +138,20 @@ class Adam:
     def clip_per_member(self, max_norm: float) -> list[torch.Tensor]:
         """Clip every network's gradient per member; each network's norms before clipping."""
         return [group.clip_per_member(max_norm) for group in self.groups]
+
+    def gradient(
+        self, objective: Callable[P, tuple[torch.Tensor, T]], max_norm: float, *args: P.args, **kwargs: P.kwargs
+    ) -> T:
+        """Differentiate `objective`'s loss (a scalar) into every network's gradient buffer, clip it per member to
+        `max_norm`, and return `objective`'s second value; `step` then applies it.
+
+        Autograd's way; `ppdac_core.maths.compiled.compiled_gradient` does the same in one compiled frame.
+        """
+        loss, aux = objective(*args, **kwargs)
+        self.zero_grad()
+        loss.backward()
+        self.clip_per_member(max_norm)
+        return aux
 
     @torch.no_grad()
     def step(self) -> None:
