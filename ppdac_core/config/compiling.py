@@ -1,4 +1,4 @@
-"""$PPDAC_COMPILE, read without torch: whether runs compute their losses through torch.compile (docs/usage.md)."""
+"""$PPDAC_COMPILE, read without torch: whether runs take their gradients through torch.compile (docs/usage.md)."""
 
 from __future__ import annotations
 

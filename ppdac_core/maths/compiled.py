@@ -1,14 +1,17 @@
-"""The losses through torch.compile: a run's update as a few fused loops instead of some 1,800 small calls.
+"""The gradients through torch.compile: a run's update as a few fused loops instead of some 1,800 small calls.
 
 One update of one run is mostly per-call cost on small tensors (docs/performance.md):
-its matrix products take a third of it. torch's inductor fuses the losses'
-elementwise passes and reductions, and the stacked networks' written-out
-backward, into generated C++ loops around the same bmm calls, which halves
-the actor-critic step and cuts the estimators' by a third. The numbers equal
-the plain torch path to float rounding (tests/test_compiled.py), and a run
-gives the same numbers stacked or alone, compiled as uncompiled.
+its matrix products take a third of it. `compiled_gradient` hands inductor the
+loss, its gradient (torch.func, through the stacked networks' written-out
+backward) and the per-member clipping as one frame; inductor fuses their
+elementwise passes and reductions into generated C++ loops around the same
+bmm calls. Against the plain path that halves the actor-critic step and cuts
+the estimators' by a third; against compiling the loss alone and leaving its
+backward to autograd, one run's whole cycle takes 0.87-0.88 of the time. The
+numbers equal the plain torch path to float rounding (tests/test_compiled.py),
+and a run gives the same numbers stacked or alone, compiled as uncompiled.
 
-Compiling costs 17-70 s at a run's start, from one IAC run to 8 stacked PPDAC
+Compiling costs 25-70 s at a run's start, from one IAC run to 8 stacked PPDAC
 runs (about 6 s when inductor's cache under the temporary folder holds it), so `ppdac_core.running.trainer`
 compiles only runs long enough to gain from it, or as `PPDAC_COMPILE` says
 (`ppdac_core.config.compiling`).
@@ -75,13 +78,16 @@ def compiled_gradient(
     gradient is accumulated parameter by parameter, and the clipping is fused
     into the loops that write the gradients. For a single run that per-call
     cost was about a third of the update (docs/performance.md, "One frame for
-    the gradient"). `objective` may use the networks only through their modules
-    (`functional_call` swaps their parameters); its other tensors are constants.
+    the gradient"). `objective` must use the networks through their modules, whose
+    parameters `functional_call` swaps for the views; any other tensor it reads
+    (PPDAC's estimators, in the actor-critic loss) gets no gradient.
     """
     import torch
     from torch import nn
 
     from ppdac_core.maths.optim import clip_factor
+
+    groups = optimizer.groups
 
     class Objective(nn.Module):
         """The optimiser's networks as one module whose forward is `objective`, for `functional_call`."""
@@ -93,7 +99,6 @@ def compiled_gradient(
         def forward(self, *args: object) -> tuple[torch.Tensor, T]:
             return objective(*args)
 
-    groups = optimizer.groups
     module = Objective()
     names = [[f"networks.{i}.{name}" for name, _ in group.network.named_parameters()] for i, group in enumerate(groups)]
 

@@ -187,7 +187,7 @@ def warm_up(trainer: Trainer, collected: Callable[[], None] = lambda: None) -> i
     pairs to rank); the steps taken. `collected()` is called after every rollout.
 
     The timed training after it is the steady state: every rollout updates, no
-    first update builds a compiled loss, and the allocator's caches are full.
+    first update builds a compiled gradient, and the allocator's caches are full.
     The env is stepped only by the training itself, so that its episodes end
     where a run's do (with coin's, at a rollout's end).
     """

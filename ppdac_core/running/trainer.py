@@ -149,9 +149,9 @@ def keep_freed_memory() -> None:
 
 
 COMPILE_FROM = 1_000_000
-"""Steps from which a run's losses are compiled when PPDAC_COMPILE is auto.
+"""Steps from which a run's gradients are compiled when PPDAC_COMPILE is auto.
 
-Compiling takes 17-70 s at the start and then saves 1-3 ms an update of 100
+Compiling takes 25-70 s at the start and then saves 1-3 ms an update of 100
 steps (docs/performance.md), so a shorter run would not win back its cost.
 """
 
