@@ -99,7 +99,9 @@ class _ReluChain(torch.autograd.Function):
         ctx.save_for_backward(*output[1:], *weights)
 
     @staticmethod
-    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor, *_: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+    def backward(
+        ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor, *_: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
         chunks = ctx.chunks
         saved = ctx.saved_tensors
         layers = len(saved) // (len(chunks) + 1)
@@ -222,7 +224,8 @@ class StackedMLP(nn.Module):
         without its per-call bookkeeping.
         """
         if torch.is_grad_enabled():
-            return _ReluChain.apply(x, self.products, *(p for layer in self.linears for p in (layer.weight, layer.bias)))[0]
+            params = (p for layer in self.linears for p in (layer.weight, layer.bias))
+            return _ReluChain.apply(x, self.products, *params)[0]
         return self._torch_forward(x)
 
     def numpy_forward(self, x: np.ndarray) -> np.ndarray:

@@ -69,7 +69,8 @@ class FlatParameters:
 
     def views(self, buffer: torch.Tensor) -> list[torch.Tensor]:
         """Every parameter's view of a (members, size) buffer laid out like `data`: the parameters themselves
-        for `data`, their gradients for `grad`, and for `Adam.compiled_gradient` the buffer it differentiates."""
+        for `data`, their gradients for `grad`, and for `compiled_gradient` (compiled.py) the buffer it
+        differentiates."""
         views, offset = [], 0
         for p in self.params:
             size = p[0].numel()
