@@ -15,11 +15,10 @@ from __future__ import annotations
 import copy
 import warnings
 from collections.abc import Callable, Sequence
-from typing import ParamSpec, TypeVar
+from typing import TypeVar
 
 import torch
 
-P = ParamSpec("P")
 T = TypeVar("T")
 
 warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
@@ -140,15 +139,13 @@ class Adam:
         """Clip every network's gradient per member; each network's norms before clipping."""
         return [group.clip_per_member(max_norm) for group in self.groups]
 
-    def gradient(
-        self, objective: Callable[P, tuple[torch.Tensor, T]], max_norm: float, *args: P.args, **kwargs: P.kwargs
-    ) -> T:
+    def gradient(self, objective: Callable[..., tuple[torch.Tensor, T]], max_norm: float, *args: object) -> T:
         """Differentiate `objective`'s loss (a scalar) into every network's gradient buffer, clip it per member to
         `max_norm`, and return `objective`'s second value; `step` then applies it.
 
         Autograd's way; `ppdac_core.maths.compiled.compiled_gradient` does the same in one compiled frame.
         """
-        loss, aux = objective(*args, **kwargs)
+        loss, aux = objective(*args)
         self.zero_grad()
         loss.backward()
         self.clip_per_member(max_norm)
