@@ -71,7 +71,8 @@ class _ReluChain(torch.autograd.Function):
 
     @staticmethod
     def forward(x: torch.Tensor, products: torch.dtype | None, *params: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The output, then every chunk's layer inputs (for `setup_context` to save; no gradient flows into them)."""
+        """The output, then every chunk's layer inputs and the weights in the products' dtype (for `setup_context`
+        to save; no gradient flows into them)."""
         low = products or x.dtype
         weights = [w.to(low) for w in params[0::2]]
         biases = params[1::2]
@@ -85,18 +86,16 @@ class _ReluChain(torch.autograd.Function):
                 if i < len(weights) - 1:
                     h.clamp_(min=0)
             outs.append(h)
-        return (_joined(outs), *saved)
+        return (_joined(outs), *saved, *weights)
 
     @staticmethod
     def setup_context(ctx: torch.autograd.function.FunctionCtx, inputs: tuple, output: tuple) -> None:
-        """Save the layer inputs and the weights in the products' dtype: the forward of torch.func's transforms
-        (which `compiled_gradient` differentiates through) may not touch ctx itself."""
-        x, products, *params = inputs
-        low = products or x.dtype
-        weights = [w.to(low) for w in params[0::2]]
-        ctx.chunks = _chunks(x, weights)
+        """Save what `forward` returned beside its output: the forward of torch.func's transforms (which
+        `compiled_gradient` differentiates through) may not touch ctx itself."""
+        x, _, *params = inputs
+        ctx.chunks = _chunks(x, output[-(len(params) // 2):])
         ctx.mark_non_differentiable(*output[1:])
-        ctx.save_for_backward(*output[1:], *weights)
+        ctx.save_for_backward(*output[1:])
 
     @staticmethod
     def backward(
