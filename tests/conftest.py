@@ -3,8 +3,10 @@
 import functools
 import os
 import shutil
+import sqlite3
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -141,3 +143,17 @@ def frozen(path: Path) -> Iterator[Path]:
         yield path
     finally:
         subprocess.run(["chattr", "-i", str(path)], check=True)
+
+
+@contextmanager
+def writes_held(path: str, for_s: float = 1.0) -> Iterator[None]:
+    """Hold the SQLite database's write lock while the body signals a training process, and `for_s` after: the
+    process blocks at its next evaluation's write, so it cannot finish its remaining steps (tenths of a second)
+    before the stop reaches it, however slow the machine is to deliver a signal or to notice a dead parent."""
+    with sqlite3.connect(path, isolation_level=None) as raw:
+        raw.execute("begin immediate")
+        try:
+            yield
+            time.sleep(for_s)
+        finally:
+            raw.execute("rollback")

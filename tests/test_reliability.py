@@ -20,7 +20,7 @@ from ppdac_core.config import Experiments
 from ppdac_core.records.storage import SCHEMA_VERSION, Database, DatabaseError, NewRun
 from ppdac_core.running.group import Interrupted, accumulate, non_finite, train, train_group
 from tests import launcher
-from tests.conftest import runner
+from tests.conftest import runner, writes_held
 
 RUN_ARGS = ["--algo", "ppdac", "--env", "coin2", "--steps", "4000", "--eval-every", "500", "--seed", "3", "--set", "eval_episodes=10"]
 OVERRIDES = {"steps": 4000, "eval_every": 500, "seed": 3, "eval_episodes": 10}
@@ -90,7 +90,8 @@ def test_sigterm_checkpoints_and_resume_matches_a_straight_run(experiments: Expe
     path = db_url.removeprefix("sqlite:///")
     process = start_run(db_url, tmp_path)
     wait_for_evaluations(path, 2, process)
-    process.send_signal(signal.SIGTERM)
+    with writes_held(path):
+        process.send_signal(signal.SIGTERM)
     output = process.communicate(timeout=60)[0]
     assert process.returncode == 143, output
     assert "ppdac resume 1" in " ".join(output.split())

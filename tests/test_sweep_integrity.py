@@ -21,7 +21,7 @@ from ppdac_core.running.signals import StopRequest, stop_when_orphaned
 from ppdac_core.running.group import Interrupted, train_group
 from ppdac_core.running.sweep import Job, check_cluster_address, pack, resumable, run_job
 from tests import launcher
-from tests.conftest import REPO, runner
+from tests.conftest import REPO, runner, writes_held
 
 
 
@@ -100,8 +100,9 @@ def test_killing_the_sweep_closes_its_workers_runs_and_a_rerun_resumes_them(db_u
     config = small_evaluations(tmp_path)
     process = start_sweep(db_url, tmp_path, config)
     wait_until(lambda: query(path, "select count(*) from evaluations") >= [(2,)], 120, "first evaluations")
-    process.kill()
-    process.wait(timeout=30)
+    with writes_held(path):
+        process.kill()
+        process.wait(timeout=30)
     wait_until(lambda: query(path, "select count(*) from runs where status = 'running'") == [(0,)], 60,
                "the orphaned worker to close its runs")
     rows = query(path, "select status, pid, checkpoint is not null from runs")
@@ -124,10 +125,11 @@ def test_sigterm_stops_the_sweep_cleanly_with_checkpoints(whom: str, db_url: str
     path = db_url.removeprefix("sqlite:///")
     process = start_sweep(db_url, tmp_path, small_evaluations(tmp_path))
     wait_until(lambda: query(path, "select count(*) from evaluations") >= [(2,)], 120, "first evaluations")
-    if whom == "group":
-        os.killpg(process.pid, signal.SIGTERM)
-    else:
-        process.send_signal(signal.SIGTERM)
+    with writes_held(path):
+        if whom == "group":
+            os.killpg(process.pid, signal.SIGTERM)
+        else:
+            process.send_signal(signal.SIGTERM)
     output = process.communicate(timeout=60)[0]
     assert process.returncode == 143, output
     assert "run the same command again to resume" in flat(output)
