@@ -2,6 +2,7 @@
 the order of one update, and the count of how often each trajectory was ranked."""
 
 import copy
+import math
 
 import numpy as np
 import pytest
@@ -219,3 +220,17 @@ def test_the_window_is_each_copys_share_of_the_capacity_and_whole_rows_under_row
     assert window_steps(4, 12, 10) == window_steps(4, 12, 10, rows=True) == 10
     assert TrajectoryServer(4, 1030, 10, pairs=2, seed=0, rows=True).window == 250
     assert TrajectoryServer(4, 1030, 10, pairs=2, seed=0).window == 257
+
+
+@pytest.mark.parametrize(("settings", "rows", "cap"), [
+    ({"pairing": "rows", "pairs_per_update": ENVS}, True, math.inf),
+    ({"zeta": 0.4, "max_epsilon": 4.0, "delta": 0.5, "accountant": "basic"}, False, 2),  # 2 × 1.705; the PLD allows 4
+    ({"zeta": 0.4, "max_epsilon": 1.0, "delta": 0.5}, False, 1),  # ε(0.5) of one answer is 0.56 by the PLD
+    ({"zeta": 0.4}, False, math.inf),  # max_epsilon = 0: no budget
+])
+def test_each_runs_server_draws_and_budgets_by_that_runs_settings(
+    experiments: Experiments, settings: dict, rows: bool, cap: float
+) -> None:
+    algo = PPDAC([experiments.resolve("ppdac", "coin2", SMALL | settings)], OBS, ACTIONS, 2)
+    (server,) = algo.servers
+    assert (server.rows, server.cap) == (rows, cap)
