@@ -146,28 +146,31 @@ def test_a_ray_sweep_stops_cleanly_on_sigterm_and_its_rerun_resumes(db_url: str,
     """On a local Ray instance of one CPU, two unstacked runs are two tasks, one running and one queued. The driver
     cancels both: the queued one never starts, and the running one takes the cancel as a stop at the next safe
     point: it checkpoints and closes its run. The driver once ignored the stop and trained every run to its
-    end. Its Ray instance stops with it, and the runs resume on either backend (here the local one, which
-    starts in a second rather than Ray's several)."""
+    end, and later aborted with a core dump when the task took over 3 s to stop. Its Ray instance stops with it,
+    and the runs resume on either backend (here the local one, which starts in a second rather than Ray's
+    several)."""
     pytest.importorskip("ray")
     path = db_url.removeprefix("sqlite:///")
-    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "12000", "--eval-every", "1000",
+    args = ["sweep", "rho", "--values", "0,1", "--seeds", "1", "--steps", "4000", "--eval-every", "1000",
             "--workers", "1", "--no-stack", "--db", db_url, "--config", str(small_evaluations(tmp_path))]
     process = launcher.popen([sys.executable, "-c", "from ppdac_cli.main import main; main()", *args, "--backend", "ray"],
                              cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                              start_new_session=True)
     wait_until(lambda: query(path, "select count(*) from evaluations") >= [(2,)], 120, "first evaluations")
-    process.send_signal(signal.SIGTERM)
+    with writes_held(path, for_s=4.0):  # the task reaches its safe point 4 s after the signal, as mid-evaluation
+        process.send_signal(signal.SIGTERM)
     output = process.communicate(timeout=30)[0]
-    assert process.returncode == 143, output
+    assert process.returncode == 143, output  # Ray's failure handler once aborted the driver 3 s after a SIGTERM
+    assert "SIGTERM received" not in output, output
     assert "run the same command again to resume" in flat(output)
     [(status, steps, checkpointed)] = query(path, "select status, steps_done, checkpoint is not null from runs")
-    assert status == "interrupted" and checkpointed and steps < 12000
+    assert status == "interrupted" and checkpointed and steps < 4000
     wait_until(lambda: not session_alive(process.pid), 30, "the driver's Ray instance to stop")
     rerun = runner.invoke(app, args)
     assert rerun.exit_code == 0, rerun.output
     assert "0/2 runs already finished, 1 to resume, 1 to start" in flat(rerun.output), "the queued run never started"
     steps = query(path, "select run_id, count(*), count(distinct step) from evaluations group by run_id")
-    assert steps == [(1, 12, 12), (2, 12, 12)]
+    assert steps == [(1, 4, 4), (2, 4, 4)]
 
 
 def session_alive(session: int) -> bool:

@@ -238,6 +238,11 @@ def _at_most(job: list[tuple[float, RunConfig]], size: int) -> list[list[tuple[f
     return [job[len(job) * i // parts:len(job) * (i + 1) // parts] for i in range(parts)]
 
 
+NO_RAY_SIGNAL_HANDLER = "RAY_DISABLE_FAILURE_SIGNAL_HANDLER"
+"""Set for a Ray driver unless the user set it: Ray's C++ failure handler takes SIGTERM before the driver's own
+handler and arms a 3 s alarm that aborts the process (a core dump, no last table) when its tasks take longer to
+reach their safe point, as one mid-evaluation does. The driver stops its tasks itself (`run_ray`)."""
+
 LOST_TASK_RETRIES = 3
 """How many times a job whose cluster worker or node is lost is sent again (Ray's own default for tasks)."""
 
@@ -456,6 +461,7 @@ def run_ray(
     checkpoints and closes its runs (`run_job`). The driver disconnects at the end (a local instance it started
     stops with it).
     """
+    os.environ.setdefault(NO_RAY_SIGNAL_HANDLER, "1")  # read once, when Ray is first imported
     import ray
     from ray.exceptions import RayError, RayTaskError
 
