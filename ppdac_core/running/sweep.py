@@ -239,9 +239,10 @@ def _at_most(job: list[tuple[float, RunConfig]], size: int) -> list[list[tuple[f
 
 
 NO_RAY_SIGNAL_HANDLER = "RAY_DISABLE_FAILURE_SIGNAL_HANDLER"
-"""Set for a Ray driver unless the user set it: Ray's C++ failure handler takes SIGTERM before the driver's own
-handler and arms a 3 s alarm that aborts the process (a core dump, no last table) when its tasks take longer to
-reach their safe point, as one mid-evaluation does. The driver stops its tasks itself (`run_ray`)."""
+"""Set in a Ray driver's environment unless the user set it (a local instance's processes inherit it): Ray's C++
+failure handler takes SIGTERM before the driver's own handler and arms a 3 s alarm that aborts the process (a
+core dump, no last table) when its tasks take longer to reach their safe point, as one mid-evaluation does. The
+driver stops its tasks itself (`run_ray`)."""
 
 LOST_TASK_RETRIES = 3
 """How many times a job whose cluster worker or node is lost is sent again (Ray's own default for tasks)."""
