@@ -94,6 +94,20 @@ def test_written_out_backward_equals_autograd_of_the_layers() -> None:
             assert torch.allclose(a, b, atol=1e-10)
 
 
+@pytest.mark.parametrize("products", [None, torch.bfloat16])
+def test_torch_func_grad_uncompiled_equals_autograd(products: torch.dtype | None) -> None:
+    """`compiled_gradient` differentiates with torch.func, which eager (a frame dynamo gives up on runs eagerly)
+    refused where forward returned a weight it had not cast: an input returned as-is and saved."""
+    torch.manual_seed(2)
+    net = StackedMLP(2, 3, (4,), 2, products=products)
+    x = torch.randn(2, 5, 3)
+    params = {name: p.detach() for name, p in net.named_parameters()}
+    grads = torch.func.grad(lambda p: torch.func.functional_call(net, p, (x,)).square().sum())(params)
+    net(x).square().sum().backward()
+    for name, p in net.named_parameters():
+        assert torch.equal(grads[name], p.grad), name
+
+
 def test_written_out_backward_passes_gradcheck() -> None:
     torch.manual_seed(1)
     net = StackedMLP(2, 3, (4,), 2).double()

@@ -74,7 +74,7 @@ class _ReluChain(torch.autograd.Function):
         """The output, then every chunk's layer inputs and the weights in the products' dtype (for `setup_context`
         to save; no gradient flows into them)."""
         low = products or x.dtype
-        weights = [w.to(low) for w in params[0::2]]
+        weights = [w.to(low).view_as(w) for w in params[0::2]]  # a view where no cast is made: torch.func saves no input
         biases = params[1::2]
         saved, outs = [], []
         for c in _chunks(x, weights):
