@@ -8,6 +8,7 @@ import pytest
 import torch
 from torch._dynamo.utils import counters
 
+from ppdac_core.algos import base, ppdac
 from ppdac_core.algos.base import ActorCritic
 from ppdac_core.algos.ppdac import PPDAC
 from ppdac_core.config import ConfigError, Experiments, TrainConfig
@@ -76,6 +77,21 @@ def test_compiling_a_learner_compiles_every_gradient_it_takes(experiments: Exper
     learner.compile()
     fast = learner.gradient, learner.estimator_gradient
     assert all(fn.__qualname__ == "compiled_gradient.<locals>.<lambda>" for fn in fast)
+
+
+def test_compiling_hands_each_gradient_its_own_objective_optimiser_and_clip(
+    experiments: Experiments, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The tests above compare the compiled frames with the plain path where the clip seldom binds, and compile
+    PPDAC's estimators by hand (its whole learner costs twice the compile time): what `compile` passes is
+    checked here, without compiling."""
+    handed: list[tuple] = []
+    for module in (base, ppdac):
+        monkeypatch.setattr(module, "compiled_gradient", lambda *args: handed.append(args))
+    learner = Trainer([experiments.resolve("ppdac", "coin2", {"steps": 10_000, "max_grad_norm": 0.3})]).algo
+    learner.compile()
+    assert handed == [(learner.loss, learner.optimizer, 0.3),
+                      (learner.estimator_objective, learner.estimator_optimizer, 0.3)]
 
 
 @pytest.mark.parametrize(
