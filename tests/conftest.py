@@ -147,13 +147,15 @@ def frozen(path: Path) -> Iterator[Path]:
 
 @contextmanager
 def writes_held(path: str, for_s: float = 1.0) -> Iterator[None]:
-    """Hold the SQLite database's write lock while the body signals a training process, and `for_s` after: the
-    process blocks at its next evaluation's write, so it cannot finish its remaining steps (tenths of a second)
-    before the stop reaches it, however slow the machine is to deliver a signal or to notice a dead parent."""
-    with sqlite3.connect(path, isolation_level=None) as raw:
-        raw.execute("begin immediate")
-        try:
-            yield
-            time.sleep(for_s)
-        finally:
-            raw.execute("rollback")
+    """Hold the SQLite database's write lock while the body runs, and `for_s` after, as another writer would.
+    A body that signals a training process blocks it at its next evaluation's write, so the process cannot
+    finish its remaining steps (tenths of a second) before the stop reaches it, however slow the machine is to
+    deliver a signal or to notice a dead parent."""
+    raw = sqlite3.connect(path, isolation_level=None)
+    raw.execute("begin immediate")
+    try:
+        yield
+        time.sleep(for_s)
+    finally:
+        raw.rollback()
+        raw.close()

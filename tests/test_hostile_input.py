@@ -22,7 +22,7 @@ from sqlalchemy.engine import URL
 
 from ppdac_core.config import ConfigError, RunConfig, load_experiments
 from ppdac_core.records import storage
-from tests.conftest import REPO, frozen, invoke, refused, url
+from tests.conftest import REPO, frozen, invoke, refused, url, writes_held
 from tests.test_data_safety import no_wait
 
 TINY = ["--steps", "200", "--eval-every", "100"]
@@ -237,14 +237,9 @@ def test_plot_never_writes_over_the_database(copy: Path) -> None:
 def test_a_write_lock_held_too_long_is_one_line(copy: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PPDAC_DB_TIMEOUT", "0.2")
     before = rows(copy)
-    holder = sqlite3.connect(copy, isolation_level=None)
-    holder.execute("begin immediate")
-    try:
+    with writes_held(str(copy), for_s=0):
         refused(invoke(*RUN, "--db", url(copy)), "is locked", "0.2 s", "PPDAC_DB_TIMEOUT")
         refused(invoke(*SWEEP, "--values", "5", "--db", url(copy)), "is locked")
-    finally:
-        holder.rollback()
-        holder.close()
     assert rows(copy) == before
 
 
