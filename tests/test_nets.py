@@ -76,22 +76,29 @@ def test_numpy_forward_matches_torch_and_follows_updates() -> None:
     assert torch.allclose(torch.from_numpy(net.numpy_forward(x.numpy())), net(x), atol=1e-6)
 
 
-def test_written_out_backward_equals_autograd_of_the_layers() -> None:
-    """The fast forward/backward is the plain layer stack's map and gradient, for a wide and a skinny output."""
+@pytest.mark.parametrize(("members", "fan_in", "hidden", "fan_out", "samples"), [
+    (3, 4, (6, 7), 5, 9),
+    (3, 4, (6, 7), 1, 9),
+    (6, 200, (96, 8), 1, 256),  # 3 chunks of 2 members; the input is wider than any layer's output
+])
+def test_written_out_backward_equals_autograd_of_the_layers(
+    members: int, fan_in: int, hidden: tuple[int, ...], fan_out: int, samples: int
+) -> None:
+    """The fast forward/backward is the plain layer stack's map and gradient, for a wide and a skinny output, and
+    over several chunks, which backward must cut as forward did (by the widest layer, not the widest input)."""
     torch.manual_seed(0)
-    for fan_out in (5, 1):
-        net = StackedMLP(3, 4, (6, 7), fan_out).double()
-        x = torch.randn(3, 9, 4, dtype=torch.float64, requires_grad=True)
-        weights = torch.randn(3, 9, fan_out, dtype=torch.float64)
-        (net(x) * weights).sum().backward()
-        fast = [p.grad.clone() for p in net.parameters()] + [x.grad.clone()]
-        net.zero_grad()
-        x.grad = None
-        (net.net(x) * weights).sum().backward()
-        slow = [p.grad for p in net.parameters()] + [x.grad]
-        assert torch.allclose(net(x), net.net(x), atol=1e-12)
-        for a, b in zip(fast, slow, strict=True):
-            assert torch.allclose(a, b, atol=1e-10)
+    net = StackedMLP(members, fan_in, hidden, fan_out).double()
+    x = torch.randn(members, samples, fan_in, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(members, samples, fan_out, dtype=torch.float64)
+    (net(x) * weights).sum().backward()
+    fast = [p.grad.clone() for p in net.parameters()] + [x.grad.clone()]
+    net.zero_grad()
+    x.grad = None
+    (net.net(x) * weights).sum().backward()
+    slow = [p.grad for p in net.parameters()] + [x.grad]
+    assert torch.allclose(net(x), net.net(x), atol=1e-12)
+    for a, b in zip(fast, slow, strict=True):
+        assert torch.allclose(a, b, atol=1e-10)
 
 
 @pytest.mark.parametrize("products", [None, torch.bfloat16])
